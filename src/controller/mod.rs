@@ -1,0 +1,377 @@
+//! Pure gradient controller on the camera pose `s = (c_x, c_y, alpha, beta)` (DESIGN §5; the
+//! paper's eq. control_input, gradient_based_controller, residual_energy).
+//!
+//! The cost is `J = 1/2 |g(s) - p_hat|^2` with `g` the ground point of the optical axis. Each
+//! frame runs `tau_max + 1` inner iterations (`tau in [0, tau_max]`) of
+//! `s <- s - diag(G_c, G_psi) grad J`, either with the raw gradient or normalised by
+//! `|g - p_hat|` (a fixed step length, as the authors' code does). The per-frame displacement
+//! never exceeds the residual energy `E_t` (nor an optional speed limit).
+//!
+//! Gimbal constraints (pan/tilt box `|alpha|, |beta| <= pi/2 - m_psi theta` and the diagonal
+//! ray below the horizon, `atan(sqrt(tan^2 alpha + tan^2 beta)) <= pi/2 - m_d gamma_d`) are
+//! handled either by projecting every step onto the feasible set ([`ConstraintMode::Projection`])
+//! or exactly as the authors' code does ([`ConstraintMode::Paper`]: gain shrinking and a random
+//! single-axis fallback); see `docs/models.md`.
+
+use std::f64::consts::FRAC_PI_2;
+
+use nalgebra::Vector2;
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use crate::models::{axis_ground_point, axis_ground_point_jacobian, Camera, Pose};
+
+/// Which gradient the inner iterations follow.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Gradient {
+    /// `grad J / |g - p_hat|` = `grad |g - p_hat|`: steps of fixed length (authors' code).
+    #[default]
+    Normalized,
+    /// `grad J` itself.
+    Raw,
+}
+
+/// How pan/tilt constraints are enforced.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ConstraintMode {
+    /// Project every step onto the feasible set (box, then radial retraction of
+    /// `(tan alpha, tan beta)` onto the diagonal limit). Always feasible; use this on vehicles.
+    #[default]
+    Projection,
+    /// The authors' rule, kept to reproduce their numbers: shrink both angle gains by 0.2 (at
+    /// most 5 times per frame, each counting as an iteration) while the diagonal is violated,
+    /// then fall back to moving one random axis; otherwise clamp to the box.
+    Paper,
+}
+
+/// Controller parameters.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ControllerConfig {
+    /// Gradient kind.
+    #[serde(default)]
+    pub gradient: Gradient,
+    /// Position gain `G_c` (normalised: metres per iteration; raw: per iteration). >= 0;
+    /// 0 is a static platform.
+    pub gain_position: f64,
+    /// Pan/tilt gain `G_psi` (normalised: rad per metre of `d|g - p_hat|/d psi`). >= 0;
+    /// 0 keeps the camera fixed at nadir.
+    pub gain_gimbal: f64,
+    /// Last inner iteration index `tau_max` (the loop runs `tau_max + 1` times), e.g. 200.
+    pub tau_max: u32,
+    /// Constraint handling.
+    #[serde(default)]
+    pub constraints: ConstraintMode,
+    /// Pan/tilt box margin `m_psi`: `|alpha|, |beta| <= pi/2 - m_psi theta` (e.g. 1.5).
+    pub pan_tilt_margin: f64,
+    /// Diagonal margin `m_d`: the diagonal ray stays within `pi/2 - m_d gamma_d` of nadir
+    /// (e.g. 1.2).
+    pub diagonal_margin: f64,
+    /// Optional planar displacement limit per frame, metres (a speed limit times the frame
+    /// period). `None`: only the energy budget limits it.
+    #[serde(default)]
+    pub max_step_m: Option<f64>,
+    /// Optional pan/tilt change limit per frame and axis, radians (gimbal rate limit times the
+    /// frame period).
+    #[serde(default)]
+    pub max_gimbal_step_rad: Option<f64>,
+}
+
+/// A controller configuration that cannot run.
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum ControllerError {
+    /// A parameter outside its range.
+    #[error("{field} = {value} is out of range ({range})")]
+    OutOfRange {
+        /// Field name.
+        field: &'static str,
+        /// The offending value.
+        value: f64,
+        /// What is allowed.
+        range: &'static str,
+    },
+}
+
+/// Pan/tilt limits of one camera, radians.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct GimbalLimits {
+    /// `pi/2 - m_psi theta`; may be negative for wide lenses (then the paper's clamp pins the
+    /// angle to it, and projection pins it to 0).
+    pub pan_tilt_max_rad: f64,
+    /// `pi/2 - m_d gamma_d`: largest angle between the diagonal ray and nadir.
+    pub diagonal_max_rad: f64,
+}
+
+impl GimbalLimits {
+    /// The limits for `camera` with margins `m_psi` (box) and `m_d` (diagonal).
+    pub fn new(camera: &Camera, pan_tilt_margin: f64, diagonal_margin: f64) -> Self {
+        Self {
+            pan_tilt_max_rad: FRAC_PI_2 - pan_tilt_margin * camera.half_angle_rad(),
+            diagonal_max_rad: FRAC_PI_2 - diagonal_margin * camera.half_diagonal_rad(),
+        }
+    }
+
+    /// Angle between nadir and the ray through `tan alpha, tan beta`, the paper code's
+    /// `delta = atan(sqrt(tan^2 alpha + tan^2 beta))`.
+    pub fn diagonal_angle_rad(pan_rad: f64, tilt_rad: f64) -> f64 {
+        pan_rad.tan().hypot(tilt_rad.tan()).atan()
+    }
+
+    /// Whether the diagonal rule holds.
+    pub fn diagonal_ok(&self, pan_rad: f64, tilt_rad: f64) -> bool {
+        Self::diagonal_angle_rad(pan_rad, tilt_rad) <= self.diagonal_max_rad
+    }
+
+    /// Whether `(pan, tilt)` satisfies the box and the diagonal (each taken as `[0, 0]` if
+    /// empty), to within rounding.
+    pub fn feasible(&self, pan_rad: f64, tilt_rad: f64) -> bool {
+        const TOL: f64 = 1e-12;
+        let m = self.pan_tilt_max_rad.max(0.0) + TOL;
+        pan_rad.abs() <= m
+            && tilt_rad.abs() <= m
+            && Self::diagonal_angle_rad(pan_rad, tilt_rad) <= self.diagonal_max_rad.max(0.0) + TOL
+    }
+
+    /// Projection onto the feasible set: clamp to the box, then retract `(tan alpha, tan beta)`
+    /// radially onto the diagonal limit.
+    pub fn project(&self, pan_rad: f64, tilt_rad: f64) -> (f64, f64) {
+        let m = self.pan_tilt_max_rad.max(0.0);
+        let (a, b) = (pan_rad.clamp(-m, m), tilt_rad.clamp(-m, m));
+        let t = a.tan().hypot(b.tan());
+        let t_max = self.diagonal_max_rad.max(0.0).tan();
+        if t <= t_max {
+            return (a, b);
+        }
+        let k = t_max / t;
+        ((k * a.tan()).atan(), (k * b.tan()).atan())
+    }
+}
+
+/// The gradient controller for one camera at one altitude.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Controller {
+    config: ControllerConfig,
+    limits: GimbalLimits,
+    altitude_m: f64,
+}
+
+/// What a frame's control did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ControlOutput {
+    /// The commanded pose for the next frame.
+    pub pose: Pose,
+    /// Inner iterations used (gain shrinks count as iterations in paper mode).
+    pub iterations: u32,
+    /// Planar displacement commanded this frame, metres (<= the residual energy).
+    pub displacement_m: f64,
+}
+
+impl Controller {
+    /// A controller for `camera` at `altitude_m`.
+    pub fn new(
+        config: ControllerConfig,
+        camera: &Camera,
+        altitude_m: f64,
+    ) -> Result<Self, ControllerError> {
+        let check = |field, value: f64, ok: bool, range| {
+            if ok {
+                Ok(())
+            } else {
+                Err(ControllerError::OutOfRange {
+                    field,
+                    value,
+                    range,
+                })
+            }
+        };
+        let c = &config;
+        check(
+            "gain_position",
+            c.gain_position,
+            c.gain_position >= 0.0 && c.gain_position.is_finite(),
+            ">= 0",
+        )?;
+        check(
+            "gain_gimbal",
+            c.gain_gimbal,
+            c.gain_gimbal >= 0.0 && c.gain_gimbal.is_finite(),
+            ">= 0",
+        )?;
+        check(
+            "pan_tilt_margin",
+            c.pan_tilt_margin,
+            c.pan_tilt_margin >= 0.0,
+            ">= 0",
+        )?;
+        check(
+            "diagonal_margin",
+            c.diagonal_margin,
+            c.diagonal_margin >= 0.0,
+            ">= 0",
+        )?;
+        check(
+            "altitude_m",
+            altitude_m,
+            altitude_m > 0.0 && altitude_m.is_finite(),
+            "> 0",
+        )?;
+        if let Some(s) = c.max_step_m {
+            check("max_step_m", s, s >= 0.0, ">= 0")?;
+        }
+        if let Some(s) = c.max_gimbal_step_rad {
+            check("max_gimbal_step_rad", s, s >= 0.0, ">= 0")?;
+        }
+        Ok(Self {
+            config,
+            limits: GimbalLimits::new(camera, config.pan_tilt_margin, config.diagonal_margin),
+            altitude_m,
+        })
+    }
+
+    /// The pan/tilt limits in force.
+    pub fn limits(&self) -> &GimbalLimits {
+        &self.limits
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &ControllerConfig {
+        &self.config
+    }
+
+    /// One frame of control (eq. control_input): move `pose` to reduce `|g(s) - target|`,
+    /// keeping the planar displacement within `residual_energy_m` (and `max_step_m`).
+    /// `rng` is used only by the paper's random-axis fallback.
+    pub fn step<R: Rng + ?Sized>(
+        &self,
+        pose: &Pose,
+        target_ne_m: &Vector2<f64>,
+        residual_energy_m: f64,
+        rng: &mut R,
+    ) -> ControlOutput {
+        let cfg = &self.config;
+        let start = *pose;
+        let radius = cfg
+            .max_step_m
+            .map_or(residual_energy_m, |s| s.min(residual_energy_m))
+            .max(0.0);
+        let move_platform = cfg.gain_position > 0.0 && radius > 0.0;
+        let move_gimbal = cfg.gain_gimbal > 0.0;
+        let mut s = *pose;
+        // Paper mode: angle gains shrink for the rest of the frame.
+        let mut k_angle = cfg.gain_gimbal;
+        let mut tau = 0u32;
+        while tau <= cfg.tau_max {
+            let Some(g) = axis_ground_point(&s, self.altitude_m) else {
+                break;
+            };
+            let e = g - target_ne_m;
+            let dist = e.norm();
+            if !(dist > 1e-12) || !dist.is_finite() {
+                break;
+            }
+            let scale = match cfg.gradient {
+                Gradient::Normalized => 1.0 / dist,
+                Gradient::Raw => 1.0,
+            };
+            let (dg_da, dg_db) = axis_ground_point_jacobian(&s, self.altitude_m);
+            let grad_c = e * scale;
+            let grad_a = e.dot(&dg_da) * scale;
+            let grad_b = e.dot(&dg_db) * scale;
+            if move_platform {
+                s.c_ne_m =
+                    clamp_to_disk(s.c_ne_m - cfg.gain_position * grad_c, &start.c_ne_m, radius);
+            }
+            if move_gimbal {
+                match cfg.constraints {
+                    ConstraintMode::Projection => {
+                        let a = s.pan_rad - k_angle * grad_a;
+                        let b = s.tilt_rad - k_angle * grad_b;
+                        if let Some((a, b)) = self.project_gimbal(a, b, &start) {
+                            s.pan_rad = a;
+                            s.tilt_rad = b;
+                        }
+                    }
+                    ConstraintMode::Paper => {
+                        tau += self.paper_gimbal_step(&mut s, &mut k_angle, grad_a, grad_b, rng);
+                    }
+                }
+            }
+            tau += 1;
+        }
+        let displacement_m = (s.c_ne_m - start.c_ne_m).norm();
+        ControlOutput {
+            pose: s,
+            iterations: tau,
+            displacement_m,
+        }
+    }
+
+    /// Projection step: box and diagonal, then the per-frame gimbal step limit; `None` if the
+    /// projected proposal would break the step limit (keep the previous, feasible angles).
+    fn project_gimbal(&self, a: f64, b: f64, start: &Pose) -> Option<(f64, f64)> {
+        let (mut a, mut b) = self.limits.project(a, b);
+        if let Some(r) = self.config.max_gimbal_step_rad {
+            a = a.clamp(start.pan_rad - r, start.pan_rad + r);
+            b = b.clamp(start.tilt_rad - r, start.tilt_rad + r);
+            if !self.limits.feasible(a, b) {
+                return None;
+            }
+        }
+        Some((a, b))
+    }
+
+    /// The authors' pan/tilt update; returns the extra iterations its gain shrinks used.
+    fn paper_gimbal_step<R: Rng + ?Sized>(
+        &self,
+        s: &mut Pose,
+        k_angle: &mut f64,
+        grad_a: f64,
+        grad_b: f64,
+        rng: &mut R,
+    ) -> u32 {
+        const SHRINK: f64 = 0.2;
+        const MAX_SHRINKS: u32 = 5;
+        let propose = |k: f64| (s.pan_rad - k * grad_a, s.tilt_rad - k * grad_b);
+        let (mut a, mut b) = propose(*k_angle);
+        let mut shrinks = 0;
+        while !self.limits.diagonal_ok(a, b) && shrinks < MAX_SHRINKS {
+            *k_angle *= SHRINK;
+            shrinks += 1;
+            (a, b) = propose(*k_angle);
+        }
+        if !self.limits.diagonal_ok(a, b) {
+            // Their fallback: one random axis moves, pan with the position gain (their code
+            // uses K_c there), tilt with the configured gimbal gain; the other is zeroed.
+            if rng.random::<f64>() < 0.5 {
+                s.pan_rad -= self.config.gain_position * grad_a;
+                s.tilt_rad = 0.0;
+            } else {
+                s.tilt_rad -= self.config.gain_gimbal * grad_b;
+                s.pan_rad = 0.0;
+            }
+        } else {
+            // numpy.clip semantics: an empty interval pins to the upper bound.
+            let m = self.limits.pan_tilt_max_rad;
+            s.pan_rad = a.max(-m).min(m);
+            s.tilt_rad = b.max(-m).min(m);
+        }
+        shrinks
+    }
+}
+
+/// The point of the closed disk of `radius` around `centre` nearest to `p`.
+fn clamp_to_disk(p: Vector2<f64>, centre: &Vector2<f64>, radius: f64) -> Vector2<f64> {
+    let d = p - centre;
+    let n = d.norm();
+    if n <= radius {
+        p
+    } else {
+        centre + d * (radius / n)
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,3 @@
+pub mod controller;
+pub mod estimator;
+pub mod models;

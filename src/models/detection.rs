@@ -1,0 +1,65 @@
+//! Probability of visual detection (the paper's eq. POD and Upsilon).
+
+use serde::{Deserialize, Serialize};
+
+/// `Upsilon(d) = (1 + exp(-gamma eps)) / (1 + exp(gamma (d / f - eps)))`, where `d / f` is the
+/// resolution at which the target is seen (distance over focal length, both in metres).
+/// `Upsilon(0) = 1` and it decreases with `d`; it is half of its maximum near `d / f = eps`.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DetectionModel {
+    /// Rate of the detectability decrease `gamma`, per unit of `d / f` (> 0, e.g. 1e-3).
+    pub gamma: f64,
+    /// Resolution `eps` (`d / f`) at which the target is no longer well detectable (> 0,
+    /// e.g. 625 = 50 m / 0.08 m).
+    pub eps: f64,
+}
+
+impl DetectionModel {
+    /// Detection probability for a target in the field of view at 3D distance `d_m` seen with
+    /// focal length `focal_m`; in `[0, 1]`.
+    #[inline]
+    pub fn probability(&self, d_m: f64, focal_m: f64) -> f64 {
+        let num = 1.0 + (-self.gamma * self.eps).exp();
+        let den = 1.0 + (self.gamma * (d_m / focal_m - self.eps)).exp();
+        (num / den).min(1.0)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use approx::assert_relative_eq;
+
+    const PAPER: DetectionModel = DetectionModel {
+        gamma: 1e-3,
+        eps: 625.0,
+    };
+
+    #[test]
+    fn upsilon_by_hand() {
+        assert_relative_eq!(PAPER.probability(0.0, 0.05), 1.0, epsilon = 1e-15);
+        // d = 10 m, f = 50 mm: d/f = 200; (1 + e^-0.625) / (1 + e^-0.425).
+        let expect = (1.0 + (-0.625f64).exp()) / (1.0 + (-0.425f64).exp());
+        assert_relative_eq!(PAPER.probability(10.0, 0.05), expect, epsilon = 1e-15);
+        assert_relative_eq!(expect, 0.928_340_475_393_585_6, epsilon = 1e-12);
+        // d / f = eps: (1 + e^-0.625) / 2.
+        assert_relative_eq!(
+            PAPER.probability(31.25, 0.05),
+            (1.0 + (-0.625f64).exp()) / 2.0,
+            epsilon = 1e-15
+        );
+    }
+
+    #[test]
+    fn upsilon_decreases_and_stays_a_probability() {
+        let mut last = 1.0;
+        for k in 0..2000 {
+            let p = PAPER.probability(k as f64, 0.02);
+            assert!((0.0..=1.0).contains(&p));
+            assert!(p <= last);
+            last = p;
+        }
+        assert_eq!(PAPER.probability(1e9, 0.02), 0.0);
+    }
+}

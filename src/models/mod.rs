@@ -1,0 +1,19 @@
+//! Pure world and sensor models of DESIGN §3: frames, camera geometry, RF path loss, detection
+//! probability, motion and energy.
+//!
+//! Frames: local NED (x north, y east, z down), metres; the ground is the plane z = 0 and the UAV
+//! flies at z = -h. Nothing in here does IO, reads a clock or owns a random generator: randomness
+//! comes in as `&mut impl Rng`. The estimator, the controller, the simulator and the Monte Carlo
+//! runner all call these functions, so each equation of the paper has one implementation.
+
+pub mod camera;
+pub mod detection;
+pub mod energy;
+pub mod motion;
+pub mod radio;
+
+pub use camera::{axis_ground_point, axis_ground_point_jacobian, Camera, CameraView, Pose};
+pub use detection::DetectionModel;
+pub use energy::EnergyBudget;
+pub use motion::{Gaussian2, ModelError};
+pub use radio::{PathLoss, RadioModel};
