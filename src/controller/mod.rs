@@ -20,7 +20,7 @@ use rand::Rng;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use crate::models::{axis_ground_point, axis_ground_point_jacobian, Camera, Pose};
+use crate::models::{axis_ground_point_formula, axis_ground_point_jacobian, Camera, Pose};
 
 /// Which gradient the inner iterations follow.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -264,12 +264,11 @@ impl Controller {
         let mut k_angle = cfg.gain_gimbal;
         let mut tau = 0u32;
         while tau <= cfg.tau_max {
-            let Some(g) = axis_ground_point(&s, self.altitude_m) else {
-                break;
-            };
-            let e = g - target_ne_m;
+            // Within the limits this is the optical axis' ground point; past them (only the
+            // paper's fallback gets there) it is the same closed form, as in the authors' code.
+            let e = axis_ground_point_formula(&s, self.altitude_m) - target_ne_m;
             let dist = e.norm();
-            if !(dist > 1e-12) || !dist.is_finite() {
+            if !dist.is_finite() || dist <= 1e-12 {
                 break;
             }
             let scale = match cfg.gradient {

@@ -1,4 +1,5 @@
 use super::*;
+use crate::models::axis_ground_point;
 use approx::assert_relative_eq;
 use proptest::prelude::*;
 use rand::SeedableRng;
@@ -195,13 +196,11 @@ fn paper_diagonal_rule_shrinks_five_times_then_moves_one_axis() {
         tilt_rad: t.atan(),
     };
     assert!(
-        ctl.limits()
-            .diagonal_ok(start.pan_rad, start.tilt_rad + 1e-12)
-            == false
-            || (GimbalLimits::diagonal_angle_rad(start.pan_rad, start.tilt_rad)
-                - ctl.limits().diagonal_max_rad)
-                .abs()
-                < 1e-12
+        (GimbalLimits::diagonal_angle_rad(start.pan_rad, start.tilt_rad)
+            - ctl.limits().diagonal_max_rad)
+            .abs()
+            < 1e-12,
+        "the start is on the diagonal limit"
     );
     let mut zero_pan = 0;
     for seed in 0..200 {
@@ -215,7 +214,7 @@ fn paper_diagonal_rule_shrinks_five_times_then_moves_one_axis() {
         }
     }
     // p = 1/2 each: 200 draws, 5 sigma = 35.
-    assert!((zero_pan as i32 - 100).abs() < 36, "{zero_pan}");
+    assert!((zero_pan - 100i32).abs() < 36, "{zero_pan}");
 }
 
 #[test]

@@ -174,11 +174,16 @@ impl CameraView {
 /// `g = c + h [tan(beta), -tan(alpha) / cos(beta)]` (north, east), metres. `None` when the
 /// axis does not reach the ground (`cos(alpha) cos(beta) <= 0`).
 pub fn axis_ground_point(pose: &Pose, altitude_m: f64) -> Option<Vector2<f64>> {
+    (pose.pan_rad.cos() * pose.tilt_rad.cos() > 0.0)
+        .then(|| axis_ground_point_formula(pose, altitude_m))
+}
+
+/// The closed form `c + h [tan(beta), -tan(alpha) / cos(beta)]` evaluated for any angles, as
+/// the authors' controller does (past +-pi/2 it is the point where the axis line, extended
+/// backwards, meets the ground). Metres.
+pub fn axis_ground_point_formula(pose: &Pose, altitude_m: f64) -> Vector2<f64> {
     let (a, b) = (pose.pan_rad, pose.tilt_rad);
-    if a.cos() * b.cos() <= 0.0 {
-        return None;
-    }
-    Some(pose.c_ne_m + altitude_m * Vector2::new(b.tan(), -a.tan() / b.cos()))
+    pose.c_ne_m + altitude_m * Vector2::new(b.tan(), -a.tan() / b.cos())
 }
 
 /// Partial derivatives `(dg/dalpha, dg/dbeta)` of [`axis_ground_point`] (`dg/dc` is the

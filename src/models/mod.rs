@@ -12,7 +12,10 @@ pub mod energy;
 pub mod motion;
 pub mod radio;
 
-pub use camera::{axis_ground_point, axis_ground_point_jacobian, Camera, CameraView, Pose};
+pub use camera::{
+    axis_ground_point, axis_ground_point_formula, axis_ground_point_jacobian, Camera, CameraView,
+    Pose,
+};
 pub use detection::DetectionModel;
 pub use energy::EnergyBudget;
 pub use motion::{Gaussian2, ModelError};

@@ -40,7 +40,6 @@ impl PathLoss {
 #[serde(deny_unknown_fields)]
 pub struct RadioModel {
     /// Path-loss parameters.
-    #[serde(flatten)]
     pub path_loss: PathLoss,
     /// Standard deviation of the RSSI noise, dB (> 0, e.g. 3.5).
     pub sigma_db: f64,

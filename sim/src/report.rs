@@ -1,0 +1,257 @@
+//! Outputs of a Monte Carlo run: `summary.json`, `tests.csv`, the ECDF plots of the paper's
+//! Fig. 3 (SVG) and a printed table like its Table I.
+
+use std::fmt::Write as _;
+use std::fs;
+use std::path::Path;
+
+use anyhow::Context;
+use plotters::prelude::*;
+
+use crate::mc::{McRun, Summary};
+
+/// Write `summary.json`, `tests.csv` and the plots into `dir` (created if needed).
+pub fn write_all(run: &McRun, summary: &Summary, dir: &Path) -> anyhow::Result<Vec<String>> {
+    fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let mut written = Vec::new();
+    let json = serde_json::to_string_pretty(summary)? + "\n";
+    write(dir, "summary.json", &json, &mut written)?;
+    write(dir, "tests.csv", &tests_csv(run), &mut written)?;
+    for (i, scenario) in run.config.scenarios.iter().enumerate() {
+        let rows: Vec<_> = run.rows.iter().filter(|r| r.row.scenario == i).collect();
+        let series: Vec<(String, Vec<f64>)> = rows
+            .iter()
+            .map(|r| {
+                let xs = r
+                    .episodes
+                    .iter()
+                    .filter_map(|e| e.t_d.map(|t| t as f64))
+                    .collect();
+                (r.row.label.clone(), xs)
+            })
+            .collect();
+        let name = format!("ecdf_t_d_{}.svg", scenario.name);
+        ecdf_plot(
+            &dir.join(&name),
+            &format!(
+                "{}: detection time ECDF ({})",
+                run.config.name, scenario.name
+            ),
+            "t_D [frames]",
+            &series,
+            run.config.tests,
+            (0.0, run.config.frames as f64),
+        )?;
+        written.push(name);
+        if let Some(total) = scenario.energy_m {
+            let series: Vec<(String, Vec<f64>)> = rows
+                .iter()
+                .map(|r| {
+                    let xs = r.episodes.iter().map(|e| e.residual_energy_m).collect();
+                    (r.row.label.clone(), xs)
+                })
+                .collect();
+            let name = format!("ecdf_energy_{}.svg", scenario.name);
+            ecdf_plot(
+                &dir.join(&name),
+                &format!(
+                    "{}: residual energy ECDF ({})",
+                    run.config.name, scenario.name
+                ),
+                "E_T [m]",
+                &series,
+                run.config.tests,
+                (0.0, total),
+            )?;
+            written.push(name);
+        }
+        let rmse: Vec<(String, Vec<f64>)> = summary
+            .rows
+            .iter()
+            .filter(|r| r.scenario == scenario.name)
+            .filter_map(|r| r.rmse_by_frame_m.clone().map(|v| (r.strategy.clone(), v)))
+            .collect();
+        if !rmse.is_empty() {
+            let name = format!("rmse_{}.svg", scenario.name);
+            line_plot(
+                &dir.join(&name),
+                &format!("{}: localisation RMSE ({})", run.config.name, scenario.name),
+                &rmse,
+            )?;
+            written.push(name);
+        }
+    }
+    Ok(written)
+}
+
+fn write(dir: &Path, name: &str, text: &str, written: &mut Vec<String>) -> anyhow::Result<()> {
+    let path = dir.join(name);
+    fs::write(&path, text).with_context(|| format!("cannot write {}", path.display()))?;
+    written.push(name.to_string());
+    Ok(())
+}
+
+/// One line per test and row.
+pub fn tests_csv(run: &McRun) -> String {
+    let mut s = String::from(
+        "scenario,strategy,test,detected,t_d,out_of_energy,energy_used_m,residual_energy_m,rmse_m,frames,focal_m\n",
+    );
+    for r in &run.rows {
+        let scenario = &run.config.scenarios[r.row.scenario].name;
+        for (test, e) in r.episodes.iter().enumerate() {
+            let _ = writeln!(
+                s,
+                "{scenario},{},{test},{},{},{},{:.6},{},{:.6},{},{:.6}",
+                r.row.label,
+                e.t_d.is_some() as u8,
+                e.t_d.map_or(String::new(), |t| t.to_string()),
+                e.out_of_energy as u8,
+                e.energy_used_m,
+                if e.residual_energy_m.is_finite() {
+                    format!("{:.6}", e.residual_energy_m)
+                } else {
+                    String::new()
+                },
+                e.rmse_m(),
+                e.frames,
+                e.focal_m,
+            );
+        }
+    }
+    s
+}
+
+const COLOURS: [RGBColor; 8] = [
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(44, 160, 44),
+    RGBColor(214, 39, 40),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(127, 127, 127),
+];
+
+/// Step ECDF of each series over `n` tests (a series may hold fewer values: the rest never
+/// happened, so the curve tops out below 1).
+fn ecdf_plot(
+    path: &Path,
+    title: &str,
+    x_label: &str,
+    series: &[(String, Vec<f64>)],
+    n: usize,
+    x_range: (f64, f64),
+) -> anyhow::Result<()> {
+    let root = SVGBackend::new(path, (720, 480)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 18))
+        .margin(12)
+        .x_label_area_size(36)
+        .y_label_area_size(48)
+        .build_cartesian_2d(x_range.0..x_range.1, 0.0..1.0)?;
+    chart
+        .configure_mesh()
+        .x_desc(x_label)
+        .y_desc("ECDF")
+        .draw()?;
+    for (i, (label, xs)) in series.iter().enumerate() {
+        let mut xs = xs.clone();
+        xs.sort_by(f64::total_cmp);
+        let mut pts = vec![(x_range.0, 0.0)];
+        for (k, x) in xs.iter().enumerate() {
+            pts.push((*x, k as f64 / n as f64));
+            pts.push((*x, (k + 1) as f64 / n as f64));
+        }
+        pts.push((x_range.1, xs.len() as f64 / n as f64));
+        let colour = COLOURS[i % COLOURS.len()];
+        chart
+            .draw_series(LineSeries::new(pts, colour.stroke_width(2)))?
+            .label(label.clone())
+            .legend(move |(x, y)| PathElement::new([(x, y), (x + 18, y)], colour.stroke_width(2)));
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .position(SeriesLabelPosition::LowerRight)
+        .draw()?;
+    root.present()?;
+    Ok(())
+}
+
+fn line_plot(path: &Path, title: &str, series: &[(String, Vec<f64>)]) -> anyhow::Result<()> {
+    let root = SVGBackend::new(path, (720, 480)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let frames = series.iter().map(|s| s.1.len()).max().unwrap_or(1) as f64;
+    let y_max = series
+        .iter()
+        .flat_map(|s| s.1.iter().copied())
+        .fold(1.0f64, f64::max)
+        * 1.05;
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 18))
+        .margin(12)
+        .x_label_area_size(36)
+        .y_label_area_size(56)
+        .build_cartesian_2d(0.0..frames, (0.1f64..y_max).log_scale())?;
+    chart
+        .configure_mesh()
+        .x_desc("frame")
+        .y_desc("RMSE [m]")
+        .draw()?;
+    for (i, (label, ys)) in series.iter().enumerate() {
+        let colour = COLOURS[i % COLOURS.len()];
+        let pts = ys.iter().enumerate().map(|(t, y)| (t as f64, y.max(0.1)));
+        chart
+            .draw_series(LineSeries::new(pts, colour.stroke_width(2)))?
+            .label(label.clone())
+            .legend(move |(x, y)| PathElement::new([(x, y), (x + 18, y)], colour.stroke_width(2)));
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()?;
+    root.present()?;
+    Ok(())
+}
+
+/// A table like the paper's Table I, with Wilson intervals and the authors' figures.
+pub fn table(summary: &Summary) -> String {
+    let pct = |x: f64| format!("{:5.1}", 100.0 * x);
+    let mut s = String::new();
+    let _ = writeln!(
+        s,
+        "{:<16} {:<14} {:>6} {:>15} {:>6} {:>8} {:>7} {:>8} {:>7}",
+        "scenario",
+        "strategy",
+        "succ%",
+        "wilson95 %",
+        "paper",
+        "med t_D",
+        "OoE %",
+        "paperOoE",
+        "RMSE m"
+    );
+    for r in &summary.rows {
+        let _ = writeln!(
+            s,
+            "{:<16} {:<14} {:>6} {:>15} {:>6} {:>8} {:>7} {:>8} {:>7.1}",
+            r.scenario,
+            r.strategy,
+            pct(r.success_rate),
+            format!(
+                "[{}, {}]",
+                pct(r.wilson95[0]).trim(),
+                pct(r.wilson95[1]).trim()
+            ),
+            r.reference_success.map_or("-".into(), pct),
+            r.median_t_d.map_or("-".into(), |m| format!("{m:.1}")),
+            pct(r.out_of_energy_rate),
+            r.reference_out_of_energy.map_or("-".into(), pct),
+            r.rmse_m,
+        );
+    }
+    s
+}
