@@ -155,7 +155,7 @@ pub fn run_episode(
             .fuse_visual
             .then(|| VisualLikelihood::new(view, cfg.detection, observation, visual_mode));
         let (estimate, _) = filter.step(&(rf, visual), &mut filter_rng);
-        let fed = match cfg.filter.estimate {
+        let fed = match scenario.estimate.unwrap_or(cfg.filter.estimate) {
             EstimateKind::Map => estimate.map_ne_m,
             EstimateKind::Mean => estimate.mean_ne_m,
         };

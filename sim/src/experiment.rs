@@ -190,6 +190,9 @@ pub struct Scenario {
     /// Overrides `filter.visual_likelihood`.
     #[serde(default)]
     pub visual_likelihood: Option<VisualLikelihoodKind>,
+    /// Overrides `filter.estimate` (which estimate feeds the controller and is scored).
+    #[serde(default)]
+    pub estimate: Option<EstimateKind>,
     /// Strategy labels, e.g. `RF+V`, `RF+V:G_psi=0`, `RF+V:G_c=0`, `RF`, `V`, `2RF`.
     pub strategies: Vec<String>,
     /// The authors' success rates for this scenario, by strategy label (for the table).
@@ -289,11 +292,17 @@ pub struct Row {
 }
 
 impl ExperimentConfig {
-    /// Read and validate a TOML file.
+    /// Read and validate a TOML file. A file may start from another with
+    /// `extends = "other.toml"` (relative to its own directory): its tables are merged key by
+    /// key over the base, and arrays (such as `[[scenario]]`) replace the base's.
     pub fn load(path: &Path) -> anyhow::Result<Self> {
-        let text = std::fs::read_to_string(path)
-            .map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))?;
-        Self::from_toml(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
+        let value = load_value(path, 0)?;
+        let cfg: Self = value
+            .try_into()
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        cfg.validate()
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        Ok(cfg)
     }
 
     /// Parse and validate TOML text.
@@ -482,6 +491,43 @@ impl ExperimentConfig {
                 sigma_px: self.camera.pixel_sigma_px,
             },
         }
+    }
+}
+
+fn load_value(path: &Path, depth: usize) -> anyhow::Result<toml::Value> {
+    anyhow::ensure!(depth < 8, "{}: `extends` nests too deeply", path.display());
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))?;
+    let mut value: toml::Value =
+        toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let base = match value.as_table_mut().and_then(|t| t.remove("extends")) {
+        None => return Ok(value),
+        Some(toml::Value::String(b)) => b,
+        Some(other) => anyhow::bail!(
+            "{}: extends = {other}: expected a file name",
+            path.display()
+        ),
+    };
+    let base_path = path.parent().unwrap_or(Path::new(".")).join(base);
+    let mut merged = load_value(&base_path, depth + 1)?;
+    merge(&mut merged, value);
+    Ok(merged)
+}
+
+/// Merge `over` into `base`: tables key by key, everything else replaced.
+fn merge(base: &mut toml::Value, over: toml::Value) {
+    match (base, over) {
+        (toml::Value::Table(b), toml::Value::Table(o)) => {
+            for (k, v) in o {
+                match b.get_mut(&k) {
+                    Some(slot) => merge(slot, v),
+                    None => {
+                        b.insert(k, v);
+                    }
+                }
+            }
+        }
+        (slot, v) => *slot = v,
     }
 }
 

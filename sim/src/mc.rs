@@ -110,6 +110,9 @@ pub struct RowSummary {
     /// Localisation RMSE across tests at each frame (continue episodes only), metres.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub rmse_by_frame_m: Option<Vec<f64>>,
+    /// Localisation RMSE over the frames after the first detection (continue episodes with
+    /// at least one detection), metres.
+    pub rmse_after_detection_m: Option<f64>,
     /// Filter re-initialisations summed over tests.
     pub reinitialisations: u64,
     pub t_d: Vec<Option<u32>>,
@@ -182,6 +185,19 @@ impl RowResult {
                 })
                 .collect()
         });
+        let after: Vec<f64> = self
+            .episodes
+            .iter()
+            .filter_map(|e| {
+                e.t_d
+                    .map(|t| &e.error_m[(t as usize + 1).min(e.error_m.len())..])
+            })
+            .flatten()
+            .copied()
+            .collect();
+        let rmse_after_detection_m = (scenario.episode == EpisodeEnd::Continue
+            && !after.is_empty())
+        .then(|| (after.iter().map(|e| e * e).sum::<f64>() / after.len() as f64).sqrt());
         RowSummary {
             scenario: scenario.name.clone(),
             strategy: self.row.label.clone(),
@@ -213,6 +229,7 @@ impl RowResult {
                 .get(&self.row.label)
                 .copied(),
             rmse_by_frame_m,
+            rmse_after_detection_m,
             reinitialisations: self.episodes.iter().map(|e| e.reinitialisations).sum(),
             t_d,
         }

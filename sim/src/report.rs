@@ -237,7 +237,7 @@ pub fn table(summary: &Summary) -> String {
     for r in &summary.rows {
         let _ = writeln!(
             s,
-            "{:<16} {:<14} {:>6} {:>15} {:>6} {:>8} {:>7} {:>8} {:>7.1}",
+            "{:<16} {:<14} {:>6} {:>15} {:>6} {:>8} {:>7} {:>8} {:>7.1} {:>8}",
             r.scenario,
             r.strategy,
             pct(r.success_rate),
@@ -251,6 +251,8 @@ pub fn table(summary: &Summary) -> String {
             pct(r.out_of_energy_rate),
             r.reference_out_of_energy.map_or("-".into(), pct),
             r.rmse_m,
+            r.rmse_after_detection_m
+                .map_or("-".into(), |m| format!("{m:.2}")),
         );
     }
     s

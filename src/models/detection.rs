@@ -4,7 +4,8 @@ use serde::{Deserialize, Serialize};
 
 /// `Upsilon(d) = (1 + exp(-gamma eps)) / (1 + exp(gamma (d / f - eps)))`, where `d / f` is the
 /// resolution at which the target is seen (distance over focal length, both in metres).
-/// `Upsilon(0) = 1` and it decreases with `d`; it is half of its maximum near `d / f = eps`.
+/// `Upsilon(0) = 1` and it decreases with `d`; at `d / f = eps` it is `(1 + exp(-gamma eps)) / 2`
+/// (0.768 for the paper's `gamma eps = 0.625`).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct DetectionModel {

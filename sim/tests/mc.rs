@@ -1,0 +1,174 @@
+//! Monte Carlo runner: determinism, pairing, configuration errors, and the reproduction of the
+//! authors' Table I (DESIGN §6).
+
+use std::path::PathBuf;
+
+use radiovis_sim::experiment::ExperimentConfig;
+use radiovis_sim::mc;
+
+fn config(name: &str) -> ExperimentConfig {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../config/experiments")
+        .join(name);
+    ExperimentConfig::load(&path).unwrap()
+}
+
+fn summary_json(cfg: &ExperimentConfig) -> serde_json::Value {
+    let run = mc::run(cfg, || {});
+    let mut v = serde_json::to_value(run.summary("paper.toml")).unwrap();
+    v.as_object_mut().unwrap().remove("wall_s");
+    v
+}
+
+#[test]
+fn same_seed_gives_the_same_summary() {
+    let mut cfg = config("paper.toml");
+    cfg.tests = 24;
+    let a = summary_json(&cfg);
+    let b = summary_json(&cfg);
+    assert_eq!(
+        serde_json::to_string(&a).unwrap(),
+        serde_json::to_string(&b).unwrap()
+    );
+    cfg.seed += 1;
+    assert_ne!(a, summary_json(&cfg), "another seed gives other worlds");
+}
+
+#[test]
+fn rows_are_paired_and_strategies_do_what_they_say() {
+    let mut cfg = config("paper.toml");
+    cfg.tests = 40;
+    let run = mc::run(&cfg, || {});
+    let row = |scenario: &str, label: &str| {
+        run.rows
+            .iter()
+            .find(|r| cfg.scenarios[r.row.scenario].name == scenario && r.row.label == label)
+            .unwrap()
+    };
+    // Same worlds in every row: the same focal length per test.
+    let focal: Vec<f64> = row("no-energy-limit", "RF+V")
+        .episodes
+        .iter()
+        .map(|e| e.focal_m)
+        .collect();
+    for r in &run.rows {
+        let f: Vec<f64> = r.episodes.iter().map(|e| e.focal_m).collect();
+        assert_eq!(f, focal);
+    }
+    // A static platform spends nothing.
+    assert!(row("no-energy-limit", "RF+V:G_c=0")
+        .episodes
+        .iter()
+        .all(|e| e.energy_used_m == 0.0));
+    // The energy budget is never exceeded, and out-of-energy means it is spent.
+    for e in &row("energy-300", "RF").episodes {
+        assert!(e.energy_used_m <= 300.0 + 1e-6, "{}", e.energy_used_m);
+        assert_eq!(e.out_of_energy, e.residual_energy_m <= 1e-9);
+    }
+    // Stop episodes end at the first detection.
+    for e in &row("no-energy-limit", "RF+V").episodes {
+        match e.t_d {
+            Some(t) => assert_eq!(e.frames, t + 1),
+            None => assert_eq!(e.frames, cfg.frames),
+        }
+    }
+}
+
+#[test]
+fn invalid_configs_list_every_problem_with_its_path() {
+    let base = std::fs::read_to_string(
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../config/experiments/paper.toml"),
+    )
+    .unwrap();
+    let bad = base
+        .replace("particles = 300", "particles = 0")
+        .replace("sigma_db = 3.5", "sigma_db = -1.0")
+        .replace("\"RF+V:G_c=0\"", "\"RF+W\"")
+        .replace(
+            "process_cov_m2 = [[10.0, 1.0], [1.0, 10.0]]",
+            "process_cov_m2 = [[1.0, 5.0], [5.0, 1.0]]",
+        );
+    let err = ExperimentConfig::from_toml(&bad).unwrap_err().to_string();
+    for needle in [
+        "filter.particles",
+        "radio.sigma_db",
+        "scenario[0].strategies[2]",
+        "filter.process_cov_m2",
+    ] {
+        assert!(err.contains(needle), "missing {needle} in:\n{err}");
+    }
+    let unknown = base.replace("altitude_m = 10.0", "altitude_m = 10.0\naltitude_ft = 33.0");
+    assert!(ExperimentConfig::from_toml(&unknown)
+        .unwrap_err()
+        .to_string()
+        .contains("altitude_ft"));
+}
+
+/// With 2000 paired tests every row's success rate is within 7 points of the authors' figure
+/// and the energy-300 out-of-energy rates within 8 points — except the energy-300 `RF` row,
+/// whose documented deviation (docs/experiments.md) is bounded here so that it cannot grow
+/// unnoticed. Seed 1, as in paper.toml.
+#[test]
+fn paper_profile_reproduces_table_one() {
+    let mut cfg = config("paper.toml");
+    cfg.tests = 2000;
+    let run = mc::run(&cfg, || {});
+    let summary = run.summary("paper.toml");
+    let mut report = String::new();
+    for r in &summary.rows {
+        let reference = r
+            .reference_success
+            .expect("paper.toml gives every row's figure");
+        let gap = (r.success_rate - reference).abs();
+        let known = r.scenario == "energy-300" && r.strategy == "RF";
+        let limit = if known { 0.10 } else { 0.07 };
+        report += &format!(
+            "{} {}: {:.3} vs {:.3}\n",
+            r.scenario, r.strategy, r.success_rate, reference
+        );
+        assert!(
+            gap <= limit,
+            "{report}row {} {} is {gap:.3} away",
+            r.scenario,
+            r.strategy
+        );
+        if let Some(ooe) = r.reference_out_of_energy {
+            assert!(
+                (r.out_of_energy_rate - ooe).abs() <= 0.08,
+                "{} {} out-of-energy {:.3} vs {ooe}",
+                r.scenario,
+                r.strategy,
+                r.out_of_energy_rate
+            );
+        }
+    }
+    // The detection-time ECDF of RF+V at the paper's checkpoints (0.23 / 0.45 / 0.62).
+    let rfv = &summary.rows[0];
+    assert_eq!(
+        (rfv.scenario.as_str(), rfv.strategy.as_str()),
+        ("no-energy-limit", "RF+V")
+    );
+    for (got, want) in [
+        (rfv.ecdf_t_d.at10, 0.23),
+        (rfv.ecdf_t_d.at25, 0.45),
+        (rfv.ecdf_t_d.at50, 0.62),
+    ] {
+        assert!((got - want).abs() < 0.05, "ECDF {got} vs {want}");
+    }
+}
+
+#[test]
+fn clean_and_pixel_profiles_load_and_run() {
+    for name in ["clean.toml", "pixel.toml"] {
+        let mut cfg = config(name);
+        cfg.tests = 6;
+        let run = mc::run(&cfg, || {});
+        let s = run.summary(name);
+        assert_eq!(s.rows.len(), cfg.rows().len());
+    }
+    let pixel = config("pixel.toml");
+    assert!(pixel
+        .scenarios
+        .iter()
+        .any(|s| s.episode == radiovis_sim::experiment::EpisodeEnd::Continue));
+}
