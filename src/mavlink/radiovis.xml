@@ -1,11 +1,16 @@
 <?xml version="1.0"?>
 <!--
   radiovis MAVLink dialect: three messages added to the standard set (ardupilotmega + common).
-  Standalone on purpose (no <include>): the Rust side dispatches by id between
-  mavlink::dialects::ardupilotmega::MavMessage and the messages generated from this file;
-  the Python side generates a combined module at test time (see gen_python.py).
-  Ids 61500..61502 are free in pymavlink's `all` dialect and in the mavlink crate's
-  ardupilotmega/common/all definitions (to be checked by a test against both pymavlink and the mavlink crate).
+  Standalone on purpose (no <include>): build.rs generates the Rust bindings with
+  mavlink-bindgen and src/mavlink/dialect.rs dispatches by id between
+  mavlink::dialects::ardupilotmega::MavMessage and these messages; the Python side generates
+  combined modules with mavgen at test time (tests/pymavlink/gen_dialect.py). docs/mavlink.md
+  describes every field.
+  Ids 61500..61502 are free in the mavlink crate's compiled ardupilotmega dialect
+  (src/mavlink/dialect.rs test radiovis_ids_free_in_ardupilotmega), in the crate's
+  ardupilotmega/common/all XML and in pymavlink's `all` dialect
+  (tests/pymavlink/test_dialect.py; mavgen also refuses duplicate ids when it merges this file
+  with ardupilotmega.xml and all.xml).
 -->
 <mavlink>
   <version>3</version>

@@ -1,0 +1,1086 @@
+//! MAVLink links over tokio sockets, with drop counting and MAVLink 2 signing.
+//!
+//! rust-mavlink's connection objects skip bad CRCs, unknown ids and bad signatures silently
+//! and retry UDP errors forever, so this module frames bytes itself: every datagram (or the
+//! buffered TCP stream) is scanned for MAVLink 1 (`0xFE`) and MAVLink 2 (`0xFD`) frames whose
+//! CRC checks with the CRC_EXTRA of [`Msg`]; each run of bytes between valid frames (garbage,
+//! truncated frames, bad CRCs, unknown ids, unsupported incompat flags) is reported once as
+//! [`DropReason::Malformed`]. With a signing key, signed frames must verify (replays included)
+//! and, with `require_signed`, unsigned ones are dropped as [`DropReason::Unsigned`].
+//!
+//! - [`Endpoint`]: `udpin:HOST:PORT`, `udpout:HOST:PORT`, `tcpout:HOST:PORT`, `serial:PATH:BAUD`.
+//! - [`Link::recv`] yields [`Received::Frame`] (header, message, raw bytes, signature state) or
+//!   [`Received::Dropped`]; it is cancel-safe (use it in `select!`).
+//! - [`Link::send`] writes MAVLink 2, signed when a key is configured, with the link's own
+//!   sequence counter. `udpin` replies to the last peer a valid frame came from and sends
+//!   nothing (`Ok(0)`) before one was heard.
+//! - [`RawSink`] (e.g. [`Tlog`](super::tlog::Tlog)) sees every accepted frame in and every
+//!   frame out.
+//! - [`deframe`] and [`to_frame`] are the pure byte-level halves, for tests and tools.
+
+use std::collections::VecDeque;
+use std::fmt;
+use std::io;
+use std::net::{IpAddr, Ipv4Addr, Ipv6Addr, SocketAddr, ToSocketAddrs};
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+use std::sync::Arc;
+
+use mavlink::{
+    MAVLinkV2MessageRaw, MavHeader, MavlinkVersion, Message, SigningConfig, SigningData, MAV_STX,
+    MAV_STX_V2,
+};
+use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
+use tokio::net::{TcpStream, UdpSocket};
+
+use super::dialect::Msg;
+use super::types::DropReason;
+
+const IFLAG_SIGNED: u8 = mavlink::consts::v2::IFLAG_SIGNED;
+const V1_HEADER: usize = 6; // STX, len, seq, sysid, compid, msgid
+const V2_HEADER: usize = 10; // STX, len, incompat, compat, seq, sysid, compid, msgid x3
+const CHECKSUM: usize = 2;
+const SIGNATURE: usize = 13;
+const DATAGRAM_MAX: usize = 65_536;
+
+// ---------------------------------------------------------------------------------------------
+// Endpoints
+
+/// Where a link connects: parsed from `udpin:HOST:PORT`, `udpout:HOST:PORT`,
+/// `tcpout:HOST:PORT` or `serial:PATH:BAUD` (the `Display` form parses back).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Endpoint {
+    /// Bind this address and reply to the last peer heard from.
+    UdpIn(SocketAddr),
+    /// Send to this address from an ephemeral port; replies arrive on that port.
+    UdpOut(SocketAddr),
+    /// Connect a TCP stream to this address.
+    TcpOut(SocketAddr),
+    /// A serial device at `baud` bits per second (8N1, no flow control).
+    Serial {
+        /// Device path, e.g. `/dev/ttyACM0`.
+        path: String,
+        /// Baud rate.
+        baud: u32,
+    },
+}
+
+/// An endpoint string that does not parse.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("invalid MAVLink endpoint `{input}`: {reason}")]
+pub struct EndpointError {
+    /// The string given.
+    pub input: String,
+    /// What is wrong with it.
+    pub reason: String,
+}
+
+const ENDPOINT_FORMS: &str =
+    "expected udpin:HOST:PORT, udpout:HOST:PORT, tcpout:HOST:PORT or serial:PATH:BAUD";
+
+impl FromStr for Endpoint {
+    type Err = EndpointError;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        let err = |reason: String| EndpointError {
+            input: s.to_string(),
+            reason,
+        };
+        let (scheme, rest) = s
+            .split_once(':')
+            .ok_or_else(|| err(ENDPOINT_FORMS.into()))?;
+        match scheme {
+            "udpin" => resolve(rest).map(Endpoint::UdpIn).map_err(err),
+            "udpout" => resolve(rest).map(Endpoint::UdpOut).map_err(err),
+            "tcpout" => resolve(rest).map(Endpoint::TcpOut).map_err(err),
+            "serial" => {
+                let (path, baud) = rest.rsplit_once(':').ok_or_else(|| {
+                    err("serial needs PATH:BAUD, e.g. serial:/dev/ttyACM0:57600".into())
+                })?;
+                if path.is_empty() {
+                    return Err(err("empty serial device path".into()));
+                }
+                let baud =
+                    baud.parse::<u32>().ok().filter(|&b| b > 0).ok_or_else(|| {
+                        err(format!("baud rate `{baud}` is not a positive integer"))
+                    })?;
+                Ok(Endpoint::Serial {
+                    path: path.to_string(),
+                    baud,
+                })
+            }
+            other => Err(err(format!("unknown scheme `{other}`; {ENDPOINT_FORMS}"))),
+        }
+    }
+}
+
+/// `HOST:PORT` (IPv6 in brackets) to a socket address; host names resolve, IPv4 first.
+fn resolve(host_port: &str) -> Result<SocketAddr, String> {
+    let (host, port) = host_port
+        .rsplit_once(':')
+        .ok_or_else(|| format!("`{host_port}` has no port; expected HOST:PORT"))?;
+    let port: u16 = port
+        .parse()
+        .map_err(|_| format!("port `{port}` is not a number in 0..=65535"))?;
+    let host = host
+        .strip_prefix('[')
+        .and_then(|h| h.strip_suffix(']'))
+        .unwrap_or(host);
+    if host.is_empty() {
+        return Err("empty host".into());
+    }
+    if let Ok(ip) = host.parse::<IpAddr>() {
+        return Ok(SocketAddr::new(ip, port));
+    }
+    let addrs: Vec<SocketAddr> = (host, port)
+        .to_socket_addrs()
+        .map_err(|e| format!("cannot resolve host `{host}`: {e}"))?
+        .collect();
+    addrs
+        .iter()
+        .find(|a| a.is_ipv4())
+        .or_else(|| addrs.first())
+        .copied()
+        .ok_or_else(|| format!("host `{host}` resolves to no address"))
+}
+
+impl fmt::Display for Endpoint {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Endpoint::UdpIn(a) => write!(f, "udpin:{a}"),
+            Endpoint::UdpOut(a) => write!(f, "udpout:{a}"),
+            Endpoint::TcpOut(a) => write!(f, "tcpout:{a}"),
+            Endpoint::Serial { path, baud } => write!(f, "serial:{path}:{baud}"),
+        }
+    }
+}
+
+impl serde::Serialize for Endpoint {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.collect_str(self)
+    }
+}
+
+impl<'de> serde::Deserialize<'de> for Endpoint {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let s = String::deserialize(d)?;
+        s.parse().map_err(serde::de::Error::custom)
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Errors, keys, options
+
+/// A link failure (dropped frames are not errors: they are [`Received::Dropped`]).
+#[derive(Debug, thiserror::Error)]
+pub enum LinkError {
+    /// A socket operation failed.
+    #[error("{link}: {source}")]
+    Io {
+        /// The link (endpoint string).
+        link: String,
+        /// The OS error.
+        #[source]
+        source: io::Error,
+    },
+    /// The stream peer closed or reset the connection (reopen the link to reconnect).
+    #[error("{0}: connection closed by the peer")]
+    Closed(String),
+    /// The endpoint kind is not available in this build.
+    #[error("{0}")]
+    Unsupported(String),
+    /// The signing key file is unreadable or malformed.
+    #[error("signing key {}: {reason}", path.display())]
+    Key {
+        /// The key file.
+        path: PathBuf,
+        /// What is wrong.
+        reason: String,
+    },
+}
+
+/// Read a MAVLink 2 signing key: a file of exactly 32 bytes (raw key) or 64 hexadecimal
+/// characters (surrounding whitespace ignored).
+pub fn load_key(path: &Path) -> Result<[u8; 32], LinkError> {
+    let key_err = |reason: String| LinkError::Key {
+        path: path.to_path_buf(),
+        reason,
+    };
+    let bytes = std::fs::read(path).map_err(|e| key_err(e.to_string()))?;
+    if let Ok(raw) = <[u8; 32]>::try_from(bytes.as_slice()) {
+        return Ok(raw);
+    }
+    let text = std::str::from_utf8(&bytes).map(str::trim).unwrap_or("");
+    parse_hex_key(text).ok_or_else(|| {
+        key_err(format!(
+            "expected 32 raw bytes or 64 hexadecimal characters, found {} bytes",
+            bytes.len()
+        ))
+    })
+}
+
+/// 64 hexadecimal characters to a 32-byte key.
+pub fn parse_hex_key(text: &str) -> Option<[u8; 32]> {
+    let text = text.as_bytes();
+    if text.len() != 64 {
+        return None;
+    }
+    let nibble = |c: u8| (c as char).to_digit(16).map(|d| d as u8);
+    let mut key = [0u8; 32];
+    for (k, pair) in key.iter_mut().zip(text.chunks_exact(2)) {
+        *k = (nibble(pair[0])? << 4) | nibble(pair[1])?;
+    }
+    Some(key)
+}
+
+/// MAVLink 2 signing settings of a link.
+#[derive(Clone, PartialEq, Eq)]
+pub struct SigningOptions {
+    /// Secret key shared by every peer of the link.
+    pub key: [u8; 32],
+    /// Link id written into the signatures we send.
+    pub link_id: u8,
+    /// Drop unsigned frames (MAVLink 1 included) instead of accepting them.
+    pub require_signed: bool,
+}
+
+impl fmt::Debug for SigningOptions {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("SigningOptions")
+            .field("key", &"<redacted>")
+            .field("link_id", &self.link_id)
+            .field("require_signed", &self.require_signed)
+            .finish()
+    }
+}
+
+/// How a link is opened.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct LinkOptions {
+    /// Sign outgoing frames and verify incoming signatures (None: no signing, signatures of
+    /// incoming frames are not checked).
+    pub signing: Option<SigningOptions>,
+}
+
+/// Signing state of a link: the key, our link id, replay timestamps per stream.
+pub struct Signing {
+    data: SigningData,
+    require_signed: bool,
+}
+
+impl Signing {
+    /// Signing state from its options.
+    pub fn new(options: &SigningOptions) -> Self {
+        Self {
+            data: SigningData::from_config(SigningConfig::new(
+                options.key,
+                options.link_id,
+                true,
+                !options.require_signed,
+            )),
+            require_signed: options.require_signed,
+        }
+    }
+}
+
+impl fmt::Debug for Signing {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("Signing")
+            .field("require_signed", &self.require_signed)
+            .finish_non_exhaustive()
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Pure framing
+
+/// A received, CRC-valid and accepted frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Frame {
+    /// Sender and sequence.
+    pub header: MavHeader,
+    /// The parsed message.
+    pub msg: Msg,
+    /// MAVLink 1 or 2.
+    pub version: MavlinkVersion,
+    /// The signature was verified with the link's key.
+    pub signed: bool,
+    /// The frame's bytes as received.
+    pub raw: Vec<u8>,
+    /// The datagram's or stream's source address, if any.
+    pub peer: Option<SocketAddr>,
+}
+
+/// What [`Link::recv`] yields.
+#[derive(Debug, Clone, PartialEq)]
+#[allow(clippy::large_enum_variant)] // Nearly every item is a frame; boxing = one more alloc.
+pub enum Received {
+    /// An accepted frame.
+    Frame(Frame),
+    /// Bytes or a frame that were dropped: `Malformed` (one per run of non-frame bytes or an
+    /// unparsable payload) or `Unsigned` (missing or bad signature while signing is on).
+    Dropped(DropReason),
+}
+
+/// Direction of a frame seen by a [`RawSink`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Direction {
+    /// Received and accepted.
+    In,
+    /// Sent.
+    Out,
+}
+
+/// Receives the raw bytes of every accepted incoming frame and every sent frame.
+pub trait RawSink: Send + Sync {
+    /// One frame; must not block for long (it runs on the link task).
+    fn record(&self, direction: Direction, frame: &[u8]);
+}
+
+enum Layout {
+    Frame(MavlinkVersion, usize),
+    NeedMore,
+    Invalid,
+}
+
+/// Frame version and length from the first bytes of `buf` (no CRC check).
+fn layout(buf: &[u8]) -> Layout {
+    match (buf.first(), buf.get(1), buf.get(2)) {
+        (Some(&MAV_STX), Some(&len), _) => {
+            Layout::Frame(MavlinkVersion::V1, V1_HEADER + usize::from(len) + CHECKSUM)
+        }
+        (Some(&MAV_STX_V2), Some(&len), Some(&incompat)) => {
+            // Only the signing flag is standard MAVLink 2 (a receiver must drop frames with
+            // incompat flags it does not understand).
+            if incompat & !IFLAG_SIGNED != 0 {
+                return Layout::Invalid;
+            }
+            let sig = if incompat & IFLAG_SIGNED != 0 {
+                SIGNATURE
+            } else {
+                0
+            };
+            Layout::Frame(
+                MavlinkVersion::V2,
+                V2_HEADER + usize::from(len) + CHECKSUM + sig,
+            )
+        }
+        (Some(&MAV_STX), None, _) | (Some(&MAV_STX_V2), _, None) | (None, _, _) => Layout::NeedMore,
+        _ => Layout::Invalid,
+    }
+}
+
+/// Length of the frame starting at `buf[0]`, from its header (no CRC check); `None` if `buf`
+/// does not start with a MAVLink 1/2 header.
+pub fn frame_len(buf: &[u8]) -> Option<usize> {
+    match layout(buf) {
+        Layout::Frame(_, n) => Some(n),
+        _ => None,
+    }
+}
+
+fn message_id(frame: &[u8], version: MavlinkVersion) -> u32 {
+    match version {
+        MavlinkVersion::V1 => u32::from(frame[5]),
+        MavlinkVersion::V2 => u32::from_le_bytes([frame[7], frame[8], frame[9], 0]),
+    }
+}
+
+fn header_len(version: MavlinkVersion) -> usize {
+    match version {
+        MavlinkVersion::V1 => V1_HEADER,
+        MavlinkVersion::V2 => V2_HEADER,
+    }
+}
+
+/// The CRC of a complete candidate frame checks with its id's CRC_EXTRA.
+fn crc_ok(frame: &[u8], version: MavlinkVersion) -> bool {
+    let Some(extra) = Msg::checked_extra_crc(message_id(frame, version)) else {
+        return false;
+    };
+    let crc_at = header_len(version) + usize::from(frame[1]);
+    mavlink::calculate_crc(&frame[1..crc_at], extra)
+        == u16::from_le_bytes([frame[crc_at], frame[crc_at + 1]])
+}
+
+/// Split `buf` into CRC-valid frames (`Some`) and garbage runs (`None`), in order. `complete`: no more bytes will follow
+/// (a datagram), so an incomplete candidate is garbage; otherwise (a stream) scanning stops
+/// there. `in_garbage` carries an open garbage run across calls. Returns bytes consumed.
+fn scan<'a>(
+    buf: &'a [u8],
+    complete: bool,
+    in_garbage: &mut bool,
+    mut on_item: impl FnMut(Option<(&'a [u8], MavlinkVersion)>),
+) -> usize {
+    let is_stx = |b: &u8| *b == MAV_STX || *b == MAV_STX_V2;
+    let mut pos = 0;
+    while pos < buf.len() {
+        let rest = &buf[pos..];
+        if !is_stx(&rest[0]) {
+            *in_garbage = true;
+            pos += rest.iter().position(is_stx).unwrap_or(rest.len());
+            continue;
+        }
+        match layout(rest) {
+            Layout::Frame(version, n) if rest.len() >= n => {
+                if crc_ok(&rest[..n], version) {
+                    if std::mem::take(in_garbage) {
+                        on_item(None);
+                    }
+                    on_item(Some((&rest[..n], version)));
+                    pos += n;
+                } else {
+                    // Retry from the next byte: a real frame may start inside this one.
+                    *in_garbage = true;
+                    pos += 1;
+                }
+            }
+            Layout::Invalid => {
+                *in_garbage = true;
+                pos += 1;
+            }
+            Layout::Frame(..) | Layout::NeedMore if complete => {
+                *in_garbage = true;
+                pos += 1;
+            }
+            Layout::Frame(..) | Layout::NeedMore => break,
+        }
+    }
+    if (complete || pos == buf.len()) && std::mem::take(in_garbage) {
+        on_item(None);
+    }
+    pos
+}
+
+/// Signature policy and payload parsing of one CRC-valid frame.
+fn accept(
+    raw: &[u8],
+    version: MavlinkVersion,
+    signing: Option<&Signing>,
+    peer: Option<SocketAddr>,
+) -> Received {
+    let signed_flag = version == MavlinkVersion::V2 && raw[2] & IFLAG_SIGNED != 0;
+    let mut signed = false;
+    if let Some(s) = signing {
+        if signed_flag {
+            let mut buf = [0u8; mavlink::consts::MAX_FRAME_SIZE];
+            buf[..raw.len()].copy_from_slice(raw);
+            if !s
+                .data
+                .verify_signature(&MAVLinkV2MessageRaw::from_bytes_unparsed(buf))
+            {
+                return Received::Dropped(DropReason::Unsigned);
+            }
+            signed = true;
+        } else if s.require_signed {
+            return Received::Dropped(DropReason::Unsigned);
+        }
+    }
+    let (header, id) = match version {
+        MavlinkVersion::V1 => (
+            MavHeader {
+                sequence: raw[2],
+                system_id: u32::from(raw[3]),
+                component_id: raw[4],
+            },
+            u32::from(raw[5]),
+        ),
+        MavlinkVersion::V2 => (
+            MavHeader {
+                sequence: raw[4],
+                system_id: u32::from(raw[5]),
+                component_id: raw[6],
+            },
+            message_id(raw, version),
+        ),
+    };
+    let start = header_len(version);
+    let payload = &raw[start..start + usize::from(raw[1])];
+    match Msg::parse(version, id, payload) {
+        Ok(msg) => Received::Frame(Frame {
+            header,
+            msg,
+            version,
+            signed,
+            raw: raw.to_vec(),
+            peer,
+        }),
+        Err(_) => Received::Dropped(DropReason::Malformed),
+    }
+}
+
+/// Every frame and drop in one complete buffer (a datagram, a file): pure.
+pub fn deframe(bytes: &[u8], signing: Option<&Signing>) -> Vec<Received> {
+    let mut out = VecDeque::new();
+    deframe_into(bytes, true, &mut false, signing, None, &mut out);
+    out.into()
+}
+
+fn deframe_into(
+    bytes: &[u8],
+    complete: bool,
+    in_garbage: &mut bool,
+    signing: Option<&Signing>,
+    peer: Option<SocketAddr>,
+    out: &mut VecDeque<Received>,
+) -> usize {
+    scan(bytes, complete, in_garbage, |item| {
+        out.push_back(match item {
+            Some((raw, version)) => accept(raw, version, signing, peer),
+            None => Received::Dropped(DropReason::Malformed),
+        })
+    })
+}
+
+/// One message as a MAVLink 2 frame, signed when `signing` is given.
+pub fn to_frame(header: MavHeader, msg: &Msg, signing: Option<&Signing>) -> Vec<u8> {
+    let mut out = Vec::with_capacity(mavlink::consts::MAX_FRAME_SIZE);
+    // Writing to a Vec cannot fail, and MAVLink 2 has no MAVLink2Only error.
+    let _ = mavlink::write_versioned_msg_signed(
+        &mut out,
+        MavlinkVersion::V2,
+        header,
+        msg,
+        signing.map(|s| &s.data),
+    );
+    out
+}
+
+// ---------------------------------------------------------------------------------------------
+// The link
+
+trait StreamIo: AsyncRead + AsyncWrite + Send + Unpin {}
+impl<T: AsyncRead + AsyncWrite + Send + Unpin> StreamIo for T {}
+
+enum Transport {
+    UdpIn {
+        socket: UdpSocket,
+        peer: Option<SocketAddr>,
+    },
+    UdpOut {
+        socket: UdpSocket,
+        target: SocketAddr,
+    },
+    Stream {
+        io: Box<dyn StreamIo>,
+        peer: Option<SocketAddr>,
+        local: Option<SocketAddr>,
+        pending: Vec<u8>,
+    },
+}
+
+/// A MAVLink link: one socket, its framing state, signing and sequence counter.
+pub struct Link {
+    label: String,
+    transport: Transport,
+    signing: Option<Signing>,
+    sequence: u8,
+    queue: VecDeque<Received>,
+    in_garbage: bool,
+    rx_buf: Box<[u8]>,
+    sink: Option<Arc<dyn RawSink>>,
+}
+
+impl fmt::Debug for Link {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("Link")
+            .field("link", &self.label)
+            .field("signing", &self.signing)
+            .field("peer", &self.peer_addr())
+            .finish_non_exhaustive()
+    }
+}
+
+impl Link {
+    /// Open `endpoint` (binds, or connects for TCP; wrap in a timeout for TCP).
+    pub async fn open(endpoint: &Endpoint, options: &LinkOptions) -> Result<Self, LinkError> {
+        let label = endpoint.to_string();
+        let io_err = |source| LinkError::Io {
+            link: label.clone(),
+            source,
+        };
+        let transport = match endpoint {
+            Endpoint::UdpIn(addr) => Transport::UdpIn {
+                socket: UdpSocket::bind(addr).await.map_err(io_err)?,
+                peer: None,
+            },
+            Endpoint::UdpOut(target) => {
+                let any: IpAddr = if target.is_ipv4() {
+                    Ipv4Addr::UNSPECIFIED.into()
+                } else {
+                    Ipv6Addr::UNSPECIFIED.into()
+                };
+                Transport::UdpOut {
+                    socket: UdpSocket::bind((any, 0)).await.map_err(io_err)?,
+                    target: *target,
+                }
+            }
+            Endpoint::TcpOut(addr) => {
+                let stream = TcpStream::connect(addr).await.map_err(io_err)?;
+                stream.set_nodelay(true).map_err(io_err)?;
+                Transport::Stream {
+                    peer: stream.peer_addr().ok(),
+                    local: stream.local_addr().ok(),
+                    io: Box::new(stream),
+                    pending: Vec::new(),
+                }
+            }
+            Endpoint::Serial { path, baud } => {
+                use tokio_serial::SerialPortBuilderExt;
+                let port = tokio_serial::new(path.as_str(), *baud)
+                    .open_native_async()
+                    .map_err(|e| io_err(io::Error::other(e)))?;
+                Transport::Stream {
+                    io: Box::new(port),
+                    peer: None,
+                    local: None,
+                    pending: Vec::new(),
+                }
+            }
+        };
+        Ok(Self::with_transport(label, transport, options))
+    }
+
+    /// A link over any byte stream (a serial port opened elsewhere, an in-memory pipe).
+    pub fn from_stream(
+        label: impl Into<String>,
+        io: impl AsyncRead + AsyncWrite + Send + Unpin + 'static,
+        options: &LinkOptions,
+    ) -> Self {
+        let transport = Transport::Stream {
+            io: Box::new(io),
+            peer: None,
+            local: None,
+            pending: Vec::new(),
+        };
+        Self::with_transport(label.into(), transport, options)
+    }
+
+    fn with_transport(label: String, transport: Transport, options: &LinkOptions) -> Self {
+        Self {
+            label,
+            transport,
+            signing: options.signing.as_ref().map(Signing::new),
+            sequence: 0,
+            queue: VecDeque::new(),
+            in_garbage: false,
+            rx_buf: vec![0u8; DATAGRAM_MAX].into_boxed_slice(),
+            sink: None,
+        }
+    }
+
+    /// Record every accepted incoming and every outgoing frame to `sink` (e.g. a tlog).
+    pub fn set_raw_sink(&mut self, sink: Arc<dyn RawSink>) {
+        self.sink = Some(sink);
+    }
+
+    /// The endpoint string the link was opened with.
+    pub fn label(&self) -> &str {
+        &self.label
+    }
+
+    /// The local socket address (the OS-chosen port of `udpin:...:0` / `udpout`).
+    pub fn local_addr(&self) -> Option<SocketAddr> {
+        match &self.transport {
+            Transport::UdpIn { socket, .. } | Transport::UdpOut { socket, .. } => {
+                socket.local_addr().ok()
+            }
+            Transport::Stream { local, .. } => *local,
+        }
+    }
+
+    /// Where [`Link::send`] goes: the last peer (`udpin`), the target (`udpout`), the stream
+    /// peer (`tcpout`).
+    pub fn peer_addr(&self) -> Option<SocketAddr> {
+        match &self.transport {
+            Transport::UdpIn { peer, .. } | Transport::Stream { peer, .. } => *peer,
+            Transport::UdpOut { target, .. } => Some(*target),
+        }
+    }
+
+    /// Signing is configured (outgoing frames are signed).
+    pub fn is_signing(&self) -> bool {
+        self.signing.is_some()
+    }
+
+    /// The next accepted frame or drop. Cancel-safe: a cancelled call loses nothing.
+    pub async fn recv(&mut self) -> Result<Received, LinkError> {
+        loop {
+            if let Some(r) = self.queue.pop_front() {
+                return Ok(r);
+            }
+            self.fill().await?;
+        }
+    }
+
+    async fn fill(&mut self) -> Result<(), LinkError> {
+        let Self {
+            label,
+            transport,
+            signing,
+            queue,
+            in_garbage,
+            rx_buf,
+            sink,
+            ..
+        } = self;
+        let first_new = queue.len();
+        match transport {
+            Transport::UdpIn { socket, peer } => {
+                let Some((n, from)) = recv_datagram(socket, rx_buf, label).await? else {
+                    return Ok(());
+                };
+                deframe_into(
+                    &rx_buf[..n],
+                    true,
+                    in_garbage,
+                    signing.as_ref(),
+                    Some(from),
+                    queue,
+                );
+                // Reply only to senders of valid frames (garbage cannot redirect us).
+                if queue
+                    .iter()
+                    .skip(first_new)
+                    .any(|r| matches!(r, Received::Frame(_)))
+                {
+                    *peer = Some(from);
+                }
+            }
+            Transport::UdpOut { socket, .. } => {
+                let Some((n, from)) = recv_datagram(socket, rx_buf, label).await? else {
+                    return Ok(());
+                };
+                deframe_into(
+                    &rx_buf[..n],
+                    true,
+                    in_garbage,
+                    signing.as_ref(),
+                    Some(from),
+                    queue,
+                );
+            }
+            Transport::Stream {
+                io, peer, pending, ..
+            } => {
+                let n = match io.read(rx_buf).await {
+                    Ok(0) => return Err(LinkError::Closed(label.clone())),
+                    Ok(n) => n,
+                    Err(e) if is_closed(&e) => return Err(LinkError::Closed(label.clone())),
+                    Err(source) => {
+                        return Err(LinkError::Io {
+                            link: label.clone(),
+                            source,
+                        })
+                    }
+                };
+                pending.extend_from_slice(&rx_buf[..n]);
+                let used = deframe_into(pending, false, in_garbage, signing.as_ref(), *peer, queue);
+                pending.drain(..used);
+            }
+        }
+        if let Some(sink) = sink {
+            for r in queue.iter().skip(first_new) {
+                if let Received::Frame(f) = r {
+                    sink.record(Direction::In, &f.raw);
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Send `msg` as MAVLink 2 from `header`'s system/component (its sequence is replaced by
+    /// the link's counter), signed when a key is configured. Returns the bytes sent; `Ok(0)`
+    /// from `udpin` before any peer was heard.
+    pub async fn send(&mut self, header: MavHeader, msg: &Msg) -> Result<usize, LinkError> {
+        if let Transport::UdpIn { peer: None, .. } = self.transport {
+            return Ok(0);
+        }
+        let header = MavHeader {
+            sequence: self.sequence,
+            ..header
+        };
+        let bytes = to_frame(header, msg, self.signing.as_ref());
+        let io_err = |source| LinkError::Io {
+            link: self.label.clone(),
+            source,
+        };
+        match &mut self.transport {
+            Transport::UdpIn {
+                socket,
+                peer: Some(peer),
+            } => {
+                socket.send_to(&bytes, *peer).await.map_err(io_err)?;
+            }
+            Transport::UdpIn { peer: None, .. } => return Ok(0),
+            Transport::UdpOut { socket, target } => {
+                socket.send_to(&bytes, *target).await.map_err(io_err)?;
+            }
+            Transport::Stream { io, .. } => {
+                let written = match io.write_all(&bytes).await {
+                    Ok(()) => io.flush().await,
+                    Err(e) => Err(e),
+                };
+                match written {
+                    Ok(()) => {}
+                    Err(e) if is_closed(&e) => return Err(LinkError::Closed(self.label.clone())),
+                    Err(e) => return Err(io_err(e)),
+                }
+            }
+        }
+        self.sequence = self.sequence.wrapping_add(1);
+        if let Some(sink) = &self.sink {
+            sink.record(Direction::Out, &bytes);
+        }
+        Ok(bytes.len())
+    }
+}
+
+/// A stream error that means the peer went away.
+fn is_closed(e: &io::Error) -> bool {
+    matches!(
+        e.kind(),
+        io::ErrorKind::ConnectionReset
+            | io::ErrorKind::ConnectionAborted
+            | io::ErrorKind::BrokenPipe
+            | io::ErrorKind::UnexpectedEof
+    )
+}
+
+/// One datagram; `None` after an ICMP-induced error that only concerns an earlier send.
+async fn recv_datagram(
+    socket: &UdpSocket,
+    buf: &mut [u8],
+    label: &str,
+) -> Result<Option<(usize, SocketAddr)>, LinkError> {
+    match socket.recv_from(buf).await {
+        Ok(r) => Ok(Some(r)),
+        Err(e)
+            if matches!(
+                e.kind(),
+                io::ErrorKind::ConnectionRefused | io::ErrorKind::ConnectionReset
+            ) =>
+        {
+            Ok(None)
+        }
+        Err(source) => Err(LinkError::Io {
+            link: label.to_string(),
+            source,
+        }),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mavlink::dialect::{apm, radiovis};
+
+    const HDR: MavHeader = MavHeader {
+        system_id: 1,
+        component_id: 191,
+        sequence: 7,
+    };
+
+    fn heartbeat() -> Msg {
+        Msg::Std(apm::MavMessage::HEARTBEAT(apm::HEARTBEAT_DATA::DEFAULT))
+    }
+
+    fn rssi() -> Msg {
+        Msg::Rv(radiovis::MavMessage::RADIOVIS_RSSI(
+            radiovis::RADIOVIS_RSSI_DATA {
+                time_usec: 5,
+                rssi_dbm: -60.0,
+                noise_dbm: -95.0,
+                beacon_id: 1,
+                receiver_id: 0,
+            },
+        ))
+    }
+
+    fn frames(r: &[Received]) -> Vec<&Msg> {
+        r.iter()
+            .filter_map(|r| match r {
+                Received::Frame(f) => Some(&f.msg),
+                Received::Dropped(_) => None,
+            })
+            .collect()
+    }
+
+    fn drops(r: &[Received]) -> usize {
+        r.iter()
+            .filter(|r| matches!(r, Received::Dropped(DropReason::Malformed)))
+            .count()
+    }
+
+    #[test]
+    fn endpoints_parse_and_print() {
+        for s in [
+            "udpin:0.0.0.0:14550",
+            "udpout:127.0.0.1:14551",
+            "tcpout:127.0.0.1:5760",
+            "udpin:[::1]:14550",
+            "serial:/dev/ttyACM0:921600",
+        ] {
+            let e: Endpoint = s.parse().unwrap();
+            assert_eq!(e.to_string(), s);
+        }
+        assert_eq!(
+            "udpout:localhost:14550".parse::<Endpoint>().unwrap(),
+            Endpoint::UdpOut("127.0.0.1:14550".parse().unwrap())
+        );
+        assert_eq!(
+            "serial:COM3:57600".parse::<Endpoint>().unwrap(),
+            Endpoint::Serial {
+                path: "COM3".into(),
+                baud: 57600
+            }
+        );
+        for (bad, needle) in [
+            ("14550", "expected udpin"),
+            ("udp:1.2.3.4:5", "unknown scheme `udp`"),
+            ("udpin:1.2.3.4", "no port"),
+            ("udpin:1.2.3.4:99999", "port `99999`"),
+            ("udpin::14550", "empty host"),
+            ("serial:/dev/ttyUSB0", "PATH:BAUD"),
+            ("serial:/dev/ttyUSB0:fast", "baud rate `fast`"),
+            ("serial::57600", "empty serial device path"),
+        ] {
+            let e = bad.parse::<Endpoint>().unwrap_err();
+            assert!(e.to_string().contains(needle), "{bad}: {e}");
+            assert!(e.to_string().contains(bad), "{bad}: {e}");
+        }
+    }
+
+    #[test]
+    fn hex_keys() {
+        let hex = "00112233445566778899aabbccddeeff00112233445566778899AABBCCDDEEFF";
+        let key = parse_hex_key(hex).unwrap();
+        assert_eq!(key[0..4], [0x00, 0x11, 0x22, 0x33]);
+        assert_eq!(key[31], 0xff);
+        assert!(parse_hex_key(&hex[..62]).is_none());
+        assert!(parse_hex_key(&hex.replace('a', "g")).is_none());
+    }
+
+    #[test]
+    fn datagram_with_garbage_between_frames() {
+        let mut bytes = b"junk".to_vec();
+        bytes.extend(to_frame(HDR, &heartbeat(), None));
+        bytes.extend([0xFD, 0x09, 0x00, 0x01]); // a truncated frame ...
+        bytes.extend(b"more junk"); // ... then garbage: one run
+        bytes.extend(to_frame(HDR, &rssi(), None));
+        let mut v1 = Vec::new();
+        mavlink::write_v1_msg(&mut v1, HDR, &heartbeat()).unwrap();
+        bytes.extend(&v1);
+        bytes.push(0xFE); // trailing lone STX
+        let got = deframe(&bytes, None);
+        assert_eq!(frames(&got), vec![&heartbeat(), &rssi(), &heartbeat()]);
+        assert_eq!(drops(&got), 3, "{got:?}");
+        assert!(matches!(got[0], Received::Dropped(DropReason::Malformed)));
+        match &got[4] {
+            Received::Frame(f) => {
+                assert_eq!(f.version, MavlinkVersion::V1);
+                assert_eq!(f.raw, v1);
+                assert_eq!(f.header, HDR);
+            }
+            other => panic!("{other:?}"),
+        }
+    }
+
+    #[test]
+    fn bad_crc_unknown_id_and_flags_are_malformed() {
+        let good = to_frame(HDR, &rssi(), None);
+        let mut bad_crc = good.clone();
+        *bad_crc.last_mut().unwrap() ^= 0xff;
+        assert_eq!(
+            deframe(&bad_crc, None),
+            vec![Received::Dropped(DropReason::Malformed)]
+        );
+        let mut unknown = good.clone();
+        unknown[7..10].copy_from_slice(&61503u32.to_le_bytes()[..3]);
+        assert_eq!(
+            deframe(&unknown, None),
+            vec![Received::Dropped(DropReason::Malformed)]
+        );
+        let mut flags = good.clone();
+        flags[2] = 0x02; // SYSID32 (not standard MAVLink 2)
+        assert_eq!(
+            deframe(&flags, None),
+            vec![Received::Dropped(DropReason::Malformed)]
+        );
+        // A bad frame followed by a good one: one drop, then the frame.
+        let both = [bad_crc, good].concat();
+        let got = deframe(&both, None);
+        assert_eq!(got.len(), 2);
+        assert_eq!(frames(&got), vec![&rssi()]);
+    }
+
+    #[test]
+    fn stream_frames_split_across_reads() {
+        let mut all = b"\x00\x01".to_vec();
+        for _ in 0..3 {
+            all.extend(to_frame(HDR, &rssi(), None));
+        }
+        for chunk in [1, 2, 7, 40, all.len()] {
+            let mut pending = Vec::new();
+            let mut garbage = false;
+            let mut out = VecDeque::new();
+            for piece in all.chunks(chunk) {
+                pending.extend_from_slice(piece);
+                let used = deframe_into(&pending, false, &mut garbage, None, None, &mut out);
+                pending.drain(..used);
+            }
+            let out: Vec<Received> = out.into();
+            assert_eq!(frames(&out).len(), 3, "chunk {chunk}");
+            assert!(pending.is_empty());
+        }
+    }
+
+    #[test]
+    fn signing_policy() {
+        let opts = SigningOptions {
+            key: [7; 32],
+            link_id: 3,
+            require_signed: true,
+        };
+        let tx = Signing::new(&opts);
+        let signed = to_frame(HDR, &rssi(), Some(&tx));
+        assert_eq!(signed[2] & IFLAG_SIGNED, IFLAG_SIGNED);
+        let unsigned = to_frame(HDR, &rssi(), None);
+        assert_eq!(signed.len(), unsigned.len() + SIGNATURE);
+
+        let strict = Signing::new(&SigningOptions {
+            link_id: 0,
+            ..opts.clone()
+        });
+        let got = deframe(&[unsigned.clone(), signed.clone()].concat(), Some(&strict));
+        assert_eq!(got[0], Received::Dropped(DropReason::Unsigned));
+        match &got[1] {
+            Received::Frame(f) => assert!(f.signed),
+            other => panic!("{other:?}"),
+        }
+        // Replay of the same signed frame.
+        assert_eq!(
+            deframe(&signed, Some(&strict)),
+            vec![Received::Dropped(DropReason::Unsigned)]
+        );
+        // Lax: unsigned accepted, a bad signature still rejected.
+        let lax = Signing::new(&SigningOptions {
+            key: [8; 32],
+            require_signed: false,
+            ..opts
+        });
+        let got = deframe(&[unsigned, signed.clone()].concat(), Some(&lax));
+        assert!(matches!(&got[0], Received::Frame(f) if !f.signed));
+        assert_eq!(got[1], Received::Dropped(DropReason::Unsigned));
+        // No signing: signed frames parse, unverified.
+        assert!(matches!(&deframe(&signed, None)[0], Received::Frame(f) if !f.signed));
+    }
+
+    #[test]
+    fn frame_len_from_header() {
+        let f = to_frame(HDR, &rssi(), None);
+        assert_eq!(frame_len(&f), Some(f.len()));
+        assert_eq!(frame_len(&f[..2]), None);
+        assert_eq!(frame_len(b"x"), None);
+    }
+}

@@ -1,0 +1,43 @@
+//! The MAVLink edge of the service (DESIGN §7): dialect, pure decode/encode, links, tlog.
+//!
+//! - [`dialect`]: [`Msg`], the standard `ardupilotmega` (+ `common`) messages joined by id with
+//!   the radiovis messages that `build.rs` generates from `radiovis.xml` (ids 61500..61502).
+//! - [`types`]: the typed boundary: [`Event`] (what arrived), [`Command`] (what to send),
+//!   [`DropReason`], [`Source`], [`AutopilotKind`], [`EstimateReport`].
+//! - [`decode`](mod@decode) (pure): `(MavHeader, Msg) -> Result<Event, DropReason>`, with range
+//!   and finiteness checks.
+//! - [`encode`](mod@encode) (pure): `(Command, target) -> Msg`.
+//! - [`gimbal`] (pure): pan/tilt <-> gimbal attitude quaternions.
+//! - [`link`]: [`Endpoint`]s and [`Link`]: tokio UDP/TCP sockets, own framing so every dropped
+//!   byte run is counted, MAVLink 2 signing, sequence numbers, a raw-frame hook.
+//! - [`tlog`]: [`Tlog`], pymavlink-compatible telemetry logs of every frame in and out.
+//!
+//! ## Data flow
+//! ```text
+//! socket bytes -> Link::recv -> Received::Frame { header, msg } -> decode -> Event -> service
+//!                      \-> Received::Dropped(reason)             \-> Err(DropReason) (counted)
+//! service -> Command -> encode(cmd, target) -> Msg -> Link::send(header, msg) -> socket bytes
+//!                         both directions -> RawSink (Tlog)
+//! ```
+//! Everything except `link` and `tlog` is pure and tested against fixtures; `link` is tested on
+//! loopback (`tests/mavlink_wire.rs`) and against pymavlink (`tests/pymavlink/`).
+
+pub mod decode;
+pub mod dialect;
+pub mod encode;
+pub mod gimbal;
+pub mod link;
+pub mod tlog;
+pub mod types;
+
+pub use decode::decode;
+pub use dialect::{apm, radiovis, Msg};
+pub use encode::encode;
+pub use gimbal::{gimbal_q_to_pan_tilt, pan_tilt_to_gimbal_q, vehicle_relative_to_earth};
+pub use link::{
+    deframe, load_key, to_frame, Direction, Endpoint, EndpointError, Frame, Link, LinkError,
+    LinkOptions, RawSink, Received, Signing, SigningOptions,
+};
+pub use mavlink::{MavHeader, MavlinkVersion};
+pub use tlog::{read_tlog, Tlog, TlogRecord};
+pub use types::{AutopilotKind, Command, DropReason, EstimateReport, Event, Source};

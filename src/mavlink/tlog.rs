@@ -1,0 +1,223 @@
+//! Telemetry log in pymavlink's `.tlog` layout: for every frame, 8 bytes of big-endian
+//! microseconds since the UNIX epoch, then the raw frame bytes (MAVLink 1 or 2, with signature
+//! if any). MAVProxy, QGroundControl, `mavlogdump.py` and [`read_tlog`] read it.
+//!
+//! [`Tlog`] is a cheap-to-clone handle around a `BufWriter<File>` behind a mutex, so the link
+//! task (through [`RawSink`]) and any other task can append; a record is a
+//! memory copy except when the 64 KiB buffer fills and is written on the caller's thread.
+//! Call [`Tlog::flush`] on shutdown; the last handle dropped also flushes.
+
+use std::fs::File;
+use std::io::{self, BufWriter, Write};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{SystemTime, UNIX_EPOCH};
+
+use super::link::{frame_len, Direction, RawSink};
+
+const BUFFER_BYTES: usize = 64 * 1024;
+
+/// Appends timestamped raw frames to a `.tlog` file. Clones share the file.
+#[derive(Clone)]
+pub struct Tlog {
+    inner: Arc<Inner>,
+}
+
+struct Inner {
+    out: Mutex<Box<dyn Write + Send>>,
+    path: Option<PathBuf>,
+    frames: AtomicU64,
+    write_errors: AtomicU64,
+}
+
+impl std::fmt::Debug for Tlog {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Tlog")
+            .field("path", &self.inner.path)
+            .field("frames", &self.frames())
+            .finish()
+    }
+}
+
+impl Tlog {
+    /// Create (or truncate) the log at `path`, creating missing parent directories.
+    pub fn create(path: impl AsRef<Path>) -> io::Result<Self> {
+        let path = path.as_ref();
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir)?;
+        }
+        let file = File::create(path)?;
+        Ok(Self::with_writer(
+            BufWriter::with_capacity(BUFFER_BYTES, file),
+            Some(path.to_path_buf()),
+        ))
+    }
+
+    /// A log written to any writer (tests, pipes); `write` is called under a mutex.
+    pub fn from_writer(w: impl Write + Send + 'static) -> Self {
+        Self::with_writer(w, None)
+    }
+
+    fn with_writer(w: impl Write + Send + 'static, path: Option<PathBuf>) -> Self {
+        Self {
+            inner: Arc::new(Inner {
+                out: Mutex::new(Box::new(w)),
+                path,
+                frames: AtomicU64::new(0),
+                write_errors: AtomicU64::new(0),
+            }),
+        }
+    }
+
+    /// Record one frame stamped with the current wall-clock time.
+    pub fn record(&self, frame: &[u8]) -> io::Result<()> {
+        self.record_at(now_us(), frame)
+    }
+
+    /// Record one frame with timestamp `time_us` (microseconds since the UNIX epoch).
+    pub fn record_at(&self, time_us: u64, frame: &[u8]) -> io::Result<()> {
+        let mut out = self.inner.out.lock().unwrap_or_else(|e| e.into_inner());
+        out.write_all(&time_us.to_be_bytes())?;
+        out.write_all(frame)?;
+        self.inner.frames.fetch_add(1, Ordering::Relaxed);
+        Ok(())
+    }
+
+    /// Write everything buffered to the file.
+    pub fn flush(&self) -> io::Result<()> {
+        self.inner
+            .out
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .flush()
+    }
+
+    /// Frames recorded so far.
+    pub fn frames(&self) -> u64 {
+        self.inner.frames.load(Ordering::Relaxed)
+    }
+
+    /// Frames that could not be written (through [`RawSink`], which cannot return errors).
+    pub fn write_errors(&self) -> u64 {
+        self.inner.write_errors.load(Ordering::Relaxed)
+    }
+
+    /// The file path, if the log was created with [`Tlog::create`].
+    pub fn path(&self) -> Option<&Path> {
+        self.inner.path.as_deref()
+    }
+}
+
+impl RawSink for Tlog {
+    fn record(&self, _direction: Direction, frame: &[u8]) {
+        if let Err(e) = Tlog::record(self, frame) {
+            if self.inner.write_errors.fetch_add(1, Ordering::Relaxed) == 0 {
+                tracing::warn!(path = ?self.inner.path, error = %e, "tlog write failed");
+            }
+        }
+    }
+}
+
+/// Microseconds since the UNIX epoch (0 if the clock is before it).
+pub fn now_us() -> u64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map(|d| d.as_micros() as u64)
+        .unwrap_or(0)
+}
+
+/// One record of a `.tlog`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TlogRecord {
+    /// Microseconds since the UNIX epoch.
+    pub time_us: u64,
+    /// The raw MAVLink frame.
+    pub frame: Vec<u8>,
+}
+
+/// A `.tlog` that does not parse.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("tlog byte {offset}: {reason}")]
+pub struct TlogError {
+    /// Byte offset of the bad record.
+    pub offset: usize,
+    /// What is wrong.
+    pub reason: &'static str,
+}
+
+/// Split a `.tlog` into records. Frame lengths come from the frame headers; CRCs are not
+/// checked (feed [`TlogRecord::frame`] to a reader for that).
+pub fn read_tlog(bytes: &[u8]) -> Result<Vec<TlogRecord>, TlogError> {
+    let mut out = Vec::new();
+    let mut pos = 0;
+    while pos < bytes.len() {
+        let err = |reason| TlogError {
+            offset: pos,
+            reason,
+        };
+        let ts: [u8; 8] = bytes
+            .get(pos..pos + 8)
+            .and_then(|b| b.try_into().ok())
+            .ok_or_else(|| err("truncated timestamp"))?;
+        let frame_start = pos + 8;
+        let len = frame_len(&bytes[frame_start..]).ok_or_else(|| err("not a MAVLink frame"))?;
+        let frame = bytes
+            .get(frame_start..frame_start + len)
+            .ok_or_else(|| err("truncated frame"))?;
+        out.push(TlogRecord {
+            time_us: u64::from_be_bytes(ts),
+            frame: frame.to_vec(),
+        });
+        pos = frame_start + len;
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[derive(Clone, Default)]
+    struct Shared(Arc<Mutex<Vec<u8>>>);
+
+    impl Write for Shared {
+        fn write(&mut self, buf: &[u8]) -> io::Result<usize> {
+            self.0.lock().unwrap().extend_from_slice(buf);
+            Ok(buf.len())
+        }
+        fn flush(&mut self) -> io::Result<()> {
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn layout_is_big_endian_timestamp_then_frame() {
+        let buf = Shared::default();
+        let log = Tlog::from_writer(buf.clone());
+        // A MAVLink 1 HEARTBEAT-sized frame header (payload 9) and a MAVLink 2 one (payload 3).
+        let v1 = [&[0xFE, 9][..], &[0; 4 + 9 + 2]].concat();
+        let v2 = [&[0xFD, 3, 0][..], &[0; 7 + 3 + 2]].concat();
+        log.record_at(0x0102_0304_0506_0708, &v1).unwrap();
+        log.record_at(42, &v2).unwrap();
+        log.flush().unwrap();
+        let bytes = buf.0.lock().unwrap().clone();
+        assert_eq!(&bytes[..8], &[1, 2, 3, 4, 5, 6, 7, 8]);
+        assert_eq!(bytes.len(), 8 + 17 + 8 + 15);
+        let recs = read_tlog(&bytes).unwrap();
+        assert_eq!(recs.len(), 2);
+        assert_eq!(recs[0].time_us, 0x0102_0304_0506_0708);
+        assert_eq!(recs[0].frame, v1);
+        assert_eq!(recs[1].time_us, 42);
+        assert_eq!(recs[1].frame, v2);
+        assert_eq!(log.frames(), 2);
+        assert_eq!(
+            read_tlog(&bytes[..bytes.len() - 1]).unwrap_err().reason,
+            "truncated frame"
+        );
+        assert_eq!(
+            read_tlog(&bytes[..3]).unwrap_err().reason,
+            "truncated timestamp"
+        );
+    }
+}
