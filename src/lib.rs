@@ -24,6 +24,9 @@
 //! shared by the service, the simulator (`radiovis-sim`) and the Monte Carlo runner, so each
 //! equation has one implementation. The MAVLink service and its IO arrive in later modules.
 
+pub mod config;
 pub mod controller;
 pub mod estimator;
+pub mod mavlink;
 pub mod models;
+pub mod service;

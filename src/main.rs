@@ -1,0 +1,130 @@
+//! `radiovis`: the companion-computer service. Parses the CLI, loads and validates the
+//! configuration (every problem is listed before any socket opens), sets up logging and runs
+//! the service until SIGINT or SIGTERM.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::Parser;
+use radiovis::config::Config;
+use radiovis::service::{self, RunOptions};
+
+/// Radio-visual search and tracking of a radio-emitting ground target, beside a MAVLink
+/// autopilot (ArduPilot GUIDED or PX4 OFFBOARD).
+///
+/// The service listens for RADIOVIS_RSSI and RADIOVIS_DETECTION from the radio receiver and
+/// camera, fuses them in a particle filter, and while the vehicle is armed and in the guided
+/// mode streams SET_POSITION_TARGET_LOCAL_NED and GIMBAL_MANAGER_SET_ATTITUDE. A pilot's mode
+/// change stops it at once. Endpoints: udpin:HOST:PORT, udpout:HOST:PORT, tcpout:HOST:PORT,
+/// serial:PATH:BAUD.
+#[derive(Parser, Debug)]
+#[command(name = "radiovis", version, about, long_about)]
+struct Cli {
+    /// Configuration file (TOML); see config/default.toml for every field with its default.
+    #[arg(long, short, default_value = "config/default.toml")]
+    config: PathBuf,
+    /// Override links.autopilot, e.g. udpin:0.0.0.0:14550.
+    #[arg(long)]
+    autopilot: Option<String>,
+    /// Override links.sensors (radio and camera link).
+    #[arg(long)]
+    sensors: Option<String>,
+    /// Override links.gcs.
+    #[arg(long)]
+    gcs: Option<String>,
+    /// Override service.log_level (tracing filter, e.g. info or radiovis=debug).
+    #[arg(long)]
+    log_level: Option<String>,
+    /// Set autopilot.auto_start: set the guided mode, arm and take off without an operator.
+    #[arg(long)]
+    auto_start: bool,
+    /// Record every frame in and out to FILE (pymavlink .tlog layout).
+    #[arg(long, value_name = "FILE")]
+    tlog: Option<PathBuf>,
+    /// Check the configuration and exit.
+    #[arg(long)]
+    check: bool,
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let mut cfg = match Config::load(&cli.config) {
+        Ok(c) => c,
+        Err(e) => {
+            eprint!("{e}");
+            return ExitCode::from(2);
+        }
+    };
+    if let Some(a) = cli.autopilot {
+        cfg.links.autopilot = a;
+    }
+    if let Some(s) = cli.sensors {
+        cfg.links.sensors = Some(s);
+    }
+    if let Some(g) = cli.gcs {
+        cfg.links.gcs = Some(g);
+    }
+    if let Some(l) = cli.log_level {
+        cfg.service.log_level = l;
+    }
+    if cli.auto_start {
+        cfg.autopilot.auto_start = true;
+    }
+    if let Err(e) = cfg.validate(&format!(
+        "{} (with command-line overrides)",
+        cli.config.display()
+    )) {
+        eprint!("{e}");
+        return ExitCode::from(2);
+    }
+    if cli.check {
+        println!("{}: ok", cli.config.display());
+        return ExitCode::SUCCESS;
+    }
+    let filter = tracing_subscriber::EnvFilter::try_new(&cfg.service.log_level)
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_target(false)
+        .init();
+    let runtime = match tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+    {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("cannot start the runtime: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
+    let opts = RunOptions { tlog: cli.tlog };
+    match runtime.block_on(service::run(cfg, opts, shutdown_signal())) {
+        Ok(_) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("radiovis: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// Completes on SIGINT or SIGTERM.
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {},
+        _ = term => {},
+    }
+}

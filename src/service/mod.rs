@@ -1,0 +1,660 @@
+//! The radiovis service: tokio tasks around the pure core.
+//!
+//! ```text
+//!   autopilot link ─┐                         ┌─> autopilot link (setpoints, gimbal, commands)
+//!   sensors link  ──┼─ link tasks ─ mpsc ─> core ─┼─> sensors link (RADIOVIS_ESTIMATE)
+//!   gcs link      ──┘  (decode,   Inbound   │     └─> gcs link (status, estimates)
+//!                       count drops)         └─ watch<Status> (latest state, for tests and status)
+//! ```
+//! - link tasks (`links.rs`): one per endpoint; parse frames, verify signatures, record the
+//!   tlog, decode to [`Event`]s and send what the core queues for them.
+//! - core (`Core` below): the input gate, the autopilot [`supervisor::Supervisor`], the
+//!   [`tracker::Tracker`] (filter + controller per camera frame), streaming and failsafes. It
+//!   selects on inbound events, a 20 ms tick and the shutdown future; nothing in it blocks.
+//! - shutdown: on the shutdown future the core sends a hold setpoint, releases gimbal control,
+//!   lets the link tasks drain their queues and flush the tlog, and `run` returns.
+
+pub mod counters;
+pub mod gate;
+mod links;
+pub mod supervisor;
+pub mod tracker;
+
+use std::future::Future;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use nalgebra::{UnitQuaternion, Vector3};
+use tokio::sync::{mpsc, watch};
+use tokio::time::Instant;
+use tracing::{debug, info, warn};
+
+use crate::config::Config;
+use crate::mavlink::encode::encode;
+use crate::mavlink::gimbal::pan_tilt_to_gimbal_q;
+use crate::mavlink::types::{Command, EstimateReport, Event, Source};
+use counters::{CounterSnapshot, Counters};
+use gate::{InputGate, Sources, Verdict};
+use links::{LinkRole, Outbound};
+use supervisor::{Action, Phase, Supervisor, SupervisorConfig};
+use tracker::{ClockMap, Tracker};
+
+/// Options that are not part of the configuration file.
+#[derive(Debug, Clone, Default)]
+pub struct RunOptions {
+    /// Record every frame in and out to this pymavlink-compatible .tlog file.
+    pub tlog: Option<PathBuf>,
+}
+
+/// The latest state of the service, published on a `watch` channel.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Status {
+    /// Phase of the autopilot state machine.
+    pub phase: Phase,
+    /// Camera frames processed.
+    pub frames: u64,
+    /// Filter steps run without a camera frame (camera failsafe).
+    pub rf_only_steps: u64,
+    /// Latest MAP estimate, north/east metres.
+    pub map_ne_m: Option<[f64; 2]>,
+    /// Latest mean estimate, north/east metres.
+    pub mean_ne_m: Option<[f64; 2]>,
+    /// frame_seq of the first detection.
+    pub first_detection_seq: Option<u32>,
+    /// Energy used under control, metres.
+    pub energy_used_m: f64,
+    /// Counters.
+    pub counters: CounterSnapshot,
+}
+
+/// Run the service until `shutdown` completes. Every problem in `cfg` must have been found by
+/// `Config::validate` before; sockets are opened here.
+pub async fn run(
+    cfg: Config,
+    opts: RunOptions,
+    shutdown: impl Future<Output = ()>,
+) -> anyhow::Result<Status> {
+    let (status_tx, _status_rx) = watch::channel(initial_status());
+    run_with_status(cfg, opts, shutdown, status_tx).await
+}
+
+fn initial_status() -> Status {
+    Status {
+        phase: Phase::WaitingForAutopilot,
+        frames: 0,
+        rf_only_steps: 0,
+        map_ne_m: None,
+        mean_ne_m: None,
+        first_detection_seq: None,
+        energy_used_m: 0.0,
+        counters: CounterSnapshot::default(),
+    }
+}
+
+/// [`run`], publishing the latest [`Status`] on `status` (tests and embedding applications
+/// watch it).
+pub async fn run_with_status(
+    cfg: Config,
+    opts: RunOptions,
+    shutdown: impl Future<Output = ()>,
+    status: watch::Sender<Status>,
+) -> anyhow::Result<Status> {
+    let counters = Counters::default();
+    let (in_tx, mut in_rx) = mpsc::channel(1024);
+    let links = links::start(&cfg, &opts, counters.clone(), in_tx).await?;
+    let mut core = Core::new(&cfg, counters, links.outbound.clone(), status)?;
+    info!(
+        autopilot = %cfg.links.autopilot,
+        sensors = ?cfg.links.sensors,
+        gcs = ?cfg.links.gcs,
+        particles = cfg.filter.particles,
+        "radiovis running"
+    );
+    let period = Duration::from_millis(20);
+    let mut tick = tokio::time::interval(period);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    tokio::pin!(shutdown);
+    loop {
+        tokio::select! {
+            _ = &mut shutdown => break,
+            inbound = in_rx.recv() => match inbound {
+                Some(inb) => core.on_inbound(inb),
+                None => break,
+            },
+            _ = tick.tick() => core.on_tick(),
+        }
+    }
+    info!("shutting down");
+    core.on_shutdown();
+    let final_status = core.publish();
+    drop(core);
+    links.finish().await;
+    Ok(final_status)
+}
+
+/// An event from a link task.
+#[derive(Debug)]
+pub(crate) struct Inbound {
+    /// Which link it came in on.
+    pub role: LinkRole,
+    /// The event.
+    pub event: Event,
+}
+
+struct GimbalControl {
+    acked: bool,
+    last_sent_us: Option<u64>,
+    attempts: u32,
+}
+
+struct Core {
+    cfg: Config,
+    start: Instant,
+    gate: InputGate,
+    supervisor: Supervisor,
+    tracker: Tracker,
+    counters: Counters,
+    out: Outbound,
+    status: watch::Sender<Status>,
+    own: Source,
+    autopilot: Source,
+    camera_clock: ClockMap,
+    gimbal_clock: ClockMap,
+    last_frame_us: Option<u64>,
+    last_rf_only_us: u64,
+    camera_warned: bool,
+    frames: u64,
+    rf_only_steps: u64,
+    last_heartbeat_us: Option<u64>,
+    last_setpoint_us: u64,
+    last_gimbal_us: u64,
+    last_status_us: u64,
+    intervals_requested: bool,
+    gimbal: GimbalControl,
+    gimbal_pitch_limits_rad: Option<(f64, f64)>,
+    gimbal_yaw_rad: f64,
+    hold_ned_m: Option<Vector3<f64>>,
+}
+
+const MAV_SEVERITY_WARNING: u8 = 4;
+const MAV_SEVERITY_NOTICE: u8 = 5;
+const MAV_SEVERITY_INFO: u8 = 6;
+const MAV_RESULT_ACCEPTED: u8 = 0;
+const MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE: u16 = 1001;
+
+impl Core {
+    fn new(
+        cfg: &Config,
+        counters: Counters,
+        out: Outbound,
+        status: watch::Sender<Status>,
+    ) -> anyhow::Result<Self> {
+        let s = &cfg.sensors;
+        let src = |component| Source {
+            system: s.system_id,
+            component,
+        };
+        let autopilot = Source {
+            system: cfg.autopilot.system_id,
+            component: cfg.autopilot.component_id,
+        };
+        let sources = Sources {
+            autopilot,
+            gimbal: src(s.gimbal_component_id),
+            radio: src(s.radio_component_id),
+            camera: src(s.camera_component_id),
+        };
+        let a = &cfg.autopilot;
+        Ok(Self {
+            cfg: cfg.clone(),
+            start: Instant::now(),
+            gate: InputGate::new(sources, (s.max_future_s * 1e6) as u64),
+            supervisor: Supervisor::new(SupervisorConfig {
+                kind: a.kind,
+                auto_start: a.auto_start,
+                link_timeout_us: (a.link_timeout_s * 1e6) as u64,
+                command_timeout_us: (a.command_timeout_s * 1e6) as u64,
+                command_attempts: a.command_attempts,
+                altitude_m: cfg.mission.altitude_m,
+                on_energy_exhausted: a.on_energy_exhausted,
+            }),
+            tracker: Tracker::new(cfg)?,
+            counters,
+            out,
+            status,
+            own: Source {
+                system: cfg.service.system_id,
+                component: cfg.service.component_id,
+            },
+            autopilot,
+            camera_clock: ClockMap::default(),
+            gimbal_clock: ClockMap::default(),
+            last_frame_us: None,
+            last_rf_only_us: 0,
+            camera_warned: false,
+            frames: 0,
+            rf_only_steps: 0,
+            last_heartbeat_us: None,
+            last_setpoint_us: 0,
+            last_gimbal_us: 0,
+            last_status_us: 0,
+            intervals_requested: false,
+            gimbal: GimbalControl {
+                acked: false,
+                last_sent_us: None,
+                attempts: 0,
+            },
+            gimbal_pitch_limits_rad: None,
+            gimbal_yaw_rad: 0.0,
+            hold_ned_m: None,
+        })
+    }
+
+    fn now_us(&self) -> u64 {
+        self.start.elapsed().as_micros() as u64
+    }
+
+    fn on_inbound(&mut self, inbound: Inbound) {
+        let now = self.now_us();
+        let event = inbound.event;
+        let verdict = match self.gate.check(&event, now) {
+            Ok(v) => v,
+            Err(reason) => {
+                self.counters.drop(reason);
+                debug!(?reason, source = ?event.source(), link = ?inbound.role, "dropped input");
+                return;
+            }
+        };
+        if verdict == Verdict::AutopilotRebooted {
+            warn!("autopilot rebooted (boot time went back): resetting vehicle state");
+            self.supervisor.autopilot_rebooted();
+            self.tracker.reset_vehicle();
+            self.intervals_requested = false;
+            self.gimbal.acked = false;
+            self.notice(
+                MAV_SEVERITY_WARNING,
+                "radiovis: autopilot reboot, state reset",
+            );
+        }
+        let from_autopilot = event.source() == self.autopilot;
+        match &event {
+            Event::LocalPosition { position_ned_m, .. } => {
+                let engaged = self.supervisor.tracking();
+                self.tracker.on_position(now, *position_ned_m, engaged);
+                if let Some(budget) = self.cfg.mission.energy_budget_m {
+                    if self.tracker.energy().used_m() >= budget - 1e-6 {
+                        self.supervisor.energy_exhausted();
+                    }
+                }
+            }
+            Event::Attitude { rpy_rad, .. } => self.tracker.on_vehicle_yaw(rpy_rad.z),
+            Event::GimbalAttitude {
+                time_boot_ms,
+                q,
+                earth_frame,
+                ..
+            } => {
+                let t = *time_boot_ms as u64 * 1000;
+                self.gimbal_clock.observe(t, now);
+                self.tracker
+                    .on_gimbal(self.gimbal_clock.to_local(t), *q, *earth_frame);
+            }
+            Event::GimbalLimits {
+                pitch_min_rad,
+                pitch_max_rad,
+                ..
+            } => self.gimbal_pitch_limits_rad = Some((*pitch_min_rad, *pitch_max_rad)),
+            Event::CommandAck {
+                command, result, ..
+            } if *command == MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE
+                && *result == MAV_RESULT_ACCEPTED =>
+            {
+                self.gimbal.acked = true;
+            }
+            Event::Rssi { rssi_dbm, .. } => self.tracker.on_rssi(now, *rssi_dbm),
+            Event::Detection {
+                time_usec,
+                frame_seq,
+                detection,
+                ..
+            } => {
+                self.camera_clock.observe(*time_usec, now);
+                let exposure = self.camera_clock.to_local(*time_usec);
+                self.frame(exposure, true, *detection, Some(*frame_seq));
+                self.last_frame_us = Some(now);
+                if self.camera_warned {
+                    self.camera_warned = false;
+                    self.notice(MAV_SEVERITY_NOTICE, "radiovis: camera frames back");
+                }
+            }
+            _ => {}
+        }
+        let actions = self.supervisor.on_event(&event, now, from_autopilot);
+        self.apply(actions);
+        if from_autopilot && !self.intervals_requested && self.supervisor.autopilot().is_some() {
+            self.request_intervals();
+        }
+    }
+
+    fn request_intervals(&mut self) {
+        self.intervals_requested = true;
+        // LOCAL_POSITION_NED and ATTITUDE at 20 Hz, GLOBAL_POSITION_INT 5 Hz, gimbal attitude
+        // 20 Hz, BATTERY_STATUS and GIMBAL_MANAGER_INFORMATION 1 Hz.
+        for (id, us) in [
+            (32, 50_000),
+            (30, 50_000),
+            (33, 200_000),
+            (285, 50_000),
+            (147, 1_000_000),
+            (280, 1_000_000),
+        ] {
+            self.command_autopilot(Command::SetMessageInterval {
+                message_id: id,
+                interval_us: us,
+            });
+        }
+    }
+
+    /// One filter + controller step; sends the results at once.
+    fn frame(
+        &mut self,
+        exposure_us: u64,
+        camera_frame: bool,
+        detection: Option<(f64, f64)>,
+        frame_seq: Option<u32>,
+    ) {
+        let first_before = self.tracker.first_detection_seq();
+        let Some(out) = self
+            .tracker
+            .step(exposure_us, camera_frame, detection, frame_seq)
+        else {
+            debug!("frame before any vehicle position: skipped");
+            return;
+        };
+        if camera_frame {
+            self.frames += 1;
+        } else {
+            self.rf_only_steps += 1;
+        }
+        if out.reinitialised {
+            warn!("filter re-initialised from the prior (every weight vanished)");
+        }
+        if first_before.is_none() && self.tracker.first_detection_seq().is_some() {
+            let m = out.estimate.map_ne_m;
+            info!(frame_seq = ?frame_seq, "first detection");
+            self.notice(
+                MAV_SEVERITY_NOTICE,
+                &format!("radiovis: target detected at N{:.1} E{:.1}", m.x, m.y),
+            );
+        }
+        let now = self.now_us();
+        if self.supervisor.tracking() {
+            self.send_setpoint(now);
+            self.send_gimbal(now);
+        }
+        let e = out.estimate;
+        let report = EstimateReport {
+            time_usec: exposure_us,
+            mean_ne_m: [e.mean_ne_m.x as f32, e.mean_ne_m.y as f32],
+            map_ne_m: [e.map_ne_m.x as f32, e.map_ne_m.y as f32],
+            cov_m2: [
+                e.cov_m2[(0, 0)] as f32,
+                e.cov_m2[(0, 1)] as f32,
+                e.cov_m2[(1, 1)] as f32,
+            ],
+            n_eff: e.n_eff as f32,
+            energy_used_m: self.tracker.energy().used_m() as f32,
+            particles: self.tracker.filter().len() as u32,
+            first_detection_seq: self.tracker.first_detection_seq().unwrap_or(u32::MAX),
+            detected: self.tracker.first_detection_seq().is_some(),
+        };
+        self.out.send_status(self.own, &Command::Estimate(report));
+        let t = (now / 1000) as u32;
+        for (name, value) in [
+            ("rv_map_n", e.map_ne_m.x),
+            ("rv_map_e", e.map_ne_m.y),
+            ("rv_n_eff", e.n_eff),
+        ] {
+            self.out.send_gcs(
+                self.own,
+                &Command::NamedValue {
+                    time_ms: t,
+                    name,
+                    value: value as f32,
+                },
+            );
+        }
+        self.publish();
+    }
+
+    fn setpoint_ned(&self) -> Option<Vector3<f64>> {
+        let m = &self.cfg.mission;
+        let fence = |p: Vector3<f64>| {
+            Vector3::new(
+                p.x.clamp(m.geofence_north_m[0], m.geofence_north_m[1]),
+                p.y.clamp(m.geofence_east_m[0], m.geofence_east_m[1]),
+                -m.altitude_m,
+            )
+        };
+        if self.supervisor.tracking() {
+            let c = self
+                .tracker
+                .last()
+                .map(|o| o.pose.c_ne_m)
+                .or_else(|| self.tracker.position().map(|p| p.xy()))?;
+            Some(fence(Vector3::new(c.x, c.y, 0.0)))
+        } else {
+            self.hold_ned_m.map(fence)
+        }
+    }
+
+    fn send_setpoint(&mut self, now: u64) {
+        if let Some(p) = self.setpoint_ned() {
+            self.last_setpoint_us = now;
+            self.command_autopilot(Command::PositionTarget {
+                time_ms: (now / 1000) as u32,
+                position_ned_m: p,
+            });
+        }
+    }
+
+    fn send_gimbal(&mut self, now: u64) {
+        if !self.gimbal.acked {
+            return;
+        }
+        let Some(out) = self.tracker.last() else {
+            return;
+        };
+        let (q, yaw) =
+            pan_tilt_to_gimbal_q(out.pose.pan_rad, out.pose.tilt_rad, self.gimbal_yaw_rad);
+        self.gimbal_yaw_rad = yaw;
+        let q = match self.gimbal_pitch_limits_rad {
+            Some((lo, hi)) => {
+                let (roll, pitch, yaw) = q.euler_angles();
+                UnitQuaternion::from_euler_angles(roll, pitch.clamp(lo, hi), yaw)
+            }
+            None => q,
+        };
+        self.last_gimbal_us = now;
+        self.command_autopilot(Command::GimbalAttitude {
+            q,
+            gimbal_device_id: 0,
+        });
+    }
+
+    fn on_tick(&mut self) {
+        let now = self.now_us();
+        let actions = self.supervisor.on_tick(now);
+        self.apply(actions);
+        // HEARTBEAT at 1 Hz on every link.
+        if self.last_heartbeat_us.is_none_or(|t| now - t >= 1_000_000) {
+            self.last_heartbeat_us = Some(now);
+            let hb = Command::Heartbeat {
+                system_status: self.supervisor.phase().mav_state(),
+            };
+            self.out.send_all(self.own, &hb);
+        }
+        let tracking = self.supervisor.tracking();
+        let holding = self.supervisor.holding();
+        if holding && self.hold_ned_m.is_none() {
+            self.hold_ned_m = self.tracker.position();
+        }
+        if !holding {
+            self.hold_ned_m = None;
+        }
+        let sp_period = (1e6 / self.cfg.mission.setpoint_rate_hz) as u64;
+        if (tracking || holding) && now.saturating_sub(self.last_setpoint_us) >= sp_period {
+            self.send_setpoint(now);
+        }
+        if tracking {
+            self.drive_gimbal_control(now);
+            let g_period = (1e6 / self.cfg.mission.gimbal_rate_hz) as u64;
+            if now.saturating_sub(self.last_gimbal_us) >= g_period {
+                self.send_gimbal(now);
+            }
+        }
+        // Camera failsafe: RF-only filter steps at the frame period.
+        let timeout = (self.cfg.sensors.camera_timeout_s * 1e6) as u64;
+        let frame_period = (self.cfg.sensors.frame_period_s * 1e6) as u64;
+        let silent_since = self.last_frame_us.unwrap_or(0);
+        if self.tracker.has_position() && now.saturating_sub(silent_since) > timeout {
+            if !self.camera_warned {
+                self.camera_warned = true;
+                warn!(
+                    "no camera frames for {:.1} s: RF-only filter steps",
+                    self.cfg.sensors.camera_timeout_s
+                );
+                self.notice(MAV_SEVERITY_WARNING, "radiovis: camera silent, RF-only");
+            }
+            if now.saturating_sub(self.last_rf_only_us) >= frame_period {
+                self.last_rf_only_us = now;
+                self.frame(now, false, None, None);
+            }
+        }
+        let status_period = (self.cfg.service.status_period_s * 1e6) as u64;
+        if now.saturating_sub(self.last_status_us) >= status_period {
+            self.last_status_us = now;
+            let c = self.counters.snapshot();
+            let est = self.tracker.last().map(|o| o.estimate.map_ne_m);
+            info!(
+                phase = self.supervisor.phase().name(),
+                frames = self.frames,
+                rf_only = self.rf_only_steps,
+                map = ?est.map(|m| [m.x, m.y]),
+                energy_used_m = self.tracker.energy().used_m(),
+                frames_in = c.frames_in,
+                frames_out = c.frames_out,
+                dropped = %c.drops_line(),
+                "status"
+            );
+            self.publish();
+        }
+    }
+
+    fn drive_gimbal_control(&mut self, now: u64) {
+        if self.gimbal.acked || self.gimbal.attempts >= self.cfg.autopilot.command_attempts {
+            return;
+        }
+        let timeout = (self.cfg.autopilot.command_timeout_s * 1e6) as u64;
+        if self.gimbal.last_sent_us.is_none_or(|t| now - t >= timeout) {
+            self.gimbal.last_sent_us = Some(now);
+            self.gimbal.attempts += 1;
+            self.command_autopilot(Command::GimbalConfigure {
+                take: true,
+                own: self.own,
+                gimbal_device_id: 0,
+            });
+            if self.gimbal.attempts == self.cfg.autopilot.command_attempts {
+                warn!("gimbal manager did not acknowledge DO_GIMBAL_MANAGER_CONFIGURE");
+            }
+        }
+    }
+
+    fn apply(&mut self, actions: Vec<Action>) {
+        for a in actions {
+            match a {
+                Action::Send(cmd) => self.command_autopilot(cmd),
+                Action::PhaseChanged { from, to } => {
+                    info!(from = from.name(), to = to.name(), "phase");
+                    let sev = match to {
+                        Phase::LinkLost | Phase::Exhausted => MAV_SEVERITY_WARNING,
+                        _ => MAV_SEVERITY_INFO,
+                    };
+                    self.notice(sev, &format!("radiovis: {}", to.name()));
+                    if to == Phase::Engaged {
+                        self.gimbal.attempts = 0;
+                        self.gimbal.last_sent_us = None;
+                        let now = self.now_us();
+                        self.send_setpoint(now);
+                    }
+                    self.publish();
+                }
+                Action::CommandFailed { command, result } => {
+                    warn!(command, ?result, "command failed after every attempt");
+                    self.notice(
+                        MAV_SEVERITY_WARNING,
+                        &format!("radiovis: command {command} failed"),
+                    );
+                }
+            }
+        }
+    }
+
+    fn notice(&mut self, severity: u8, text: &str) {
+        let cmd = Command::StatusText {
+            severity,
+            text: text.to_string(),
+        };
+        self.command_autopilot(cmd.clone());
+        self.out.send_gcs(self.own, &cmd);
+    }
+
+    fn command_autopilot(&mut self, cmd: Command) {
+        let msg = encode(&cmd, self.autopilot);
+        self.out.send(LinkRole::Autopilot, self.own, msg);
+    }
+
+    fn on_shutdown(&mut self) {
+        let now = self.now_us();
+        if self.supervisor.tracking() {
+            // Hold where the vehicle is.
+            if let Some(p) = self.tracker.position() {
+                self.hold_ned_m = Some(p);
+                let m = &self.cfg.mission;
+                let hold = Vector3::new(
+                    p.x.clamp(m.geofence_north_m[0], m.geofence_north_m[1]),
+                    p.y.clamp(m.geofence_east_m[0], m.geofence_east_m[1]),
+                    -m.altitude_m,
+                );
+                self.command_autopilot(Command::PositionTarget {
+                    time_ms: (now / 1000) as u32,
+                    position_ned_m: hold,
+                });
+            }
+        }
+        if self.gimbal.acked || self.gimbal.attempts > 0 {
+            self.command_autopilot(Command::GimbalConfigure {
+                take: false,
+                own: self.own,
+                gimbal_device_id: 0,
+            });
+        }
+        self.notice(MAV_SEVERITY_NOTICE, "radiovis: shutting down, holding");
+    }
+
+    fn publish(&self) -> Status {
+        let last = self.tracker.last();
+        let s = Status {
+            phase: self.supervisor.phase(),
+            frames: self.frames,
+            rf_only_steps: self.rf_only_steps,
+            map_ne_m: last.map(|o| [o.estimate.map_ne_m.x, o.estimate.map_ne_m.y]),
+            mean_ne_m: last.map(|o| [o.estimate.mean_ne_m.x, o.estimate.mean_ne_m.y]),
+            first_detection_seq: self.tracker.first_detection_seq(),
+            energy_used_m: self.tracker.energy().used_m(),
+            counters: self.counters.snapshot(),
+        };
+        self.status.send_replace(s.clone());
+        s
+    }
+}

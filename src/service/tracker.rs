@@ -1,0 +1,342 @@
+//! The estimator/controller loop of the service: keeps short histories of the vehicle position
+//! and gimbal attitude, projects each camera frame with the attitude at its exposure, runs one
+//! filter step and one controller step per frame, and produces the setpoints. Pure: service
+//! time comes in as microseconds, randomness from a seeded generator it owns.
+
+use std::collections::VecDeque;
+
+use nalgebra::{UnitQuaternion, Vector2, Vector3};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+
+use crate::config::{Config, EstimateChoice};
+use crate::controller::Controller;
+use crate::estimator::{
+    Estimate, FilterConfig, FilterError, ParticleFilter, RfLikelihood, VisualLikelihood,
+    VisualMode, VisualObservation,
+};
+use crate::mavlink::gimbal::gimbal_q_to_pan_tilt;
+use crate::models::{Camera, CameraView, DetectionModel, EnergyBudget, PathLoss, Pose};
+
+/// Time-stamped samples, oldest first, trimmed to a horizon.
+#[derive(Debug, Clone)]
+struct History<T> {
+    horizon_us: u64,
+    samples: VecDeque<(u64, T)>,
+}
+
+impl<T: Copy> History<T> {
+    fn new(horizon_us: u64) -> Self {
+        Self {
+            horizon_us,
+            samples: VecDeque::new(),
+        }
+    }
+
+    fn push(&mut self, t_us: u64, value: T) {
+        self.samples.push_back((t_us, value));
+        while self
+            .samples
+            .front()
+            .is_some_and(|(t, _)| t_us.saturating_sub(*t) > self.horizon_us)
+        {
+            self.samples.pop_front();
+        }
+    }
+
+    /// The sample nearest to `t_us`.
+    fn nearest(&self, t_us: u64) -> Option<T> {
+        self.samples
+            .iter()
+            .min_by_key(|(t, _)| t.abs_diff(t_us))
+            .map(|(_, v)| *v)
+    }
+
+    fn latest(&self) -> Option<T> {
+        self.samples.back().map(|(_, v)| *v)
+    }
+
+    fn clear(&mut self) {
+        self.samples.clear();
+    }
+}
+
+/// Maps a sensor's clock to service time with the smallest observed `arrival - stamp` (the
+/// clock offset plus the least transport latency).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct ClockMap {
+    offset_us: Option<i128>,
+}
+
+impl ClockMap {
+    /// Record a sample stamped `remote_us` that arrived at service time `local_us`.
+    pub fn observe(&mut self, remote_us: u64, local_us: u64) {
+        let d = local_us as i128 - remote_us as i128;
+        self.offset_us = Some(self.offset_us.map_or(d, |o| o.min(d)));
+    }
+
+    /// Service time of a remote stamp (the stamp itself when nothing was observed).
+    pub fn to_local(&self, remote_us: u64) -> u64 {
+        (remote_us as i128 + self.offset_us.unwrap_or(0)).max(0) as u64
+    }
+}
+
+/// One RSSI sample with where the receiver was.
+#[derive(Debug, Clone, Copy)]
+struct RssiSample {
+    rssi_dbm: f64,
+    receiver_ned_m: Vector3<f64>,
+}
+
+/// The outcome of one filter + controller step.
+#[derive(Debug, Clone, Copy)]
+pub struct StepOutput {
+    /// The belief after the update.
+    pub estimate: Estimate,
+    /// The estimate the controller followed, north/east metres.
+    pub followed_ne_m: Vector2<f64>,
+    /// The commanded pose: planar position and pan/tilt.
+    pub pose: Pose,
+    /// RSSI samples fused in this step.
+    pub rssi_fused: usize,
+    /// The filter re-initialised from the prior (total weight underflow).
+    pub reinitialised: bool,
+}
+
+/// The per-frame estimator and controller state of the service.
+#[derive(Debug)]
+pub struct Tracker {
+    camera: Camera,
+    detection: DetectionModel,
+    path_loss: PathLoss,
+    sigma_db: f64,
+    visual_mode: VisualMode,
+    estimate_choice: EstimateChoice,
+    altitude_m: f64,
+    filter: ParticleFilter,
+    controller: Controller,
+    rng: ChaCha8Rng,
+    positions: History<Vector3<f64>>,
+    gimbal: History<UnitQuaternion<f64>>,
+    vehicle_yaw_rad: f64,
+    rssi: Vec<RssiSample>,
+    energy: EnergyBudget,
+    last_flown_ne_m: Option<Vector2<f64>>,
+    commanded: Option<Pose>,
+    first_detection_seq: Option<u32>,
+    last: Option<StepOutput>,
+}
+
+impl Tracker {
+    /// A tracker configured by `cfg`.
+    pub fn new(cfg: &Config) -> Result<Self, FilterError> {
+        let mut rng = ChaCha8Rng::seed_from_u64(cfg.service.seed);
+        let (prior, process) = cfg.filter_models();
+        let filter = ParticleFilter::new(
+            FilterConfig {
+                particles: cfg.filter.particles,
+                resample_threshold: cfg.filter.resample_threshold,
+                weight_floor: None,
+            },
+            prior,
+            process,
+            &mut rng,
+        )?;
+        let controller =
+            Controller::new(cfg.controller_config(), &cfg.camera, cfg.mission.altitude_m)
+                .expect("validated controller configuration");
+        let horizon_us = (cfg.sensors.history_s * 1e6) as u64;
+        Ok(Self {
+            camera: cfg.camera,
+            detection: cfg.detection,
+            path_loss: cfg.path_loss(),
+            sigma_db: cfg.radio.sigma_db,
+            visual_mode: cfg.visual_mode(),
+            estimate_choice: cfg.filter.estimate,
+            altitude_m: cfg.mission.altitude_m,
+            filter,
+            controller,
+            rng,
+            positions: History::new(horizon_us),
+            gimbal: History::new(horizon_us),
+            vehicle_yaw_rad: 0.0,
+            rssi: Vec::new(),
+            energy: cfg
+                .mission
+                .energy_budget_m
+                .map_or_else(EnergyBudget::unlimited, EnergyBudget::new),
+            last_flown_ne_m: None,
+            commanded: None,
+            first_detection_seq: None,
+            last: None,
+        })
+    }
+
+    /// A vehicle position at service time `t_us`; `engaged` counts the planar distance flown
+    /// against the energy budget.
+    pub fn on_position(&mut self, t_us: u64, position_ned_m: Vector3<f64>, engaged: bool) {
+        let ne = position_ned_m.xy();
+        if engaged {
+            if let Some(prev) = self.last_flown_ne_m {
+                self.energy.spend((ne - prev).norm());
+            }
+            self.last_flown_ne_m = Some(ne);
+        } else {
+            self.last_flown_ne_m = None;
+        }
+        self.positions.push(t_us, position_ned_m);
+    }
+
+    /// The vehicle heading, radians (for gimbal attitudes relative to the vehicle).
+    pub fn on_vehicle_yaw(&mut self, yaw_rad: f64) {
+        self.vehicle_yaw_rad = yaw_rad;
+    }
+
+    /// A gimbal attitude at service time `t_us` (earth frame or relative to the vehicle).
+    pub fn on_gimbal(&mut self, t_us: u64, q: UnitQuaternion<f64>, earth_frame: bool) {
+        let q_earth = if earth_frame {
+            q
+        } else {
+            crate::mavlink::gimbal::vehicle_relative_to_earth(&q, self.vehicle_yaw_rad)
+        };
+        self.gimbal.push(t_us, q_earth);
+    }
+
+    /// An RSSI sample received at service time `t_us`; fused with the next frame.
+    pub fn on_rssi(&mut self, t_us: u64, rssi_dbm: f64) {
+        if let Some(p) = self.positions.nearest(t_us) {
+            self.rssi.push(RssiSample {
+                rssi_dbm,
+                receiver_ned_m: p,
+            });
+        }
+    }
+
+    /// Forget the vehicle's state (autopilot reboot).
+    pub fn reset_vehicle(&mut self) {
+        self.positions.clear();
+        self.last_flown_ne_m = None;
+        self.rssi.clear();
+    }
+
+    /// Whether a vehicle position is known.
+    pub fn has_position(&self) -> bool {
+        self.positions.latest().is_some()
+    }
+
+    /// Latest vehicle position, NED metres.
+    pub fn position(&self) -> Option<Vector3<f64>> {
+        self.positions.latest()
+    }
+
+    /// The energy bookkeeping.
+    pub fn energy(&self) -> &EnergyBudget {
+        &self.energy
+    }
+
+    /// The filter.
+    pub fn filter(&self) -> &ParticleFilter {
+        &self.filter
+    }
+
+    /// frame_seq of the first detection.
+    pub fn first_detection_seq(&self) -> Option<u32> {
+        self.first_detection_seq
+    }
+
+    /// The last step's output.
+    pub fn last(&self) -> Option<&StepOutput> {
+        self.last.as_ref()
+    }
+
+    /// The camera view at service time `t_us`: vehicle position and gimbal attitude nearest to
+    /// it (the last commanded pan/tilt, or nadir, when no gimbal attitude has been reported).
+    fn view_at(&self, t_us: u64) -> Option<CameraView> {
+        let c = self.positions.nearest(t_us)?;
+        Some(match self.gimbal.nearest(t_us) {
+            Some(q) => CameraView::from_gimbal_attitude(self.camera, c, &q),
+            None => {
+                let pose = self.commanded.unwrap_or(Pose::nadir(c.xy()));
+                let pose = Pose {
+                    c_ne_m: c.xy(),
+                    ..pose
+                };
+                CameraView::from_pose(self.camera, &pose, -c.z)
+            }
+        })
+    }
+
+    /// One frame: `detection` is `Some((u, v))` (normalised) for a hit, `None` for a miss;
+    /// `exposure_us` is service time. `camera_frame = false` runs an RF-only step (camera
+    /// silent). Returns `None` if no vehicle position is known yet.
+    pub fn step(
+        &mut self,
+        exposure_us: u64,
+        camera_frame: bool,
+        detection: Option<(f64, f64)>,
+        frame_seq: Option<u32>,
+    ) -> Option<StepOutput> {
+        let view = self.view_at(exposure_us)?;
+        let rf: Vec<RfLikelihood> = self
+            .rssi
+            .drain(..)
+            .map(|s| {
+                RfLikelihood::new(
+                    s.receiver_ned_m,
+                    self.path_loss,
+                    self.sigma_db,
+                    &[s.rssi_dbm],
+                )
+            })
+            .collect();
+        let rssi_fused = rf.len();
+        let observation = match detection {
+            Some((u, v)) => VisualObservation::Hit {
+                u_px: u * self.camera.width_px,
+                v_px: v * self.camera.height_px,
+            },
+            None => VisualObservation::Miss,
+        };
+        let visual = camera_frame
+            .then(|| VisualLikelihood::new(view, self.detection, observation, self.visual_mode));
+        let (estimate, outcome) = self.filter.step(&(&rf[..], visual), &mut self.rng);
+        if detection.is_some() && self.first_detection_seq.is_none() {
+            self.first_detection_seq = frame_seq.or(Some(0));
+        }
+        let followed = match self.estimate_choice {
+            EstimateChoice::Map => estimate.map_ne_m,
+            EstimateChoice::Mean => estimate.mean_ne_m,
+        };
+        let now_c = self.positions.latest()?;
+        let (pan, tilt) = match self.gimbal.latest() {
+            Some(q) => gimbal_q_to_pan_tilt(&q),
+            None => self
+                .commanded
+                .map_or((0.0, 0.0), |p| (p.pan_rad, p.tilt_rad)),
+        };
+        let (pan, tilt) = self.controller.limits().project(pan, tilt);
+        let pose = Pose {
+            c_ne_m: now_c.xy(),
+            pan_rad: pan,
+            tilt_rad: tilt,
+        };
+        let out = self
+            .controller
+            .step(&pose, &followed, self.energy.residual_m(), &mut self.rng);
+        self.commanded = Some(out.pose);
+        let result = StepOutput {
+            estimate,
+            followed_ne_m: followed,
+            pose: out.pose,
+            rssi_fused,
+            reinitialised: outcome == crate::estimator::UpdateOutcome::Reinitialised,
+        };
+        self.last = Some(result);
+        Some(result)
+    }
+
+    /// The search altitude, metres.
+    pub fn altitude_m(&self) -> f64 {
+        self.altitude_m
+    }
+}
