@@ -26,7 +26,13 @@ pub enum Verdict {
     /// Use it, and the autopilot rebooted (its boot clock went back by more than a second):
     /// reset what is known about the vehicle.
     AutopilotRebooted,
+    /// Use it, and this sensor's clock restarted (went back by more than a second, or jumped
+    /// ahead and stayed there for [`RESTART_STRIKES`] samples): re-anchor its clock.
+    SourceRestarted(Source),
 }
+
+/// Consecutive consistent far-future samples after which a sender's clock counts as reset.
+pub const RESTART_STRIKES: u32 = 3;
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 enum Stream {
@@ -43,6 +49,9 @@ struct Last {
     remote_us: u64,
     local_us: u64,
     seq: Option<u32>,
+    /// Consecutive far-future samples, each later than the one before.
+    future_strikes: u32,
+    future_last_us: u64,
 }
 
 /// Stateful checks on incoming events.
@@ -118,28 +127,45 @@ impl InputGate {
         };
         let autopilot_clock =
             matches!(stream, Stream::Position | Stream::Attitude | Stream::Global);
+        let restarted = if autopilot_clock {
+            Verdict::AutopilotRebooted
+        } else {
+            Verdict::SourceRestarted(src)
+        };
         let key = (src, stream);
         let mut verdict = Verdict::Accept;
-        if let Some(last) = self.last.get(&key) {
-            if remote_us == last.remote_us || (seq.is_some() && seq == last.seq) {
+        if let Some(last) = self.last.get_mut(&key) {
+            // A clock more than a second behind is a restart (its sequence numbers restart too).
+            if remote_us + 1_000_000 < last.remote_us {
+                verdict = restarted;
+            } else if remote_us == last.remote_us || (seq.is_some() && seq == last.seq) {
                 return Err(DropReason::Duplicate);
-            }
-            if remote_us < last.remote_us {
-                if autopilot_clock && last.remote_us - remote_us > 1_000_000 {
-                    verdict = Verdict::AutopilotRebooted;
-                } else {
-                    return Err(DropReason::Reordered);
-                }
+            } else if remote_us < last.remote_us {
+                return Err(DropReason::Reordered);
             } else {
                 let remote_step = remote_us - last.remote_us;
                 let local_step = now_us.saturating_sub(last.local_us);
                 if remote_step > local_step + self.max_future_us {
-                    return Err(DropReason::FutureTimestamp);
+                    // A lone far-future stamp is dropped; a run of them that keeps advancing
+                    // is a clock that was reset forward (e.g. synced): re-anchor on it.
+                    let consistent = last.future_strikes == 0 || remote_us > last.future_last_us;
+                    last.future_strikes = if consistent {
+                        last.future_strikes + 1
+                    } else {
+                        1
+                    };
+                    last.future_last_us = remote_us;
+                    if last.future_strikes < RESTART_STRIKES {
+                        return Err(DropReason::FutureTimestamp);
+                    }
+                    verdict = restarted;
                 }
             }
         }
-        if verdict == Verdict::AutopilotRebooted {
-            self.reset_autopilot();
+        match verdict {
+            Verdict::AutopilotRebooted => self.reset_autopilot(),
+            Verdict::SourceRestarted(s) => self.last.retain(|(k, _), _| *k != s),
+            Verdict::Accept => {}
         }
         self.last.insert(
             key,
@@ -147,6 +173,8 @@ impl InputGate {
                 remote_us,
                 local_us: now_us,
                 seq,
+                future_strikes: 0,
+                future_last_us: 0,
             },
         );
         Ok(verdict)
@@ -251,6 +279,36 @@ mod tests {
         // A plausible next frame is still accepted after the drops.
         assert_eq!(
             g.check(&det(CAM, 1_500_000, 2), 500_000),
+            Ok(Verdict::Accept)
+        );
+    }
+
+    #[test]
+    fn a_sensor_clock_that_restarts_is_reanchored() {
+        let mut g = gate();
+        assert_eq!(g.check(&det(CAM, 90_000_000, 1), 0), Ok(Verdict::Accept));
+        // Back by more than a second: the camera restarted.
+        assert_eq!(
+            g.check(&det(CAM, 10_000, 1), 100),
+            Ok(Verdict::SourceRestarted(CAM))
+        );
+        assert_eq!(g.check(&det(CAM, 110_000, 2), 100_100), Ok(Verdict::Accept));
+        // Forward by an hour, consistently: dropped twice, then re-anchored.
+        let hour = 3_600_000_000;
+        assert_eq!(
+            g.check(&det(CAM, hour, 3), 200_000),
+            Err(DropReason::FutureTimestamp)
+        );
+        assert_eq!(
+            g.check(&det(CAM, hour + 100_000, 4), 300_000),
+            Err(DropReason::FutureTimestamp)
+        );
+        assert_eq!(
+            g.check(&det(CAM, hour + 200_000, 5), 400_000),
+            Ok(Verdict::SourceRestarted(CAM))
+        );
+        assert_eq!(
+            g.check(&det(CAM, hour + 300_000, 6), 500_000),
             Ok(Verdict::Accept)
         );
     }

@@ -132,6 +132,20 @@ pub async fn run_with_status(
     Ok(final_status)
 }
 
+/// Whether a periodic deadline `next` has come at `now`; advances it by `period` (or to one
+/// period after `now` when more than a period behind), so ticks' jitter does not slow the rate.
+fn due(next: &mut u64, now: u64, period: u64) -> bool {
+    if now < *next {
+        return false;
+    }
+    *next = if now - *next >= period {
+        now + period
+    } else {
+        *next + period
+    };
+    true
+}
+
 /// An event from a link task.
 #[derive(Debug)]
 pub(crate) struct Inbound {
@@ -158,16 +172,18 @@ struct Core {
     status: watch::Sender<Status>,
     own: Source,
     autopilot: Source,
+    camera: Source,
+    gimbal_src: Source,
     camera_clock: ClockMap,
     gimbal_clock: ClockMap,
     last_frame_us: Option<u64>,
-    last_rf_only_us: u64,
+    next_rf_only_us: u64,
     camera_warned: bool,
     frames: u64,
     rf_only_steps: u64,
     last_heartbeat_us: Option<u64>,
-    last_setpoint_us: u64,
-    last_gimbal_us: u64,
+    next_setpoint_us: u64,
+    next_gimbal_us: u64,
     last_status_us: u64,
     intervals_requested: bool,
     gimbal: GimbalControl,
@@ -227,16 +243,18 @@ impl Core {
                 component: cfg.service.component_id,
             },
             autopilot,
+            camera: sources.camera,
+            gimbal_src: sources.gimbal,
             camera_clock: ClockMap::default(),
             gimbal_clock: ClockMap::default(),
             last_frame_us: None,
-            last_rf_only_us: 0,
+            next_rf_only_us: 0,
             camera_warned: false,
             frames: 0,
             rf_only_steps: 0,
             last_heartbeat_us: None,
-            last_setpoint_us: 0,
-            last_gimbal_us: 0,
+            next_setpoint_us: 0,
+            next_gimbal_us: 0,
             last_status_us: 0,
             intervals_requested: false,
             gimbal: GimbalControl {
@@ -265,6 +283,16 @@ impl Core {
                 return;
             }
         };
+        if let Verdict::SourceRestarted(src) = verdict {
+            warn!(?src, "sensor clock restarted: re-anchoring it");
+            if src == self.camera {
+                self.camera_clock.reset();
+            }
+            if src == self.gimbal_src {
+                self.gimbal_clock.reset();
+                self.tracker.reset_gimbal();
+            }
+        }
         if verdict == Verdict::AutopilotRebooted {
             warn!("autopilot rebooted (boot time went back): resetting vehicle state");
             self.supervisor.autopilot_rebooted();
@@ -450,7 +478,8 @@ impl Core {
 
     fn send_setpoint(&mut self, now: u64) {
         if let Some(p) = self.setpoint_ned() {
-            self.last_setpoint_us = now;
+            // The stream's next periodic setpoint is one period after this one.
+            self.next_setpoint_us = now + (1e6 / self.cfg.mission.setpoint_rate_hz) as u64;
             self.command_autopilot(Command::PositionTarget {
                 time_ms: (now / 1000) as u32,
                 position_ned_m: p,
@@ -475,7 +504,7 @@ impl Core {
             }
             None => q,
         };
-        self.last_gimbal_us = now;
+        self.next_gimbal_us = now + (1e6 / self.cfg.mission.gimbal_rate_hz) as u64;
         self.command_autopilot(Command::GimbalAttitude {
             q,
             gimbal_device_id: 0,
@@ -496,20 +525,22 @@ impl Core {
         }
         let tracking = self.supervisor.tracking();
         let holding = self.supervisor.holding();
-        if holding && self.hold_ned_m.is_none() {
+        // An exhausted budget holds where it ran out; PX4's readiness stream holds wherever
+        // the vehicle is now (so switching to OFFBOARD later does not fly back).
+        if holding && (self.hold_ned_m.is_none() || self.supervisor.phase() != Phase::Exhausted) {
             self.hold_ned_m = self.tracker.position();
         }
         if !holding {
             self.hold_ned_m = None;
         }
         let sp_period = (1e6 / self.cfg.mission.setpoint_rate_hz) as u64;
-        if (tracking || holding) && now.saturating_sub(self.last_setpoint_us) >= sp_period {
+        if (tracking || holding) && due(&mut self.next_setpoint_us, now, sp_period) {
             self.send_setpoint(now);
         }
         if tracking {
             self.drive_gimbal_control(now);
             let g_period = (1e6 / self.cfg.mission.gimbal_rate_hz) as u64;
-            if now.saturating_sub(self.last_gimbal_us) >= g_period {
+            if due(&mut self.next_gimbal_us, now, g_period) {
                 self.send_gimbal(now);
             }
         }
@@ -526,8 +557,7 @@ impl Core {
                 );
                 self.notice(MAV_SEVERITY_WARNING, "radiovis: camera silent, RF-only");
             }
-            if now.saturating_sub(self.last_rf_only_us) >= frame_period {
-                self.last_rf_only_us = now;
+            if due(&mut self.next_rf_only_us, now, frame_period) {
                 self.frame(now, false, None, None);
             }
         }

@@ -253,9 +253,18 @@ impl Supervisor {
                 if self.link_lost {
                     self.heard_heartbeat_since_loss = true;
                 }
-                // A pilot's or GCS's mode change wins: auto start never fights it.
-                if was_guided && !self.in_guided_mode() && self.was_engaged {
+                // A pilot's or GCS's mode change wins: auto start never fights it, whether we
+                // were tracking or still arming and taking off.
+                let starting = matches!(
+                    self.start,
+                    StartStep::Arm | StartStep::Takeoff | StartStep::Climb
+                );
+                if was_guided && !self.in_guided_mode() && (self.was_engaged || starting) {
                     self.yielded = true;
+                    if starting {
+                        self.start = StartStep::Done;
+                        self.pending = None;
+                    }
                 }
             }
             Event::LocalPosition { position_ned_m, .. } if from_autopilot => {
@@ -309,7 +318,7 @@ impl Supervisor {
                     self.pending = None;
                     // Give up on auto start; wait for the operator.
                     self.start = StartStep::Done;
-                } else if !self.link_lost {
+                } else if !self.link_lost && !self.yielded {
                     p.attempts += 1;
                     p.sent_us = now_us;
                     out.push(Action::Send(p.command.clone()));
@@ -385,14 +394,20 @@ impl Supervisor {
                     }
                     return self.drive_start(now_us, out);
                 }
-                self.issue(
-                    Command::Arm { arm: true },
-                    MAV_CMD_COMPONENT_ARM_DISARM,
-                    now_us,
-                    out,
-                );
+                // Arm only in the guided mode (as reported by the vehicle).
+                if self.in_guided_mode() {
+                    self.issue(
+                        Command::Arm { arm: true },
+                        MAV_CMD_COMPONENT_ARM_DISARM,
+                        now_us,
+                        out,
+                    );
+                }
             }
             StartStep::Takeoff => {
+                if !self.in_guided_mode() || !self.armed {
+                    return;
+                }
                 let altitude_m = self.cfg.altitude_m;
                 self.issue(
                     Command::Takeoff { altitude_m },

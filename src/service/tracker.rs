@@ -75,6 +75,11 @@ impl ClockMap {
         self.offset_us = Some(self.offset_us.map_or(d, |o| o.min(d)));
     }
 
+    /// Forget the offset (the sender's clock restarted).
+    pub fn reset(&mut self) {
+        self.offset_us = None;
+    }
+
     /// Service time of a remote stamp (the stamp itself when nothing was observed).
     pub fn to_local(&self, remote_us: u64) -> u64 {
         (remote_us as i128 + self.offset_us.unwrap_or(0)).max(0) as u64
@@ -212,11 +217,18 @@ impl Tracker {
         }
     }
 
-    /// Forget the vehicle's state (autopilot reboot).
+    /// Forget the vehicle's state (autopilot reboot), including the last commanded pose.
     pub fn reset_vehicle(&mut self) {
         self.positions.clear();
         self.last_flown_ne_m = None;
         self.rssi.clear();
+        self.commanded = None;
+        self.last = None;
+    }
+
+    /// Forget the gimbal attitude history (the gimbal restarted).
+    pub fn reset_gimbal(&mut self) {
+        self.gimbal.clear();
     }
 
     /// Whether a vehicle position is known.

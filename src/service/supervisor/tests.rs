@@ -103,6 +103,15 @@ fn ardupilot_auto_start_sets_guided_arms_retries_and_takes_off() {
         }]
     );
     s.on_event(&ack(176, 0), 3, true);
+    assert!(
+        sent(&s.on_tick(3)).is_empty(),
+        "arms only once the vehicle reports GUIDED"
+    );
+    s.on_event(
+        &hb(AutopilotKind::ArduPilot, ARDUPILOT_GUIDED, false),
+        3,
+        true,
+    );
     assert_eq!(sent(&s.on_tick(4)), vec![Command::Arm { arm: true }]);
     // Denied ("Need Position Estimate"): retried after the timeout.
     s.on_event(&ack(400, 4), 5, true);

@@ -1,0 +1,1785 @@
+//! The whole service on loopback UDP against a scripted autopilot (ArduPilot- and PX4-like, with
+//! a gimbal device) and scripted sensors (radio receiver, camera detector): the autopilot state
+//! machine, mode yield, every failsafe, bad input of each class, signing, the tlog and clean
+//! shutdown. Real time throughout (the service uses real sockets); every await is bounded.
+
+mod common;
+
+use std::time::Instant;
+
+use mavlink::Message;
+use nalgebra::{Quaternion, UnitQuaternion};
+use radiovis::mavlink::{
+    apm, deframe, radiovis as rv, read_tlog, to_frame, DropReason, Msg, Received, Signing,
+};
+use radiovis::service::supervisor::Phase;
+use radiovis::service::{RunOptions, Status};
+
+use common::*;
+
+const POSITION_ONLY: u16 = 3576;
+
+fn pitch_of(q: [f32; 4]) -> f64 {
+    let q = UnitQuaternion::from_quaternion(Quaternion::new(
+        q[0] as f64,
+        q[1] as f64,
+        q[2] as f64,
+        q[3] as f64,
+    ));
+    q.euler_angles().1
+}
+
+fn max_gap(times: &[Instant]) -> f64 {
+    times
+        .windows(2)
+        .map(|w| secs(w[0], w[1]))
+        .fold(0.0, f64::max)
+}
+
+fn assert_setpoint_shape(d: &apm::SET_POSITION_TARGET_LOCAL_NED_DATA, altitude_m: f64) {
+    assert_eq!(d.type_mask.bits(), POSITION_ONLY, "{d:?}");
+    assert_eq!(
+        d.coordinate_frame,
+        apm::MavFrame::MAV_FRAME_LOCAL_NED,
+        "{d:?}"
+    );
+    assert_eq!((d.target_system, d.target_component), (1, 1), "{d:?}");
+    assert!(
+        (d.z as f64 + altitude_m).abs() < 1e-4,
+        "setpoint altitude: {d:?}"
+    );
+    assert!(d.x.is_finite() && d.y.is_finite(), "{d:?}");
+}
+
+fn elapsed(what: &str, t0: Instant) {
+    eprintln!("{what}: {:.2} s", t0.elapsed().as_secs_f64());
+}
+
+// ---------------------------------------------------------------------------------------------
+// State machine
+
+/// ArduPilot, auto start: DO_SET_MODE(GUIDED) -> ARM (refused once, retried after the ack
+/// timeout) -> NAV_TAKEOFF -> climb; only then setpoints (>= 2 Hz, position-only, at the search
+/// altitude) and gimbal control (configure, then attitudes inside the manager's pitch limits).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn ardupilot_auto_start_sets_guided_arms_takes_off_then_tracks() {
+    let t_test = Instant::now();
+    let mut cfg = base_config();
+    cfg.autopilot.auto_start = true;
+    let ap = ApOptions {
+        deny_arms: 1,
+        gimbal_pitch_limits_rad: Some((-1.2, 0.3)),
+        ..ApOptions::ardupilot_ground()
+    };
+    let mut h = Harness::start(cfg, ap, SensorOptions::default(), RunOptions::default()).await;
+    h.wait_phase(8.0, Phase::Engaged).await;
+    let t_engaged = Instant::now();
+    sleep(1.0).await;
+    assert_eq!(h.status().phase, Phase::Engaged);
+    let (_, final_status) = h.stop().await;
+    assert!(final_status.frames > 0);
+
+    let rec = &h.ap.rec;
+    let start: Vec<(Instant, apm::COMMAND_LONG_DATA)> = rec
+        .commands()
+        .into_iter()
+        .filter(|(_, d)| [CMD_DO_SET_MODE, CMD_ARM, CMD_TAKEOFF].contains(&(d.command as u16)))
+        .collect();
+    let ids: Vec<u16> = start.iter().map(|(_, d)| d.command as u16).collect();
+    assert_eq!(
+        ids,
+        [CMD_DO_SET_MODE, CMD_ARM, CMD_ARM, CMD_TAKEOFF],
+        "auto start sequence (ARM refused once, then retried)"
+    );
+    for (_, d) in &start {
+        assert_eq!((d.target_system, d.target_component), (1, 1), "{d:?}");
+    }
+    let (_, mode) = &start[0];
+    assert_eq!(
+        (mode.param1, mode.param2),
+        (1.0, AP_GUIDED as f32),
+        "{mode:?}"
+    );
+    assert_eq!(start[1].1.param1, 1.0);
+    let retry = secs(start[1].0, start[2].0);
+    assert!(
+        retry >= 0.15,
+        "ARM retried after {retry:.3} s (< command_timeout_s)"
+    );
+    assert_eq!(start[3].1.param7, 10.0, "takeoff altitude");
+
+    let intervals = rec.commands_of(CMD_SET_MESSAGE_INTERVAL);
+    assert!(
+        intervals
+            .iter()
+            .any(|(_, d)| d.param1 == 32.0 && d.param2 == 50_000.0),
+        "LOCAL_POSITION_NED interval requested: {intervals:?}"
+    );
+
+    let sps = rec.setpoints_with_vehicle();
+    let (t_first, _, vehicle) = sps.first().expect("no setpoints");
+    assert!(*t_first > start[3].0, "setpoint before the takeoff command");
+    assert!(
+        vehicle[2] <= -7.9,
+        "setpoints started at altitude {:.2} m (< 80 % of 10 m)",
+        -vehicle[2]
+    );
+    for (_, d) in rec.setpoints() {
+        assert_setpoint_shape(&d, 10.0);
+    }
+    let after: Vec<Instant> = sps
+        .iter()
+        .map(|s| s.0)
+        .filter(|t| *t >= t_engaged)
+        .collect();
+    assert!(after.len() >= 4, "{} setpoints in 1 s", after.len());
+    assert!(
+        max_gap(&after) <= 0.5,
+        "setpoint gap {:.3} s",
+        max_gap(&after)
+    );
+
+    let configure = rec.commands_of(CMD_GIMBAL_CONFIGURE);
+    let (t_cfg, c) = configure.first().expect("no DO_GIMBAL_MANAGER_CONFIGURE");
+    assert_eq!(
+        (c.param1, c.param2),
+        (SERVICE_SYS as f32, SERVICE_COMP as f32),
+        "{c:?}"
+    );
+    let gimbal = rec.gimbal_sets();
+    assert!(gimbal.len() >= 5, "{} gimbal attitudes", gimbal.len());
+    for (t, g) in &gimbal {
+        assert!(t >= t_cfg);
+        assert!(g
+            .flags
+            .contains(apm::GimbalManagerFlags::GIMBAL_MANAGER_FLAGS_YAW_LOCK));
+        assert!(
+            g.angular_velocity_x.is_nan()
+                && g.angular_velocity_y.is_nan()
+                && g.angular_velocity_z.is_nan()
+        );
+        let pitch = pitch_of(g.q);
+        assert!(
+            (-1.2 - 1e-3..=0.3 + 1e-3).contains(&pitch),
+            "gimbal pitch {pitch:.3} rad outside the manager's limits"
+        );
+    }
+
+    let hbs = rec.heartbeats();
+    for (_, hb) in &hbs {
+        assert_eq!(hb.mavtype, apm::MavType::MAV_TYPE_ONBOARD_CONTROLLER);
+        assert_eq!(hb.autopilot, apm::MavAutopilot::MAV_AUTOPILOT_INVALID);
+    }
+    assert!(hbs
+        .iter()
+        .any(|(t, hb)| *t > t_engaged && hb.system_status == apm::MavState::MAV_STATE_ACTIVE));
+    let times: Vec<Instant> = hbs.iter().map(|h| h.0).collect();
+    assert!(
+        max_gap(&times) <= 1.3,
+        "heartbeat gap {:.2} s",
+        max_gap(&times)
+    );
+    assert!(rec
+        .frames()
+        .iter()
+        .all(|r| (r.header.system_id, r.header.component_id) == (1, 191)));
+    assert!(
+        rec.text_after("engaged", h.started).is_some(),
+        "{:?}",
+        rec.texts()
+    );
+    elapsed("ardupilot auto start", t_test);
+}
+
+/// PX4, auto start: hold setpoints stream (>= 2 Hz, for about a second) before DO_SET_MODE
+/// OFFBOARD (the fake refuses OFFBOARD without a stream), then ARM, no takeoff command. A pilot's
+/// switch to POSCTL stops tracking within 1 s (only a constant hold setpoint keeps streaming, as
+/// PX4 needs it) and the service does not switch back; back to OFFBOARD resumes.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn px4_auto_start_primes_setpoints_before_offboard_and_yields() {
+    let t_test = Instant::now();
+    let mut cfg = base_config();
+    cfg.autopilot.auto_start = true;
+    let mut h = Harness::start(
+        cfg,
+        ApOptions::px4_ground(),
+        SensorOptions::default(),
+        RunOptions::default(),
+    )
+    .await;
+    h.wait_phase(8.0, Phase::Engaged).await;
+    sleep(0.8).await;
+    let t_yield = Instant::now();
+    h.ap.set_mode(PX4_POSCTL);
+    h.wait_phase(1.0, Phase::Standby).await;
+    sleep(1.5).await;
+    let t_back = Instant::now();
+    h.ap.set_mode(PX4_OFFBOARD);
+    h.wait_phase(1.5, Phase::Engaged).await;
+    sleep(0.6).await;
+    h.stop().await;
+
+    let rec = &h.ap.rec;
+    let modes = rec.commands_of(CMD_DO_SET_MODE);
+    assert_eq!(
+        modes.len(),
+        1,
+        "one DO_SET_MODE, accepted at once, never re-sent: {modes:?}"
+    );
+    let (t_mode, m) = &modes[0];
+    assert_eq!((m.param1, m.param2, m.param3), (1.0, 6.0, 0.0), "{m:?}");
+    let primes: Vec<(Instant, apm::SET_POSITION_TARGET_LOCAL_NED_DATA)> = rec
+        .setpoints()
+        .into_iter()
+        .filter(|(t, _)| t < t_mode)
+        .collect();
+    assert!(
+        primes.len() >= 3,
+        "{} setpoints before OFFBOARD",
+        primes.len()
+    );
+    let times: Vec<Instant> = primes.iter().map(|p| p.0).collect();
+    let span = secs(times[0], *t_mode);
+    assert!(
+        span >= 0.9,
+        "setpoints streamed for {span:.2} s before OFFBOARD"
+    );
+    assert!(
+        max_gap(&times) <= 0.5,
+        "priming gap {:.2} s",
+        max_gap(&times)
+    );
+    for (_, d) in &primes {
+        assert_setpoint_shape(d, 10.0);
+        assert!(
+            d.x.abs() < 1e-3 && d.y.abs() < 1e-3,
+            "hold above the vehicle: {d:?}"
+        );
+    }
+    let arms = rec.commands_of(CMD_ARM);
+    assert_eq!(arms.len(), 1);
+    assert!(arms[0].0 > *t_mode, "ARM before OFFBOARD");
+    assert!(
+        rec.commands_of(CMD_TAKEOFF).is_empty(),
+        "PX4 gets no NAV_TAKEOFF"
+    );
+
+    // Yield: gimbal and tracking setpoints stop within 1 s; a constant hold remains.
+    let gimbal = rec.gimbal_sets();
+    assert!(gimbal.iter().any(|(t, _)| *t < t_yield));
+    let late: Vec<f64> = gimbal
+        .iter()
+        .filter(|(t, _)| *t > t_yield && *t < t_back)
+        .map(|(t, _)| secs(t_yield, *t))
+        .collect();
+    assert!(
+        late.iter().all(|d| *d < 1.0),
+        "gimbal commands {late:?} s after the pilot's switch"
+    );
+    let holds: Vec<[f32; 3]> = rec
+        .setpoints()
+        .into_iter()
+        .filter(|(t, _)| secs(t_yield, *t) > 1.0 && *t < t_back)
+        .map(|(_, d)| [d.x, d.y, d.z])
+        .collect();
+    assert!(holds.len() >= 2, "hold stream in POSCTL: {holds:?}");
+    assert!(
+        holds.iter().all(|p| p == &holds[0]),
+        "hold setpoint moves while not in OFFBOARD: {holds:?}"
+    );
+    assert!(
+        gimbal.iter().any(|(t, _)| *t > t_back),
+        "gimbal commands resumed in OFFBOARD"
+    );
+    elapsed("px4 auto start", t_test);
+}
+
+/// ArduPilot: the pilot switches to LOITER; the last setpoint and gimbal command arrive < 1 s
+/// later and none after; the service sends no mode or arm command (auto start never fights a
+/// pilot); back in GUIDED the setpoints resume.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn ardupilot_mode_change_yields_within_one_second() {
+    let t_test = Instant::now();
+    let mut cfg = base_config();
+    cfg.autopilot.auto_start = true;
+    let mut h = Harness::start(
+        cfg,
+        ApOptions::ardupilot_flying(),
+        SensorOptions::default(),
+        RunOptions::default(),
+    )
+    .await;
+    h.wait_phase(5.0, Phase::Engaged).await;
+    sleep(0.7).await;
+    let t_switch = Instant::now();
+    h.ap.set_mode(AP_LOITER);
+    sleep(1.5).await;
+    assert_eq!(h.status().phase, Phase::Standby);
+    let t_back = Instant::now();
+    h.ap.set_mode(AP_GUIDED);
+    h.wait_phase(1.5, Phase::Engaged).await;
+    sleep(0.5).await;
+    h.stop().await;
+
+    let rec = &h.ap.rec;
+    let sps = rec.setpoints();
+    assert!(sps.iter().filter(|(t, _)| *t < t_switch).count() >= 3);
+    let after: Vec<f64> = sps
+        .iter()
+        .filter(|(t, _)| *t > t_switch && *t < t_back)
+        .map(|(t, _)| secs(t_switch, *t))
+        .collect();
+    let last = after.last().copied().unwrap_or(0.0);
+    eprintln!("last setpoint {last:.3} s after LOITER");
+    assert!(
+        last < 1.0,
+        "setpoints {after:?} s after the switch to LOITER"
+    );
+    let g_after: Vec<f64> = rec
+        .gimbal_sets()
+        .iter()
+        .filter(|(t, _)| *t > t_switch && *t < t_back)
+        .map(|(t, _)| secs(t_switch, *t))
+        .collect();
+    assert!(
+        g_after.iter().all(|d| *d < 1.0),
+        "gimbal commands {g_after:?} s after LOITER"
+    );
+    for cmd in [CMD_DO_SET_MODE, CMD_ARM, CMD_TAKEOFF] {
+        assert!(
+            rec.commands_of(cmd).is_empty(),
+            "auto start sent MAV_CMD {cmd} to an armed, flying vehicle in GUIDED"
+        );
+    }
+    let resumed = sps
+        .iter()
+        .find(|(t, _)| *t > t_back)
+        .map(|(t, _)| secs(t_back, *t));
+    assert!(
+        resumed.is_some_and(|d| d < 0.8),
+        "setpoints resumed {resumed:?} s after GUIDED"
+    );
+    elapsed("mode yield", t_test);
+}
+
+/// ArduPilot auto start, the pilot takes over mid-sequence: after DO_SET_MODE(GUIDED) was
+/// accepted (and reported in a HEARTBEAT) and while ARM is being retried (refused 4 times), the
+/// pilot switches to LOITER. "A pilot's mode change
+/// wins: auto start never fights it" - no more ARM / NAV_TAKEOFF / DO_SET_MODE once the service
+/// has seen the new mode, and the vehicle is not armed by the service.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn auto_start_stops_when_the_pilot_changes_mode_mid_sequence() {
+    let t_test = Instant::now();
+    let mut cfg = base_config();
+    cfg.autopilot.auto_start = true;
+    let ap = ApOptions {
+        deny_arms: 4,
+        ..ApOptions::ardupilot_ground()
+    };
+    let mut h = Harness::start(cfg, ap, SensorOptions::default(), RunOptions::default()).await;
+    h.ap.rec
+        .wait_until(5.0, "first ARM command", |f| {
+            f.iter().any(|r| {
+                matches!(&r.msg, Msg::Std(apm::MavMessage::COMMAND_LONG(d)) if d.command as u16 == CMD_ARM)
+            })
+        })
+        .await;
+    // By now the fake's HEARTBEAT has shown GUIDED (it switched on the ack, before the ARM).
+    sleep(0.25).await;
+    let t_switch = Instant::now();
+    h.ap.set_mode(AP_LOITER);
+    sleep(1.2).await;
+    let phase = h.status().phase;
+    h.stop().await;
+    // The fake reports the mode in its next HEARTBEAT (<= 0.2 s later).
+    let late: Vec<(f64, u16)> =
+        h.ap.rec
+            .commands()
+            .iter()
+            .filter(|(_, d)| [CMD_ARM, CMD_TAKEOFF, CMD_DO_SET_MODE].contains(&(d.command as u16)))
+            .map(|(t, d)| (secs(t_switch, *t), d.command as u16))
+            .filter(|(dt, _)| *dt > 0.25)
+            .collect();
+    assert!(
+        late.is_empty(),
+        "auto start kept commanding after the pilot switched to LOITER: (s after the switch, \
+         MAV_CMD) {late:?}; phase {phase:?}"
+    );
+    assert!(
+        !h.ap.snapshot().armed,
+        "the service armed the vehicle in the pilot's LOITER"
+    );
+    elapsed("auto start abort", t_test);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Failsafes
+
+/// The autopilot goes silent: commanding stops once link_timeout_s has passed (HEARTBEAT says
+/// CRITICAL); traffic without a HEARTBEAT is not enough; a fresh HEARTBEAT that shows the vehicle
+/// disarmed keeps it in standby; armed and GUIDED again, setpoints resume.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn autopilot_link_loss_stops_commanding_and_rechecks_before_resuming() {
+    let t_test = Instant::now();
+    let mut h = Harness::start(
+        base_config(),
+        ApOptions::ardupilot_flying(),
+        SensorOptions::default(),
+        RunOptions::default(),
+    )
+    .await;
+    h.wait_phase(5.0, Phase::Engaged).await;
+    sleep(0.5).await;
+    let t0 = Instant::now();
+    h.ap.set_silent(true);
+    let lost = h.wait_phase(1.5, Phase::LinkLost).await;
+    let t_lost = Instant::now();
+    sleep(1.1).await;
+    assert!(
+        h.status().frames > lost.frames,
+        "estimation continues while the autopilot is silent"
+    );
+    h.ap.set_heartbeats(false);
+    let t1 = Instant::now();
+    h.ap.set_silent(false);
+    h.wait_phase(1.5, Phase::Recheck).await;
+    sleep(0.6).await;
+    assert_eq!(
+        h.status().phase,
+        Phase::Recheck,
+        "telemetry without HEARTBEAT must not resume commanding"
+    );
+    h.ap.set_armed(false);
+    h.ap.set_heartbeats(true);
+    h.wait_phase(1.5, Phase::Standby).await;
+    sleep(0.5).await;
+    let t3 = Instant::now();
+    h.ap.set_armed(true);
+    h.wait_phase(1.5, Phase::Engaged).await;
+    sleep(0.5).await;
+    h.stop().await;
+
+    let detect = secs(t0, t_lost);
+    assert!(
+        (0.45..0.9).contains(&detect),
+        "link loss detected after {detect:.2} s (timeout 0.5 s)"
+    );
+    let rec = &h.ap.rec;
+    let quiet_from = 0.65;
+    let bad: Vec<f64> = rec
+        .setpoints()
+        .iter()
+        .filter(|(t, _)| secs(t0, *t) > quiet_from && *t < t3)
+        .map(|(t, _)| secs(t0, *t))
+        .collect();
+    assert!(
+        bad.is_empty(),
+        "setpoints {bad:?} s after the autopilot went silent"
+    );
+    let g: Vec<f64> = rec
+        .gimbal_sets()
+        .iter()
+        .filter(|(t, _)| secs(t0, *t) > quiet_from && *t < t3)
+        .map(|(t, _)| secs(t0, *t))
+        .collect();
+    assert!(
+        g.is_empty(),
+        "gimbal commands {g:?} s after the autopilot went silent"
+    );
+    assert!(
+        rec.heartbeats().iter().any(|(t, hb)| *t > t_lost
+            && *t < t1
+            && hb.system_status == apm::MavState::MAV_STATE_CRITICAL),
+        "HEARTBEAT CRITICAL while the link is lost"
+    );
+    assert!(
+        rec.text_after("link lost", t0).is_some(),
+        "{:?}",
+        rec.texts()
+    );
+    assert!(
+        rec.text_after("rechecking", t1).is_some(),
+        "{:?}",
+        rec.texts()
+    );
+    let resumed = rec
+        .setpoints()
+        .iter()
+        .find(|(t, _)| *t > t3)
+        .map(|(t, _)| secs(t3, *t));
+    assert!(
+        resumed.is_some_and(|d| d < 0.8),
+        "setpoints resumed {resumed:?} s after re-arming"
+    );
+    elapsed("link loss", t_test);
+}
+
+/// Camera frames stop: after camera_timeout_s the filter steps RF-only at the configured frame
+/// period (one RADIOVIS_ESTIMATE per step), tracking goes on; frames back, RF-only stops.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn camera_silence_runs_rf_only_steps_at_the_frame_period() {
+    let t_test = Instant::now();
+    let mut h = Harness::start(
+        base_config(),
+        ApOptions::ardupilot_flying(),
+        SensorOptions::default(),
+        RunOptions::default(),
+    )
+    .await;
+    let s = h
+        .wait_status(5.0, "engaged with frames", |s| {
+            s.phase == Phase::Engaged && s.frames >= 5
+        })
+        .await;
+    assert_eq!(s.rf_only_steps, 0);
+    let t0 = Instant::now();
+    h.sensors.set_detections(false);
+    let first = h
+        .wait_status(1.5, "first RF-only step", |s| s.rf_only_steps >= 1)
+        .await;
+    let t_first = Instant::now();
+    let frames_paused = first.frames;
+    sleep(2.0 - secs(t0, Instant::now())).await;
+    let paused = h.status();
+    let t1 = Instant::now();
+    h.sensors.set_detections(true);
+    h.wait_status(1.0, "camera frames again", |s| s.frames > frames_paused)
+        .await;
+    sleep(0.3).await;
+    let rf_a = h.status().rf_only_steps;
+    sleep(0.5).await;
+    let rf_b = h.status().rf_only_steps;
+    h.stop().await;
+
+    let onset = secs(t0, t_first);
+    assert!(
+        (0.45..1.0).contains(&onset),
+        "RF-only steps began {onset:.2} s after the last frame"
+    );
+    assert_eq!(paused.frames, frames_paused, "no camera frames were sent");
+    let est: Vec<Instant> = h
+        .sensors
+        .rec
+        .estimates()
+        .iter()
+        .map(|(t, _)| *t)
+        .filter(|t| secs(t0, *t) > 0.7 && *t < t1)
+        .collect();
+    let window = secs(t0, t1) - 0.7;
+    let mut gaps: Vec<f64> = est.windows(2).map(|w| secs(w[0], w[1])).collect();
+    gaps.sort_by(|a, b| a.total_cmp(b));
+    let median = gaps[gaps.len() / 2];
+    eprintln!(
+        "RF-only: {} steps in {window:.2} s, median period {median:.3} s",
+        est.len()
+    );
+    assert!(
+        (0.085..=0.14).contains(&median),
+        "RF-only period {median:.3} s (frame_period_s 0.1)"
+    );
+    let expected = window / 0.1;
+    assert!(
+        (est.len() as f64) >= 0.7 * expected && (est.len() as f64) <= expected + 2.0,
+        "{} RF-only steps in {window:.2} s",
+        est.len()
+    );
+    assert!(
+        paused.rf_only_steps as usize >= est.len(),
+        "{} < {}",
+        paused.rf_only_steps,
+        est.len()
+    );
+    let sps =
+        h.ap.rec
+            .setpoints()
+            .iter()
+            .filter(|(t, _)| secs(t0, *t) > 0.7 && *t < t1)
+            .count();
+    assert!(sps >= 3, "tracking continues RF-only: {sps} setpoints");
+    assert_eq!(
+        rf_a, rf_b,
+        "RF-only steps continue after the camera came back"
+    );
+    assert!(
+        h.ap.rec.text_after("camera silent", t0).is_some(),
+        "{:?}",
+        h.ap.rec.texts()
+    );
+    assert!(
+        h.ap.rec.text_after("camera frames back", t1).is_some(),
+        "{:?}",
+        h.ap.rec.texts()
+    );
+    elapsed("camera failsafe", t_test);
+}
+
+/// Camera silent for a few seconds: the RF-only steps come at the configured frame period on
+/// average (not at the frame period rounded up to the next 20 ms tick).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn rf_only_steps_keep_the_configured_frame_period_on_average() {
+    let t_test = Instant::now();
+    let mut h = Harness::start(
+        base_config(),
+        ApOptions::ardupilot_flying(),
+        SensorOptions::default(),
+        RunOptions::default(),
+    )
+    .await;
+    h.wait_status(5.0, "engaged with frames", |s| {
+        s.phase == Phase::Engaged && s.frames >= 3
+    })
+    .await;
+    let t0 = Instant::now();
+    h.sensors.set_detections(false);
+    sleep(3.0).await;
+    h.stop().await;
+    let est: Vec<Instant> = h
+        .sensors
+        .rec
+        .estimates()
+        .iter()
+        .map(|(t, _)| *t)
+        .filter(|t| secs(t0, *t) > 0.8)
+        .collect();
+    assert!(est.len() >= 10, "{} RF-only steps", est.len());
+    let mean = secs(est[0], *est.last().unwrap()) / (est.len() - 1) as f64;
+    eprintln!("RF-only mean period {mean:.4} s over {} steps", est.len());
+    assert!(
+        (mean - 0.1).abs() <= 0.005,
+        "RF-only steps every {mean:.4} s on average; sensors.frame_period_s is 0.1 s"
+    );
+    elapsed("rf-only rate", t_test);
+}
+
+/// Energy budget spent: tracking stops, the service holds position (constant setpoint where the
+/// vehicle was, still streamed) and sends no gimbal commands; the budget is not spent further.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn energy_exhausted_holds_position() {
+    let t_test = Instant::now();
+    let mut cfg = base_config();
+    cfg.mission.energy_budget_m = Some(4.0);
+    cfg.filter.prior_mean_m = [60.0, 0.0];
+    cfg.filter.prior_cov_m2 = [[25.0, 0.0], [0.0, 25.0]];
+    let ap = ApOptions {
+        drift_mps: [0.0, 0.2],
+        ..ApOptions::ardupilot_flying()
+    };
+    let mut h = Harness::start(cfg, ap, SensorOptions::default(), RunOptions::default()).await;
+    h.wait_phase(5.0, Phase::Engaged).await;
+    let ex = h.wait_phase(6.0, Phase::Exhausted).await;
+    let t_ex = Instant::now();
+    let p_ex = h.ap.position();
+    assert!(ex.energy_used_m >= 4.0 - 1e-6, "{ex:?}");
+    sleep(1.5).await;
+    let (_, fin) = h.stop().await;
+
+    let rec = &h.ap.rec;
+    let holds: Vec<(Instant, apm::SET_POSITION_TARGET_LOCAL_NED_DATA)> = rec
+        .setpoints()
+        .into_iter()
+        .filter(|(t, _)| secs(t_ex, *t) > 0.15)
+        .collect();
+    assert!(holds.len() >= 4, "hold setpoints streamed: {}", holds.len());
+    let times: Vec<Instant> = holds.iter().map(|h| h.0).collect();
+    assert!(
+        max_gap(&times) <= 0.5,
+        "hold stream gap {:.2}",
+        max_gap(&times)
+    );
+    let h0 = holds[0].1.clone();
+    for (_, d) in &holds {
+        assert_setpoint_shape(d, 10.0);
+        assert!(
+            (d.x - h0.x).abs() < 1e-4 && (d.y - h0.y).abs() < 1e-4,
+            "hold moved: {d:?} vs {h0:?}"
+        );
+    }
+    let dist = (h0.x as f64 - p_ex[0]).hypot(h0.y as f64 - p_ex[1]);
+    assert!(
+        dist < 1.0,
+        "hold {:?} is {dist:.2} m from the vehicle at exhaustion {p_ex:?}",
+        [h0.x, h0.y]
+    );
+    let g: Vec<f64> = rec
+        .gimbal_sets()
+        .iter()
+        .map(|(t, _)| secs(t_ex, *t))
+        .filter(|d| *d > 0.15)
+        .collect();
+    assert!(g.is_empty(), "gimbal commands {g:?} s after exhaustion");
+    assert!(
+        rec.text_after("energy exhausted", h.started).is_some(),
+        "{:?}",
+        rec.texts()
+    );
+    assert!(
+        fin.energy_used_m - ex.energy_used_m < 0.3,
+        "energy still spent after exhaustion: {} -> {}",
+        ex.energy_used_m,
+        fin.energy_used_m
+    );
+    assert_eq!(fin.phase, Phase::Exhausted);
+    elapsed("energy hold", t_test);
+}
+
+/// Energy budget spent with on_energy_exhausted = rtl: one MAV_CMD_NAV_RETURN_TO_LAUNCH, no more
+/// setpoints or gimbal commands.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn energy_exhausted_rtl_commands_return_to_launch() {
+    let t_test = Instant::now();
+    let mut cfg = base_config();
+    cfg.mission.energy_budget_m = Some(3.0);
+    cfg.autopilot.on_energy_exhausted = radiovis::config::EnergyAction::Rtl;
+    cfg.filter.prior_mean_m = [60.0, 0.0];
+    cfg.filter.prior_cov_m2 = [[25.0, 0.0], [0.0, 25.0]];
+    let ap = ApOptions {
+        drift_mps: [0.0, 0.2],
+        ..ApOptions::ardupilot_flying()
+    };
+    let mut h = Harness::start(cfg, ap, SensorOptions::default(), RunOptions::default()).await;
+    h.wait_phase(6.0, Phase::Exhausted).await;
+    let t_ex = Instant::now();
+    h.ap.rec
+        .wait_until(1.0, "RTL command", |f| {
+            f.iter().any(|r| matches!(&r.msg, Msg::Std(apm::MavMessage::COMMAND_LONG(d)) if d.command as u16 == CMD_RTL))
+        })
+        .await;
+    sleep(0.8).await;
+    h.stop().await;
+    let rec = &h.ap.rec;
+    assert_eq!(rec.commands_of(CMD_RTL).len(), 1);
+    assert_eq!(h.ap.snapshot().custom_mode, AP_RTL);
+    let late = rec
+        .setpoints()
+        .iter()
+        .filter(|(t, _)| secs(t_ex, *t) > 0.15)
+        .count();
+    assert_eq!(late, 0, "setpoints after RTL");
+    let late = rec
+        .gimbal_sets()
+        .iter()
+        .filter(|(t, _)| secs(t_ex, *t) > 0.15)
+        .count();
+    assert_eq!(late, 0, "gimbal commands after RTL");
+    elapsed("energy rtl", t_test);
+}
+
+/// A vehicle outside a small geofence and a target belief far outside it: every setpoint
+/// (including the shutdown hold) is inside the fence, at the search altitude.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn setpoints_always_inside_the_geofence() {
+    let t_test = Instant::now();
+    let mut cfg = base_config();
+    cfg.mission.geofence_north_m = [-3.0, 3.0];
+    cfg.mission.geofence_east_m = [-3.0, 3.0];
+    cfg.filter.prior_mean_m = [40.0, -40.0];
+    cfg.filter.prior_cov_m2 = [[25.0, 0.0], [0.0, 25.0]];
+    let ap = ApOptions {
+        position_ned_m: [8.0, -8.0, -10.0],
+        ..ApOptions::ardupilot_flying()
+    };
+    let mut h = Harness::start(cfg, ap, SensorOptions::default(), RunOptions::default()).await;
+    h.wait_phase(5.0, Phase::Engaged).await;
+    sleep(2.5).await;
+    h.stop().await;
+    let sps = h.ap.rec.setpoints();
+    assert!(sps.len() >= 10, "{} setpoints", sps.len());
+    let eps = 1e-4;
+    for (_, d) in &sps {
+        assert_setpoint_shape(d, 10.0);
+        assert!(
+            (-3.0 - eps..=3.0 + eps).contains(&d.x) && (-3.0 - eps..=3.0 + eps).contains(&d.y),
+            "setpoint outside the geofence: {d:?}"
+        );
+    }
+    assert!(
+        sps.iter()
+            .any(|(_, d)| (d.x - 3.0).abs() < 1e-3 || (d.y + 3.0).abs() < 1e-3),
+        "the fence never clamped (test is not exercising it)"
+    );
+    elapsed("geofence", t_test);
+}
+
+/// The autopilot reboots (time_boot_ms goes back): the service resets what it knows about the
+/// vehicle (STATUSTEXT, message intervals requested again, no commanding until armed and GUIDED
+/// again, gimbal control taken again) and the post-reboot telemetry is not dropped as reordered.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn autopilot_reboot_resets_vehicle_state() {
+    let t_test = Instant::now();
+    let mut h = Harness::start(
+        base_config(),
+        ApOptions::ardupilot_flying(),
+        SensorOptions::default(),
+        RunOptions::default(),
+    )
+    .await;
+    h.wait_phase(5.0, Phase::Engaged).await;
+    sleep(0.5).await;
+    let before = h.status().counters;
+    let t0 = Instant::now();
+    h.ap.reboot(800, [0.0, 0.0, 0.0], false);
+    h.ap.rec
+        .wait_until(1.0, "reboot STATUSTEXT", |f| {
+            f.iter().any(|r| matches!(&r.msg, Msg::Std(apm::MavMessage::STATUSTEXT(d)) if String::from_utf8_lossy(&d.text[..]).contains("reboot")))
+        })
+        .await;
+    h.wait_phase(1.0, Phase::Standby).await;
+    sleep(0.5).await;
+    h.ap.with(|s| {
+        s.position_ned_m = [2.0, 1.0, -10.0];
+        s.custom_mode = AP_GUIDED;
+        s.armed = true;
+    });
+    let t1 = Instant::now();
+    h.wait_phase(1.5, Phase::Engaged).await;
+    sleep(0.6).await;
+    let (_, fin) = h.stop().await;
+
+    let rec = &h.ap.rec;
+    let notice = rec.text_after("reboot", t0).map(|t| secs(t0, t));
+    assert!(
+        notice.is_some_and(|d| d < 0.5),
+        "reboot noticed after {notice:?} s"
+    );
+    for r in [
+        DropReason::Reordered,
+        DropReason::FutureTimestamp,
+        DropReason::Duplicate,
+    ] {
+        assert_eq!(
+            fin.counters.dropped(r),
+            before.dropped(r),
+            "post-reboot telemetry dropped as {r:?}"
+        );
+    }
+    let re_requested = rec
+        .commands_of(CMD_SET_MESSAGE_INTERVAL)
+        .iter()
+        .any(|(t, d)| *t > t0 && d.param1 == 32.0);
+    assert!(
+        re_requested,
+        "message intervals not requested again after the reboot"
+    );
+    let bad: Vec<f64> = rec
+        .setpoints()
+        .iter()
+        .filter(|(t, _)| secs(t0, *t) > 0.3 && *t < t1)
+        .map(|(t, _)| secs(t0, *t))
+        .collect();
+    assert!(
+        bad.is_empty(),
+        "setpoints {bad:?} s after the reboot, while disarmed"
+    );
+    let regained = rec
+        .commands_of(CMD_GIMBAL_CONFIGURE)
+        .iter()
+        .any(|(t, d)| *t > t1 && d.param1 >= 0.0);
+    assert!(regained, "gimbal control not taken again after the reboot");
+    let after: Vec<apm::SET_POSITION_TARGET_LOCAL_NED_DATA> = rec
+        .setpoints()
+        .into_iter()
+        .filter(|(t, _)| secs(t1, *t) > 0.3)
+        .map(|(_, d)| d)
+        .collect();
+    assert!(!after.is_empty(), "no setpoints after re-engaging");
+    for d in &after {
+        let dist = (d.x as f64 - 2.0).hypot(d.y as f64 - 1.0);
+        assert!(
+            dist < 3.0,
+            "setpoint {d:?} far from the post-reboot vehicle at (2, 1)"
+        );
+    }
+    elapsed("reboot", t_test);
+}
+
+/// A vehicle power cycle reboots the gimbal device with the autopilot: its boot clock restarts
+/// too. Its attitude must be accepted again (the service projects every detection with it), not
+/// dropped as "reordered" until the new clock passes the old one.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn power_cycle_gimbal_clock_reset_is_accepted() {
+    let t_test = Instant::now();
+    let mut h = Harness::start(
+        base_config(),
+        ApOptions::ardupilot_flying(),
+        SensorOptions::default(),
+        RunOptions::default(),
+    )
+    .await;
+    h.wait_phase(5.0, Phase::Engaged).await;
+    sleep(0.3).await;
+    let before = h.status().counters.dropped(DropReason::Reordered);
+    h.ap.reboot(800, [0.0, 0.0, -10.0], true);
+    sleep(1.0).await;
+    let after = h.status().counters.dropped(DropReason::Reordered);
+    h.stop().await;
+    assert!(
+        after - before <= 1,
+        "{} gimbal attitudes dropped as reordered in the second after a power cycle (the gimbal \
+         device's clock restarted with the autopilot's); the service keeps projecting with the \
+         pre-reboot attitude",
+        after - before
+    );
+    elapsed("gimbal power cycle", t_test);
+}
+
+/// The camera restarts and its boot clock (time_usec) starts again from a small value: its frames
+/// must be used again (as the autopilot's are after a reboot), not dropped as "reordered" until
+/// the new clock passes the old one.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn camera_restart_with_clock_reset_is_accepted() {
+    let t_test = Instant::now();
+    let mut h = Harness::start(
+        base_config(),
+        ApOptions::ardupilot_flying(),
+        SensorOptions::default(),
+        RunOptions::default(),
+    )
+    .await;
+    h.wait_status(5.0, "engaged with frames", |s| {
+        s.phase == Phase::Engaged && s.frames >= 3
+    })
+    .await;
+    // The sensors' clock is at about 7 s; it restarts at 1 s.
+    sleep(0.5).await;
+    let before = h.status();
+    h.sensors.restart(1_000_000);
+    sleep(1.5).await;
+    let after = h.status();
+    h.stop().await;
+    let used = after.frames - before.frames;
+    let reordered = after.counters.dropped(DropReason::Reordered)
+        - before.counters.dropped(DropReason::Reordered);
+    assert!(
+        used >= 5,
+        "{used} camera frames used in the 1.5 s after the camera restarted ({reordered} dropped \
+         as reordered)"
+    );
+    elapsed("camera restart", t_test);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Bad input
+
+const T_PROBE_US: u64 = 1_000_000;
+const T0_US: u64 = 2_000_000;
+
+fn good_rssi_time(k: u32) -> u64 {
+    T0_US + u64::from(k) * 100_000
+}
+
+fn good_det_time(k: u32) -> u64 {
+    good_rssi_time(k) + 1_000
+}
+
+fn good_seq(k: u32) -> u32 {
+    1000 + k
+}
+
+fn good_rssi(k: u32) -> f32 {
+    -60.0 - (k % 5) as f32 * 3.0
+}
+
+fn good_det(k: u32) -> Option<(f32, f32)> {
+    (k % 4 == 3).then_some((0.4, 0.6))
+}
+
+#[derive(Clone, Copy, Debug)]
+enum Via {
+    Sensors,
+    Autopilot,
+}
+
+struct Bad {
+    what: &'static str,
+    reason: DropReason,
+    via: Via,
+    bytes: Vec<u8>,
+}
+
+/// The bad frames injected after good frame `k`.
+fn bad_frames(h: &Harness, k: u32) -> Vec<Bad> {
+    let s = &h.sensors.peer;
+    let a = &h.ap.peer;
+    let (tk, rk, seqk) = (good_det_time(k), good_rssi_time(k), good_seq(k));
+    let fresh = tk + 30_000;
+    let hit = |t: u64, seq: u32| detection_msg(t, seq, Some((0.9, 0.1)));
+    let pos = |time_boot_ms: u32, x: f32| {
+        Msg::Std(apm::MavMessage::LOCAL_POSITION_NED(
+            apm::LOCAL_POSITION_NED_DATA {
+                time_boot_ms,
+                x,
+                y: 0.0,
+                z: -10.0,
+                vx: 0.0,
+                vy: 0.0,
+                vz: 0.0,
+            },
+        ))
+    };
+    let last_ms = h.ap.last_position_ms();
+    let sens = |what, reason, bytes| Bad {
+        what,
+        reason,
+        via: Via::Sensors,
+        bytes,
+    };
+    let ap = |what, reason, bytes| Bad {
+        what,
+        reason,
+        via: Via::Autopilot,
+        bytes,
+    };
+    use DropReason::*;
+    match k {
+        0 => {
+            let good = s.frame(1, 100, &hit(fresh, 9000));
+            let mut bad_crc = good.clone();
+            *bad_crc.last_mut().unwrap() ^= 0xff;
+            let mut unknown_id = good.clone();
+            unknown_id[7..10].copy_from_slice(&61503u32.to_le_bytes()[..3]);
+            let mut flags = good.clone();
+            flags[2] = 0x04;
+            // HEARTBEAT with MAV_TYPE 250 (no such enum value): CRC fine, payload unparsable.
+            let unparsable = raw_v2_frame(1, 100, 0, 0, &[0, 0, 0, 0, 250, 3, 0, 4, 3], 50);
+            vec![
+                sens(
+                    "garbage bytes",
+                    Malformed,
+                    b"\x00\x11garbage bytes, not MAVLink\x7f".to_vec(),
+                ),
+                sens("truncated frame", Malformed, good[..14].to_vec()),
+                sens("bad CRC", Malformed, bad_crc),
+                sens("unknown message id", Malformed, unknown_id),
+                sens("unknown incompat flag", Malformed, flags),
+                sens("unparsable payload", Malformed, unparsable),
+                ap(
+                    "garbage on the autopilot link",
+                    Malformed,
+                    vec![0xFD, 0x05, 0x00, 0x00, 0x01, 0xAA, 0xBB],
+                ),
+            ]
+        }
+        1 => vec![
+            sens(
+                "RSSI NaN",
+                NotFinite,
+                s.frame(1, 25, &rssi_msg(rk + 10_000, f32::NAN)),
+            ),
+            sens(
+                "RSSI -inf",
+                NotFinite,
+                s.frame(1, 25, &rssi_msg(rk + 11_000, f32::NEG_INFINITY)),
+            ),
+            sens(
+                "u = +inf",
+                NotFinite,
+                s.frame(
+                    1,
+                    100,
+                    &detection_raw(fresh, 9001, 1, f32::INFINITY, 0.5, 0.9),
+                ),
+            ),
+            sens(
+                "v = NaN",
+                NotFinite,
+                s.frame(1, 100, &detection_raw(fresh, 9002, 1, 0.5, f32::NAN, 0.9)),
+            ),
+            sens(
+                "confidence NaN",
+                NotFinite,
+                s.frame(
+                    1,
+                    100,
+                    &detection_raw(fresh, 9003, 0, f32::NAN, f32::NAN, f32::NAN),
+                ),
+            ),
+            ap(
+                "position NaN",
+                NotFinite,
+                a.frame(1, 1, &pos(last_ms + 10, f32::NAN)),
+            ),
+        ],
+        2 => {
+            let noise = Msg::Rv(rv::MavMessage::RADIOVIS_RSSI(rv::RADIOVIS_RSSI_DATA {
+                time_usec: rk + 12_000,
+                rssi_dbm: -60.0,
+                noise_dbm: 5.0,
+                beacon_id: 1,
+                receiver_id: 0,
+            }));
+            let zero_q = Msg::Std(apm::MavMessage::GIMBAL_DEVICE_ATTITUDE_STATUS(
+                apm::GIMBAL_DEVICE_ATTITUDE_STATUS_DATA {
+                    time_boot_ms: last_ms + 10,
+                    q: [0.0; 4],
+                    ..apm::GIMBAL_DEVICE_ATTITUDE_STATUS_DATA::DEFAULT
+                },
+            ));
+            let battery = Msg::Std(apm::MavMessage::BATTERY_STATUS(apm::BATTERY_STATUS_DATA {
+                battery_remaining: 120,
+                ..apm::BATTERY_STATUS_DATA::DEFAULT
+            }));
+            vec![
+                sens(
+                    "RSSI +3 dBm",
+                    OutOfRange,
+                    s.frame(1, 25, &rssi_msg(rk + 10_000, 3.0)),
+                ),
+                sens(
+                    "RSSI -151 dBm",
+                    OutOfRange,
+                    s.frame(1, 25, &rssi_msg(rk + 11_000, -151.0)),
+                ),
+                sens("noise floor +5 dBm", OutOfRange, s.frame(1, 25, &noise)),
+                sens(
+                    "u = 1.2",
+                    OutOfRange,
+                    s.frame(1, 100, &detection_raw(fresh, 9004, 1, 1.2, 0.5, 0.9)),
+                ),
+                sens(
+                    "v = -0.05",
+                    OutOfRange,
+                    s.frame(1, 100, &detection_raw(fresh, 9005, 1, 0.5, -0.05, 0.9)),
+                ),
+                sens(
+                    "detected = 2",
+                    OutOfRange,
+                    s.frame(1, 100, &detection_raw(fresh, 9006, 2, 0.5, 0.5, 0.9)),
+                ),
+                sens(
+                    "confidence 1.5",
+                    OutOfRange,
+                    s.frame(1, 100, &detection_raw(fresh, 9007, 1, 0.5, 0.5, 1.5)),
+                ),
+                ap(
+                    "gimbal quaternion of norm 0",
+                    OutOfRange,
+                    a.frame(1, 154, &zero_q),
+                ),
+                ap("battery 120 %", OutOfRange, a.frame(1, 1, &battery)),
+            ]
+        }
+        3 => {
+            let guided_hb = Msg::Std(apm::MavMessage::HEARTBEAT(apm::HEARTBEAT_DATA {
+                custom_mode: AP_GUIDED,
+                mavtype: apm::MavType::MAV_TYPE_QUADROTOR,
+                autopilot: apm::MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
+                base_mode: apm::MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED
+                    | apm::MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                system_status: apm::MavState::MAV_STATE_ACTIVE,
+                mavlink_version: 3,
+            }));
+            let ack = Msg::Std(apm::MavMessage::COMMAND_ACK(apm::COMMAND_ACK_DATA {
+                command: apm::MavCmd::MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE,
+                result: apm::MavResult::MAV_RESULT_ACCEPTED,
+                ..apm::COMMAND_ACK_DATA::DEFAULT
+            }));
+            vec![
+                sens(
+                    "detection from system 2",
+                    UnknownSource,
+                    s.frame(2, 100, &hit(fresh, 9010)),
+                ),
+                sens(
+                    "detection from component 99",
+                    UnknownSource,
+                    s.frame(1, 99, &hit(fresh, 9011)),
+                ),
+                sens(
+                    "RSSI from component 26",
+                    UnknownSource,
+                    s.frame(1, 26, &rssi_msg(rk + 10_000, -30.0)),
+                ),
+                sens(
+                    "RSSI from system 3",
+                    UnknownSource,
+                    s.frame(3, 25, &rssi_msg(rk + 11_000, -30.0)),
+                ),
+                ap(
+                    "position from component 2",
+                    UnknownSource,
+                    a.frame(1, 2, &pos(last_ms + 10, 50.0)),
+                ),
+                ap(
+                    "GUIDED armed HEARTBEAT from system 9",
+                    UnknownSource,
+                    a.frame(9, 1, &guided_hb),
+                ),
+                ap(
+                    "COMMAND_ACK from the gimbal device",
+                    UnknownSource,
+                    a.frame(1, 154, &ack),
+                ),
+            ]
+        }
+        4 => vec![
+            sens(
+                "duplicate detection (time and seq)",
+                Duplicate,
+                s.frame(1, 100, &hit(tk, seqk)),
+            ),
+            sens(
+                "duplicate frame_seq",
+                Duplicate,
+                s.frame(1, 100, &hit(tk + 500, seqk)),
+            ),
+            sens(
+                "duplicate RSSI time",
+                Duplicate,
+                s.frame(1, 25, &rssi_msg(rk, -30.0)),
+            ),
+        ],
+        5 => vec![
+            sens(
+                "reordered detection",
+                Reordered,
+                s.frame(1, 100, &hit(tk - 50_000, 9020)),
+            ),
+            sens(
+                "reordered RSSI",
+                Reordered,
+                s.frame(1, 25, &rssi_msg(rk - 20_000, -30.0)),
+            ),
+            ap(
+                "reordered position",
+                Reordered,
+                a.frame(1, 1, &pos(last_ms - 300, 50.0)),
+            ),
+        ],
+        6 => vec![
+            sens(
+                "detection 100 s ahead",
+                FutureTimestamp,
+                s.frame(1, 100, &hit(tk + 100_000_000, 9030)),
+            ),
+            sens(
+                "RSSI 100 s ahead",
+                FutureTimestamp,
+                s.frame(1, 25, &rssi_msg(rk + 100_000_000, -30.0)),
+            ),
+            ap(
+                "position 100 s ahead",
+                FutureTimestamp,
+                a.frame(1, 1, &pos(last_ms + 100_000, 50.0)),
+            ),
+        ],
+        _ => Vec::new(),
+    }
+}
+
+async fn bad_input_harness() -> Harness {
+    let mut cfg = base_config();
+    // Frames are sent by hand: no camera failsafe, no link failsafe, a status every tick.
+    cfg.sensors.camera_timeout_s = 60.0;
+    cfg.autopilot.link_timeout_s = 10.0;
+    cfg.service.status_period_s = 0.02;
+    // Armed in LOITER, hovering still: no commanding, so the estimate depends only on inputs.
+    let ap = ApOptions {
+        custom_mode: AP_LOITER,
+        gimbal: false,
+        ..ApOptions::ardupilot_flying()
+    };
+    let sensors = SensorOptions {
+        periodic: false,
+        ..SensorOptions::default()
+    };
+    Harness::start(cfg, ap, sensors, RunOptions::default()).await
+}
+
+type Estimate = ([f64; 2], [f64; 2]);
+
+/// Feed the good frames (and, if `dirty`, the bad ones between them); returns the estimate
+/// after each good frame and the number of drops expected per reason.
+async fn drive(h: &mut Harness, dirty: bool) -> (Vec<Estimate>, Vec<(DropReason, u64)>) {
+    // Wait for a vehicle position: a miss frame is processed only once one is known.
+    let mut p = 0;
+    loop {
+        assert!(p < 20, "the service never processed a frame");
+        h.sensors
+            .send(1, 100, detection_msg(T_PROBE_US + p * 1000, p as u32, None))
+            .await;
+        let got = tokio::time::timeout(
+            std::time::Duration::from_millis(200),
+            h.status.wait_for(|s| s.frames >= 1),
+        )
+        .await;
+        if got.is_ok() {
+            break;
+        }
+        p += 1;
+    }
+    let mut estimates = Vec::new();
+    let mut expected: Vec<(DropReason, u64)> = DropReason::ALL.iter().map(|r| (*r, 0)).collect();
+    for k in 0..10u32 {
+        let before = h.status().frames;
+        h.sensors
+            .send(1, 25, rssi_msg(good_rssi_time(k), good_rssi(k)))
+            .await;
+        h.sensors
+            .send(
+                1,
+                100,
+                detection_msg(good_det_time(k), good_seq(k), good_det(k)),
+            )
+            .await;
+        let s = h
+            .wait_status(2.0, "good frame", |s| s.frames == before + 1)
+            .await;
+        estimates.push((s.map_ne_m.unwrap(), s.mean_ne_m.unwrap()));
+        if !dirty {
+            continue;
+        }
+        // Let a status tick publish the counters first.
+        sleep(0.05).await;
+        for bad in bad_frames(h, k) {
+            let s0 = h.status();
+            match bad.via {
+                Via::Sensors => h.sensors.peer.send_raw(&bad.bytes).await,
+                Via::Autopilot => h.ap.peer.send_raw(&bad.bytes).await,
+            }
+            let n0 = s0.counters.dropped(bad.reason);
+            let what = format!("drop counted for {}", bad.what);
+            let s = h
+                .wait_status(1.0, &what, |s| s.counters.dropped(bad.reason) > n0)
+                .await;
+            sleep(0.03).await;
+            let s = Status {
+                counters: h.status().counters,
+                ..s
+            };
+            assert_eq!(
+                s.counters.dropped(bad.reason),
+                n0 + 1,
+                "{}: counted once as {:?}",
+                bad.what,
+                bad.reason
+            );
+            for (r, n) in drops_of(&s0.counters) {
+                if r != bad.reason {
+                    assert_eq!(
+                        s.counters.dropped(r),
+                        n,
+                        "{}: also counted as {r:?}",
+                        bad.what
+                    );
+                }
+            }
+            assert_eq!(s.frames, s0.frames, "{}: changed the frame count", bad.what);
+            assert_eq!(s.rf_only_steps, s0.rf_only_steps, "{}", bad.what);
+            assert_eq!(
+                s.map_ne_m, s0.map_ne_m,
+                "{}: changed the MAP estimate",
+                bad.what
+            );
+            assert_eq!(
+                s.mean_ne_m, s0.mean_ne_m,
+                "{}: changed the mean estimate",
+                bad.what
+            );
+            assert_eq!(s.phase, s0.phase, "{}: changed the phase", bad.what);
+            expected
+                .iter_mut()
+                .find(|(r, _)| *r == bad.reason)
+                .unwrap()
+                .1 += 1;
+            assert!(h.running(), "service stopped after {}", bad.what);
+        }
+    }
+    (estimates, expected)
+}
+
+/// Every class of bad input, between good frames: dropped, counted once under its reason, the
+/// estimate and frame count unchanged, the service still running and sending HEARTBEATs; and the
+/// estimates after each good frame are bit-identical to a run that got only the good frames.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_input_is_dropped_counted_and_leaves_the_estimate_unchanged() {
+    let t_test = Instant::now();
+    let mut clean = bad_input_harness().await;
+    let mut dirty = bad_input_harness().await;
+    let ((clean_est, _), (dirty_est, expected)) = within(20.0, "driving both services", async {
+        tokio::join!(drive(&mut clean, false), drive(&mut dirty, true))
+    })
+    .await;
+    sleep(0.2).await;
+    let s = dirty.status();
+    for (r, n) in &expected {
+        if *r != DropReason::Unused {
+            assert_eq!(s.counters.dropped(*r), *n, "total drops for {r:?}");
+        }
+    }
+    assert_eq!(
+        clean.status().counters.rejected(),
+        0,
+        "the clean run dropped something"
+    );
+    assert_eq!(s.frames, clean.status().frames);
+    assert_eq!(dirty_est.len(), clean_est.len());
+    for (k, (d, c)) in dirty_est.iter().zip(&clean_est).enumerate() {
+        assert_eq!(
+            d, c,
+            "estimate after good frame {k} differs from the clean run"
+        );
+    }
+    assert!(dirty.running());
+    let t_end = Instant::now();
+    for rec in [&dirty.ap.rec, &dirty.sensors.rec] {
+        let hbs: Vec<Instant> = rec.heartbeats().iter().map(|h| h.0).collect();
+        assert!(hbs.len() >= 2, "{} heartbeats", hbs.len());
+        assert!(max_gap(&hbs) <= 1.3, "heartbeat gap {:.2} s", max_gap(&hbs));
+        assert!(
+            secs(*hbs.last().unwrap(), t_end) <= 1.3,
+            "heartbeats stopped"
+        );
+    }
+    dirty.stop().await;
+    clean.stop().await;
+    elapsed("bad input", t_test);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Signing
+
+/// MAVLink 2 signing with a 32-byte key file and require_signed: signed frames from the autopilot
+/// and the sensors are used; unsigned, MAVLink 1, wrong-key, tampered and replayed frames are
+/// rejected and counted as unsigned (an unsigned LOITER HEARTBEAT does not stop tracking); every
+/// frame the service sends is signed with the key.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn signing_accepts_signed_and_rejects_everything_else() {
+    let t_test = Instant::now();
+    let key_file = TempPath(temp_path("key"));
+    std::fs::write(&key_file.0, KEY).unwrap();
+    let mut cfg = base_config();
+    cfg.signing.key_file = Some(key_file.0.clone());
+    cfg.signing.require_signed = true;
+    cfg.signing.link_id = 7;
+    let ap = ApOptions {
+        signing: Some(peer_signing(KEY, 1)),
+        ..ApOptions::ardupilot_flying()
+    };
+    let sensors = SensorOptions {
+        signing: Some(peer_signing(KEY, 2)),
+        ..SensorOptions::default()
+    };
+    let mut h = Harness::start(cfg, ap, sensors, RunOptions::default()).await;
+    let s0 = h
+        .wait_status(5.0, "engaged on signed frames", |s| {
+            s.phase == Phase::Engaged && s.frames >= 3
+        })
+        .await;
+    assert_eq!(s0.counters.dropped(DropReason::Unsigned), 0);
+
+    let wrong = Signing::new(&peer_signing([9; 32], 2));
+    let now = h.sensors.now_us();
+    let det = detection_msg(now, 90_000, Some((0.5, 0.5)));
+    let mut tampered = h
+        .sensors
+        .peer
+        .frame(1, 100, &detection_msg(now + 1, 90_001, None));
+    tampered[10] ^= 0x01; // time_usec low byte
+    let extra =
+        Msg::checked_extra_crc(rv::MavMessage::RADIOVIS_DETECTION(Default::default()).message_id())
+            .unwrap();
+    fix_v2_crc(&mut tampered, extra);
+    let mut v1 = Vec::new();
+    let hb = apm::MavMessage::HEARTBEAT(apm::HEARTBEAT_DATA::DEFAULT);
+    mavlink::write_v1_msg(&mut v1, hdr(1, 100), &Msg::Std(hb)).unwrap();
+    let replay = h
+        .sensors
+        .state
+        .lock()
+        .unwrap()
+        .last_detection
+        .clone()
+        .unwrap();
+    let loiter = Msg::Std(apm::MavMessage::HEARTBEAT(apm::HEARTBEAT_DATA {
+        custom_mode: AP_LOITER,
+        mavtype: apm::MavType::MAV_TYPE_QUADROTOR,
+        autopilot: apm::MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
+        base_mode: apm::MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+        system_status: apm::MavState::MAV_STATE_STANDBY,
+        mavlink_version: 3,
+    }));
+    let far = Msg::Std(apm::MavMessage::LOCAL_POSITION_NED(
+        apm::LOCAL_POSITION_NED_DATA {
+            time_boot_ms: h.ap.last_position_ms() + 20,
+            x: 100.0,
+            z: -10.0,
+            ..apm::LOCAL_POSITION_NED_DATA::DEFAULT
+        },
+    ));
+    let injections: Vec<(&str, Via, Vec<u8>)> = vec![
+        (
+            "unsigned detection",
+            Via::Sensors,
+            h.sensors.peer.unsigned_frame(1, 100, &det),
+        ),
+        ("MAVLink 1 frame", Via::Sensors, v1),
+        (
+            "wrong key",
+            Via::Sensors,
+            to_frame(hdr(1, 100), &det, Some(&wrong)),
+        ),
+        ("tampered payload", Via::Sensors, tampered),
+        ("replayed frame", Via::Sensors, replay),
+        (
+            "unsigned LOITER HEARTBEAT",
+            Via::Autopilot,
+            h.ap.peer.unsigned_frame(1, 1, &loiter),
+        ),
+        (
+            "wrong-key position",
+            Via::Autopilot,
+            to_frame(hdr(1, 1), &far, Some(&wrong)),
+        ),
+    ];
+    let t_inject = Instant::now();
+    for (i, (what, via, bytes)) in injections.iter().enumerate() {
+        match via {
+            Via::Sensors => h.sensors.peer.send_raw(bytes).await,
+            Via::Autopilot => h.ap.peer.send_raw(bytes).await,
+        }
+        let want = i as u64 + 1;
+        let s = h
+            .wait_status(1.0, what, |s| {
+                s.counters.dropped(DropReason::Unsigned) >= want
+            })
+            .await;
+        assert_eq!(s.counters.dropped(DropReason::Unsigned), want, "{what}");
+        assert_eq!(s.phase, Phase::Engaged, "{what}");
+    }
+    sleep(0.6).await;
+    let s = h.status();
+    assert_eq!(
+        s.counters.dropped(DropReason::Unsigned),
+        injections.len() as u64
+    );
+    assert_eq!(s.counters.dropped(DropReason::Malformed), 0);
+    assert_eq!(
+        s.phase,
+        Phase::Engaged,
+        "an unsigned HEARTBEAT changed the phase"
+    );
+    assert!(s.frames >= s0.frames + 3, "signed camera frames still used");
+    let (_, fin) = h.stop().await;
+    assert_eq!(
+        fin.counters.dropped(DropReason::Unsigned),
+        injections.len() as u64
+    );
+
+    let sps = h.ap.rec.setpoints();
+    assert!(
+        sps.iter().filter(|(t, _)| *t > t_inject).count() >= 3,
+        "tracking went on"
+    );
+    for (t, d) in &sps {
+        assert!(
+            d.x < 50.0,
+            "a wrong-key position moved the setpoints at {:?}: {d:?}",
+            secs(h.started, *t)
+        );
+    }
+    for rec in [&h.ap.rec, &h.sensors.rec] {
+        let frames = rec.frames();
+        assert!(frames.len() > 5);
+        assert!(
+            rec.drops().is_empty(),
+            "service frames that failed verification: {:?}",
+            rec.drops()
+        );
+        for f in &frames {
+            assert!(
+                f.signed && f.raw[2] & 0x01 == 0x01,
+                "unsigned frame from the service: {:?}",
+                f.msg
+            );
+            let link_id = f.raw[f.raw.len() - 13];
+            assert_eq!(link_id, 7, "signature link id");
+        }
+    }
+    elapsed("signing", t_test);
+}
+
+// ---------------------------------------------------------------------------------------------
+// Tlog and shutdown
+
+/// With a tlog, every frame in (accepted) and out is recorded; pymavlink's layout reads back.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn tlog_records_both_directions_and_reads_back() {
+    let t_test = Instant::now();
+    let wall0 = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_micros() as u64;
+    let dir = TempPath(temp_path("tlog"));
+    let path = dir.0.join("flight.tlog");
+    let opts = RunOptions {
+        tlog: Some(path.clone()),
+    };
+    let mut h = Harness::start(
+        base_config(),
+        ApOptions::ardupilot_flying(),
+        SensorOptions::default(),
+        opts,
+    )
+    .await;
+    h.wait_phase(5.0, Phase::Engaged).await;
+    sleep(1.0).await;
+    let (_, fin) = h.stop().await;
+    sleep(0.1).await;
+    let wall1 = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_micros() as u64;
+
+    let records = read_tlog(&read(&path)).expect("tlog reads back");
+    let mut out_names = Vec::new();
+    let mut in_names = Vec::new();
+    for r in &records {
+        assert!(
+            (wall0..=wall1).contains(&r.time_us),
+            "timestamp {} outside the run",
+            r.time_us
+        );
+        let got = deframe(&r.frame, None);
+        assert_eq!(got.len(), 1, "one frame per record");
+        let Received::Frame(f) = &got[0] else {
+            panic!("record does not parse: {got:?}")
+        };
+        let name = f.msg.message_name();
+        if (f.header.system_id, f.header.component_id) == (1, 191) {
+            out_names.push(name);
+        } else {
+            in_names.push(name);
+        }
+    }
+    for name in [
+        "HEARTBEAT",
+        "SET_POSITION_TARGET_LOCAL_NED",
+        "COMMAND_LONG",
+        "RADIOVIS_ESTIMATE",
+        "GIMBAL_MANAGER_SET_ATTITUDE",
+    ] {
+        assert!(out_names.contains(&name), "no outgoing {name} in the tlog");
+    }
+    for name in [
+        "HEARTBEAT",
+        "LOCAL_POSITION_NED",
+        "RADIOVIS_DETECTION",
+        "RADIOVIS_RSSI",
+        "COMMAND_ACK",
+        "GIMBAL_DEVICE_ATTITUDE_STATUS",
+    ] {
+        assert!(in_names.contains(&name), "no incoming {name} in the tlog");
+    }
+    let sent = h.ap.rec.frames().len() + h.sensors.rec.frames().len();
+    assert_eq!(
+        out_names.len(),
+        sent,
+        "outgoing frames in the tlog vs frames the peers received"
+    );
+    assert_eq!(
+        in_names.len() as u64,
+        fin.counters.frames_in,
+        "incoming frames in the tlog vs frames_in"
+    );
+    elapsed("tlog", t_test);
+}
+
+/// Shutdown while engaged: a hold setpoint where the vehicle is, gimbal control released
+/// (DO_GIMBAL_MANAGER_CONFIGURE -3/-3), a STATUSTEXT; `run` returns promptly, nothing after.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn clean_shutdown_holds_and_releases_the_gimbal() {
+    let t_test = Instant::now();
+    let mut h = Harness::start(
+        base_config(),
+        ApOptions::ardupilot_flying(),
+        SensorOptions::default(),
+        RunOptions::default(),
+    )
+    .await;
+    h.wait_phase(5.0, Phase::Engaged).await;
+    h.ap.rec
+        .wait_until(2.0, "gimbal attitudes", |f| {
+            f.iter()
+                .filter(|r| r.msg.message_name() == "GIMBAL_MANAGER_SET_ATTITUDE")
+                .count()
+                >= 3
+        })
+        .await;
+    assert_eq!(
+        h.ap.snapshot().gimbal_owner,
+        Some((1, 191)),
+        "gimbal control taken"
+    );
+    sleep(0.3).await;
+    let p = h.ap.position();
+    let (t_stop, fin) = h.stop().await;
+    let t_ret = Instant::now();
+    let took = secs(t_stop, t_ret);
+    assert!(
+        took < 1.0,
+        "run returned {took:.2} s after the shutdown signal"
+    );
+    assert_eq!(fin.phase, Phase::Engaged);
+    sleep(0.4).await;
+
+    let rec = &h.ap.rec;
+    let frames = rec.frames();
+    assert!(
+        frames.iter().all(|r| secs(t_ret, r.at) < 0.05)
+            && h.sensors
+                .rec
+                .frames()
+                .iter()
+                .all(|r| secs(t_ret, r.at) < 0.05),
+        "frames arrived after run returned"
+    );
+    let last_sp = frames
+        .iter()
+        .rposition(|r| r.msg.message_name() == "SET_POSITION_TARGET_LOCAL_NED")
+        .unwrap();
+    let release = frames
+        .iter()
+        .rposition(|r| matches!(&r.msg, Msg::Std(apm::MavMessage::COMMAND_LONG(d)) if d.command as u16 == CMD_GIMBAL_CONFIGURE))
+        .unwrap();
+    let Msg::Std(apm::MavMessage::SET_POSITION_TARGET_LOCAL_NED(hold)) = &frames[last_sp].msg
+    else {
+        unreachable!()
+    };
+    let Msg::Std(apm::MavMessage::COMMAND_LONG(rel)) = &frames[release].msg else {
+        unreachable!()
+    };
+    assert!(
+        frames[last_sp].at >= t_stop,
+        "no setpoint after the shutdown signal"
+    );
+    assert_setpoint_shape(hold, 10.0);
+    let d = (hold.x as f64 - p[0]).hypot(hold.y as f64 - p[1]);
+    assert!(
+        d < 0.6,
+        "hold {:?} is {d:.2} m from the vehicle {p:?}",
+        [hold.x, hold.y]
+    );
+    assert!(frames[release].at >= t_stop);
+    assert_eq!((rel.param1, rel.param2), (-3.0, -3.0), "release: {rel:?}");
+    assert!(
+        release > last_sp,
+        "gimbal released before the hold setpoint"
+    );
+    assert!(
+        frames[release..]
+            .iter()
+            .all(|r| r.msg.message_name() != "GIMBAL_MANAGER_SET_ATTITUDE"),
+        "gimbal attitude after the release"
+    );
+    assert_eq!(
+        h.ap.snapshot().gimbal_owner,
+        None,
+        "gimbal control not released"
+    );
+    assert!(
+        rec.text_after("shutting down", t_stop).is_some(),
+        "{:?}",
+        rec.texts()
+    );
+    elapsed("shutdown", t_test);
+}
