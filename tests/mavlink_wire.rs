@@ -520,15 +520,16 @@ async fn recv_is_cancel_safe() {
 }
 
 #[tokio::test]
-async fn serial_is_reported_unsupported() {
+async fn a_missing_serial_device_is_a_clear_error() {
+    let path = "/dev/radiovis-no-such-tty";
     let e = within(Link::open(
-        &"serial:/dev/ttyACM0:57600".parse().unwrap(),
+        &format!("serial:{path}:57600").parse().unwrap(),
         &LinkOptions::default(),
     ))
     .await
     .unwrap_err();
-    assert!(matches!(e, LinkError::Unsupported(_)));
-    assert!(e.to_string().contains("serial:/dev/ttyACM0:57600"), "{e}");
+    assert!(matches!(e, LinkError::Io { .. }), "{e:?}");
+    assert!(e.to_string().contains(path), "{e}");
 }
 
 #[test]

@@ -882,13 +882,14 @@ async fn autopilot_reboot_resets_vehicle_state() {
         .map(|(_, d)| d)
         .collect();
     assert!(!after.is_empty(), "no setpoints after re-engaging");
-    for d in &after {
-        let dist = (d.x as f64 - 2.0).hypot(d.y as f64 - 1.0);
-        assert!(
-            dist < 3.0,
-            "setpoint {d:?} far from the post-reboot vehicle at (2, 1)"
-        );
-    }
+    // The first setpoint after re-engaging starts from the post-reboot vehicle, not from a
+    // pre-reboot pose (later ones move on with the search, so only the first is checked).
+    let d = &after[0];
+    let dist = (d.x as f64 - 2.0).hypot(d.y as f64 - 1.0);
+    assert!(
+        dist < 3.0,
+        "setpoint {d:?} far from the post-reboot vehicle at (2, 1)"
+    );
     elapsed("reboot", t_test);
 }
 
