@@ -3,6 +3,7 @@
 use nalgebra::Vector2;
 use serde::{Deserialize, Serialize};
 
+use crate::models::radio::MIN_DISTANCE_M;
 use crate::models::{CameraView, DetectionModel, PathLoss};
 
 const LN_SQRT_2PI: f64 = 0.918_938_533_204_672_8;
@@ -11,12 +12,44 @@ const LN_SQRT_2PI: f64 = 0.918_938_533_204_672_8;
 pub trait Likelihood {
     /// Log-likelihood of the observation if the target were at `p_ne_m` (may be `-inf`).
     fn log_likelihood(&self, p_ne_m: &Vector2<f64>) -> f64;
+
+    /// The batch form the filter calls: `out[i] = log_likelihood(&(north[i], east[i]))` for
+    /// every particle (the three slices have the same length). Overrides must return exactly
+    /// what [`Likelihood::log_likelihood`] returns; they exist to keep per-observation constants
+    /// and branches out of the per-particle loop.
+    #[inline(always)]
+    fn log_likelihoods(&self, north: &[f64], east: &[f64], out: &mut [f64]) {
+        debug_assert!(north.len() == out.len() && east.len() == out.len());
+        for ((o, &n), &e) in out.iter_mut().zip(north).zip(east) {
+            *o = self.log_likelihood(&Vector2::new(n, e));
+        }
+    }
+
+    /// `out[i] += log_likelihood(&(north[i], east[i]))` for every particle; see
+    /// [`Likelihood::log_likelihoods`].
+    #[inline(always)]
+    fn add_log_likelihoods(&self, north: &[f64], east: &[f64], out: &mut [f64]) {
+        debug_assert!(north.len() == out.len() && east.len() == out.len());
+        for ((o, &n), &e) in out.iter_mut().zip(north).zip(east) {
+            *o += self.log_likelihood(&Vector2::new(n, e));
+        }
+    }
 }
 
 impl<L: Likelihood + ?Sized> Likelihood for &L {
     #[inline]
     fn log_likelihood(&self, p: &Vector2<f64>) -> f64 {
         (**self).log_likelihood(p)
+    }
+
+    #[inline(always)]
+    fn log_likelihoods(&self, north: &[f64], east: &[f64], out: &mut [f64]) {
+        (**self).log_likelihoods(north, east, out);
+    }
+
+    #[inline(always)]
+    fn add_log_likelihoods(&self, north: &[f64], east: &[f64], out: &mut [f64]) {
+        (**self).add_log_likelihoods(north, east, out);
     }
 }
 
@@ -26,6 +59,23 @@ impl<L: Likelihood> Likelihood for Option<L> {
     fn log_likelihood(&self, p: &Vector2<f64>) -> f64 {
         self.as_ref().map_or(0.0, |l| l.log_likelihood(p))
     }
+
+    #[inline(always)]
+    fn log_likelihoods(&self, north: &[f64], east: &[f64], out: &mut [f64]) {
+        match self {
+            Some(l) => l.log_likelihoods(north, east, out),
+            None => out.fill(0.0),
+        }
+    }
+
+    #[inline(always)]
+    fn add_log_likelihoods(&self, north: &[f64], east: &[f64], out: &mut [f64]) {
+        match self {
+            Some(l) => l.add_log_likelihoods(north, east, out),
+            // `x + 0.0`, as the per-particle form computes it (it differs from `x` for -0).
+            None => out.iter_mut().for_each(|o| *o += 0.0),
+        }
+    }
 }
 
 /// Independent observations multiply (the paper's eq. bimodal_likelihood_radioVisual).
@@ -34,6 +84,13 @@ impl<A: Likelihood, B: Likelihood> Likelihood for (A, B) {
     fn log_likelihood(&self, p: &Vector2<f64>) -> f64 {
         self.0.log_likelihood(p) + self.1.log_likelihood(p)
     }
+
+    /// `a + b` per particle, one observation at a time.
+    #[inline(always)]
+    fn log_likelihoods(&self, north: &[f64], east: &[f64], out: &mut [f64]) {
+        self.0.log_likelihoods(north, east, out);
+        self.1.add_log_likelihoods(north, east, out);
+    }
 }
 
 /// Independent observations multiply.
@@ -41,6 +98,15 @@ impl<L: Likelihood> Likelihood for [L] {
     #[inline]
     fn log_likelihood(&self, p: &Vector2<f64>) -> f64 {
         self.iter().map(|l| l.log_likelihood(p)).sum()
+    }
+
+    /// The same sum, `((-0 + l_0) + l_1) + ...`, one observation at a time.
+    #[inline(always)]
+    fn log_likelihoods(&self, north: &[f64], east: &[f64], out: &mut [f64]) {
+        out.fill(-0.0);
+        for l in self {
+            l.add_log_likelihoods(north, east, out);
+        }
     }
 }
 
@@ -56,6 +122,7 @@ pub struct RfLikelihood {
     sum_z: f64,
     sum_z_sq: f64,
     log_norm: f64,
+    inv_d0_sq: f64,
 }
 
 impl RfLikelihood {
@@ -79,6 +146,7 @@ impl RfLikelihood {
             sum_z,
             sum_z_sq,
             log_norm: count * (sigma_db.ln() + LN_SQRT_2PI),
+            inv_d0_sq: 1.0 / (path_loss.d0_m * path_loss.d0_m),
         }
     }
 
@@ -93,19 +161,161 @@ impl RfLikelihood {
     }
 }
 
+impl RfLikelihood {
+    /// `d^2 / d0^2` for the ground position (north, east), with `d` clamped below at
+    /// [`MIN_DISTANCE_M`] as in [`PathLoss::rssi_dbm_from_sq`].
+    #[inline(always)]
+    fn distance_ratio_sq(&self, north: f64, east: f64) -> f64 {
+        let dn = north - self.receiver_ned_m.x;
+        let de = east - self.receiver_ned_m.y;
+        let dd = self.receiver_ned_m.z;
+        let d_sq = (dn * dn + de * de + dd * dd).max(MIN_DISTANCE_M * MIN_DISTANCE_M);
+        // `d_sq / d0^2`, exactly so when d0 is a power of two (the paper's 1 m), else within
+        // half an ulp: the multiplication is off the latency chain that a division is on.
+        d_sq * self.inv_d0_sq
+    }
+
+    /// The log-likelihood given `log10(d^2 / d0^2)`: the path loss
+    /// `r = kappa - 5 n log10(d^2 / d0^2)` ([`PathLoss::rssi_dbm_from_sq`]) and the Gaussian.
+    #[inline(always)]
+    fn given_log10_ratio(&self, log10_ratio: f64) -> f64 {
+        let r = self.path_loss.kappa_dbm - 5.0 * self.path_loss.exponent * log10_ratio;
+        let sq = (self.sum_z_sq - 2.0 * r * self.sum_z + self.count * r * r).max(0.0);
+        -sq * self.inv_two_var - self.log_norm
+    }
+
+    /// The log-likelihood at ground position (north, east); `count > 0`.
+    #[inline(always)]
+    fn at(&self, north: f64, east: f64) -> f64 {
+        self.given_log10_ratio(log10(self.distance_ratio_sq(north, east)))
+    }
+}
+
 impl Likelihood for RfLikelihood {
     #[inline]
     fn log_likelihood(&self, p: &Vector2<f64>) -> f64 {
         if self.count == 0.0 {
             return 0.0;
         }
-        let dn = p.x - self.receiver_ned_m.x;
-        let de = p.y - self.receiver_ned_m.y;
-        let dd = self.receiver_ned_m.z;
-        let r = self.path_loss.rssi_dbm_from_sq(dn * dn + de * de + dd * dd);
-        let sq = (self.sum_z_sq - 2.0 * r * self.sum_z + self.count * r * r).max(0.0);
-        -sq * self.inv_two_var - self.log_norm
+        self.at(p.x, p.y)
     }
+
+    #[inline(always)]
+    fn log_likelihoods(&self, north: &[f64], east: &[f64], out: &mut [f64]) {
+        debug_assert!(north.len() == out.len() && east.len() == out.len());
+        if self.count == 0.0 {
+            out.fill(0.0);
+            return;
+        }
+        // Branch-free main loop (it vectorises); the rare ratios outside the normal range
+        // (NaN positions, overflow) are redone with the general path afterwards.
+        let mut any_abnormal = false;
+        for ((o, &n), &e) in out.iter_mut().zip(north).zip(east) {
+            let x = self.distance_ratio_sq(n, e);
+            let normal = is_normal_positive(x);
+            any_abnormal |= !normal;
+            *o = self.given_log10_ratio(log10_normal(if normal { x } else { 1.0 }));
+        }
+        if any_abnormal {
+            for ((o, &n), &e) in out.iter_mut().zip(north).zip(east) {
+                if !is_normal_positive(self.distance_ratio_sq(n, e)) {
+                    *o = self.at(n, e);
+                }
+            }
+        }
+    }
+
+    #[inline(always)]
+    fn add_log_likelihoods(&self, north: &[f64], east: &[f64], out: &mut [f64]) {
+        debug_assert!(north.len() == out.len() && east.len() == out.len());
+        if self.count == 0.0 {
+            out.iter_mut().for_each(|o| *o += 0.0);
+            return;
+        }
+        let mut any_abnormal = false;
+        for ((o, &n), &e) in out.iter_mut().zip(north).zip(east) {
+            let x = self.distance_ratio_sq(n, e);
+            let normal = is_normal_positive(x);
+            any_abnormal |= !normal;
+            let ll = self.given_log10_ratio(log10_normal(if normal { x } else { 1.0 }));
+            // Abnormal ones are left alone here and added below.
+            *o = if normal { *o + ll } else { *o };
+        }
+        if any_abnormal {
+            for ((o, &n), &e) in out.iter_mut().zip(north).zip(east) {
+                if !is_normal_positive(self.distance_ratio_sq(n, e)) {
+                    *o += self.at(n, e);
+                }
+            }
+        }
+    }
+}
+
+/// Whether `x` is a positive normal finite number (the domain of [`log10_normal`]).
+#[inline(always)]
+#[allow(clippy::manual_range_contains)] // `&`, not `&&`: keep it branch-free
+fn is_normal_positive(x: f64) -> bool {
+    (x >= f64::MIN_POSITIVE) & (x <= f64::MAX)
+}
+
+/// `log10(x)`: [`log10_normal`] on its domain, the standard library elsewhere.
+#[inline(always)]
+fn log10(x: f64) -> f64 {
+    if is_normal_positive(x) {
+        log10_normal(x)
+    } else {
+        x.log10()
+    }
+}
+
+/// `log10(x)` for a positive normal finite `x`, within 1 ulp; branch-free so that the RF loop
+/// vectorises (the libm call is most of the cost of an RF update otherwise). The algorithm and
+/// the coefficients are fdlibm's `e_log10.c` as revised in musl (Copyright (C) 1993 by Sun
+/// Microsystems, Inc.: "Permission to use, copy, modify, and distribute this software is
+/// freely granted, provided that this notice is preserved."): `x = 2^k (1 + f)` with
+/// `1 + f` in `[sqrt(2)/2, sqrt(2))`, `log(1 + f)` from a minimax polynomial in
+/// `s = f / (2 + f)`, and `k log10(2)` and `log(1 + f) / ln(10)` summed in extra precision.
+#[inline(always)]
+fn log10_normal(x: f64) -> f64 {
+    const IVLN10_HI: f64 = f64::from_bits(0x3fdb_cb7b_1520_0000); // 4.34294481878168880939e-1
+    const IVLN10_LO: f64 = f64::from_bits(0x3dbb_9438_ca9a_add5); // 2.50829467116452752298e-11
+    const LOG10_2_HI: f64 = f64::from_bits(0x3fd3_4413_509f_6000); // 3.01029995663611771306e-1
+    const LOG10_2_LO: f64 = f64::from_bits(0x3d59_fef3_11f1_2b36); // 3.69423907715893078616e-13
+    const LG1: f64 = f64::from_bits(0x3fe5_5555_5555_5593); // 6.666666666666735130e-1
+    const LG2: f64 = f64::from_bits(0x3fd9_9999_9997_fa04); // 3.999999999940941908e-1
+    const LG3: f64 = f64::from_bits(0x3fd2_4924_9422_9359); // 2.857142874366239149e-1
+    const LG4: f64 = f64::from_bits(0x3fcc_71c5_1d8e_78af); // 2.222219843214978396e-1
+    const LG5: f64 = f64::from_bits(0x3fc7_4664_96cb_03de); // 1.818357216161805012e-1
+    const LG6: f64 = f64::from_bits(0x3fc3_9a09_d078_c69f); // 1.531383769920937332e-1
+    const LG7: f64 = f64::from_bits(0x3fc2_f112_df3e_5244); // 1.479819860511658591e-1
+
+    // 2^52 + 1023: `from_bits(0x4330... | e) - K_BIAS` is the unbiased exponent `e - 1023`.
+    const K_BIAS: f64 = 4_503_599_627_371_519.0;
+    // Shift the mantissa range to [sqrt(2)/2, sqrt(2)): add 1 - 0x3fe6a09e (high words) so
+    // that mantissas at or above sqrt(2) carry into the exponent.
+    let ix = x
+        .to_bits()
+        .wrapping_add((0x3ff0_0000_u64 - 0x3fe6_a09e) << 32);
+    let biased_k = ix >> 52;
+    let dk = f64::from_bits(0x4330_0000_0000_0000 | biased_k) - K_BIAS;
+    let m = f64::from_bits((ix & 0x000f_ffff_ffff_ffff) + (0x3fe6_a09e_u64 << 32));
+    let f = m - 1.0;
+    let hfsq = 0.5 * f * f;
+    let s = f / (2.0 + f);
+    let z = s * s;
+    let w = z * z;
+    let t1 = w * (LG2 + w * (LG4 + w * LG6));
+    let t2 = z * (LG1 + w * (LG3 + w * (LG5 + w * LG7)));
+    let r = t2 + t1;
+    // hi + lo = f - hfsq + s (hfsq + r) ~ log(1 + f), hi with the low 32 bits cleared.
+    let hi = f64::from_bits((f - hfsq).to_bits() & 0xffff_ffff_0000_0000);
+    let lo = f - hi - hfsq + s * (hfsq + r);
+    let val_hi = hi * IVLN10_HI;
+    let y = dk * LOG10_2_HI;
+    let mut val_lo = dk * LOG10_2_LO + (lo + hi) * IVLN10_LO + lo * IVLN10_HI;
+    let sum = y + val_hi;
+    val_lo += (y - sum) + val_hi;
+    val_lo + sum
 }
 
 /// Which visual likelihood to fuse for a detection.
@@ -165,23 +375,44 @@ impl VisualLikelihood {
     }
 }
 
-impl Likelihood for VisualLikelihood {
-    #[inline]
-    fn log_likelihood(&self, p: &Vector2<f64>) -> f64 {
+impl VisualLikelihood {
+    /// Whether the ground point (north, east) is in the field of view, and its pixel
+    /// coordinates (meaningless when it is not).
+    #[inline(always)]
+    fn fov(&self, north: f64, east: f64) -> (bool, Vector2<f64>) {
         let camera = self.view.camera();
-        let in_fov = match self.view.project_ground(p) {
-            Some(px) if camera.contains_px(px.x, px.y) => Some(px),
-            _ => None,
+        // In the FoV iff in front of the camera and `Camera::contains_px`. Spelt out with `&`
+        // rather than `&&`: most particles fail one of the four bounds at random, and one
+        // well-predicted branch on the conjunction is much cheaper than four unpredictable
+        // ones (the result is the same).
+        let (in_front, px) = match self.view.project_ground(&Vector2::new(north, east)) {
+            Some(px) => (true, px),
+            None => (false, Vector2::zeros()),
         };
-        let Some(px) = in_fov else {
-            return match self.observation {
-                VisualObservation::Miss => 0.0,
-                VisualObservation::Hit { .. } => f64::NEG_INFINITY,
-            };
-        };
-        let upsilon = self
-            .detection
-            .probability(self.view.distance_to_ground_m(p), camera.focal_m);
+        let in_fov = in_front
+            & (px.x >= 0.0)
+            & (px.x <= camera.width_px)
+            & (px.y >= 0.0)
+            & (px.y <= camera.height_px);
+        (in_fov, px)
+    }
+
+    /// The log-likelihood outside the field of view.
+    #[inline(always)]
+    fn outside(&self) -> f64 {
+        match self.observation {
+            VisualObservation::Miss => 0.0,
+            VisualObservation::Hit { .. } => f64::NEG_INFINITY,
+        }
+    }
+
+    /// The log-likelihood at `p`, in the field of view at pixel `px`.
+    #[inline(always)]
+    fn inside(&self, p: &Vector2<f64>, px: Vector2<f64>) -> f64 {
+        let upsilon = self.detection.probability(
+            self.view.distance_to_ground_m(p),
+            self.view.camera().focal_m,
+        );
         match (self.observation, self.mode) {
             (VisualObservation::Miss, _) => (1.0 - upsilon).ln(),
             (VisualObservation::Hit { .. }, VisualMode::Binary) => upsilon.ln(),
@@ -192,6 +423,54 @@ impl Likelihood for VisualLikelihood {
                     - 2.0 * (sigma_px.ln() + LN_SQRT_2PI)
             }
         }
+    }
+
+    /// `apply(out[i], log_likelihood(p_i))` for every particle, in blocks: first the FoV test
+    /// of a block (branch-free, so it vectorises), then the few particles inside it.
+    #[inline(always)]
+    fn batch(&self, north: &[f64], east: &[f64], out: &mut [f64], apply: impl Fn(&mut f64, f64)) {
+        debug_assert!(north.len() == out.len() && east.len() == out.len());
+        const BLOCK: usize = 64;
+        let outside = self.outside();
+        for ((o, n), e) in out
+            .chunks_mut(BLOCK)
+            .zip(north.chunks(BLOCK))
+            .zip(east.chunks(BLOCK))
+        {
+            let mut in_fov = [false; BLOCK];
+            for ((f, &n), &e) in in_fov.iter_mut().zip(n).zip(e) {
+                *f = self.fov(n, e).0;
+            }
+            for (((o, &n), &e), &f) in o.iter_mut().zip(n).zip(e).zip(&in_fov) {
+                let ll = if f {
+                    let (_, px) = self.fov(n, e);
+                    self.inside(&Vector2::new(n, e), px)
+                } else {
+                    outside
+                };
+                apply(o, ll);
+            }
+        }
+    }
+}
+
+impl Likelihood for VisualLikelihood {
+    #[inline]
+    fn log_likelihood(&self, p: &Vector2<f64>) -> f64 {
+        match self.fov(p.x, p.y) {
+            (true, px) => self.inside(p, px),
+            (false, _) => self.outside(),
+        }
+    }
+
+    #[inline(always)]
+    fn log_likelihoods(&self, north: &[f64], east: &[f64], out: &mut [f64]) {
+        self.batch(north, east, out, |o, ll| *o = ll);
+    }
+
+    #[inline(always)]
+    fn add_log_likelihoods(&self, north: &[f64], east: &[f64], out: &mut [f64]) {
+        self.batch(north, east, out, |o, ll| *o += ll);
     }
 }
 
@@ -295,5 +574,155 @@ mod tests {
             2.0 * rf.log_likelihood(&p),
             epsilon = 1e-12
         );
+    }
+
+    /// Distance in units in the last place (same sign, finite).
+    fn ulps(a: f64, b: f64) -> u64 {
+        (a.to_bits() as i64 - b.to_bits() as i64).unsigned_abs()
+    }
+
+    #[test]
+    fn fast_log10_is_within_two_ulps_of_the_standard_library() {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let mut xs: Vec<f64> = (0..200_000)
+            .map(|_| 10f64.powf(rng.random_range(-300.0..300.0)))
+            .collect();
+        // Around 1 (where log10 is small), the sqrt(2) reduction boundary and powers of 2 and 10.
+        xs.extend((0..20_000).map(|_| 1.0 + rng.random_range(-0.3..0.5)));
+        xs.extend((0..2_000).map(|i| std::f64::consts::SQRT_2 * (1.0 + (i as f64 - 1e3) * 1e-15)));
+        xs.extend((-1022..1023).map(|e| 2f64.powi(e)));
+        xs.extend((-300..300).map(|e| 10f64.powi(e)));
+        xs.extend([f64::MIN_POSITIVE, f64::MAX, 1e-6, 1.0]);
+        for x in xs {
+            let (fast, std) = (log10_normal(x), x.log10());
+            if std == 0.0 {
+                assert_eq!(fast, 0.0, "log10({x:e})");
+            } else {
+                // Both are within 1 ulp of the exact value.
+                assert!(ulps(fast, std) <= 2, "log10({x:e}): {fast:e} vs {std:e}");
+            }
+        }
+        // Outside the normal range the standard library answers.
+        for x in [0.0, -0.0, 1e-310, -1.0, f64::INFINITY, f64::NAN] {
+            let (a, b) = (log10(x), x.log10());
+            assert!(
+                a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan()),
+                "{x:e}"
+            );
+        }
+    }
+
+    #[test]
+    fn rf_agrees_with_the_path_loss_model() {
+        // The likelihood evaluates `PathLoss::rssi_dbm_from_sq` with its own log10: the same
+        // value to rounding.
+        let pl = PathLoss {
+            kappa_dbm: -41.3,
+            exponent: 2.7,
+            d0_m: 1.7,
+        };
+        let c = Vector3::new(3.0, -4.0, -10.0);
+        let samples = [-60.0, -57.5, -71.2];
+        let l = RfLikelihood::new(c, pl, 3.1, &samples);
+        for i in -50..50 {
+            for j in -50..50 {
+                let p = Vector2::new(i as f64 * 3.7, j as f64 * 2.9);
+                let d_sq = (p.x - c.x).powi(2) + (p.y - c.y).powi(2) + c.z * c.z;
+                let r = pl.rssi_dbm_from_sq(d_sq);
+                let expect = samples
+                    .iter()
+                    .map(|z| -(z - r).powi(2) / (2.0 * 3.1 * 3.1) - (3.1f64.ln() + LN_SQRT_2PI))
+                    .sum::<f64>();
+                assert_relative_eq!(l.log_likelihood(&p), expect, max_relative = 1e-12);
+            }
+        }
+    }
+
+    /// Positions around and inside the footprint of `view`, and some pathological ones.
+    fn positions(view: &CameraView) -> (Vec<f64>, Vec<f64>) {
+        let c = view.position_ned_m();
+        let (mut north, mut east) = (Vec::new(), Vec::new());
+        for i in -60..=60 {
+            for j in -60..=60 {
+                north.push(c.x + i as f64 * 0.37);
+                east.push(c.y + j as f64 * 0.41);
+            }
+        }
+        for (n, e) in [
+            (f64::NAN, 0.0),
+            (0.0, f64::NAN),
+            (f64::INFINITY, 0.0),
+            (-1e200, 1e200),
+            (c.x, c.y),
+        ] {
+            north.push(n);
+            east.push(e);
+        }
+        (north, east)
+    }
+
+    /// The batch forms return exactly what the per-particle form does.
+    fn assert_batch_matches<L: Likelihood + ?Sized>(l: &L, north: &[f64], east: &[f64]) {
+        let same = |a: f64, b: f64| a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan());
+        let mut out = vec![f64::NAN; north.len()];
+        l.log_likelihoods(north, east, &mut out);
+        let init: Vec<f64> = (0..north.len()).map(|i| (i % 7) as f64 - 3.5).collect();
+        let mut added = init.clone();
+        l.add_log_likelihoods(north, east, &mut added);
+        for i in 0..north.len() {
+            let p = Vector2::new(north[i], east[i]);
+            let one = l.log_likelihood(&p);
+            assert!(same(out[i], one), "{p:?}: {} vs {one}", out[i]);
+            assert!(
+                same(added[i], init[i] + one),
+                "{p:?}: {} vs {}",
+                added[i],
+                init[i] + one
+            );
+        }
+    }
+
+    #[test]
+    fn batch_forms_match_the_per_particle_form() {
+        let cam = Camera {
+            width_px: 300.0,
+            height_px: 300.0,
+            pixel_pitch_m: 0.25e-3,
+            focal_m: 0.05,
+        };
+        let hit = VisualObservation::Hit {
+            u_px: 120.0,
+            v_px: 170.0,
+        };
+        for (pan, tilt) in [(0.0, 0.0), (0.2, -0.3), (-0.5, 0.4), (1.2, 0.3)] {
+            let pose = Pose {
+                c_ne_m: Vector2::new(2.0, -1.0),
+                pan_rad: pan,
+                tilt_rad: tilt,
+            };
+            let view = CameraView::from_pose(cam, &pose, 10.0);
+            let (north, east) = positions(&view);
+            let c = view.position_ned_m();
+            let rf = RfLikelihood::new(c, PL, 3.5, &[-58.0]);
+            let rf3 = RfLikelihood::new(c, PL, 2.0, &[-58.0, -61.0, -49.0]);
+            let rf0 = RfLikelihood::new(c, PL, 3.5, &[]);
+            let miss =
+                VisualLikelihood::new(view, DET, VisualObservation::Miss, VisualMode::Binary);
+            let bin = VisualLikelihood::new(view, DET, hit, VisualMode::Binary);
+            let pix = VisualLikelihood::new(view, DET, hit, VisualMode::Pixel { sigma_px: 3.0 });
+            assert_batch_matches(&rf, &north, &east);
+            assert_batch_matches(&rf3, &north, &east);
+            assert_batch_matches(&rf0, &north, &east);
+            assert_batch_matches(&miss, &north, &east);
+            assert_batch_matches(&bin, &north, &east);
+            assert_batch_matches(&pix, &north, &east);
+            assert_batch_matches(&(Some(rf), Some(miss)), &north, &east);
+            assert_batch_matches(&(None::<RfLikelihood>, Some(pix)), &north, &east);
+            assert_batch_matches(&(Some(rf3), None::<VisualLikelihood>), &north, &east);
+            assert_batch_matches(&((rf, bin), &[rf3, rf][..]), &north, &east);
+            assert_batch_matches(&[rf, rf3, rf0][..], &north, &east);
+            assert_batch_matches(&(rf, &pix as &dyn Likelihood), &north, &east);
+        }
     }
 }
