@@ -17,4 +17,5 @@ pub mod episode;
 pub mod experiment;
 pub mod mc;
 pub mod report;
+pub mod sitl;
 pub mod world;

@@ -43,6 +43,26 @@ enum Command {
         #[arg(long)]
         threads: Option<usize>,
     },
+    /// Run the software-in-the-loop simulator over UDP (autopilot, gimbal, radio, camera and
+    /// the hidden target) until Ctrl-C or `max_sim_s`.
+    Sitl {
+        /// SITL configuration, e.g. config/sitl.toml.
+        #[arg(long, default_value = "config/sitl.toml")]
+        config: PathBuf,
+        /// Simulated time runs this many times faster than real time.
+        #[arg(long)]
+        speedup: Option<f64>,
+        /// Seed of the world (target path, radio noise, detections).
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Write the ground truth (one row per camera frame) to this CSV file.
+        #[arg(long, value_name = "FILE")]
+        truth: Option<PathBuf>,
+        /// Which autopilot to play: ardupilot, px4, or external (only the sensors and the
+        /// gimbal device, beside a real autopilot).
+        #[arg(long, value_parser = ["ardupilot", "px4", "external"])]
+        autopilot: Option<String>,
+    },
     /// Print one episode frame by frame as CSV (truth, pose, estimate, detection).
     Trace {
         /// Experiment file.
@@ -114,6 +134,48 @@ fn main() -> anyhow::Result<()> {
             );
             Ok(())
         }
+        Command::Sitl {
+            config,
+            speedup,
+            seed,
+            truth,
+            autopilot,
+        } => {
+            use radiovis_sim::sitl::{self, SitlAutopilot, SitlConfig};
+            sitl::init_tracing("info");
+            let mut cfg = SitlConfig::load(&config).map_err(|e| anyhow::anyhow!("{e}"))?;
+            if let Some(k) = speedup {
+                cfg.speedup = k;
+            }
+            if let Some(s) = seed {
+                cfg.seed = s;
+            }
+            if truth.is_some() {
+                cfg.truth_path = truth;
+            }
+            if let Some(a) = autopilot {
+                cfg.autopilot = match a.as_str() {
+                    "px4" => SitlAutopilot::Px4,
+                    "external" => SitlAutopilot::External,
+                    _ => SitlAutopilot::Ardupilot,
+                };
+            }
+            cfg.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
+            let runtime = tokio::runtime::Builder::new_multi_thread()
+                .enable_all()
+                .build()
+                .context("cannot start the runtime")?;
+            let report = runtime.block_on(sitl::run(cfg, shutdown_signal()))?;
+            eprintln!(
+                "sitl: {:.1} s simulated, {} camera frames, first detection {:?}, {} frames in, {} out",
+                report.sim_time_s,
+                report.frames.len(),
+                report.first_detection_frame,
+                report.frames_in,
+                report.frames_out
+            );
+            Ok(())
+        }
         Command::Trace {
             config,
             test,
@@ -166,5 +228,22 @@ fn main() -> anyhow::Result<()> {
             );
             Ok(())
         }
+    }
+}
+
+/// Completes on SIGINT or SIGTERM.
+async fn shutdown_signal() {
+    let term = async {
+        #[cfg(unix)]
+        if let Ok(mut s) = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+        {
+            s.recv().await;
+            return;
+        }
+        std::future::pending::<()>().await
+    };
+    tokio::select! {
+        _ = tokio::signal::ctrl_c() => {},
+        _ = term => {},
     }
 }

@@ -1,0 +1,858 @@
+//! The SITL configuration (`config/sitl.toml`): links, identities, clock, vehicle and gimbal
+//! limits, the hidden world (target, radio, camera, detector), battery and PX4 parameters.
+//! Every field has a default; [`SitlConfig::validate`] reports every problem with its field
+//! path before any socket opens.
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+
+use nalgebra::{Matrix2, Vector2};
+use radiovis::mavlink::link::Endpoint;
+use radiovis::models::{Camera, DetectionModel, Gaussian2, PathLoss, RadioModel};
+use serde::{Deserialize, Serialize};
+
+/// Which autopilot the SITL plays.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SitlAutopilot {
+    /// ArduPilot Copter-like (MAV_AUTOPILOT_ARDUPILOTMEGA, GUIDED = custom mode 4).
+    Ardupilot,
+    /// PX4-like (MAV_AUTOPILOT_PX4, OFFBOARD = main mode 6 in bits 16..24).
+    Px4,
+    /// No autopilot: a real one runs beside the SITL, which plays only the target, the radio,
+    /// the camera and the gimbal device (Gimbal Protocol v2, component 154).
+    External,
+}
+
+impl SitlAutopilot {
+    /// The kebab-case name used in the file.
+    pub fn name(self) -> &'static str {
+        match self {
+            SitlAutopilot::Ardupilot => "ardupilot",
+            SitlAutopilot::Px4 => "px4",
+            SitlAutopilot::External => "external",
+        }
+    }
+}
+
+/// The whole SITL configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SitlConfig {
+    /// ardupilot | px4 | external. Default ardupilot.
+    pub autopilot: SitlAutopilot,
+    /// Simulation time runs at real time times this factor (> 0, <= 1000). Default 1.
+    pub speedup: f64,
+    /// Master seed of the target, radio-noise and detector streams. Default 1.
+    pub seed: u64,
+    /// Stop after this much simulation time, seconds (> 0); absent: run until shutdown.
+    pub max_sim_s: Option<f64>,
+    /// Ground-truth CSV, one row per camera frame; absent: kept in memory only.
+    pub truth_path: Option<PathBuf>,
+    /// Rate of the vehicle and gimbal integration, Hz of simulation time (10..=1000).
+    /// Default 50.
+    pub physics_rate_hz: f64,
+    /// Stream the default telemetry on the autopilot and GCS links before any
+    /// SET_MESSAGE_INTERVAL (friendly to simple tools; a real ArduPilot starts at 0).
+    /// Default true.
+    pub stream_defaults: bool,
+    /// MAVLink endpoints.
+    pub links: LinksSection,
+    /// MAVLink identities.
+    pub ids: IdsSection,
+    /// Home (local NED origin) for GLOBAL_POSITION_INT.
+    pub home: HomeSection,
+    /// Vehicle kinematics and arming.
+    pub vehicle: VehicleSection,
+    /// Gimbal device.
+    pub gimbal: GimbalSection,
+    /// The hidden target.
+    pub world: WorldSection,
+    /// The radio truth and receiver.
+    pub radio: RadioSection,
+    /// The camera truth and detector.
+    pub camera: CameraSection,
+    /// Detection probability `Upsilon` (truth).
+    pub detection: DetectionModel,
+    /// Battery model.
+    pub battery: BatterySection,
+    /// PX4-like failsafe parameters.
+    pub px4: Px4Section,
+}
+
+/// MAVLink endpoints: `udpin:HOST:PORT`, `udpout:HOST:PORT`, `tcpout:HOST:PORT`,
+/// `serial:PATH:BAUD`; an empty string disables an optional link.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LinksSection {
+    /// The autopilot's link to the service (or, with `autopilot = "external"`, the link to the
+    /// real autopilot). Default "udpout:127.0.0.1:14550": the SITL sends to the service's
+    /// udpin, as MAVProxy would.
+    pub autopilot_link: String,
+    /// The radio and camera link to the service; empty: they share the autopilot link.
+    /// Default "udpout:127.0.0.1:14560".
+    pub sensors_link: String,
+    /// A ground-station link (pymavlink, MAVProxy connect to it); empty: none.
+    /// Default "udpin:127.0.0.1:14551".
+    pub gcs_link: String,
+}
+
+/// MAVLink identities (they must match the service's `[autopilot]` and `[sensors]`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct IdsSection {
+    /// System id of the vehicle and all its components. Default 1.
+    pub system_id: u8,
+    /// Autopilot component. Default 1.
+    pub autopilot_component_id: u8,
+    /// Gimbal device component. Default 154 (MAV_COMP_ID_GIMBAL).
+    pub gimbal_component_id: u8,
+    /// Radio receiver component. Default 25 (MAV_COMP_ID_USER1).
+    pub radio_component_id: u8,
+    /// Camera detector component. Default 100 (MAV_COMP_ID_CAMERA).
+    pub camera_component_id: u8,
+}
+
+/// Home: the local NED origin.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct HomeSection {
+    /// Latitude, degrees. Default 45.4064 (Padova).
+    pub lat_deg: f64,
+    /// Longitude, degrees. Default 11.8768.
+    pub lon_deg: f64,
+    /// Altitude above mean sea level, metres. Default 12.
+    pub alt_m: f64,
+}
+
+/// Vehicle kinematics (a point mass with speed and acceleration limits) and arming.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct VehicleSection {
+    /// Start position on the ground, north/east metres. Default [0, 0].
+    pub start_ne_m: [f64; 2],
+    /// Largest horizontal speed, m/s (> 0). Default 5 (the service's `max_speed_mps`).
+    pub max_speed_mps: f64,
+    /// Largest acceleration, m/s^2 (> 0). Default 3.
+    pub max_accel_mps2: f64,
+    /// Largest climb rate, m/s (> 0). Default 2.5 (ArduPilot PILOT_SPEED_UP).
+    pub climb_rate_mps: f64,
+    /// Largest descent rate, m/s (> 0). Default 1.5.
+    pub descent_rate_mps: f64,
+    /// Final descent rate of LAND and RTL, m/s (> 0). Default 0.5 (ArduPilot LAND_SPEED).
+    pub land_speed_mps: f64,
+    /// RTL climbs to at least this altitude before returning, metres (>= 0). Default 15.
+    pub rtl_altitude_m: f64,
+    /// Largest yaw rate, rad/s (> 0). Default 1.57.
+    pub max_yaw_rate_rps: f64,
+    /// Arming is denied ("Need Position Estimate") for this much simulation time after
+    /// boot, seconds (>= 0). Default 0.
+    pub arm_delay_s: f64,
+    /// Armed on the ground without taking off for this long disarms, seconds (>= 0;
+    /// 0 = never). Default 10 (ArduPilot DISARM_DELAY, PX4 COM_DISARM_PRFLT).
+    pub disarm_delay_s: f64,
+}
+
+/// Gimbal device: a roll-stabilised pitch/yaw gimbal with a rate limit.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GimbalSection {
+    /// Largest rate per axis, rad/s (> 0). Default 1 (the service's `max_gimbal_rate_rps`).
+    pub max_rate_rps: f64,
+    /// Lowest pitch, degrees (negative is down). Default -90.
+    pub pitch_min_deg: f64,
+    /// Highest pitch, degrees. Default 30.
+    pub pitch_max_deg: f64,
+    /// Yaw range relative to the vehicle, degrees; a full turn (-180..180) is continuous.
+    /// Default -180.
+    pub yaw_min_deg: f64,
+    /// Default 180.
+    pub yaw_max_deg: f64,
+    /// Pitch at boot, degrees. Default -90 (nadir).
+    pub initial_pitch_deg: f64,
+}
+
+/// The hidden target: `p_{t+1} = p_t + q`, `q ~ N(mu_q, Sigma_q)` per camera frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct WorldSection {
+    /// Target position before frame 0, north/east metres. Default [15, 15].
+    pub target_start_ne_m: [f64; 2],
+    /// Drift `mu_q` per camera frame, metres. Default [1, 1] (the paper's).
+    pub target_drift_m: [f64; 2],
+    /// Step covariance `Sigma_q`, m^2. Default 0.2^2 I.
+    pub target_step_cov_m2: [[f64; 2]; 2],
+}
+
+/// Radio truth `z = kappa - 10 n log10(d / d0) + N(0, sigma^2)` and the receiver.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RadioSection {
+    /// `kappa`, dBm at `d0_m`. Default -35.
+    pub kappa_dbm: f64,
+    /// `n`. Default 2.
+    pub exponent: f64,
+    /// `d0`, metres (> 0). Default 1.
+    pub d0_m: f64,
+    /// `sigma`, dB (>= 0). Default 3.5.
+    pub sigma_db: f64,
+    /// RSSI every `T_RF` camera frames, frame 0 included (>= 1). Default 10.
+    pub rf_period_frames: u32,
+    /// Independent receivers (receiver_id 0..receivers) at the UAV (1..=8). Default 1.
+    pub receivers: u8,
+    /// Beacon id in RADIOVIS_RSSI. Default 1.
+    pub beacon_id: u32,
+}
+
+/// Camera truth and detector.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CameraSection {
+    /// Image width, pixels. Default 300.
+    pub width_px: f64,
+    /// Image height, pixels. Default 300.
+    pub height_px: f64,
+    /// Pixel pitch, metres. Default 0.25e-3.
+    pub pixel_pitch_m: f64,
+    /// Focal length, metres. Default 0.05.
+    pub focal_m: f64,
+    /// Camera frame period, seconds of simulation time (> 0). Default 0.5.
+    pub frame_period_s: f64,
+    /// Detector pixel noise, pixels (>= 0). Default 3.
+    pub pixel_sigma_px: f64,
+    /// class_id in RADIOVIS_DETECTION. Default 0.
+    pub class_id: u16,
+}
+
+/// Battery: the remaining charge drops linearly with time, faster when armed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BatterySection {
+    /// Time from full to empty while armed, seconds of simulation time (> 0). Default 1200.
+    pub armed_endurance_s: f64,
+    /// Time from full to empty while disarmed, seconds (> 0). Default 36000.
+    pub idle_endurance_s: f64,
+    /// Pack voltage when full, volts. Default 16.8 (4S).
+    pub full_voltage_v: f64,
+    /// Pack voltage when empty, volts. Default 14.0.
+    pub empty_voltage_v: f64,
+    /// Current while armed, amperes. Default 15.
+    pub armed_current_a: f64,
+}
+
+/// What a PX4-like vehicle does when it loses the data link.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LinkLossAction {
+    /// Nothing.
+    None,
+    /// AUTO.LOITER.
+    Hold,
+    /// AUTO.RTL.
+    Rtl,
+    /// AUTO.LAND.
+    Land,
+    /// Disarm at once (in the air too: the vehicle falls).
+    Disarm,
+}
+
+/// PX4-like parameters (also the setpoint-stream rule for OFFBOARD).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct Px4Section {
+    /// COM_OF_LOSS_T: OFFBOARD without a setpoint for this long switches to AUTO.LOITER,
+    /// seconds (> 0). Default 1.
+    pub offboard_loss_timeout_s: f64,
+    /// OFFBOARD is accepted only if SET_POSITION_TARGET_LOCAL_NED arrived at this rate during
+    /// the last second, Hz (> 0). Default 2.
+    pub offboard_min_rate_hz: f64,
+    /// COM_DL_LOSS_T: no HEARTBEAT from any peer for this long is a data-link loss,
+    /// seconds (> 0). Default 10.
+    pub link_loss_timeout_s: f64,
+    /// NAV_DLL_ACT: none | hold | rtl | land | disarm. Default none.
+    pub link_loss_action: LinkLossAction,
+    /// MIS_TAKEOFF_ALT: NAV_TAKEOFF altitude when param7 is NaN, metres (> 0). Default 2.5.
+    pub takeoff_altitude_m: f64,
+}
+
+impl Default for SitlConfig {
+    fn default() -> Self {
+        Self {
+            autopilot: SitlAutopilot::Ardupilot,
+            speedup: 1.0,
+            seed: 1,
+            max_sim_s: None,
+            truth_path: None,
+            physics_rate_hz: 50.0,
+            stream_defaults: true,
+            links: LinksSection::default(),
+            ids: IdsSection::default(),
+            home: HomeSection::default(),
+            vehicle: VehicleSection::default(),
+            gimbal: GimbalSection::default(),
+            world: WorldSection::default(),
+            radio: RadioSection::default(),
+            camera: CameraSection::default(),
+            detection: DetectionModel {
+                gamma: 1e-3,
+                eps: 625.0,
+            },
+            battery: BatterySection::default(),
+            px4: Px4Section::default(),
+        }
+    }
+}
+
+impl Default for LinksSection {
+    fn default() -> Self {
+        Self {
+            autopilot_link: "udpout:127.0.0.1:14550".into(),
+            sensors_link: "udpout:127.0.0.1:14560".into(),
+            gcs_link: "udpin:127.0.0.1:14551".into(),
+        }
+    }
+}
+
+impl Default for IdsSection {
+    fn default() -> Self {
+        Self {
+            system_id: 1,
+            autopilot_component_id: 1,
+            gimbal_component_id: 154,
+            radio_component_id: 25,
+            camera_component_id: 100,
+        }
+    }
+}
+
+impl Default for HomeSection {
+    fn default() -> Self {
+        Self {
+            lat_deg: 45.4064,
+            lon_deg: 11.8768,
+            alt_m: 12.0,
+        }
+    }
+}
+
+impl Default for VehicleSection {
+    fn default() -> Self {
+        Self {
+            start_ne_m: [0.0, 0.0],
+            max_speed_mps: 5.0,
+            max_accel_mps2: 3.0,
+            climb_rate_mps: 2.5,
+            descent_rate_mps: 1.5,
+            land_speed_mps: 0.5,
+            rtl_altitude_m: 15.0,
+            max_yaw_rate_rps: 1.57,
+            arm_delay_s: 0.0,
+            disarm_delay_s: 10.0,
+        }
+    }
+}
+
+impl Default for GimbalSection {
+    fn default() -> Self {
+        Self {
+            max_rate_rps: 1.0,
+            pitch_min_deg: -90.0,
+            pitch_max_deg: 30.0,
+            yaw_min_deg: -180.0,
+            yaw_max_deg: 180.0,
+            initial_pitch_deg: -90.0,
+        }
+    }
+}
+
+impl Default for WorldSection {
+    fn default() -> Self {
+        Self {
+            target_start_ne_m: [15.0, 15.0],
+            target_drift_m: [1.0, 1.0],
+            target_step_cov_m2: [[0.04, 0.0], [0.0, 0.04]],
+        }
+    }
+}
+
+impl Default for RadioSection {
+    fn default() -> Self {
+        Self {
+            kappa_dbm: -35.0,
+            exponent: 2.0,
+            d0_m: 1.0,
+            sigma_db: 3.5,
+            rf_period_frames: 10,
+            receivers: 1,
+            beacon_id: 1,
+        }
+    }
+}
+
+impl Default for CameraSection {
+    fn default() -> Self {
+        Self {
+            width_px: 300.0,
+            height_px: 300.0,
+            pixel_pitch_m: 0.25e-3,
+            focal_m: 0.05,
+            frame_period_s: 0.5,
+            pixel_sigma_px: 3.0,
+            class_id: 0,
+        }
+    }
+}
+
+impl Default for BatterySection {
+    fn default() -> Self {
+        Self {
+            armed_endurance_s: 1200.0,
+            idle_endurance_s: 36000.0,
+            full_voltage_v: 16.8,
+            empty_voltage_v: 14.0,
+            armed_current_a: 15.0,
+        }
+    }
+}
+
+impl Default for Px4Section {
+    fn default() -> Self {
+        Self {
+            offboard_loss_timeout_s: 1.0,
+            offboard_min_rate_hz: 2.0,
+            link_loss_timeout_s: 10.0,
+            link_loss_action: LinkLossAction::None,
+            takeoff_altitude_m: 2.5,
+        }
+    }
+}
+
+/// Every problem found in a SITL configuration, each starting with its field path.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SitlConfigError {
+    /// Where the configuration came from.
+    pub origin: String,
+    /// One line per problem.
+    pub problems: Vec<String>,
+}
+
+impl fmt::Display for SitlConfigError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        writeln!(f, "invalid SITL configuration {}:", self.origin)?;
+        for p in &self.problems {
+            writeln!(f, "  - {p}")?;
+        }
+        Ok(())
+    }
+}
+
+impl std::error::Error for SitlConfigError {}
+
+fn matrix(m: [[f64; 2]; 2]) -> Matrix2<f64> {
+    Matrix2::new(m[0][0], m[0][1], m[1][0], m[1][1])
+}
+
+impl SitlConfig {
+    /// Read, parse and validate a TOML file.
+    pub fn load(path: impl AsRef<Path>) -> Result<Self, SitlConfigError> {
+        let path = path.as_ref();
+        let origin = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|e| SitlConfigError {
+            origin: origin.clone(),
+            problems: vec![format!("cannot read the file: {e}")],
+        })?;
+        Self::from_toml(&text, &origin)
+    }
+
+    /// Parse and validate TOML text.
+    pub fn from_toml(text: &str, origin: &str) -> Result<Self, SitlConfigError> {
+        let cfg: Self = toml::from_str(text).map_err(|e| SitlConfigError {
+            origin: origin.to_string(),
+            problems: vec![e.to_string().trim().replace('\n', " ")],
+        })?;
+        cfg.validate_as(origin)?;
+        Ok(cfg)
+    }
+
+    /// Check every field; report all problems at once.
+    pub fn validate(&self) -> Result<(), SitlConfigError> {
+        self.validate_as("(in memory)")
+    }
+
+    /// [`SitlConfig::validate`] naming where the configuration came from.
+    pub fn validate_as(&self, origin: &str) -> Result<(), SitlConfigError> {
+        let mut p: Vec<String> = Vec::new();
+        let mut need = |ok: bool, msg: String| {
+            if !ok {
+                p.push(msg);
+            }
+        };
+        let pos = |x: f64| x.is_finite() && x > 0.0;
+        let nonneg = |x: f64| x.is_finite() && x >= 0.0;
+
+        need(
+            pos(self.speedup) && self.speedup <= 1000.0,
+            format!("speedup = {}: must be in (0, 1000]", self.speedup),
+        );
+        if let Some(m) = self.max_sim_s {
+            need(
+                pos(m),
+                format!("max_sim_s = {m}: must be > 0 (omit it for no limit)"),
+            );
+        }
+        need(
+            self.physics_rate_hz.is_finite() && (10.0..=1000.0).contains(&self.physics_rate_hz),
+            format!(
+                "physics_rate_hz = {}: must be in [10, 1000]",
+                self.physics_rate_hz
+            ),
+        );
+
+        // Links.
+        let l = &self.links;
+        match l.autopilot_link.parse::<Endpoint>() {
+            Ok(_) => {}
+            Err(e) => need(
+                false,
+                format!("links.autopilot_link = {:?}: {e}", l.autopilot_link),
+            ),
+        }
+        for (name, spec) in [
+            ("links.sensors_link", &l.sensors_link),
+            ("links.gcs_link", &l.gcs_link),
+        ] {
+            if !spec.trim().is_empty() {
+                if let Err(e) = spec.parse::<Endpoint>() {
+                    need(false, format!("{name} = {spec:?}: {e} (empty disables it)"));
+                }
+            }
+        }
+
+        // Ids.
+        let ids = &self.ids;
+        need(ids.system_id >= 1, "ids.system_id: must be 1..=255".into());
+        let comps = [
+            ("ids.autopilot_component_id", ids.autopilot_component_id),
+            ("ids.gimbal_component_id", ids.gimbal_component_id),
+            ("ids.radio_component_id", ids.radio_component_id),
+            ("ids.camera_component_id", ids.camera_component_id),
+        ];
+        for (i, (name, c)) in comps.iter().enumerate() {
+            need(*c >= 1, format!("{name}: must be 1..=255"));
+            for (other, d) in &comps[..i] {
+                need(c != d, format!("{name} = {c}: the same as {other}"));
+            }
+        }
+
+        // Home.
+        let h = &self.home;
+        need(
+            h.lat_deg.is_finite() && h.lat_deg.abs() < 89.0,
+            format!("home.lat_deg = {}: must be in (-89, 89)", h.lat_deg),
+        );
+        need(
+            h.lon_deg.is_finite() && h.lon_deg.abs() <= 180.0,
+            format!("home.lon_deg = {}: must be in [-180, 180]", h.lon_deg),
+        );
+        need(
+            h.alt_m.is_finite() && h.alt_m.abs() < 10_000.0,
+            format!("home.alt_m = {}: must be finite, |alt| < 10000", h.alt_m),
+        );
+
+        // Vehicle.
+        let v = &self.vehicle;
+        need(
+            v.start_ne_m.iter().all(|x| x.is_finite()),
+            format!("vehicle.start_ne_m = {:?}: must be finite", v.start_ne_m),
+        );
+        for (name, x) in [
+            ("vehicle.max_speed_mps", v.max_speed_mps),
+            ("vehicle.max_accel_mps2", v.max_accel_mps2),
+            ("vehicle.climb_rate_mps", v.climb_rate_mps),
+            ("vehicle.descent_rate_mps", v.descent_rate_mps),
+            ("vehicle.land_speed_mps", v.land_speed_mps),
+            ("vehicle.max_yaw_rate_rps", v.max_yaw_rate_rps),
+        ] {
+            need(pos(x), format!("{name} = {x}: must be > 0"));
+        }
+        for (name, x) in [
+            ("vehicle.rtl_altitude_m", v.rtl_altitude_m),
+            ("vehicle.arm_delay_s", v.arm_delay_s),
+            ("vehicle.disarm_delay_s", v.disarm_delay_s),
+        ] {
+            need(nonneg(x), format!("{name} = {x}: must be >= 0"));
+        }
+
+        // Gimbal.
+        let g = &self.gimbal;
+        need(
+            pos(g.max_rate_rps),
+            format!("gimbal.max_rate_rps = {}: must be > 0", g.max_rate_rps),
+        );
+        need(
+            g.pitch_min_deg.is_finite()
+                && g.pitch_max_deg.is_finite()
+                && -90.0 <= g.pitch_min_deg
+                && g.pitch_min_deg < g.pitch_max_deg
+                && g.pitch_max_deg <= 90.0,
+            format!(
+                "gimbal.pitch_min_deg/pitch_max_deg = {}/{}: need -90 <= min < max <= 90",
+                g.pitch_min_deg, g.pitch_max_deg
+            ),
+        );
+        need(
+            g.yaw_min_deg.is_finite()
+                && g.yaw_max_deg.is_finite()
+                && -180.0 <= g.yaw_min_deg
+                && g.yaw_min_deg <= 0.0
+                && 0.0 <= g.yaw_max_deg
+                && g.yaw_max_deg <= 180.0
+                && g.yaw_min_deg < g.yaw_max_deg,
+            format!(
+                "gimbal.yaw_min_deg/yaw_max_deg = {}/{}: need -180 <= min <= 0 <= max <= 180, \
+                 min < max",
+                g.yaw_min_deg, g.yaw_max_deg
+            ),
+        );
+        need(
+            g.initial_pitch_deg.is_finite()
+                && (g.pitch_min_deg..=g.pitch_max_deg).contains(&g.initial_pitch_deg),
+            format!(
+                "gimbal.initial_pitch_deg = {}: must lie within the pitch limits",
+                g.initial_pitch_deg
+            ),
+        );
+
+        // World.
+        let w = &self.world;
+        need(
+            w.target_start_ne_m.iter().all(|x| x.is_finite()),
+            format!(
+                "world.target_start_ne_m = {:?}: must be finite",
+                w.target_start_ne_m
+            ),
+        );
+        if let Err(e) = Gaussian2::new(
+            Vector2::from(w.target_drift_m),
+            matrix(w.target_step_cov_m2),
+        ) {
+            need(
+                false,
+                format!("world.target_drift_m/target_step_cov_m2: {e}"),
+            );
+        }
+
+        // Radio.
+        let r = &self.radio;
+        need(
+            r.kappa_dbm.is_finite() && r.exponent.is_finite(),
+            format!(
+                "radio.kappa_dbm/exponent = {}/{}: must be finite",
+                r.kappa_dbm, r.exponent
+            ),
+        );
+        need(pos(r.d0_m), format!("radio.d0_m = {}: must be > 0", r.d0_m));
+        need(
+            nonneg(r.sigma_db),
+            format!("radio.sigma_db = {}: must be >= 0", r.sigma_db),
+        );
+        need(
+            r.rf_period_frames >= 1,
+            "radio.rf_period_frames = 0: must be >= 1".into(),
+        );
+        need(
+            (1..=8).contains(&r.receivers),
+            format!("radio.receivers = {}: must be 1..=8", r.receivers),
+        );
+
+        // Camera.
+        let c = &self.camera;
+        for (name, x) in [
+            ("camera.width_px", c.width_px),
+            ("camera.height_px", c.height_px),
+            ("camera.pixel_pitch_m", c.pixel_pitch_m),
+            ("camera.focal_m", c.focal_m),
+        ] {
+            need(pos(x), format!("{name} = {x}: must be > 0"));
+        }
+        let min_period = if self.physics_rate_hz > 0.0 {
+            1.0 / self.physics_rate_hz
+        } else {
+            0.0
+        };
+        need(
+            pos(c.frame_period_s) && c.frame_period_s >= min_period - 1e-12,
+            format!(
+                "camera.frame_period_s = {}: must be > 0 and >= one physics step ({min_period} s)",
+                c.frame_period_s
+            ),
+        );
+        need(
+            nonneg(c.pixel_sigma_px),
+            format!("camera.pixel_sigma_px = {}: must be >= 0", c.pixel_sigma_px),
+        );
+
+        // Detection.
+        need(
+            pos(self.detection.gamma),
+            format!("detection.gamma = {}: must be > 0", self.detection.gamma),
+        );
+        need(
+            pos(self.detection.eps),
+            format!("detection.eps = {}: must be > 0", self.detection.eps),
+        );
+
+        // Battery.
+        let b = &self.battery;
+        for (name, x) in [
+            ("battery.armed_endurance_s", b.armed_endurance_s),
+            ("battery.idle_endurance_s", b.idle_endurance_s),
+            ("battery.full_voltage_v", b.full_voltage_v),
+        ] {
+            need(pos(x), format!("{name} = {x}: must be > 0"));
+        }
+        need(
+            nonneg(b.empty_voltage_v) && b.empty_voltage_v < b.full_voltage_v,
+            format!(
+                "battery.empty_voltage_v = {}: must be >= 0 and below full_voltage_v",
+                b.empty_voltage_v
+            ),
+        );
+        need(
+            nonneg(b.armed_current_a) && b.armed_current_a < 327.0,
+            format!(
+                "battery.armed_current_a = {}: must be in [0, 327)",
+                b.armed_current_a
+            ),
+        );
+
+        // PX4.
+        let x = &self.px4;
+        for (name, val) in [
+            ("px4.offboard_loss_timeout_s", x.offboard_loss_timeout_s),
+            ("px4.offboard_min_rate_hz", x.offboard_min_rate_hz),
+            ("px4.link_loss_timeout_s", x.link_loss_timeout_s),
+            ("px4.takeoff_altitude_m", x.takeoff_altitude_m),
+        ] {
+            need(pos(val), format!("{name} = {val}: must be > 0"));
+        }
+
+        if p.is_empty() {
+            Ok(())
+        } else {
+            Err(SitlConfigError {
+                origin: origin.to_string(),
+                problems: p,
+            })
+        }
+    }
+
+    /// The camera intrinsics.
+    pub fn camera_model(&self) -> Camera {
+        Camera {
+            width_px: self.camera.width_px,
+            height_px: self.camera.height_px,
+            pixel_pitch_m: self.camera.pixel_pitch_m,
+            focal_m: self.camera.focal_m,
+        }
+    }
+
+    /// The true radio model.
+    pub fn radio_model(&self) -> RadioModel {
+        RadioModel {
+            path_loss: PathLoss {
+                kappa_dbm: self.radio.kappa_dbm,
+                exponent: self.radio.exponent,
+                d0_m: self.radio.d0_m,
+            },
+            sigma_db: self.radio.sigma_db,
+        }
+    }
+
+    /// The target's step distribution (validated).
+    pub fn target_step(&self) -> Gaussian2 {
+        Gaussian2::new(
+            Vector2::from(self.world.target_drift_m),
+            matrix(self.world.target_step_cov_m2),
+        )
+        .expect("validated target step")
+    }
+
+    /// The sensors link, if it is separate from the autopilot link.
+    pub fn sensors_link(&self) -> Option<&str> {
+        Some(self.links.sensors_link.trim()).filter(|s| !s.is_empty())
+    }
+
+    /// The GCS link, if any.
+    pub fn gcs_link(&self) -> Option<&str> {
+        Some(self.links.gcs_link.trim()).filter(|s| !s.is_empty())
+    }
+
+    /// Simulation time of one physics step, microseconds.
+    pub fn physics_step_us(&self) -> u64 {
+        (1e6 / self.physics_rate_hz).round().max(1.0) as u64
+    }
+
+    /// Camera frame period, microseconds of simulation time.
+    pub fn frame_period_us(&self) -> u64 {
+        (self.camera.frame_period_s * 1e6).round().max(1.0) as u64
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_valid_and_round_trip() {
+        SitlConfig::default().validate().unwrap();
+        let text = toml::to_string(&SitlConfig::default()).unwrap();
+        assert_eq!(
+            SitlConfig::from_toml(&text, "round trip").unwrap(),
+            SitlConfig::default()
+        );
+    }
+
+    #[test]
+    fn every_problem_is_listed_with_its_path() {
+        let text = r#"
+            speedup = 0
+            [links]
+            autopilot_link = "udp:1.2.3.4:5"
+            gcs_link = ""
+            [ids]
+            radio_component_id = 154
+            [gimbal]
+            pitch_min_deg = 10
+            pitch_max_deg = 0
+            [world]
+            target_step_cov_m2 = [[1.0, 3.0], [3.0, 1.0]]
+            [radio]
+            rf_period_frames = 0
+            [camera]
+            frame_period_s = -1
+        "#;
+        let err = SitlConfig::from_toml(text, "test").unwrap_err();
+        let all = err.to_string();
+        for path in [
+            "speedup",
+            "links.autopilot_link",
+            "ids.radio_component_id",
+            "gimbal.pitch_min_deg",
+            "gimbal.initial_pitch_deg",
+            "world.target_drift_m",
+            "radio.rf_period_frames",
+            "camera.frame_period_s",
+        ] {
+            assert!(all.contains(path), "{path} missing from\n{all}");
+        }
+        assert!(!all.contains("links.gcs_link"), "{all}");
+        assert_eq!(err.problems.len(), 8, "{all}");
+    }
+
+    #[test]
+    fn unknown_fields_are_rejected() {
+        let err = SitlConfig::from_toml("[vehicle]\nmax_speed_kts = 3\n", "t").unwrap_err();
+        assert!(err.to_string().contains("max_speed_kts"), "{err}");
+    }
+}

@@ -1,0 +1,1064 @@
+//! The SITL over loopback UDP: a scripted client (radiovis' own framing and message types)
+//! plays the service/GCS (or, in external mode, the autopilot) and checks what the SITL says
+//! and does; the last test runs the real service in-process beside it.
+//!
+//! Every await is under a timeout; every test stays well under 10 s of real time.
+
+use std::collections::VecDeque;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use nalgebra::{UnitQuaternion, Vector3};
+use radiovis::mavlink::dialect::{apm, radiovis as rv, Msg};
+use radiovis::mavlink::link::{deframe, to_frame, Received};
+use radiovis::mavlink::MavHeader;
+use radiovis_sim::sitl::{self, SitlAutopilot, SitlConfig, SitlReport};
+use tokio::net::UdpSocket;
+use tokio::sync::oneshot;
+use tokio::task::JoinHandle;
+use tokio::time::{timeout, Instant};
+
+const T: Duration = Duration::from_secs(5);
+
+/// One UDP socket of the scripted client, with the frames received but not yet consumed.
+struct Peer {
+    sock: UdpSocket,
+    sitl: Option<SocketAddr>,
+    queue: VecDeque<(MavHeader, Msg)>,
+    seq: u8,
+}
+
+impl Peer {
+    async fn bind() -> Self {
+        Self {
+            sock: UdpSocket::bind("127.0.0.1:0").await.unwrap(),
+            sitl: None,
+            queue: VecDeque::new(),
+            seq: 0,
+        }
+    }
+
+    /// A peer that talks first, to `sitl` (the SITL's udpin).
+    async fn to(sitl: SocketAddr) -> Self {
+        let mut p = Self::bind().await;
+        p.sitl = Some(sitl);
+        p
+    }
+
+    fn udpout(&self) -> String {
+        format!("udpout:{}", self.sock.local_addr().unwrap())
+    }
+
+    /// The next frame, waiting at most until `deadline`.
+    async fn next(&mut self, deadline: Instant) -> Option<(MavHeader, Msg)> {
+        let mut buf = vec![0u8; 65_536];
+        while self.queue.is_empty() {
+            let left = deadline.saturating_duration_since(Instant::now());
+            let (n, from) = timeout(left, self.sock.recv_from(&mut buf))
+                .await
+                .ok()?
+                .ok()?;
+            self.sitl = Some(from);
+            for r in deframe(&buf[..n], None) {
+                if let Received::Frame(f) = r {
+                    self.queue.push_back((f.header, f.msg));
+                }
+            }
+        }
+        self.queue.pop_front()
+    }
+
+    /// Wait up to `within` for a frame that `f` maps to `Some`.
+    async fn wait<R>(
+        &mut self,
+        within: Duration,
+        what: &str,
+        mut f: impl FnMut(&MavHeader, &Msg) -> Option<R>,
+    ) -> R {
+        let deadline = Instant::now() + within;
+        while let Some((h, m)) = self.next(deadline).await {
+            if let Some(r) = f(&h, &m) {
+                return r;
+            }
+        }
+        panic!("timed out waiting for {what}");
+    }
+
+    async fn send_raw(&mut self, bytes: &[u8]) {
+        let to = self.sitl.expect("heard the SITL first");
+        timeout(T, self.sock.send_to(bytes, to))
+            .await
+            .unwrap()
+            .unwrap();
+    }
+
+    /// Send `msg` as 1/`component` (the service is 1/191).
+    async fn send(&mut self, component: u8, msg: Msg) {
+        let header = MavHeader {
+            system_id: 1,
+            component_id: component,
+            sequence: self.seq,
+        };
+        self.seq = self.seq.wrapping_add(1);
+        let bytes = to_frame(header, &msg, None);
+        self.send_raw(&bytes).await;
+    }
+
+    /// Send a COMMAND_LONG to 1/`target` and return the COMMAND_ACK's result.
+    async fn command(&mut self, target: u8, cmd: apm::MavCmd, p: [f32; 7]) -> apm::MavResult {
+        self.send(191, command_long(target, cmd, p)).await;
+        self.wait(T, &format!("ack of {cmd:?}"), |h, m| match m {
+            Msg::Std(apm::MavMessage::COMMAND_ACK(a)) if a.command == cmd => {
+                assert_eq!(h.component_id, target, "ack from the addressed component");
+                assert_eq!((a.target_system, a.target_component), (1, 191));
+                Some(a.result)
+            }
+            _ => None,
+        })
+        .await
+    }
+}
+
+fn command_long(target: u8, command: apm::MavCmd, p: [f32; 7]) -> Msg {
+    apm::MavMessage::COMMAND_LONG(apm::COMMAND_LONG_DATA {
+        param1: p[0],
+        param2: p[1],
+        param3: p[2],
+        param4: p[3],
+        param5: p[4],
+        param6: p[5],
+        param7: p[6],
+        command,
+        target_system: 1,
+        target_component: target,
+        confirmation: 0,
+    })
+    .into()
+}
+
+fn position_target(x: f32, y: f32, z: f32) -> Msg {
+    apm::MavMessage::SET_POSITION_TARGET_LOCAL_NED(apm::SET_POSITION_TARGET_LOCAL_NED_DATA {
+        time_boot_ms: 0,
+        x,
+        y,
+        z,
+        vx: 0.0,
+        vy: 0.0,
+        vz: 0.0,
+        afx: 0.0,
+        afy: 0.0,
+        afz: 0.0,
+        yaw: 0.0,
+        yaw_rate: 0.0,
+        type_mask: apm::PositionTargetTypemask::from_bits_retain(3576),
+        target_system: 1,
+        target_component: 1,
+        coordinate_frame: apm::MavFrame::MAV_FRAME_LOCAL_NED,
+    })
+    .into()
+}
+
+fn local_position(m: &Msg) -> Option<(u32, Vector3<f64>, Vector3<f64>)> {
+    match m {
+        Msg::Std(apm::MavMessage::LOCAL_POSITION_NED(d)) => Some((
+            d.time_boot_ms,
+            Vector3::new(d.x, d.y, d.z).cast(),
+            Vector3::new(d.vx, d.vy, d.vz).cast(),
+        )),
+        _ => None,
+    }
+}
+
+fn heartbeat(m: &Msg) -> Option<&apm::HEARTBEAT_DATA> {
+    match m {
+        Msg::Std(apm::MavMessage::HEARTBEAT(d)) => Some(d),
+        _ => None,
+    }
+}
+
+fn gimbal_q(d: &apm::GIMBAL_DEVICE_ATTITUDE_STATUS_DATA) -> UnitQuaternion<f64> {
+    UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+        f64::from(d.q[0]),
+        f64::from(d.q[1]),
+        f64::from(d.q[2]),
+        f64::from(d.q[3]),
+    ))
+}
+
+fn pitch_of(q: &UnitQuaternion<f64>) -> f64 {
+    (-(q * Vector3::x()).z).clamp(-1.0, 1.0).asin()
+}
+
+/// A SITL config sending to `ap` (autopilot link) and `sensors`, no GCS link.
+fn config(ap: &Peer, sensors: Option<&Peer>, speedup: f64) -> SitlConfig {
+    let mut cfg = SitlConfig {
+        speedup,
+        ..SitlConfig::default()
+    };
+    cfg.links.autopilot_link = ap.udpout();
+    cfg.links.sensors_link = sensors.map(Peer::udpout).unwrap_or_default();
+    cfg.links.gcs_link = String::new();
+    cfg
+}
+
+struct Running {
+    stop: oneshot::Sender<()>,
+    task: JoinHandle<anyhow::Result<SitlReport>>,
+}
+
+fn start(cfg: SitlConfig) -> Running {
+    let (stop, rx) = oneshot::channel::<()>();
+    let task = tokio::spawn(sitl::run(cfg, async move {
+        let _ = rx.await;
+    }));
+    Running { stop, task }
+}
+
+impl Running {
+    async fn stop(self) -> SitlReport {
+        let _ = self.stop.send(());
+        timeout(T, self.task)
+            .await
+            .expect("SITL stops on shutdown")
+            .unwrap()
+            .unwrap()
+    }
+}
+
+/// GUIDED, arm, take off to `alt`; returns when LOCAL_POSITION_NED shows the altitude.
+async fn take_off(ap: &mut Peer, alt: f32) {
+    use apm::{MavCmd as C, MavResult as R};
+    assert_eq!(
+        ap.command(
+            1,
+            C::MAV_CMD_DO_SET_MODE,
+            [1.0, 4.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+        )
+        .await,
+        R::MAV_RESULT_ACCEPTED
+    );
+    assert_eq!(
+        ap.command(
+            1,
+            C::MAV_CMD_COMPONENT_ARM_DISARM,
+            [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+        )
+        .await,
+        R::MAV_RESULT_ACCEPTED
+    );
+    assert_eq!(
+        ap.command(
+            1,
+            C::MAV_CMD_NAV_TAKEOFF,
+            [0.0, 0.0, 0.0, f32::NAN, f32::NAN, f32::NAN, alt]
+        )
+        .await,
+        R::MAV_RESULT_ACCEPTED
+    );
+    ap.wait(T, "climb to the takeoff altitude", |_, m| {
+        local_position(m).filter(|(_, p, _)| p.z <= -(f64::from(alt) - 0.15))
+    })
+    .await;
+}
+
+#[test]
+fn config_file_is_the_defaults() {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../config/sitl.toml");
+    let cfg = SitlConfig::load(&path).unwrap();
+    assert_eq!(cfg, SitlConfig::default());
+}
+
+#[tokio::test]
+async fn heartbeats_of_autopilot_gimbal_radio_and_camera() {
+    let mut ap = Peer::bind().await;
+    let mut sensors = Peer::bind().await;
+    let sitl = start(config(&ap, Some(&sensors), 2.0));
+    let mut seen = [false; 2];
+    ap.wait(T, "autopilot and gimbal heartbeats", |h, m| {
+        let hb = heartbeat(m)?;
+        match h.component_id {
+            1 => {
+                assert_eq!(hb.autopilot, apm::MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA);
+                assert_eq!(hb.mavtype, apm::MavType::MAV_TYPE_QUADROTOR);
+                assert_eq!(hb.custom_mode, 0, "STABILIZE at boot");
+                assert!(!hb
+                    .base_mode
+                    .contains(apm::MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED));
+                seen[0] = true;
+            }
+            154 => {
+                assert_eq!(hb.autopilot, apm::MavAutopilot::MAV_AUTOPILOT_INVALID);
+                assert_eq!(hb.mavtype, apm::MavType::MAV_TYPE_GIMBAL);
+                seen[1] = true;
+            }
+            _ => {}
+        }
+        (seen == [true; 2]).then_some(())
+    })
+    .await;
+    let mut seen = [false; 2];
+    sensors
+        .wait(T, "radio and camera heartbeats", |h, m| {
+            let hb = heartbeat(m)?;
+            match h.component_id {
+                25 => {
+                    assert_eq!(hb.mavtype, apm::MavType::MAV_TYPE_GENERIC);
+                    seen[0] = true;
+                }
+                100 => {
+                    assert_eq!(hb.mavtype, apm::MavType::MAV_TYPE_CAMERA);
+                    seen[1] = true;
+                }
+                c => panic!("unexpected heartbeat from component {c} on the sensors link"),
+            }
+            (seen == [true; 2]).then_some(())
+        })
+        .await;
+    let report = sitl.stop().await;
+    assert_eq!(report.drops.total(), 0, "{}", report.drops);
+}
+
+#[tokio::test]
+async fn guided_takeoff_then_a_setpoint_is_followed_within_the_speed_limit() {
+    let mut ap = Peer::bind().await;
+    let sitl = start(config(&ap, None, 5.0));
+    ap.wait(T, "first heartbeat", |_, m| heartbeat(m).map(|_| ()))
+        .await;
+    take_off(&mut ap, 10.0).await;
+    let hb = ap
+        .wait(T, "heartbeat", |h, m| {
+            heartbeat(m).filter(|_| h.component_id == 1).cloned()
+        })
+        .await;
+    assert_eq!(hb.custom_mode, 4, "GUIDED");
+    assert!(hb
+        .base_mode
+        .contains(apm::MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED));
+
+    ap.send(191, position_target(30.0, 0.0, -10.0)).await;
+    let mut max_speed: f64 = 0.0;
+    let mut last_ms = 0;
+    let (t_end, p_end) = ap
+        .wait(Duration::from_secs(6), "arrival at N 30", |_, m| {
+            let (ms, p, v) = local_position(m)?;
+            assert!(ms >= last_ms, "time_boot_ms runs forward");
+            last_ms = ms;
+            max_speed = max_speed.max(v.xy().norm());
+            (p.x > 29.9).then_some((ms, p))
+        })
+        .await;
+    assert!(max_speed <= 5.0 + 1e-3, "speed limit: {max_speed} m/s");
+    assert!(max_speed > 4.5, "reached cruise speed: {max_speed} m/s");
+    assert!(
+        (p_end.z + 10.0).abs() < 0.1 && p_end.y.abs() < 0.1,
+        "{p_end}"
+    );
+    // 30 m at 5 m/s with 3 m/s^2 ramps takes at least 6 s of simulation time.
+    assert!(t_end > 6000, "arrived at {t_end} ms of sim time");
+    // GLOBAL_POSITION_INT around home: 30 m north is 2.7e-4 deg of latitude, 10 m up.
+    let cfg = SitlConfig::default();
+    let (lat, rel_alt) = ap
+        .wait(T, "GLOBAL_POSITION_INT", |_, m| match m {
+            Msg::Std(apm::MavMessage::GLOBAL_POSITION_INT(d)) => {
+                Some((f64::from(d.lat) * 1e-7, d.relative_alt))
+            }
+            _ => None,
+        })
+        .await;
+    assert!((lat - cfg.home.lat_deg - (30.0 / 6_378_137f64).to_degrees()).abs() < 2e-6);
+    assert!((rel_alt - 10_000).abs() < 100, "{rel_alt} mm");
+    let pct = ap
+        .wait(T, "BATTERY_STATUS", |_, m| match m {
+            Msg::Std(apm::MavMessage::BATTERY_STATUS(d)) => Some(d.battery_remaining),
+            _ => None,
+        })
+        .await;
+    assert!((95..=100).contains(&pct), "{pct} %");
+    let report = sitl.stop().await;
+    let v = report.vehicle.unwrap();
+    assert!(v.armed && !v.landed && v.custom_mode == 4);
+}
+
+#[tokio::test]
+async fn gimbal_command_moves_at_the_rate_limit() {
+    use apm::{MavCmd as C, MavResult as R};
+    let mut ap = Peer::bind().await;
+    let sitl = start(config(&ap, None, 2.0));
+    ap.wait(T, "first heartbeat", |_, m| heartbeat(m).map(|_| ()))
+        .await;
+    // Take primary control as the service does (1/191).
+    let configure = [1.0, 191.0, -1.0, -1.0, 0.0, 0.0, 0.0];
+    assert_eq!(
+        ap.command(1, C::MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE, configure)
+            .await,
+        R::MAV_RESULT_ACCEPTED
+    );
+    let status = ap
+        .wait(T, "GIMBAL_MANAGER_STATUS", |_, m| match m {
+            Msg::Std(apm::MavMessage::GIMBAL_MANAGER_STATUS(d)) => Some(d.clone()),
+            _ => None,
+        })
+        .await;
+    assert_eq!(
+        (status.primary_control_sysid, status.primary_control_compid),
+        (1, 191)
+    );
+    let info = ap
+        .wait(T, "GIMBAL_MANAGER_INFORMATION", |_, m| match m {
+            Msg::Std(apm::MavMessage::GIMBAL_MANAGER_INFORMATION(d)) => Some(d.clone()),
+            _ => None,
+        })
+        .await;
+    assert!((f64::from(info.pitch_min) + std::f64::consts::FRAC_PI_2).abs() < 1e-6);
+
+    // From nadir to pitch -30 deg, yaw 0 relative to north.
+    let target = UnitQuaternion::from_euler_angles(0.0, (-30f64).to_radians(), 0.0);
+    let set = |q: &UnitQuaternion<f64>| -> Msg {
+        apm::MavMessage::GIMBAL_MANAGER_SET_ATTITUDE(apm::GIMBAL_MANAGER_SET_ATTITUDE_DATA {
+            flags: apm::GimbalManagerFlags::GIMBAL_MANAGER_FLAGS_YAW_LOCK,
+            q: [q.w as f32, q.i as f32, q.j as f32, q.k as f32],
+            angular_velocity_x: f32::NAN,
+            angular_velocity_y: f32::NAN,
+            angular_velocity_z: f32::NAN,
+            target_system: 1,
+            target_component: 1,
+            gimbal_device_id: 0,
+        })
+        .into()
+    };
+    // Someone without control is ignored.
+    ap.send(42, set(&UnitQuaternion::from_euler_angles(0.0, 0.2, 1.0)))
+        .await;
+    ap.send(191, set(&target)).await;
+    let mut samples: Vec<(f64, f64)> = Vec::new();
+    ap.wait(T, "gimbal at -30 deg", |h, m| match m {
+        Msg::Std(apm::MavMessage::GIMBAL_DEVICE_ATTITUDE_STATUS(d)) => {
+            assert_eq!(h.component_id, 154, "from the gimbal device");
+            assert!(d
+                .flags
+                .contains(apm::GimbalDeviceFlags::GIMBAL_DEVICE_FLAGS_YAW_IN_EARTH_FRAME));
+            assert!(d.failure_flags.is_empty());
+            let pitch = pitch_of(&gimbal_q(d));
+            samples.push((f64::from(d.time_boot_ms) * 1e-3, pitch));
+            ((pitch - (-30f64).to_radians()).abs() < 1e-3).then_some(())
+        }
+        _ => None,
+    })
+    .await;
+    // The rate between any two reports is at most 1 rad/s; in mid-move it is 1 rad/s.
+    let moving: Vec<_> = samples
+        .windows(2)
+        .filter(|w| w[1].0 > w[0].0)
+        .map(|w| ((w[1].1 - w[0].1) / (w[1].0 - w[0].0), w[0].1, w[1].1))
+        .collect();
+    for (rate, _, _) in &moving {
+        assert!(*rate <= 1.0 + 0.03, "rate {rate} rad/s");
+    }
+    let mid: Vec<f64> = moving
+        .iter()
+        .filter(|(_, a, b)| *a > -1.4 && *b < -0.6)
+        .map(|(r, _, _)| *r)
+        .collect();
+    assert!(!mid.is_empty(), "{samples:?}");
+    for r in &mid {
+        assert!((r - 1.0).abs() < 0.03, "mid-move rate {r} rad/s");
+    }
+    let report = sitl.stop().await;
+    assert_eq!(
+        report.drops.get(sitl::DROP_NOT_IN_CONTROL),
+        1,
+        "{}",
+        report.drops
+    );
+}
+
+#[tokio::test]
+async fn detections_every_frame_and_rssi_every_t_rf_frames_in_sim_time() {
+    let mut ap = Peer::bind().await;
+    let mut sensors = Peer::bind().await;
+    let mut cfg = config(&ap, Some(&sensors), 10.0);
+    // The target stays right below the vehicle's takeoff point.
+    cfg.world.target_start_ne_m = [0.0, 0.0];
+    cfg.world.target_drift_m = [0.0, 0.0];
+    cfg.world.target_step_cov_m2 = [[1e-6, 0.0], [0.0, 1e-6]];
+    let sitl = start(cfg);
+    ap.wait(T, "first heartbeat", |_, m| heartbeat(m).map(|_| ()))
+        .await;
+    take_off(&mut ap, 10.0).await;
+
+    let mut detections: Vec<rv::RADIOVIS_DETECTION_DATA> = Vec::new();
+    let mut rssi: Vec<rv::RADIOVIS_RSSI_DATA> = Vec::new();
+    sensors
+        .wait(T, "60 camera frames", |h, m| {
+            match m {
+                Msg::Rv(rv::MavMessage::RADIOVIS_DETECTION(d)) => {
+                    assert_eq!(h.component_id, 100);
+                    detections.push(d.clone());
+                }
+                Msg::Rv(rv::MavMessage::RADIOVIS_RSSI(d)) => {
+                    assert_eq!(h.component_id, 25);
+                    rssi.push(d.clone());
+                }
+                _ => {}
+            }
+            (detections.len() >= 60).then_some(())
+        })
+        .await;
+    let report = sitl.stop().await;
+
+    // One detection message per frame, at the frame period, stamped in simulation time.
+    for (k, d) in detections.iter().enumerate() {
+        assert_eq!(d.frame_seq as usize, k, "consecutive frames from 0");
+        assert_eq!(
+            d.time_usec,
+            k as u64 * 500_000,
+            "frame {k} at k x 0.5 s of sim time"
+        );
+        match d.detected {
+            1 => assert!((0.0..=1.0).contains(&d.u) && (0.0..=1.0).contains(&d.v)),
+            0 => assert!(d.u.is_nan() && d.v.is_nan()),
+            x => panic!("detected = {x}"),
+        }
+    }
+    // RSSI with frames 0, 10, 20, ... and only those.
+    let rf_frames: Vec<u64> = rssi.iter().map(|r| r.time_usec / 500_000).collect();
+    let expected: Vec<u64> = (0..60).filter(|k| k % 10 == 0).collect();
+    assert_eq!(rf_frames, expected);
+    assert!(rssi.iter().all(|r| r.time_usec % 5_000_000 == 0));
+    // Airborne above the target: detected in most frames (Upsilon(10 m) = 0.93).
+    let late: Vec<_> = report
+        .frames
+        .iter()
+        .filter(|r| r.uav_ned_m[2] < -9.5)
+        .collect();
+    assert!(late.len() > 20);
+    assert!(late.iter().all(|r| r.in_fov));
+    let hits = late.iter().filter(|r| r.detected).count();
+    assert!(hits * 10 >= late.len() * 7, "{hits} of {}", late.len());
+    // The messages say what the truth says.
+    for d in &detections {
+        let row = &report.frames[d.frame_seq as usize];
+        assert_eq!(row.detected, d.detected == 1);
+        assert_eq!(row.rssi_dbm.is_some(), d.frame_seq % 10 == 0);
+    }
+    for r in &rssi {
+        let row = &report.frames[(r.time_usec / 500_000) as usize];
+        assert!((row.rssi_dbm.unwrap() - f64::from(r.rssi_dbm)).abs() < 1e-3);
+    }
+    assert_eq!(
+        report.first_detection_frame,
+        report
+            .frames
+            .iter()
+            .find(|r| r.detected)
+            .map(|r| r.frame_seq)
+    );
+}
+
+#[tokio::test]
+async fn px4_offboard_needs_a_setpoint_stream() {
+    use apm::{MavCmd as C, MavResult as R};
+    let mut ap = Peer::bind().await;
+    let mut cfg = config(&ap, None, 2.0);
+    cfg.autopilot = SitlAutopilot::Px4;
+    let sitl = start(cfg);
+    let hb = ap
+        .wait(T, "PX4 heartbeat", |h, m| {
+            heartbeat(m).filter(|_| h.component_id == 1).cloned()
+        })
+        .await;
+    assert_eq!(hb.autopilot, apm::MavAutopilot::MAV_AUTOPILOT_PX4);
+    assert_eq!(hb.custom_mode, 1 << 16, "MANUAL");
+    let offboard = [1.0, 6.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+    assert_eq!(
+        ap.command(1, C::MAV_CMD_DO_SET_MODE, offboard).await,
+        R::MAV_RESULT_DENIED
+    );
+
+    // Stream setpoints at 10 Hz of simulation time (every 50 ms at speed-up 2).
+    for _ in 0..12 {
+        ap.send(191, position_target(0.0, 0.0, -5.0)).await;
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    assert_eq!(
+        ap.command(1, C::MAV_CMD_DO_SET_MODE, offboard).await,
+        R::MAV_RESULT_ACCEPTED
+    );
+    assert_eq!(
+        ap.command(
+            1,
+            C::MAV_CMD_COMPONENT_ARM_DISARM,
+            [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+        )
+        .await,
+        R::MAV_RESULT_ACCEPTED
+    );
+    // Keep streaming: OFFBOARD climbs from the ground to the setpoint.
+    let deadline = Instant::now() + Duration::from_secs(5);
+    let mut climbed = false;
+    while Instant::now() < deadline && !climbed {
+        ap.send(191, position_target(0.0, 0.0, -5.0)).await;
+        let until = Instant::now() + Duration::from_millis(50);
+        while let Some((_, m)) = ap.next(until).await {
+            if let Some((_, p, _)) = local_position(&m) {
+                climbed |= p.z < -4.8;
+            }
+        }
+    }
+    assert!(climbed, "climbed to 5 m in OFFBOARD");
+    // Stop streaming: after COM_OF_LOSS_T (1 s) it holds in AUTO.LOITER.
+    let hold = (3u32 << 24) | (4 << 16);
+    ap.wait(T, "AUTO.LOITER after the setpoints stop", |h, m| {
+        heartbeat(m)
+            .filter(|hb| h.component_id == 1 && hb.custom_mode == hold)
+            .map(|_| ())
+    })
+    .await;
+    let report = sitl.stop().await;
+    let v = report.vehicle.unwrap();
+    assert!(
+        v.armed && !v.landed && (v.position_ned_m[2] + 5.0).abs() < 0.2,
+        "{v:?}"
+    );
+}
+
+#[tokio::test]
+async fn garbage_is_counted_not_fatal() {
+    use apm::{MavCmd as C, MavResult as R};
+    let mut ap = Peer::bind().await;
+    let sitl = start(config(&ap, None, 2.0));
+    ap.wait(T, "first heartbeat", |_, m| heartbeat(m).map(|_| ()))
+        .await;
+    // Not MAVLink at all.
+    ap.send_raw(b"\x00\x01garbage\xfe\x09").await;
+    // A frame with a broken CRC.
+    let mut bad = to_frame(
+        MavHeader {
+            system_id: 1,
+            component_id: 191,
+            sequence: 0,
+        },
+        &position_target(1.0, 2.0, -3.0),
+        None,
+    );
+    *bad.last_mut().unwrap() ^= 0x5a;
+    ap.send_raw(&bad).await;
+    // A setpoint with a NaN coordinate, a command for system 7, an empty datagram.
+    ap.send(191, position_target(f32::NAN, 0.0, -10.0)).await;
+    let mut other = command_long(
+        1,
+        C::MAV_CMD_COMPONENT_ARM_DISARM,
+        [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+    );
+    if let Msg::Std(apm::MavMessage::COMMAND_LONG(d)) = &mut other {
+        d.target_system = 7;
+    }
+    ap.send(191, other).await;
+    ap.send_raw(&[]).await;
+    // A non-unit quaternion for the gimbal.
+    let q = apm::MavMessage::GIMBAL_MANAGER_SET_ATTITUDE(apm::GIMBAL_MANAGER_SET_ATTITUDE_DATA {
+        flags: apm::GimbalManagerFlags::GIMBAL_MANAGER_FLAGS_YAW_LOCK,
+        q: [3.0, 0.0, 0.0, 0.0],
+        angular_velocity_x: f32::NAN,
+        angular_velocity_y: f32::NAN,
+        angular_velocity_z: f32::NAN,
+        target_system: 1,
+        target_component: 1,
+        gimbal_device_id: 0,
+    });
+    ap.send(191, q.into()).await;
+    // Still alive: a valid command is answered.
+    assert_eq!(
+        ap.command(
+            1,
+            C::MAV_CMD_DO_SET_MODE,
+            [1.0, 4.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+        )
+        .await,
+        R::MAV_RESULT_ACCEPTED
+    );
+    let hb = ap
+        .wait(T, "GUIDED heartbeat", |h, m| {
+            heartbeat(m)
+                .filter(|hb| h.component_id == 1 && hb.custom_mode == 4)
+                .cloned()
+        })
+        .await;
+    assert!(
+        !hb.base_mode
+            .contains(apm::MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED),
+        "the command for system 7 was not obeyed"
+    );
+    let report = sitl.stop().await;
+    let d = &report.drops;
+    assert!(d.get("malformed") >= 2, "{d}");
+    assert_eq!(d.get("not_finite"), 1, "{d}");
+    assert_eq!(d.get("out_of_range"), 1, "{d}");
+    assert_eq!(d.get(sitl::DROP_NOT_FOR_US), 1, "{d}");
+}
+
+#[tokio::test]
+async fn truth_csv_is_written_and_max_sim_s_stops_the_run() {
+    let ap = Peer::bind().await;
+    let dir = std::env::temp_dir().join(format!("radiovis-sitl-{}", std::process::id()));
+    let path = dir.join("truth.csv");
+    let mut cfg = config(&ap, None, 20.0);
+    cfg.truth_path = Some(path.clone());
+    cfg.max_sim_s = Some(5.0);
+    let report = timeout(T, sitl::run(cfg, std::future::pending::<()>()))
+        .await
+        .expect("stops by itself at max_sim_s")
+        .unwrap();
+    assert!(
+        (report.sim_time_s - 5.0).abs() < 0.05,
+        "{}",
+        report.sim_time_s
+    );
+    assert_eq!(report.frames.len(), 11, "frames at 0, 0.5, ..., 5 s");
+    let text = std::fs::read_to_string(&path).unwrap();
+    let mut lines = text.lines();
+    let header = lines.next().unwrap();
+    assert_eq!(header, radiovis_sim::sitl::TruthRow::CSV_HEADER);
+    let columns = header.split(',').count();
+    let rows: Vec<&str> = lines.collect();
+    assert_eq!(rows.len(), report.frames.len());
+    for (line, row) in rows.iter().zip(&report.frames) {
+        let cells: Vec<&str> = line.split(',').collect();
+        assert_eq!(cells.len(), columns, "{line}");
+        assert_eq!(cells[1].parse::<u32>().unwrap(), row.frame_seq);
+        assert!((cells[0].parse::<f64>().unwrap() - row.sim_time_s).abs() < 1e-6);
+        assert!((cells[2].parse::<f64>().unwrap() - row.target_ne_m[0]).abs() < 1e-3);
+        // rssi_dbm is empty except on RF frames.
+        assert_eq!(cells[14].is_empty(), row.frame_seq % 10 != 0, "{line}");
+    }
+    assert_eq!(report.truth_path.as_deref(), Some(path.as_path()));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[tokio::test]
+async fn external_autopilot_gimbal_device() {
+    use apm::{MavCmd as C, MavResult as R};
+    let mut ap = Peer::bind().await; // plays a real ArduPilot
+    let sensors = Peer::bind().await; // radiovis messages never travel through ArduPilot
+    let mut cfg = config(&ap, Some(&sensors), 2.0);
+    cfg.autopilot = SitlAutopilot::External;
+    let sitl = start(cfg);
+    // The device asks the autopilot for its pose streams and says it is a gimbal.
+    let mut asked = Vec::new();
+    ap.wait(T, "pose stream requests", |h, m| {
+        if let Msg::Std(apm::MavMessage::COMMAND_LONG(d)) = m {
+            assert_eq!(h.component_id, 154);
+            assert_eq!(d.command, C::MAV_CMD_SET_MESSAGE_INTERVAL);
+            assert_eq!((d.target_system, d.target_component), (1, 1));
+            asked.push(d.param1 as u32);
+        }
+        if let Some(hb) = heartbeat(m) {
+            assert_eq!(
+                h.component_id, 154,
+                "only the gimbal device has a heartbeat here"
+            );
+            assert_eq!(hb.mavtype, apm::MavType::MAV_TYPE_GIMBAL);
+        }
+        (asked.contains(&32) && asked.contains(&30)).then_some(())
+    })
+    .await;
+    // ArduPilot: MAV_CMD_REQUEST_MESSAGE(283) until GIMBAL_DEVICE_INFORMATION arrives.
+    assert_eq!(
+        ap.command(
+            154,
+            C::MAV_CMD_REQUEST_MESSAGE,
+            [283.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+        )
+        .await,
+        R::MAV_RESULT_ACCEPTED
+    );
+    let info = ap
+        .wait(T, "GIMBAL_DEVICE_INFORMATION", |h, m| match m {
+            Msg::Std(apm::MavMessage::GIMBAL_DEVICE_INFORMATION(d)) => {
+                assert_eq!(h.component_id, 154);
+                Some(d.clone())
+            }
+            _ => None,
+        })
+        .await;
+    assert!((f64::from(info.pitch_min) + std::f64::consts::FRAC_PI_2).abs() < 1e-6);
+    assert!((f64::from(info.pitch_max) - 30f64.to_radians()).abs() < 1e-6);
+
+    // The autopilot's pose, then a device attitude command with yaw relative to the vehicle.
+    let pose = |ms: u32| -> [Msg; 2] {
+        [
+            apm::MavMessage::LOCAL_POSITION_NED(apm::LOCAL_POSITION_NED_DATA {
+                time_boot_ms: ms,
+                x: 3.0,
+                y: 4.0,
+                z: -10.0,
+                vx: 0.0,
+                vy: 0.0,
+                vz: 0.0,
+            })
+            .into(),
+            apm::MavMessage::ATTITUDE(apm::ATTITUDE_DATA {
+                time_boot_ms: ms,
+                roll: 0.0,
+                pitch: 0.0,
+                yaw: 0.5,
+                rollspeed: 0.0,
+                pitchspeed: 0.0,
+                yawspeed: 0.0,
+            })
+            .into(),
+        ]
+    };
+    for m in pose(1000) {
+        ap.send(1, m).await;
+    }
+    let q = UnitQuaternion::from_euler_angles(0.0, (-45f64).to_radians(), 0.2);
+    let set: Msg =
+        apm::MavMessage::GIMBAL_DEVICE_SET_ATTITUDE(apm::GIMBAL_DEVICE_SET_ATTITUDE_DATA {
+            q: [q.w as f32, q.i as f32, q.j as f32, q.k as f32],
+            angular_velocity_x: f32::NAN,
+            angular_velocity_y: f32::NAN,
+            angular_velocity_z: f32::NAN,
+            flags: apm::GimbalDeviceFlags::GIMBAL_DEVICE_FLAGS_ROLL_LOCK
+                | apm::GimbalDeviceFlags::GIMBAL_DEVICE_FLAGS_PITCH_LOCK,
+            target_system: 1,
+            target_component: 154,
+        })
+        .into();
+    ap.send(1, set).await;
+    let mut stamps = Vec::new();
+    ap.wait(T, "the device at the commanded attitude", |_, m| match m {
+        Msg::Std(apm::MavMessage::GIMBAL_DEVICE_ATTITUDE_STATUS(d)) => {
+            assert!(d
+                .flags
+                .contains(apm::GimbalDeviceFlags::GIMBAL_DEVICE_FLAGS_YAW_IN_VEHICLE_FRAME));
+            assert!(d.failure_flags.is_empty());
+            stamps.push(d.time_boot_ms);
+            let got = gimbal_q(d);
+            let axis = got * Vector3::x();
+            let want = q * Vector3::x();
+            ((axis - want).norm() < 1e-3).then_some(())
+        }
+        _ => None,
+    })
+    .await;
+    // At >= 1 Hz (10 Hz here) of simulation time.
+    assert!(stamps.windows(2).all(|w| w[1] - w[0] <= 1000), "{stamps:?}");
+    for m in pose(2000) {
+        ap.send(1, m).await;
+    }
+    tokio::time::sleep(Duration::from_millis(600)).await;
+    let report = sitl.stop().await;
+    assert!(report.vehicle.is_none());
+    let last = report.frames.last().unwrap();
+    assert_eq!(last.uav_ned_m, [3.0, 4.0, -10.0]);
+    // Earth-frame yaw of the camera = vehicle yaw + relative yaw.
+    assert!((last.gimbal_yaw_rad - 0.7).abs() < 1e-3, "{last:?}");
+    assert!((last.gimbal_pitch_rad + 45f64.to_radians()).abs() < 1e-3);
+}
+
+#[tokio::test]
+async fn message_intervals_are_per_link() {
+    use apm::{MavCmd as C, MavResult as R};
+    let mut ap = Peer::bind().await;
+    let mut cfg = config(&ap, None, 5.0);
+    cfg.stream_defaults = false;
+    cfg.links.gcs_link = "udpin:127.0.0.1:0".into();
+    let sitl = sitl::Sitl::bind(cfg).await.unwrap();
+    let gcs_addr = sitl.local_addrs().gcs.unwrap();
+    let (stop, rx) = oneshot::channel::<()>();
+    let task = tokio::spawn(sitl.run(async move {
+        let _ = rx.await;
+    }));
+    let count_lpn = |frames: &[(MavHeader, Msg)]| {
+        frames
+            .iter()
+            .filter_map(|(_, m)| local_position(m))
+            .collect::<Vec<_>>()
+    };
+    async fn collect(p: &mut Peer, for_: Duration) -> Vec<(MavHeader, Msg)> {
+        let deadline = Instant::now() + for_;
+        let mut out = Vec::new();
+        while let Some(f) = p.next(deadline).await {
+            out.push(f);
+        }
+        out
+    }
+    // Like a real ArduPilot: no telemetry stream before SET_MESSAGE_INTERVAL.
+    let quiet = collect(&mut ap, Duration::from_millis(600)).await;
+    assert!(quiet.iter().any(|(_, m)| heartbeat(m).is_some()));
+    assert!(count_lpn(&quiet).is_empty());
+    let interval = [32.0, 100_000.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+    assert_eq!(
+        ap.command(1, C::MAV_CMD_SET_MESSAGE_INTERVAL, interval)
+            .await,
+        R::MAV_RESULT_ACCEPTED
+    );
+    let streamed = count_lpn(&collect(&mut ap, Duration::from_secs(1)).await);
+    // 1 s of real time = 5 s of simulation time at 10 Hz.
+    assert!(
+        (40..=60).contains(&streamed.len()),
+        "{} messages",
+        streamed.len()
+    );
+    assert!(
+        streamed.windows(2).all(|w| w[1].0 - w[0].0 == 100),
+        "100 ms of sim time apart"
+    );
+
+    // The GCS link has its own intervals: nothing streams there.
+    let mut gcs = Peer::to(gcs_addr).await;
+    let hb = apm::MavMessage::HEARTBEAT(apm::HEARTBEAT_DATA {
+        custom_mode: 0,
+        mavtype: apm::MavType::MAV_TYPE_GCS,
+        autopilot: apm::MavAutopilot::MAV_AUTOPILOT_INVALID,
+        base_mode: apm::MavModeFlag::empty(),
+        system_status: apm::MavState::MAV_STATE_ACTIVE,
+        mavlink_version: 3,
+    });
+    gcs.send(190, hb.into()).await;
+    gcs.wait(T, "autopilot heartbeat on the GCS link", |h, m| {
+        heartbeat(m).filter(|_| h.component_id == 1).map(|_| ())
+    })
+    .await;
+    assert!(count_lpn(&collect(&mut gcs, Duration::from_millis(500)).await).is_empty());
+    // REQUEST_MESSAGE answers once, on the link it came from.
+    assert_eq!(
+        gcs.command(
+            1,
+            C::MAV_CMD_REQUEST_MESSAGE,
+            [33.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+        )
+        .await,
+        R::MAV_RESULT_ACCEPTED
+    );
+    gcs.wait(T, "GLOBAL_POSITION_INT on the GCS link", |_, m| match m {
+        Msg::Std(apm::MavMessage::GLOBAL_POSITION_INT(_)) => Some(()),
+        _ => None,
+    })
+    .await;
+    let _ = stop.send(());
+    let report = timeout(T, task).await.unwrap().unwrap().unwrap();
+    assert_eq!(report.drops.total(), 0, "{}", report.drops);
+}
+
+/// An OS-chosen free UDP port on loopback (bound, read, released).
+fn free_port() -> u16 {
+    let s = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+    s.local_addr().unwrap().port()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn end_to_end_with_the_service() {
+    use radiovis::service::supervisor::Phase;
+    let (ap_port, sensors_port) = (free_port(), free_port());
+    let mut service_cfg = radiovis::config::Config::default();
+    service_cfg.links.autopilot = format!("udpin:127.0.0.1:{ap_port}");
+    service_cfg.links.sensors = Some(format!("udpin:127.0.0.1:{sensors_port}"));
+    service_cfg.autopilot.auto_start = true;
+    service_cfg.autopilot.kind = radiovis::config::AutopilotChoice::Ardupilot;
+    service_cfg.filter.particles = 1000;
+    service_cfg.service.status_period_s = 1.0;
+    service_cfg.validate("test").unwrap();
+
+    let mut sitl_cfg = SitlConfig {
+        speedup: 3.0,
+        ..SitlConfig::default()
+    };
+    sitl_cfg.links.autopilot_link = format!("udpout:127.0.0.1:{ap_port}");
+    sitl_cfg.links.sensors_link = format!("udpout:127.0.0.1:{sensors_port}");
+    sitl_cfg.links.gcs_link = String::new();
+
+    let (svc_stop, svc_rx) = oneshot::channel::<()>();
+    let (service_status_tx, mut service_status_rx) =
+        tokio::sync::watch::channel(radiovis::service::Status {
+            phase: Phase::WaitingForAutopilot,
+            frames: 0,
+            rf_only_steps: 0,
+            map_ne_m: None,
+            mean_ne_m: None,
+            first_detection_seq: None,
+            energy_used_m: 0.0,
+            counters: Default::default(),
+        });
+    let service = tokio::spawn(radiovis::service::run_with_status(
+        service_cfg,
+        radiovis::service::RunOptions::default(),
+        async move {
+            let _ = svc_rx.await;
+        },
+        service_status_tx,
+    ));
+    let sitl = start(sitl_cfg);
+
+    // The service flies GUIDED, arms, takes off and engages.
+    timeout(Duration::from_secs(8), async {
+        loop {
+            if service_status_rx.borrow().phase == Phase::Engaged {
+                break;
+            }
+            service_status_rx.changed().await.unwrap();
+        }
+    })
+    .await
+    .expect("the service engages");
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    let report = sitl.stop().await;
+    let _ = svc_stop.send(());
+    let status = timeout(T, service).await.unwrap().unwrap().unwrap();
+
+    eprintln!(
+        "service: {} frames, drops {}; SITL: {} frames in, drops {}",
+        status.frames,
+        status.counters.drops_line(),
+        report.frames_in,
+        report.drops
+    );
+    assert!(
+        status.frames > 5,
+        "the service processed camera frames: {status:?}"
+    );
+    use radiovis::mavlink::DropReason as D;
+    for reason in [
+        D::Malformed,
+        D::UnknownSource,
+        D::FutureTimestamp,
+        D::Reordered,
+        D::OutOfRange,
+        D::NotFinite,
+    ] {
+        assert_eq!(
+            status.counters.dropped(reason),
+            0,
+            "service dropped {reason:?}: {}",
+            status.counters.drops_line()
+        );
+    }
+    for reason in [
+        "malformed",
+        "not_finite",
+        "out_of_range",
+        "not_for_us",
+        "not_in_control",
+    ] {
+        assert_eq!(
+            report.drops.get(reason),
+            0,
+            "SITL dropped {reason}: {}",
+            report.drops
+        );
+    }
+    let v = report.vehicle.unwrap();
+    assert!(v.armed && v.custom_mode == 4, "{v:?}");
+    let last = report.frames.last().unwrap();
+    assert!(
+        last.uav_ned_m[2] < -8.0,
+        "airborne at the search altitude: {last:?}"
+    );
+    let moved = (last.uav_ned_m[0].powi(2) + last.uav_ned_m[1].powi(2)).sqrt();
+    assert!(
+        moved > 0.5,
+        "the vehicle moved under the service's setpoints: {last:?}"
+    );
+}
