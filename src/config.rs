@@ -63,6 +63,7 @@ pub struct LinksSection {
     /// The autopilot's link. Default "udpin:127.0.0.1:14550".
     pub autopilot: String,
     /// The radio receiver and camera detector link; absent: they share the autopilot link.
+    /// Default "udpin:127.0.0.1:14560" (ArduPilot drops radiovis ids, so they need their own).
     pub sensors: Option<String>,
     /// Optional GCS link that receives the service's status and estimates.
     pub gcs: Option<String>,
@@ -291,7 +292,7 @@ impl Default for LinksSection {
     fn default() -> Self {
         Self {
             autopilot: "udpin:127.0.0.1:14550".into(),
-            sensors: None,
+            sensors: Some("udpin:127.0.0.1:14560".into()),
             gcs: None,
         }
     }
