@@ -8,7 +8,8 @@ use std::path::Path;
 use anyhow::Context;
 use plotters::prelude::*;
 
-use crate::mc::{McRun, Summary};
+use crate::episode::EpisodeResult;
+use crate::mc::{McRun, RowResult, Summary};
 
 /// Write `summary.json`, `tests.csv` and the plots into `dir` (created if needed).
 pub fn write_all(run: &McRun, summary: &Summary, dir: &Path) -> anyhow::Result<Vec<String>> {
@@ -19,17 +20,7 @@ pub fn write_all(run: &McRun, summary: &Summary, dir: &Path) -> anyhow::Result<V
     write(dir, "tests.csv", &tests_csv(run), &mut written)?;
     for (i, scenario) in run.config.scenarios.iter().enumerate() {
         let rows: Vec<_> = run.rows.iter().filter(|r| r.row.scenario == i).collect();
-        let series: Vec<(String, Vec<f64>)> = rows
-            .iter()
-            .map(|r| {
-                let xs = r
-                    .episodes
-                    .iter()
-                    .filter_map(|e| e.t_d.map(|t| t as f64))
-                    .collect();
-                (r.row.label.clone(), xs)
-            })
-            .collect();
+        let series = row_series(&rows, |e| e.t_d.map(|t| t as f64));
         let name = format!("ecdf_t_d_{}.svg", scenario.name);
         ecdf_plot(
             &dir.join(&name),
@@ -44,13 +35,7 @@ pub fn write_all(run: &McRun, summary: &Summary, dir: &Path) -> anyhow::Result<V
         )?;
         written.push(name);
         if let Some(total) = scenario.energy_m {
-            let series: Vec<(String, Vec<f64>)> = rows
-                .iter()
-                .map(|r| {
-                    let xs = r.episodes.iter().map(|e| e.residual_energy_m).collect();
-                    (r.row.label.clone(), xs)
-                })
-                .collect();
+            let series = row_series(&rows, |e| Some(e.residual_energy_m));
             let name = format!("ecdf_energy_{}.svg", scenario.name);
             ecdf_plot(
                 &dir.join(&name),
@@ -82,6 +67,21 @@ pub fn write_all(run: &McRun, summary: &Summary, dir: &Path) -> anyhow::Result<V
         }
     }
     Ok(written)
+}
+
+/// One `(label, values)` series per row: `value` of each episode, skipping `None`s.
+fn row_series(
+    rows: &[&RowResult],
+    value: impl Fn(&EpisodeResult) -> Option<f64>,
+) -> Vec<(String, Vec<f64>)> {
+    rows.iter()
+        .map(|r| {
+            (
+                r.row.label.clone(),
+                r.episodes.iter().filter_map(&value).collect(),
+            )
+        })
+        .collect()
 }
 
 fn write(dir: &Path, name: &str, text: &str, written: &mut Vec<String>) -> anyhow::Result<()> {
