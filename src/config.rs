@@ -4,7 +4,7 @@
 use std::fmt;
 use std::path::{Path, PathBuf};
 
-use nalgebra::{Matrix2, Vector2};
+use nalgebra::Vector2;
 use serde::{Deserialize, Serialize};
 
 use crate::controller::{ConstraintMode, ControllerConfig, Gradient};
@@ -404,10 +404,6 @@ impl fmt::Display for ConfigError {
 
 impl std::error::Error for ConfigError {}
 
-fn matrix(m: [[f64; 2]; 2]) -> Matrix2<f64> {
-    Matrix2::new(m[0][0], m[0][1], m[1][0], m[1][1])
-}
-
 impl Config {
     /// Read, parse and validate a TOML file.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
@@ -586,7 +582,7 @@ impl Config {
             ("filter.prior", f.prior_cov_m2, f.prior_mean_m),
             ("filter.process", f.process_cov_m2, f.process_mean_m),
         ] {
-            if let Err(e) = Gaussian2::new(Vector2::from(mean), matrix(cov)) {
+            if let Err(e) = Gaussian2::from_rows(Vector2::from(mean), cov) {
                 need(false, format!("{name}: {e}"));
             }
         }
@@ -666,9 +662,8 @@ impl Config {
     pub fn filter_models(&self) -> (Gaussian2, Gaussian2) {
         let f = &self.filter;
         (
-            Gaussian2::new(Vector2::from(f.prior_mean_m), matrix(f.prior_cov_m2))
-                .expect("validated"),
-            Gaussian2::new(Vector2::from(f.process_mean_m), matrix(f.process_cov_m2))
+            Gaussian2::from_rows(Vector2::from(f.prior_mean_m), f.prior_cov_m2).expect("validated"),
+            Gaussian2::from_rows(Vector2::from(f.process_mean_m), f.process_cov_m2)
                 .expect("validated"),
         )
     }

@@ -1,7 +1,7 @@
 //! One Monte Carlo episode (DESIGN §6): the frame loop that couples the truth, the sensors,
 //! the particle filter and the controller for one strategy in one world.
 
-use crate::experiment::{matrix, EpisodeEnd, EstimateKind, ExperimentConfig, Scenario, Strategy};
+use crate::experiment::{EpisodeEnd, EstimateKind, ExperimentConfig, Scenario, Strategy};
 use crate::world::{stream_rng, Stream, World};
 use nalgebra::{Vector2, Vector3};
 use radiovis::controller::{ControlOutput, Controller};
@@ -78,11 +78,11 @@ pub fn run_episode(
     let visual_mode = cfg.visual_mode(scenario);
     let mut filter_rng = stream_rng(cfg.seed, world.test, Stream::Filter);
     let mut control_rng = stream_rng(cfg.seed, world.test, Stream::Controller);
-    let prior = Gaussian2::new(world.prior_mean_ne_m, matrix(cfg.world.prior_cov_m2))
+    let prior = Gaussian2::from_rows(world.prior_mean_ne_m, cfg.world.prior_cov_m2)
         .expect("validated prior");
-    let process = Gaussian2::new(
+    let process = Gaussian2::from_rows(
         Vector2::from(cfg.filter.process_mean_m),
-        matrix(cfg.filter.process_cov_m2),
+        cfg.filter.process_cov_m2,
     )
     .expect("validated process model");
     let mut filter = ParticleFilter::new(cfg.filter.core(), prior, process, &mut filter_rng)

@@ -4,7 +4,7 @@
 use std::fmt;
 use std::path::Path;
 
-use nalgebra::{Matrix2, Vector2};
+use nalgebra::Vector2;
 use radiovis::controller::ControllerConfig;
 use radiovis::estimator::{FilterConfig, VisualMode};
 use radiovis::models::{DetectionModel, Gaussian2, PathLoss, RadioModel};
@@ -352,7 +352,7 @@ impl ExperimentConfig {
             ("world.prior_cov_m2", w.prior_cov_m2),
             ("filter.process_cov_m2", self.filter.process_cov_m2),
         ] {
-            if let Err(e) = Gaussian2::new(Vector2::zeros(), matrix(m)) {
+            if let Err(e) = Gaussian2::from_rows(Vector2::zeros(), m) {
                 need(false, format!("{name}: {e}"));
             }
         }
@@ -529,11 +529,6 @@ fn merge(base: &mut toml::Value, over: toml::Value) {
         }
         (slot, v) => *slot = v,
     }
-}
-
-/// A row-major `[[a, b], [c, d]]` as a matrix.
-pub fn matrix(m: [[f64; 2]; 2]) -> Matrix2<f64> {
-    Matrix2::new(m[0][0], m[0][1], m[1][0], m[1][1])
 }
 
 #[cfg(test)]

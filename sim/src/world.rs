@@ -8,7 +8,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 
-use crate::experiment::{matrix, ExperimentConfig};
+use crate::experiment::ExperimentConfig;
 use radiovis::models::Gaussian2;
 
 /// Independent random streams of one test.
@@ -89,11 +89,8 @@ impl World {
         let exponent_hat = truth.path_loss.exponent + cal * normal(&mut setup);
         let sigma_hat_db = (truth.sigma_db + cal * normal(&mut setup)).abs();
 
-        let step = Gaussian2::new(
-            Vector2::from(w.target_drift_m),
-            matrix(w.target_step_cov_m2),
-        )
-        .expect("validated covariance");
+        let step = Gaussian2::from_rows(Vector2::from(w.target_drift_m), w.target_step_cov_m2)
+            .expect("validated covariance");
         let mut target_rng = stream_rng(cfg.seed, test, Stream::Target);
         let mut p = target_start;
         let target_ne_m = (0..frames)

@@ -52,6 +52,12 @@ impl Gaussian2 {
         Ok(Self { mean, cov, chol })
     }
 
+    /// `N(mean, cov)` from the row-major `[[a, b], [c, d]]` form the configuration files use.
+    pub fn from_rows(mean: Vector2<f64>, cov_rows: [[f64; 2]; 2]) -> Result<Self, ModelError> {
+        let [[a, b], [c, d]] = cov_rows;
+        Self::new(mean, Matrix2::new(a, b, c, d))
+    }
+
     /// Isotropic `N(mean, sigma^2 I)`.
     pub fn isotropic(mean: Vector2<f64>, sigma: f64) -> Result<Self, ModelError> {
         Self::new(mean, Matrix2::identity() * (sigma * sigma))

@@ -6,7 +6,7 @@
 use std::fmt;
 use std::path::{Path, PathBuf};
 
-use nalgebra::{Matrix2, Vector2};
+use nalgebra::Vector2;
 use radiovis::mavlink::link::Endpoint;
 use radiovis::models::{Camera, DetectionModel, Gaussian2, PathLoss, RadioModel};
 use serde::{Deserialize, Serialize};
@@ -448,10 +448,6 @@ impl fmt::Display for SitlConfigError {
 
 impl std::error::Error for SitlConfigError {}
 
-fn matrix(m: [[f64; 2]; 2]) -> Matrix2<f64> {
-    Matrix2::new(m[0][0], m[0][1], m[1][0], m[1][1])
-}
-
 impl SitlConfig {
     /// Read, parse and validate a TOML file.
     pub fn load(path: impl AsRef<Path>) -> Result<Self, SitlConfigError> {
@@ -632,10 +628,8 @@ impl SitlConfig {
                 w.target_start_ne_m
             ),
         );
-        if let Err(e) = Gaussian2::new(
-            Vector2::from(w.target_drift_m),
-            matrix(w.target_step_cov_m2),
-        ) {
+        if let Err(e) = Gaussian2::from_rows(Vector2::from(w.target_drift_m), w.target_step_cov_m2)
+        {
             need(
                 false,
                 format!("world.target_drift_m/target_step_cov_m2: {e}"),
@@ -771,9 +765,9 @@ impl SitlConfig {
 
     /// The target's step distribution (validated).
     pub fn target_step(&self) -> Gaussian2 {
-        Gaussian2::new(
+        Gaussian2::from_rows(
             Vector2::from(self.world.target_drift_m),
-            matrix(self.world.target_step_cov_m2),
+            self.world.target_step_cov_m2,
         )
         .expect("validated target step")
     }
