@@ -2,7 +2,7 @@
 //! the particle filter and the controller for one strategy in one world.
 
 use crate::experiment::{EpisodeEnd, EstimateKind, ExperimentConfig, Scenario, Strategy};
-use crate::world::{stream_rng, Stream, World};
+use crate::world::{estimator_rngs, World};
 use nalgebra::{Vector2, Vector3};
 use radiovis::controller::{ControlOutput, Controller};
 use radiovis::estimator::{
@@ -60,6 +60,19 @@ pub fn run_episode(
     scenario: &Scenario,
     strategy: &Strategy,
     world: &World,
+    observe: impl FnMut(&FrameRecord, &ParticleFilter),
+) -> EpisodeResult {
+    run_episode_replica(cfg, scenario, strategy, world, 0, observe)
+}
+
+/// [`run_episode`] with the estimator draws of `replica` ([`estimator_rngs`]; 0 is the Monte
+/// Carlo's own).
+pub fn run_episode_replica(
+    cfg: &ExperimentConfig,
+    scenario: &Scenario,
+    strategy: &Strategy,
+    world: &World,
+    replica: u64,
     mut observe: impl FnMut(&FrameRecord, &ParticleFilter),
 ) -> EpisodeResult {
     let h = cfg.world.altitude_m;
@@ -76,8 +89,7 @@ pub fn run_episode(
         d0_m: truth.path_loss.d0_m,
     };
     let visual_mode = cfg.visual_mode(scenario);
-    let mut filter_rng = stream_rng(cfg.seed, world.test, Stream::Filter);
-    let mut control_rng = stream_rng(cfg.seed, world.test, Stream::Controller);
+    let (mut filter_rng, mut control_rng) = estimator_rngs(cfg.seed, world.test, replica);
     let prior = Gaussian2::from_rows(world.prior_mean_ne_m, cfg.world.prior_cov_m2)
         .expect("validated prior");
     let process = Gaussian2::from_rows(

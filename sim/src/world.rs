@@ -41,6 +41,19 @@ pub fn stream_rng(seed: u64, test: u64, stream: Stream) -> ChaCha8Rng {
     rng
 }
 
+/// The filter's and the controller's generators for test `test`: replica 0 is the Monte
+/// Carlo's own ([`Stream::Filter`], [`Stream::Controller`]); replica `k > 0` uses stream ids
+/// shifted by `16 k`, so the same world can be re-flown with independent estimator draws (to
+/// see how much of an outcome is the world and how much the filter's luck).
+pub fn estimator_rngs(seed: u64, test: u64, replica: u64) -> (ChaCha8Rng, ChaCha8Rng) {
+    let shifted = |s: Stream| {
+        let mut rng = stream_rng(seed, test, s);
+        rng.set_stream(s as u64 + 16 * replica);
+        rng
+    };
+    (shifted(Stream::Filter), shifted(Stream::Controller))
+}
+
 /// One test's world.
 #[derive(Debug, Clone)]
 pub struct World {
@@ -48,6 +61,8 @@ pub struct World {
     pub test: u64,
     /// UAV start (camera at nadir), metres NED.
     pub uav_start_ne_m: Vector2<f64>,
+    /// Target position before frame 0's move.
+    pub target_start_ne_m: Vector2<f64>,
     /// Target position at each frame, after its move (frame 0 included).
     pub target_ne_m: Vec<Vector2<f64>>,
     /// Prior mean `mu_0`.
@@ -91,28 +106,25 @@ impl World {
 
         let step = Gaussian2::from_rows(Vector2::from(w.target_drift_m), w.target_step_cov_m2)
             .expect("validated covariance");
-        let mut target_rng = stream_rng(cfg.seed, test, Stream::Target);
-        let mut p = target_start;
-        let target_ne_m = (0..frames)
-            .map(|_| {
-                p += step.sample(&mut target_rng);
-                p
-            })
-            .collect();
-
         let receivers = cfg.max_receivers();
-        let mut radio_rng = stream_rng(cfg.seed, test, Stream::RadioNoise);
-        let radio_noise = (0..frames * receivers)
-            .map(|_| normal(&mut radio_rng))
-            .collect();
-        let mut det_rng = stream_rng(cfg.seed, test, Stream::Detector);
-        let detect_u = (0..frames).map(|_| det_rng.random::<f64>()).collect();
-        let pixel_noise = (0..frames)
-            .map(|_| Vector2::new(normal(&mut det_rng), normal(&mut det_rng)))
-            .collect();
+        let mut draws = FrameDraws::new(cfg.seed, test, step, receivers);
+        let mut p = target_start;
+        let mut target_ne_m = Vec::with_capacity(frames);
+        let mut radio_noise = Vec::with_capacity(frames * receivers);
+        let mut detect_u = Vec::with_capacity(frames);
+        let mut pixel_noise = Vec::with_capacity(frames);
+        for _ in 0..frames {
+            let d = draws.next_frame();
+            p += d.target_step_m;
+            target_ne_m.push(p);
+            radio_noise.extend_from_slice(d.radio_noise);
+            detect_u.push(d.detect_u);
+            pixel_noise.push(d.pixel_noise);
+        }
         Self {
             test,
             uav_start_ne_m,
+            target_start_ne_m: target_start,
             target_ne_m,
             prior_mean_ne_m,
             focal_m,
@@ -129,6 +141,65 @@ impl World {
     /// RSSI noise draws of frame `t` (one per receiver).
     pub fn radio_noise_at(&self, t: usize) -> &[f64] {
         &self.radio_noise[t * self.receivers..(t + 1) * self.receivers]
+    }
+}
+
+/// The per-frame draws of one test, in frame order: the target's step (stream Target), one
+/// standard-normal RSSI noise per receiver (RadioNoise; drawn every frame, used on RF frames),
+/// the detection uniform and two standard-normal pixel noises (Detector). The Monte Carlo's
+/// [`World`] and the SITL's truth both draw through this, so a SITL run with `(seed, test)`
+/// flies in the Monte Carlo's world `(seed, test)`.
+#[derive(Debug, Clone)]
+pub struct FrameDraws {
+    step: Gaussian2,
+    target: ChaCha8Rng,
+    radio: ChaCha8Rng,
+    detector: ChaCha8Rng,
+    noise: Vec<f64>,
+}
+
+/// What one frame draws.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FrameDraw<'a> {
+    /// The target's move `q ~ N(mu_q, Sigma_q)`, metres.
+    pub target_step_m: Vector2<f64>,
+    /// Standard-normal RSSI noise, one per receiver.
+    pub radio_noise: &'a [f64],
+    /// Uniform in [0, 1): detected iff in the field of view and `detect_u < Upsilon`.
+    pub detect_u: f64,
+    /// Standard-normal pixel noise `(u, v)`.
+    pub pixel_noise: Vector2<f64>,
+}
+
+impl FrameDraws {
+    /// The streams of test `test` under master seed `seed`, before frame 0.
+    pub fn new(seed: u64, test: u64, step: Gaussian2, receivers: usize) -> Self {
+        Self {
+            step,
+            target: stream_rng(seed, test, Stream::Target),
+            radio: stream_rng(seed, test, Stream::RadioNoise),
+            detector: stream_rng(seed, test, Stream::Detector),
+            noise: vec![0.0; receivers],
+        }
+    }
+
+    /// The next frame's draws.
+    pub fn next_frame(&mut self) -> FrameDraw<'_> {
+        let target_step_m = self.step.sample(&mut self.target);
+        for n in &mut self.noise {
+            *n = StandardNormal.sample(&mut self.radio);
+        }
+        let detect_u = self.detector.random::<f64>();
+        let pixel_noise = Vector2::new(
+            StandardNormal.sample(&mut self.detector),
+            StandardNormal.sample(&mut self.detector),
+        );
+        FrameDraw {
+            target_step_m,
+            radio_noise: &self.noise,
+            detect_u,
+            pixel_noise,
+        }
     }
 }
 

@@ -3,21 +3,17 @@
 //! RSSI every `T_RF` frames from the true 3D distance ([`RadioModel::rssi_with_noise`]), and
 //! one detector output per frame: detected iff the target is in the field of view of the
 //! camera as it is now (vehicle position + gimbal attitude, [`CameraView`]) and `u < Upsilon`
-//! ([`DetectionModel`]). Random draws come from the seeded streams of
-//! [`crate::world::stream_rng`] (test 0): Target, RadioNoise, Detector.
+//! ([`DetectionModel`]). Random draws come from [`FrameDraws`] of `(seed, world.test)`, the
+//! same per-frame draws as the Monte Carlo's world of that test.
 
 use std::io::Write;
 
-use nalgebra::{UnitQuaternion, Vector2, Vector3};
-use rand::Rng;
-use rand_chacha::ChaCha8Rng;
-use rand_distr::{Distribution, StandardNormal};
-
 use super::config::SitlConfig;
-use crate::world::{stream_rng, Stream};
+use crate::world::FrameDraws;
+use nalgebra::{UnitQuaternion, Vector2, Vector3};
 use radiovis::mavlink::decode::RSSI_RANGE_DBM;
 use radiovis::mavlink::gimbal_q_to_pan_tilt;
-use radiovis::models::{Camera, CameraView, DetectionModel, Gaussian2, RadioModel};
+use radiovis::models::{Camera, CameraView, DetectionModel, RadioModel};
 
 /// One row of ground truth per camera frame.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -97,35 +93,28 @@ pub struct FrameTruth {
 /// The target, the radio and the detector.
 #[derive(Debug, Clone)]
 pub struct Truth {
-    step: Gaussian2,
+    draws: FrameDraws,
     target_ne_m: Vector2<f64>,
     radio: RadioModel,
     rf_period_frames: u32,
-    receivers: usize,
     camera: Camera,
     detection: DetectionModel,
     pixel_sigma_px: f64,
-    target_rng: ChaCha8Rng,
-    radio_rng: ChaCha8Rng,
-    detector_rng: ChaCha8Rng,
     next_seq: u32,
 }
 
 impl Truth {
     /// The world of `cfg` before frame 0.
     pub fn new(cfg: &SitlConfig) -> Self {
+        let receivers = usize::from(cfg.radio.receivers);
         Self {
-            step: cfg.target_step(),
+            draws: FrameDraws::new(cfg.seed, cfg.world.test, cfg.target_step(), receivers),
             target_ne_m: Vector2::from(cfg.world.target_start_ne_m),
             radio: cfg.radio_model(),
             rf_period_frames: cfg.radio.rf_period_frames,
-            receivers: usize::from(cfg.radio.receivers),
             camera: cfg.camera_model(),
             detection: cfg.detection,
             pixel_sigma_px: cfg.camera.pixel_sigma_px,
-            target_rng: stream_rng(cfg.seed, 0, Stream::Target),
-            radio_rng: stream_rng(cfg.seed, 0, Stream::RadioNoise),
-            detector_rng: stream_rng(cfg.seed, 0, Stream::Detector),
             next_seq: 0,
         }
     }
@@ -155,17 +144,14 @@ impl Truth {
         let seq = self.next_seq;
         self.next_seq = self.next_seq.wrapping_add(1);
         // Target first (frame 0 included), as in the Monte Carlo loop.
-        self.target_ne_m += self.step.sample(&mut self.target_rng);
+        let draw = self.draws.next_frame();
+        self.target_ne_m += draw.target_step_m;
         let target = self.target_ne_m;
 
-        // Radio: one standard-normal draw per receiver every frame (the stream stays aligned
-        // with the Monte Carlo world's `frames x receivers` draws); used on RF frames.
+        // Radio: one standard-normal draw per receiver every frame; used on RF frames.
         let d_m = (Vector3::new(target.x, target.y, 0.0) - c_ned_m).norm();
-        let noise: Vec<f64> = (0..self.receivers)
-            .map(|_| StandardNormal.sample(&mut self.radio_rng))
-            .collect();
         let rssi_dbm: Vec<f64> = if seq % self.rf_period_frames == 0 {
-            noise
+            draw.radio_noise
                 .iter()
                 .map(|&n| {
                     self.radio
@@ -178,11 +164,7 @@ impl Truth {
         };
 
         // Camera: Bernoulli(Upsilon) inside the field of view of the current view.
-        let u: f64 = self.detector_rng.random();
-        let n_px = Vector2::new(
-            StandardNormal.sample(&mut self.detector_rng),
-            StandardNormal.sample(&mut self.detector_rng),
-        );
+        let (u, n_px) = (draw.detect_u, draw.pixel_noise);
         let view = CameraView::from_gimbal_attitude(self.camera, c_ned_m, &q_earth);
         let px = view.project_ground(&target);
         let in_fov = px.is_some_and(|p| self.camera.contains_px(p.x, p.y));
