@@ -47,6 +47,10 @@ pub struct SitlConfig {
     pub seed: u64,
     /// Stop after this much simulation time, seconds (> 0); absent: run until shutdown.
     pub max_sim_s: Option<f64>,
+    /// Stop after this many camera frames (>= 1); absent: no limit.
+    pub max_frames: Option<u32>,
+    /// Stop after the first camera frame in which the target is detected. Default false.
+    pub stop_on_detection: bool,
     /// Ground-truth CSV, one row per camera frame; absent: kept in memory only.
     pub truth_path: Option<PathBuf>,
     /// Rate of the vehicle and gimbal integration, Hz of simulation time (10..=1000).
@@ -182,6 +186,13 @@ pub struct WorldSection {
     pub target_drift_m: [f64; 2],
     /// Step covariance `Sigma_q`, m^2. Default 0.2^2 I.
     pub target_step_cov_m2: [[f64; 2]; 2],
+    /// Test index of the random streams: with `seed`, the SITL's target path, RSSI noise and
+    /// detection draws are those of the Monte Carlo's world `(seed, test)`. Default 0.
+    pub test: u64,
+    /// Hold the world until the vehicle first climbs to this altitude above home (metres, must
+    /// be positive): no camera frames, RSSI or target motion before, so frame 0 is taken at the
+    /// search altitude as in the Monte Carlo. Absent: frames from simulation time 0.
+    pub start_altitude_m: Option<f64>,
 }
 
 /// Radio truth `z = kappa - 10 n log10(d / d0) + N(0, sigma^2)` and the receiver.
@@ -282,6 +293,8 @@ impl Default for SitlConfig {
             speedup: 1.0,
             seed: 1,
             max_sim_s: None,
+            max_frames: None,
+            stop_on_detection: false,
             truth_path: None,
             physics_rate_hz: 50.0,
             stream_defaults: true,
@@ -371,6 +384,8 @@ impl Default for WorldSection {
             target_start_ne_m: [15.0, 15.0],
             target_drift_m: [1.0, 1.0],
             target_step_cov_m2: [[0.04, 0.0], [0.0, 0.04]],
+            test: 0,
+            start_altitude_m: None,
         }
     }
 }
@@ -494,6 +509,12 @@ impl SitlConfig {
             need(
                 pos(m),
                 format!("max_sim_s = {m}: must be > 0 (omit it for no limit)"),
+            );
+        }
+        if let Some(m) = self.max_frames {
+            need(
+                m >= 1,
+                format!("max_frames = {m}: must be >= 1 (omit it for no limit)"),
             );
         }
         need(
@@ -628,6 +649,12 @@ impl SitlConfig {
                 w.target_start_ne_m
             ),
         );
+        if let Some(a) = w.start_altitude_m {
+            need(
+                a > 0.0 && a.is_finite(),
+                format!("world.start_altitude_m = {a}: must be > 0"),
+            );
+        }
         if let Err(e) = Gaussian2::from_rows(Vector2::from(w.target_drift_m), w.target_step_cov_m2)
         {
             need(

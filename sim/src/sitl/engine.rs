@@ -25,6 +25,8 @@ pub const DROP_UNSUPPORTED: &str = "unsupported";
 /// Drop reason: a gimbal command from someone who is not the primary gimbal controller.
 pub const DROP_NOT_IN_CONTROL: &str = "not_in_control";
 
+/// The world starts when the vehicle is this close below `world.start_altitude_m`.
+const START_ALTITUDE_TOLERANCE_M: f64 = 0.1;
 const ID_HEARTBEAT: u32 = 0;
 const ID_ATTITUDE: u32 = 30;
 const ID_LOCAL_POSITION_NED: u32 = 32;
@@ -127,7 +129,11 @@ pub struct Engine {
     primary: Option<Source>,
     secondary: Option<Source>,
     truth: Truth,
-    next_frame_us: u64,
+    /// The next camera frame's time; `None` until the world starts (`world.start_altitude_m`).
+    next_frame_us: Option<u64>,
+    start_altitude_m: Option<f64>,
+    max_frames: Option<u32>,
+    stop_on_detection: bool,
     ports: [PortState; 3],
     sensors_port: Port,
     /// Frames to send, in order.
@@ -243,7 +249,10 @@ impl Engine {
             primary: None,
             secondary: None,
             truth: Truth::new(cfg),
-            next_frame_us: 0,
+            next_frame_us: cfg.world.start_altitude_m.is_none().then_some(0),
+            start_altitude_m: cfg.world.start_altitude_m,
+            max_frames: cfg.max_frames,
+            stop_on_detection: cfg.stop_on_detection,
             ports,
             sensors_port,
             outbox: Vec::new(),
@@ -265,6 +274,11 @@ impl Engine {
     /// `max_sim_s` was reached.
     pub fn finished(&self) -> bool {
         self.finished
+    }
+
+    /// Ground truth of the camera frames so far.
+    pub fn rows(&self) -> &[TruthRow] {
+        &self.rows
     }
 
     fn header(&self, component: u8) -> MavHeader {
@@ -388,11 +402,29 @@ impl Engine {
                 }
             }
         }
-        // Camera frames (and RSSI every T_RF of them).
-        while self.next_frame_us <= t {
-            let at = self.next_frame_us;
+        // Camera frames (and RSSI every T_RF of them), once the world has started.
+        if self.next_frame_us.is_none() {
+            let (c, _) = self.vehicle_pose();
+            if self
+                .start_altitude_m
+                .is_some_and(|a| -c.z >= a - START_ALTITUDE_TOLERANCE_M)
+            {
+                info!(
+                    sim_time_s = t as f64 * 1e-6,
+                    "world started at the search altitude"
+                );
+                self.next_frame_us = Some(t);
+            }
+        }
+        while let Some(at) = self.next_frame_us.filter(|&at| at <= t && !self.finished) {
             self.frame(at);
-            self.next_frame_us += self.frame_period_us;
+            self.next_frame_us = Some(at + self.frame_period_us);
+            let frames = self.truth.next_seq();
+            if self.max_frames.is_some_and(|m| frames >= m)
+                || (self.stop_on_detection && self.first_detection.is_some())
+            {
+                self.finished = true;
+            }
         }
         // External autopilot: ask for its pose streams until they flow.
         if self.vehicle.is_none() {
@@ -449,7 +481,8 @@ impl Engine {
             }
             self.push(port, self.gimbal_comp, gimbal_hb);
         }
-        if port == self.sensors_port {
+        // The sensors' own link, and the GCS (as a router would forward them).
+        if port == self.sensors_port || port == Port::Gcs {
             let radio = m::heartbeat(
                 T::MAV_TYPE_GENERIC,
                 A::MAV_AUTOPILOT_INVALID,

@@ -61,6 +61,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 use radiovis::mavlink::link::{Endpoint, Link, LinkError, LinkOptions, Received};
+use tokio::sync::watch;
 use tokio::time::MissedTickBehavior;
 use tracing::{debug, info, warn};
 
@@ -191,6 +192,7 @@ impl Ports {
 pub struct Sitl {
     cfg: SitlConfig,
     ports: Ports,
+    truth: watch::Sender<Option<TruthRow>>,
 }
 
 async fn open(spec: &str) -> anyhow::Result<Link> {
@@ -233,7 +235,14 @@ impl Sitl {
                 sensors,
                 gcs,
             },
+            truth: watch::channel(None).0,
         })
+    }
+
+    /// The ground truth of the latest camera frame, live (for progress displays; the whole
+    /// record is in the [`SitlReport`]).
+    pub fn subscribe_truth(&self) -> watch::Receiver<Option<TruthRow>> {
+        self.truth.subscribe()
     }
 
     /// The local socket addresses.
@@ -247,7 +256,11 @@ impl Sitl {
 
     /// Run until `shutdown` completes or `max_sim_s` of simulation time has passed.
     pub async fn run(self, shutdown: impl Future<Output = ()>) -> anyhow::Result<SitlReport> {
-        let Sitl { cfg, mut ports } = self;
+        let Sitl {
+            cfg,
+            mut ports,
+            truth,
+        } = self;
         let csv = match &cfg.truth_path {
             Some(p) => Some(
                 TruthCsv::create(p)
@@ -277,6 +290,7 @@ impl Sitl {
         );
         let mut frames_out = 0u64;
         let mut send_errors = 0u64;
+        let mut frames_published = 0;
         tokio::pin!(shutdown);
         loop {
             let received = tokio::select! {
@@ -304,6 +318,10 @@ impl Sitl {
                         tokio::time::sleep(Duration::from_millis(10)).await;
                     }
                 }
+            }
+            if engine.rows().len() != frames_published {
+                frames_published = engine.rows().len();
+                truth.send_replace(engine.rows().last().copied());
             }
             for out in engine.outbox.drain(..) {
                 let Some(link) = ports.get(out.port) else {
@@ -385,5 +403,6 @@ pub fn init_tracing(default_filter: &str) {
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .try_init();
 }
