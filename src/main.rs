@@ -86,6 +86,8 @@ fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_target(false)
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     let runtime = match tokio::runtime::Builder::new_multi_thread()
         .enable_all()
@@ -99,7 +101,18 @@ fn main() -> ExitCode {
     };
     let opts = RunOptions { tlog: cli.tlog };
     match runtime.block_on(service::run(cfg, opts, shutdown_signal())) {
-        Ok(_) => ExitCode::SUCCESS,
+        Ok(status) => {
+            tracing::info!(
+                phase = status.phase.name(),
+                frames = status.frames,
+                rf_only_steps = status.rf_only_steps,
+                first_detection = ?status.first_detection_seq,
+                energy_used_m = status.energy_used_m,
+                dropped = %status.counters.drops_line(),
+                "radiovis stopped"
+            );
+            ExitCode::SUCCESS
+        }
         Err(e) => {
             eprintln!("radiovis: {e:#}");
             ExitCode::FAILURE

@@ -972,16 +972,7 @@ async fn end_to_end_with_the_service() {
 
     let (svc_stop, svc_rx) = oneshot::channel::<()>();
     let (service_status_tx, mut service_status_rx) =
-        tokio::sync::watch::channel(radiovis::service::Status {
-            phase: Phase::WaitingForAutopilot,
-            frames: 0,
-            rf_only_steps: 0,
-            map_ne_m: None,
-            mean_ne_m: None,
-            first_detection_seq: None,
-            energy_used_m: 0.0,
-            counters: Default::default(),
-        });
+        tokio::sync::watch::channel(radiovis::service::Status::initial());
     let service = tokio::spawn(radiovis::service::run_with_status(
         service_cfg,
         radiovis::service::RunOptions::default(),

@@ -22,6 +22,7 @@ pub mod tracker;
 
 use std::future::Future;
 use std::path::PathBuf;
+use std::sync::Arc;
 use std::time::Duration;
 
 use nalgebra::{UnitQuaternion, Vector3};
@@ -59,12 +60,49 @@ pub struct Status {
     pub map_ne_m: Option<[f64; 2]>,
     /// Latest mean estimate, north/east metres.
     pub mean_ne_m: Option<[f64; 2]>,
+    /// Latest belief covariance `[nn, ne, ee]`, m^2.
+    pub cov_m2: Option<[f64; 3]>,
+    /// frame_seq of the last camera frame processed.
+    pub last_frame_seq: Option<u32>,
     /// frame_seq of the first detection.
     pub first_detection_seq: Option<u32>,
     /// Energy used under control, metres.
     pub energy_used_m: f64,
+    /// Filter re-initialisations from the prior (every weight vanished).
+    pub reinitialisations: u64,
+    /// Up to [`STATUS_PARTICLES`] particles (north, east) of the latest belief, evenly strided
+    /// through the filter's arrays: a picture of the cloud for plots and ground stations.
+    pub particles_ne_m: Arc<[[f64; 2]]>,
     /// Counters.
     pub counters: CounterSnapshot,
+}
+
+/// Particles carried in [`Status::particles_ne_m`] at most.
+pub const STATUS_PARTICLES: usize = 256;
+
+impl Status {
+    /// The status before anything happened.
+    pub fn initial() -> Self {
+        Self {
+            phase: Phase::WaitingForAutopilot,
+            frames: 0,
+            rf_only_steps: 0,
+            map_ne_m: None,
+            mean_ne_m: None,
+            cov_m2: None,
+            last_frame_seq: None,
+            first_detection_seq: None,
+            energy_used_m: 0.0,
+            reinitialisations: 0,
+            particles_ne_m: Arc::from(Vec::new()),
+            counters: CounterSnapshot::default(),
+        }
+    }
+
+    /// Belief spread `sqrt(trace cov)`, metres.
+    pub fn spread_m(&self) -> Option<f64> {
+        self.cov_m2.map(|c| (c[0] + c[2]).max(0.0).sqrt())
+    }
 }
 
 /// Run the service until `shutdown` completes. Every problem in `cfg` must have been found by
@@ -74,21 +112,8 @@ pub async fn run(
     opts: RunOptions,
     shutdown: impl Future<Output = ()>,
 ) -> anyhow::Result<Status> {
-    let (status_tx, _status_rx) = watch::channel(initial_status());
+    let (status_tx, _status_rx) = watch::channel(Status::initial());
     run_with_status(cfg, opts, shutdown, status_tx).await
-}
-
-fn initial_status() -> Status {
-    Status {
-        phase: Phase::WaitingForAutopilot,
-        frames: 0,
-        rf_only_steps: 0,
-        map_ne_m: None,
-        mean_ne_m: None,
-        first_detection_seq: None,
-        energy_used_m: 0.0,
-        counters: CounterSnapshot::default(),
-    }
 }
 
 /// [`run`], publishing the latest [`Status`] on `status` (tests and embedding applications
@@ -181,6 +206,7 @@ struct Core {
     camera_warned: bool,
     frames: u64,
     rf_only_steps: u64,
+    last_frame_seq: Option<u32>,
     last_heartbeat_us: Option<u64>,
     next_setpoint_us: u64,
     next_gimbal_us: u64,
@@ -252,6 +278,7 @@ impl Core {
             camera_warned: false,
             frames: 0,
             rf_only_steps: 0,
+            last_frame_seq: None,
             last_heartbeat_us: None,
             next_setpoint_us: 0,
             next_gimbal_us: 0,
@@ -294,7 +321,10 @@ impl Core {
             }
         }
         if verdict == Verdict::AutopilotRebooted {
-            warn!("autopilot rebooted (boot time went back): resetting vehicle state");
+            warn!(
+                "autopilot clock restarted (boot time went back, or jumped ahead and stayed): \
+                 resetting vehicle state"
+            );
             self.supervisor.autopilot_rebooted();
             self.tracker.reset_vehicle();
             self.intervals_requested = false;
@@ -401,6 +431,7 @@ impl Core {
         };
         if camera_frame {
             self.frames += 1;
+            self.last_frame_seq = frame_seq.or(self.last_frame_seq);
         } else {
             self.rf_only_steps += 1;
         }
@@ -672,6 +703,17 @@ impl Core {
         self.notice(MAV_SEVERITY_NOTICE, "radiovis: shutting down, holding");
     }
 
+    fn particle_sample(&self) -> Arc<[[f64; 2]]> {
+        let (north, east) = self.tracker.filter().particles();
+        let stride = north.len().div_ceil(STATUS_PARTICLES).max(1);
+        north
+            .iter()
+            .zip(east)
+            .step_by(stride)
+            .map(|(&n, &e)| [n, e])
+            .collect()
+    }
+
     fn publish(&self) -> Status {
         let last = self.tracker.last();
         let s = Status {
@@ -680,8 +722,15 @@ impl Core {
             rf_only_steps: self.rf_only_steps,
             map_ne_m: last.map(|o| [o.estimate.map_ne_m.x, o.estimate.map_ne_m.y]),
             mean_ne_m: last.map(|o| [o.estimate.mean_ne_m.x, o.estimate.mean_ne_m.y]),
+            cov_m2: last.map(|o| {
+                let c = &o.estimate.cov_m2;
+                [c[(0, 0)], c[(0, 1)], c[(1, 1)]]
+            }),
+            last_frame_seq: self.last_frame_seq,
             first_detection_seq: self.tracker.first_detection_seq(),
             energy_used_m: self.tracker.energy().used_m(),
+            reinitialisations: self.tracker.filter().stats().reinitialisations,
+            particles_ne_m: self.particle_sample(),
             counters: self.counters.snapshot(),
         };
         self.status.send_replace(s.clone());

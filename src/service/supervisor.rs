@@ -94,6 +94,8 @@ enum StartStep {
     Prime,
     SetMode,
     Arm,
+    /// PX4: the ARM command was accepted; wait for a HEARTBEAT that says armed.
+    ArmConfirm,
     Takeoff,
     Climb,
     Done,
@@ -250,6 +252,9 @@ impl Supervisor {
                 let was_guided = self.in_guided_mode();
                 self.custom_mode = *custom_mode;
                 self.armed = *armed;
+                if self.start == StartStep::ArmConfirm && self.armed {
+                    self.start = StartStep::Done;
+                }
                 if self.link_lost {
                     self.heard_heartbeat_since_loss = true;
                 }
@@ -257,7 +262,7 @@ impl Supervisor {
                 // were tracking or still arming and taking off.
                 let starting = matches!(
                     self.start,
-                    StartStep::Arm | StartStep::Takeoff | StartStep::Climb
+                    StartStep::Arm | StartStep::ArmConfirm | StartStep::Takeoff | StartStep::Climb
                 );
                 if was_guided && !self.in_guided_mode() && (self.was_engaged || starting) {
                     self.yielded = true;
@@ -296,7 +301,7 @@ impl Supervisor {
         self.start = match (self.start, command) {
             (StartStep::SetMode, MAV_CMD_DO_SET_MODE) => StartStep::Arm,
             (StartStep::Arm, MAV_CMD_COMPONENT_ARM_DISARM) => match self.kind {
-                Some(AutopilotKind::Px4) => StartStep::Done,
+                Some(AutopilotKind::Px4) => StartStep::ArmConfirm,
                 _ => StartStep::Takeoff,
             },
             (StartStep::Takeoff, MAV_CMD_NAV_TAKEOFF) => StartStep::Climb,
@@ -415,6 +420,11 @@ impl Supervisor {
                     now_us,
                     out,
                 );
+            }
+            StartStep::ArmConfirm => {
+                if self.armed {
+                    self.start = StartStep::Done;
+                }
             }
             StartStep::Climb => {
                 if self.altitude_up_m >= 0.8 * self.cfg.altitude_m {

@@ -1176,18 +1176,9 @@ pub fn base_config() -> Config {
     cfg
 }
 
-/// The initial status (`initial_status` is private to the service).
+/// The initial status.
 pub fn initial_status() -> Status {
-    Status {
-        phase: Phase::WaitingForAutopilot,
-        frames: 0,
-        rf_only_steps: 0,
-        map_ne_m: None,
-        mean_ne_m: None,
-        first_detection_seq: None,
-        energy_used_m: 0.0,
-        counters: CounterSnapshot::default(),
-    }
+    Status::initial()
 }
 
 /// The service running against a fake autopilot and fake sensors.

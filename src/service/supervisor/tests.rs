@@ -178,6 +178,9 @@ fn px4_primes_setpoints_before_offboard() {
     s.on_event(&hb(AutopilotKind::Px4, PX4_OFFBOARD, false), S + 3, true);
     assert_eq!(sent(&s.on_tick(S + 4)), vec![Command::Arm { arm: true }]);
     s.on_event(&ack(400, 0), S + 5, true);
+    // Accepted, not yet armed: still starting (no "standby" in between).
+    s.on_tick(S + 5);
+    assert_eq!(s.phase(), Phase::Starting);
     s.on_event(&hb(AutopilotKind::Px4, PX4_OFFBOARD, true), S + 6, true);
     assert!(s.tracking(), "PX4 climbs by setpoints");
 }
