@@ -163,6 +163,36 @@ impl CameraView {
             .is_some_and(|px| self.camera.contains_px(px.x, px.y))
     }
 
+    /// The ground point (north, east) seen at pixel `(u, v)`: the inverse of
+    /// [`CameraView::project_ground`]. `None` when the pixel's ray does not reach the ground
+    /// ahead of the camera.
+    pub fn ground_of_pixel(&self, u_px: f64, v_px: f64) -> Option<Vector2<f64>> {
+        let ray_cam = Vector3::new(
+            (u_px - 0.5 * self.camera.width_px) / self.focal_px,
+            (v_px - 0.5 * self.camera.height_px) / self.focal_px,
+            1.0,
+        );
+        let ray = self.r_cam_world.transpose() * ray_cam;
+        // Down is +z: the ground (z = 0) lies -c_z ahead along z.
+        if ray.z <= 1e-12 || self.c_ned_m.z >= 0.0 {
+            return None;
+        }
+        let k = -self.c_ned_m.z / ray.z;
+        Some((self.c_ned_m + k * ray).xy())
+    }
+
+    /// The field of view on the ground: the ground points of the four image corners (in order
+    /// around the image), or `None` if a corner's ray misses the ground.
+    pub fn footprint(&self) -> Option<[Vector2<f64>; 4]> {
+        let (w, h) = (self.camera.width_px, self.camera.height_px);
+        Some([
+            self.ground_of_pixel(0.0, 0.0)?,
+            self.ground_of_pixel(w, 0.0)?,
+            self.ground_of_pixel(w, h)?,
+            self.ground_of_pixel(0.0, h)?,
+        ])
+    }
+
     /// 3D distance from the focal point to the ground point (north, east, 0), metres.
     #[inline]
     pub fn distance_to_ground_m(&self, p_ne_m: &Vector2<f64>) -> f64 {
@@ -226,6 +256,44 @@ mod tests {
             (0.075 / (2f64.sqrt() * 0.05)).atan(),
             epsilon = 1e-15
         );
+    }
+
+    #[test]
+    fn footprint_by_hand_and_ground_of_pixel_inverts_projection() {
+        // Nadir at 10 m: corners 7.5 m out on both axes (u east, v south).
+        let v = CameraView::from_pose(cam(), &Pose::nadir(Vector2::new(3.0, 4.0)), 10.0);
+        let f = v.footprint().unwrap();
+        for (p, want) in f
+            .iter()
+            .zip([(10.5, -3.5), (10.5, 11.5), (-4.5, 11.5), (-4.5, -3.5)])
+        {
+            assert_relative_eq!(p.x, want.0, epsilon = 1e-9);
+            assert_relative_eq!(p.y, want.1, epsilon = 1e-9);
+        }
+        // Tilted views: pixel -> ground -> pixel is the identity.
+        let pose = Pose {
+            c_ne_m: Vector2::new(-2.0, 5.0),
+            pan_rad: 0.3,
+            tilt_rad: -0.4,
+        };
+        let v = CameraView::from_pose(cam(), &pose, 10.0);
+        for (u, w) in [(0.0, 0.0), (150.0, 150.0), (300.0, 17.0), (42.0, 300.0)] {
+            let g = v.ground_of_pixel(u, w).unwrap();
+            let px = v.project_ground(&g).unwrap();
+            assert_relative_eq!(px.x, u, epsilon = 1e-9);
+            assert_relative_eq!(px.y, w, epsilon = 1e-9);
+        }
+        // A ray above the horizon misses the ground.
+        let level = CameraView::from_pose(
+            cam(),
+            &Pose {
+                c_ne_m: Vector2::zeros(),
+                pan_rad: 0.0,
+                tilt_rad: 1.5,
+            },
+            10.0,
+        );
+        assert!(level.footprint().is_none());
     }
 
     #[test]
