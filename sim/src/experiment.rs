@@ -37,6 +37,45 @@ pub struct ExperimentConfig {
     /// The scenarios, each with its list of strategies.
     #[serde(rename = "scenario")]
     pub scenarios: Vec<Scenario>,
+    /// How `radiovis-sim sitl-batch` and `demo` fly these worlds end to end.
+    #[serde(default)]
+    pub e2e: E2eSection,
+}
+
+/// The vehicle and timing of end-to-end runs (SITL + service over UDP) of an experiment's
+/// worlds. The Monte Carlo's UAV reaches its commanded pose within a frame (up to
+/// `(tau_max + 1) G_c` = 20.1 m per frame in the paper's profile); the defaults let the
+/// simulated vehicle and gimbal do the same, so only the wire, the timing and the autopilot
+/// loop differ from the Monte Carlo.
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct E2eSection {
+    /// Camera frame period, seconds of simulation time (> 0). Default 3: the vehicle settles
+    /// within ~0.1 m of a 20 m step (its position loop ends in a 0.5 s exponential tail).
+    pub frame_period_s: f64,
+    /// Vehicle horizontal speed limit, m/s (> 0); the service is given the same. Default 20.
+    pub max_speed_mps: f64,
+    /// Vehicle acceleration limit, m/s^2 (> 0). Default 40.
+    pub max_accel_mps2: f64,
+    /// Gimbal rate limit per axis, rad/s (> 0); the service is given the same. Default 2.
+    pub gimbal_rate_rps: f64,
+    /// Take-off climb rate, m/s (> 0). Default 5.
+    pub climb_rate_mps: f64,
+    /// SITL physics rate, Hz of simulation time (10..=1000). Default 50.
+    pub physics_rate_hz: f64,
+}
+
+impl Default for E2eSection {
+    fn default() -> Self {
+        Self {
+            frame_period_s: 3.0,
+            max_speed_mps: 20.0,
+            max_accel_mps2: 40.0,
+            gimbal_rate_rps: 2.0,
+            climb_rate_mps: 5.0,
+            physics_rate_hz: 50.0,
+        }
+    }
 }
 
 /// Initial conditions and the target's true motion.
@@ -327,6 +366,26 @@ impl ExperimentConfig {
         need(
             self.frames >= 1,
             format!("frames = {}: must be >= 1", self.frames),
+        );
+        let e = &self.e2e;
+        for (field, v) in [
+            ("e2e.frame_period_s", e.frame_period_s),
+            ("e2e.max_speed_mps", e.max_speed_mps),
+            ("e2e.max_accel_mps2", e.max_accel_mps2),
+            ("e2e.gimbal_rate_rps", e.gimbal_rate_rps),
+            ("e2e.climb_rate_mps", e.climb_rate_mps),
+        ] {
+            need(
+                v.is_finite() && v > 0.0,
+                format!("{field} = {v}: must be > 0"),
+            );
+        }
+        need(
+            (10.0..=1000.0).contains(&e.physics_rate_hz),
+            format!(
+                "e2e.physics_rate_hz = {}: must be in [10, 1000]",
+                e.physics_rate_hz
+            ),
         );
         let w = &self.world;
         need(

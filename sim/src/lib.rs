@@ -13,6 +13,9 @@
 //! - [`mc`]: runs every row over the same worlds in parallel (rayon) and summarises.
 //! - [`report`]: `summary.json`, `tests.csv`, SVG plots and the printed table.
 
+pub mod batch;
+pub mod demo;
+pub mod e2e;
 pub mod episode;
 pub mod experiment;
 pub mod mc;

@@ -62,6 +62,84 @@ enum Command {
         /// gimbal device, beside a real autopilot).
         #[arg(long, value_parser = ["ardupilot", "px4", "external"])]
         autopilot: Option<String>,
+        /// Override `links.autopilot_link` (e.g. udpout:127.0.0.1:14550).
+        #[arg(long, value_name = "ENDPOINT")]
+        autopilot_link: Option<String>,
+        /// Override `links.sensors_link` ("" = on the autopilot link).
+        #[arg(long, value_name = "ENDPOINT")]
+        sensors_link: Option<String>,
+        /// Override `links.gcs_link` ("" = none).
+        #[arg(long, value_name = "ENDPOINT")]
+        gcs_link: Option<String>,
+    },
+    /// Write the SITL and service configurations that fly one Monte Carlo world with the real
+    /// binaries (`sitl.toml`, `service.toml`), and what the Monte Carlo predicts for it
+    /// (`prediction.json`: detection frame over independent estimator draws).
+    World {
+        /// Experiment file, e.g. config/experiments/demo.toml.
+        #[arg(long, default_value = "config/experiments/demo.toml")]
+        config: PathBuf,
+        /// Master seed (overrides the file).
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Test index of the world.
+        #[arg(long, default_value_t = 0)]
+        test: u64,
+        /// Estimator replicas for the prediction.
+        #[arg(long, default_value_t = 100)]
+        replicas: usize,
+        /// Speed-up written into sitl.toml.
+        #[arg(long, default_value_t = 1.0)]
+        speedup: f64,
+        /// Output directory.
+        #[arg(long, default_value = "out/world")]
+        out: PathBuf,
+    },
+    /// Fly one row of an experiment end to end (SITL + service over loopback UDP) in the
+    /// Monte Carlo's worlds, write its summary.json, and compare its success rate with the
+    /// Monte Carlo's on the same worlds (two-proportion test).
+    SitlBatch {
+        /// Experiment file, e.g. config/experiments/clean.toml.
+        #[arg(long)]
+        config: PathBuf,
+        /// Worlds (tests) to fly (default: the file's `tests`).
+        #[arg(long)]
+        episodes: Option<usize>,
+        /// Simulated time runs this many times faster than real time.
+        #[arg(long, default_value_t = 20.0)]
+        speedup: f64,
+        /// Master seed (overrides the file).
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Scenario name (default: the first).
+        #[arg(long)]
+        scenario: Option<String>,
+        /// Strategy label (RF+V, optionally with :G_c=0 or :G_psi=0).
+        #[arg(long, default_value = "RF+V")]
+        strategy: String,
+        /// Episodes flown at once (each has its own SITL, service and ports).
+        #[arg(long, default_value_t = 2)]
+        jobs: usize,
+        /// Output directory: summary.json, tests.csv and plots of the end-to-end run,
+        /// comparison.json, and the Monte Carlo's summary in mc/.
+        #[arg(long, default_value = "out/sitl-batch")]
+        out: PathBuf,
+    },
+    /// The end-to-end demo: the SITL and the service over loopback UDP take off, search,
+    /// detect and track the target; a progress line per second, a summary, and a map (SVG).
+    Demo {
+        /// Experiment file whose world and models are flown.
+        #[arg(long, default_value = "config/experiments/demo.toml")]
+        config: PathBuf,
+        /// Seed of the world (default: the file's).
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Output directory: map.svg, frames.csv, summary.json.
+        #[arg(long, default_value = "out/demo")]
+        out: PathBuf,
+        /// Simulated time runs this many times faster than real time.
+        #[arg(long, default_value_t = 10.0)]
+        speedup: f64,
     },
     /// Print one episode frame by frame as CSV (truth, pose, estimate, detection).
     Trace {
@@ -140,6 +218,9 @@ fn main() -> anyhow::Result<()> {
             seed,
             truth,
             autopilot,
+            autopilot_link,
+            sensors_link,
+            gcs_link,
         } => {
             use radiovis_sim::sitl::{self, SitlAutopilot, SitlConfig};
             sitl::init_tracing("info");
@@ -160,6 +241,15 @@ fn main() -> anyhow::Result<()> {
                     _ => SitlAutopilot::Ardupilot,
                 };
             }
+            if let Some(l) = autopilot_link {
+                cfg.links.autopilot_link = l;
+            }
+            if let Some(l) = sensors_link {
+                cfg.links.sensors_link = l;
+            }
+            if let Some(l) = gcs_link {
+                cfg.links.gcs_link = l;
+            }
             cfg.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
             let runtime = tokio::runtime::Builder::new_multi_thread()
                 .enable_all()
@@ -176,6 +266,110 @@ fn main() -> anyhow::Result<()> {
             );
             Ok(())
         }
+        Command::SitlBatch {
+            config,
+            episodes,
+            speedup,
+            seed,
+            scenario,
+            strategy,
+            jobs,
+            out,
+        } => {
+            radiovis_sim::sitl::init_tracing("warn");
+            let mut cfg = ExperimentConfig::load(&config)?;
+            if let Some(s) = seed {
+                cfg.seed = s;
+            }
+            if cfg.controller.constraints != radiovis::controller::ConstraintMode::Projection {
+                eprintln!(
+                    "note: the service projects pan/tilt onto the feasible set; this file's \
+                     Monte Carlo uses the authors' constraint rule (compare with clean.toml)"
+                );
+            }
+            let n = episodes.unwrap_or(cfg.tests);
+            let row = radiovis_sim::batch::single_row(&cfg, scenario.as_deref(), &strategy, n)?;
+            eprintln!(
+                "{}: {} x {} end to end at speed-up {speedup}, {jobs} at a time, seed {}",
+                row.name, strategy, n, row.seed
+            );
+            let runtime = tokio::runtime::Builder::new_multi_thread()
+                .enable_all()
+                .build()
+                .context("cannot start the runtime")?;
+            let mut done = 0;
+            let batch = runtime.block_on(radiovis_sim::batch::run(
+                &row,
+                speedup,
+                jobs,
+                |test, ep, mc| {
+                    done += 1;
+                    eprintln!(
+                        "[{done}/{n}] world {test}: t_D {} (Monte Carlo {}), {} frames, \
+                         {:.0} m flown, {:.1} s; dropped: service {}, SITL {}",
+                        fmt_td(ep.result.t_d),
+                        fmt_td(mc.t_d),
+                        ep.result.frames,
+                        ep.result.energy_used_m,
+                        ep.wall_s,
+                        ep.status.counters.drops_line(),
+                        ep.sitl.drops
+                    );
+                },
+            ))?;
+            let label = config.display().to_string();
+            let summary = batch.sitl.summary(&format!("{label} (sitl-batch)"));
+            let files = report::write_all(&batch.sitl, &summary, &out)?;
+            let mc_summary = batch.mc.summary(&label);
+            report::write_all(&batch.mc, &mc_summary, &out.join("mc"))?;
+            let c = &batch.comparison;
+            std::fs::write(
+                out.join("comparison.json"),
+                serde_json::to_string_pretty(c)? + "\n",
+            )
+            .context("cannot write comparison.json")?;
+            print!("{}", report::table(&summary));
+            println!(
+                "{} {}: end to end {}/{} ({:.1} %), Monte Carlo {}/{} ({:.1} %) on the same \
+                 worlds; two-proportion z = {:.2}, p = {:.3}; both {}, SITL only {}, MC only {}, \
+                 neither {}",
+                c.scenario,
+                c.strategy,
+                c.sitl_detected,
+                c.episodes,
+                100.0 * c.sitl_success_rate,
+                c.mc_detected,
+                c.episodes,
+                100.0 * c.mc_success_rate,
+                c.z,
+                c.p_value,
+                c.both,
+                c.sitl_only,
+                c.mc_only,
+                c.neither
+            );
+            println!(
+                "{:.0} s wall; wrote {}, comparison.json and mc/ to {}",
+                batch.sitl.wall_s,
+                files.join(", "),
+                out.display()
+            );
+            Ok(())
+        }
+        Command::Demo {
+            config,
+            seed,
+            out,
+            speedup,
+        } => demo(&config, seed, &out, speedup),
+        Command::World {
+            config,
+            seed,
+            test,
+            replicas,
+            speedup,
+            out,
+        } => write_world(&config, seed, test, replicas, speedup, &out),
         Command::Trace {
             config,
             test,
@@ -229,6 +423,146 @@ fn main() -> anyhow::Result<()> {
             Ok(())
         }
     }
+}
+
+fn demo(
+    config: &std::path::Path,
+    seed: Option<u64>,
+    out: &std::path::Path,
+    speedup: f64,
+) -> anyhow::Result<()> {
+    use radiovis_sim::demo::{frames_csv, plot_map, progress_line, DemoSummary};
+    use radiovis_sim::e2e;
+    radiovis_sim::sitl::init_tracing("warn");
+    let mut cfg = ExperimentConfig::load(config)?;
+    if let Some(s) = seed {
+        cfg.seed = s;
+    }
+    let label = cfg.scenarios[0].strategies[0].clone();
+    let cfg = radiovis_sim::batch::single_row(&cfg, None, &label, 1)?;
+    let (scenario, strategy) = (
+        &cfg.scenarios[0],
+        Strategy::parse(&label).map_err(anyhow::Error::msg)?,
+    );
+    let world = World::generate(&cfg, 0);
+    let mc = run_episode(&cfg, scenario, &strategy, &world, |_, _| {});
+    let setup = e2e::setup(&cfg, scenario, &strategy, &world, speedup)?;
+    let (kind, camera) = (setup.estimate, setup.service.camera);
+    eprintln!(
+        "radiovis demo, seed {}: UAV from N{:.0} E{:.0}, target hidden near N{:.0} E{:.0}, prior \
+         mean N{:.0} E{:.0}; {} frames of {} s at speed-up {speedup}",
+        cfg.seed,
+        world.uav_start_ne_m.x,
+        world.uav_start_ne_m.y,
+        world.target_start_ne_m.x,
+        world.target_start_ne_m.y,
+        world.prior_mean_ne_m.x,
+        world.prior_mean_ne_m.y,
+        cfg.frames,
+        cfg.e2e.frame_period_s,
+    );
+    let limit = std::time::Duration::from_secs_f64(
+        (60.0 + f64::from(cfg.frames) * cfg.e2e.frame_period_s) / speedup + 30.0,
+    );
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .context("cannot start the runtime")?;
+    let ep = runtime.block_on(e2e::run(
+        setup,
+        limit,
+        std::time::Duration::from_secs(1),
+        |p| println!("{}", progress_line(p)),
+    ))?;
+    let summary = DemoSummary::new(cfg.seed, &ep, mc.t_d);
+    print!("{}", summary.text());
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let map = out.join("map.svg");
+    plot_map(
+        &map,
+        &format!(
+            "radiovis demo, seed {} ({} over MAVLink/UDP)",
+            cfg.seed, label
+        ),
+        &ep,
+        camera,
+        kind,
+    )?;
+    std::fs::write(out.join("frames.csv"), frames_csv(&ep)).context("cannot write frames.csv")?;
+    std::fs::write(
+        out.join("summary.json"),
+        serde_json::to_string_pretty(&summary)? + "\n",
+    )
+    .context("cannot write summary.json")?;
+    println!(
+        "wrote {}, frames.csv and summary.json to {}",
+        map.file_name().unwrap_or_default().to_string_lossy(),
+        out.display()
+    );
+    Ok(())
+}
+
+fn write_world(
+    config: &std::path::Path,
+    seed: Option<u64>,
+    test: u64,
+    replicas: usize,
+    speedup: f64,
+    out: &std::path::Path,
+) -> anyhow::Result<()> {
+    use radiovis_sim::e2e;
+    let mut cfg = ExperimentConfig::load(config)?;
+    if let Some(s) = seed {
+        cfg.seed = s;
+    }
+    let label = cfg.scenarios[0].strategies[0].clone();
+    let cfg = radiovis_sim::batch::single_row(&cfg, None, &label, test as usize + 1)?;
+    let (scenario, strategy) = (
+        &cfg.scenarios[0],
+        Strategy::parse(&label).map_err(anyhow::Error::msg)?,
+    );
+    let world = World::generate(&cfg, test);
+    let mut setup = e2e::setup(&cfg, scenario, &strategy, &world, speedup)?;
+    // Files for the real binaries: their default loopback ports, the operator starts.
+    let defaults = radiovis_sim::sitl::SitlConfig::default();
+    setup.sitl.links = defaults.links;
+    setup.sitl.stop_on_detection = false;
+    let service_defaults = radiovis::config::Config::default();
+    setup.service.links = service_defaults.links;
+    setup.service.autopilot.auto_start = false;
+    setup.service.service.status_period_s = service_defaults.service.status_period_s;
+    let prediction = e2e::predict(&cfg, scenario, &strategy, &world, replicas.max(1));
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let header = format!(
+        "# World {test} of {} (seed {}), written by `radiovis-sim world`.\n",
+        config.display(),
+        cfg.seed
+    );
+    let write = |name: &str, text: String| {
+        std::fs::write(out.join(name), text)
+            .with_context(|| format!("cannot write {}", out.join(name).display()))
+    };
+    write("sitl.toml", header.clone() + &toml::to_string(&setup.sitl)?)?;
+    write("service.toml", header + &toml::to_string(&setup.service)?)?;
+    write(
+        "prediction.json",
+        serde_json::to_string_pretty(&prediction)? + "\n",
+    )?;
+    println!(
+        "world {test} (seed {}): the Monte Carlo detects in {}/{} estimator replicas, t_D median {}, \
+         90th percentile {}; wrote sitl.toml, service.toml, prediction.json to {}",
+        cfg.seed,
+        prediction.detected,
+        prediction.replicas,
+        fmt_td(prediction.t_d_p50),
+        fmt_td(prediction.t_d_p90),
+        out.display()
+    );
+    Ok(())
+}
+
+fn fmt_td(t: Option<u32>) -> String {
+    t.map_or_else(|| "-".to_string(), |t| t.to_string())
 }
 
 /// Completes on SIGINT or SIGTERM.

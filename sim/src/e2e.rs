@@ -1,0 +1,446 @@
+//! End-to-end episodes: one Monte Carlo world flown by the real radiovis service against the
+//! SITL over loopback UDP, both in this process (DESIGN §8).
+//!
+//! [`setup`] turns a world of an experiment (UAV start, target start and path, prior mean,
+//! focal length, calibrated radio model, noise and detection draws) into a [`SitlConfig`] that
+//! hides that target and a service [`Config`] that searches for it with the experiment's filter
+//! and controller. [`run`] binds the SITL on OS-chosen loopback ports, points the service's
+//! links at them, lets the service take off by itself (`auto_start`), and records the belief
+//! of every camera frame from the service's [`Status`]. The SITL holds the world until the
+//! vehicle is at the search altitude, so frame 0 is the Monte Carlo's frame 0; it stops after
+//! `frames` frames, or at the first detection for `stop` episodes. The outcome is an
+//! [`EpisodeResult`], the Monte Carlo's own record, so `sitl-batch` writes the same
+//! `summary.json`.
+
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use nalgebra::Vector2;
+use serde::Serialize;
+use tokio::sync::{oneshot, watch};
+
+use crate::episode::EpisodeResult;
+use crate::experiment::{EpisodeEnd, EstimateKind, ExperimentConfig, Scenario, Strategy};
+use crate::sitl::{Sitl, SitlAutopilot, SitlConfig, SitlReport, TruthRow};
+use crate::world::World;
+use radiovis::config::{AutopilotChoice, Config, EstimateChoice, VisualLikelihoodChoice};
+use radiovis::service::{self, supervisor::Phase, RunOptions, Status};
+
+/// What the service believed after one camera frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameEstimate {
+    /// The frame.
+    pub frame_seq: u32,
+    /// MAP estimate, north/east metres.
+    pub map_ne_m: [f64; 2],
+    /// Mean estimate, north/east metres.
+    pub mean_ne_m: [f64; 2],
+    /// Covariance `[nn, ne, ee]`, m^2.
+    pub cov_m2: [f64; 3],
+    /// A sample of the particles (see [`Status::particles_ne_m`]).
+    pub particles_ne_m: Arc<[[f64; 2]]>,
+    /// Energy used under control so far, metres.
+    pub energy_used_m: f64,
+}
+
+impl FrameEstimate {
+    fn from_status(s: &Status) -> Option<Self> {
+        Some(Self {
+            frame_seq: s.last_frame_seq?,
+            map_ne_m: s.map_ne_m?,
+            mean_ne_m: s.mean_ne_m?,
+            cov_m2: s.cov_m2?,
+            particles_ne_m: s.particles_ne_m.clone(),
+            energy_used_m: s.energy_used_m,
+        })
+    }
+
+    /// The estimate the controller follows.
+    pub fn followed(&self, kind: EstimateKind) -> Vector2<f64> {
+        Vector2::from(match kind {
+            EstimateKind::Map => self.map_ne_m,
+            EstimateKind::Mean => self.mean_ne_m,
+        })
+    }
+
+    /// Belief spread `sqrt(trace cov)`, metres.
+    pub fn spread_m(&self) -> f64 {
+        (self.cov_m2[0] + self.cov_m2[2]).max(0.0).sqrt()
+    }
+}
+
+/// The two configurations of one end-to-end episode.
+#[derive(Debug, Clone)]
+pub struct EpisodeSetup {
+    /// The SITL (its links are replaced by [`run`]).
+    pub sitl: SitlConfig,
+    /// The service (its links are replaced by [`run`]).
+    pub service: Config,
+    /// Which estimate is scored (and followed).
+    pub estimate: EstimateKind,
+    /// The world's focal length, metres.
+    pub focal_m: f64,
+    /// Frames `T_W`.
+    pub frames: u32,
+}
+
+/// The SITL and service configurations that fly `strategy` of `scenario` in `world`, with the
+/// SITL at `speedup`. Only strategies the service can fly are accepted: one receiver, RF and
+/// camera fused (the service always fuses both), either gain possibly zero.
+pub fn setup(
+    exp: &ExperimentConfig,
+    scenario: &Scenario,
+    strategy: &Strategy,
+    world: &World,
+    speedup: f64,
+) -> anyhow::Result<EpisodeSetup> {
+    anyhow::ensure!(
+        strategy.fuse_rf && strategy.fuse_visual && strategy.receivers == 1,
+        "the service fuses one receiver's RSSI and the camera: only RF+V strategies \
+         (optionally with :G_c=0 or :G_psi=0) can run end to end"
+    );
+    let e2e = &exp.e2e;
+    let h = exp.world.altitude_m;
+
+    let mut sitl = SitlConfig {
+        autopilot: SitlAutopilot::Ardupilot,
+        speedup,
+        seed: exp.seed,
+        max_frames: Some(exp.frames),
+        stop_on_detection: scenario.episode == EpisodeEnd::Stop,
+        physics_rate_hz: e2e.physics_rate_hz,
+        ..SitlConfig::default()
+    };
+    sitl.links.gcs_link = String::new();
+    sitl.vehicle.start_ne_m = world.uav_start_ne_m.into();
+    sitl.vehicle.max_speed_mps = e2e.max_speed_mps;
+    sitl.vehicle.max_accel_mps2 = e2e.max_accel_mps2;
+    sitl.vehicle.climb_rate_mps = e2e.climb_rate_mps;
+    sitl.gimbal.max_rate_rps = e2e.gimbal_rate_rps;
+    sitl.world.target_start_ne_m = world.target_start_ne_m.into();
+    sitl.world.target_drift_m = exp.world.target_drift_m;
+    sitl.world.target_step_cov_m2 = exp.world.target_step_cov_m2;
+    sitl.world.test = world.test;
+    sitl.world.start_altitude_m = Some(h);
+    let truth = exp.radio.truth();
+    sitl.radio.kappa_dbm = truth.path_loss.kappa_dbm;
+    sitl.radio.exponent = truth.path_loss.exponent;
+    sitl.radio.d0_m = truth.path_loss.d0_m;
+    sitl.radio.sigma_db = truth.sigma_db;
+    sitl.radio.rf_period_frames = exp.radio.period_frames;
+    sitl.radio.receivers = 1;
+    sitl.camera.width_px = exp.camera.width_px;
+    sitl.camera.height_px = exp.camera.height_px;
+    sitl.camera.pixel_pitch_m = exp.camera.pixel_pitch_m;
+    sitl.camera.focal_m = world.focal_m;
+    sitl.camera.frame_period_s = e2e.frame_period_s;
+    sitl.camera.pixel_sigma_px = exp.camera.pixel_sigma_px;
+    sitl.detection = exp.detection;
+
+    let mut service = Config::default();
+    // A seed per world for the service's filter, distinct from the Monte Carlo's streams.
+    service.service.seed = exp.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ world.test;
+    service.service.status_period_s = 3600.0;
+    service.autopilot.kind = AutopilotChoice::Ardupilot;
+    service.autopilot.auto_start = true;
+    service.sensors.frame_period_s = e2e.frame_period_s;
+    // The sensors' clocks are simulation time, `speedup` times faster than the service's: an
+    // RSSI interval of simulation time must not look like a jump into the future.
+    let rf_interval_s = e2e.frame_period_s * f64::from(exp.radio.period_frames);
+    service.sensors.max_future_s = service.sensors.max_future_s.max(5.0 + rf_interval_s);
+    service.mission.altitude_m = h;
+    service.mission.energy_budget_m = scenario.energy_m;
+    service.mission.geofence_north_m = [-1e4, 1e4];
+    service.mission.geofence_east_m = [-1e4, 1e4];
+    service.mission.max_speed_mps = e2e.max_speed_mps;
+    service.mission.max_gimbal_rate_rps = e2e.gimbal_rate_rps;
+    service.camera = radiovis::models::Camera {
+        width_px: exp.camera.width_px,
+        height_px: exp.camera.height_px,
+        pixel_pitch_m: exp.camera.pixel_pitch_m,
+        focal_m: world.focal_m,
+    };
+    service.detection = exp.detection;
+    service.radio.kappa_dbm = world.kappa_hat_dbm;
+    service.radio.exponent = world.exponent_hat;
+    service.radio.d0_m = truth.path_loss.d0_m;
+    service.radio.sigma_db = world.sigma_hat_db;
+    let f = &exp.filter;
+    service.filter.particles = f.particles;
+    service.filter.resample_threshold = f.resample_threshold;
+    service.filter.prior_mean_m = world.prior_mean_ne_m.into();
+    service.filter.prior_cov_m2 = exp.world.prior_cov_m2;
+    service.filter.process_mean_m = f.process_mean_m;
+    service.filter.process_cov_m2 = f.process_cov_m2;
+    service.filter.pixel_sigma_px = exp.camera.pixel_sigma_px;
+    service.filter.visual_likelihood = match exp.visual_mode(scenario) {
+        radiovis::estimator::VisualMode::Binary => VisualLikelihoodChoice::Binary,
+        radiovis::estimator::VisualMode::Pixel { .. } => VisualLikelihoodChoice::Pixel,
+    };
+    let estimate = scenario.estimate.unwrap_or(f.estimate);
+    service.filter.estimate = match estimate {
+        EstimateKind::Map => EstimateChoice::Map,
+        EstimateKind::Mean => EstimateChoice::Mean,
+    };
+    let c = &exp.controller;
+    service.controller.gradient = c.gradient;
+    service.controller.gain_position = if strategy.move_platform {
+        c.gain_position
+    } else {
+        0.0
+    };
+    service.controller.gain_gimbal = if strategy.move_gimbal {
+        c.gain_gimbal
+    } else {
+        0.0
+    };
+    service.controller.tau_max = c.tau_max;
+    service.controller.pan_tilt_margin = c.pan_tilt_margin;
+    service.controller.diagonal_margin = c.diagonal_margin;
+    Ok(EpisodeSetup {
+        sitl,
+        service,
+        estimate,
+        focal_m: world.focal_m,
+        frames: exp.frames,
+    })
+}
+
+/// One progress sample of a running episode.
+#[derive(Debug, Clone)]
+pub struct Progress {
+    /// Wall-clock seconds since the start.
+    pub wall_s: f64,
+    /// The service's phase.
+    pub phase: Phase,
+    /// The latest camera frame's ground truth (None before the world starts).
+    pub truth: Option<TruthRow>,
+    /// The service's belief after its latest frame.
+    pub estimate: Option<FrameEstimate>,
+    /// Distance of the followed estimate from the target at that frame, metres.
+    pub error_m: Option<f64>,
+    /// Residual energy, metres (`inf` without a budget).
+    pub residual_energy_m: f64,
+}
+
+/// What an end-to-end episode produced.
+#[derive(Debug, Clone)]
+pub struct E2eEpisode {
+    /// The Monte Carlo's record of the episode.
+    pub result: EpisodeResult,
+    /// Ground truth per camera frame.
+    pub truth: Vec<TruthRow>,
+    /// The service's belief per frame (None where it processed no frame of that number).
+    pub estimates: Vec<Option<FrameEstimate>>,
+    /// The service's final status.
+    pub status: Status,
+    /// The SITL's report.
+    pub sitl: SitlReport,
+    /// Wall-clock seconds.
+    pub wall_s: f64,
+}
+
+/// Run one episode: the SITL and the service over loopback UDP until the SITL stops (frames
+/// run out, or the first detection of a `stop` episode). `progress` is called every
+/// `progress_period` of wall-clock time. Fails if the SITL has not finished within `limit`.
+pub async fn run(
+    setup: EpisodeSetup,
+    limit: Duration,
+    progress_period: Duration,
+    mut progress: impl FnMut(&Progress) + Send,
+) -> anyhow::Result<E2eEpisode> {
+    let started = Instant::now();
+    let EpisodeSetup {
+        mut sitl,
+        mut service,
+        estimate,
+        focal_m,
+        frames,
+    } = setup;
+    sitl.links.autopilot_link = "udpin:127.0.0.1:0".into();
+    sitl.links.sensors_link = "udpin:127.0.0.1:0".into();
+    let sim = Sitl::bind(sitl).await?;
+    let addrs = sim.local_addrs();
+    let (ap, sensors) = (
+        addrs.autopilot.context("SITL autopilot socket")?,
+        addrs.sensors.context("SITL sensors socket")?,
+    );
+    service.links.autopilot = format!("udpout:{ap}");
+    service.links.sensors = Some(format!("udpout:{sensors}"));
+    service.links.gcs = None;
+    service
+        .validate("end-to-end episode")
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let budget = service.mission.energy_budget_m;
+    let prior_mean = Vector2::from(service.filter.prior_mean_m);
+
+    let (status_tx, mut status_rx) = watch::channel(Status::initial());
+    let status_view = status_rx.clone();
+    let (stop_service, stop_rx) = oneshot::channel::<()>();
+    let service_task = tokio::spawn(service::run_with_status(
+        service,
+        RunOptions::default(),
+        async move {
+            let _ = stop_rx.await;
+        },
+        status_tx,
+    ));
+
+    // Every frame's belief, as the service publishes it.
+    let estimates: Arc<Mutex<Vec<FrameEstimate>>> = Arc::default();
+    let recorder = {
+        let estimates = estimates.clone();
+        tokio::spawn(async move {
+            let mut last_seq = None;
+            while status_rx.changed().await.is_ok() {
+                let e = FrameEstimate::from_status(&status_rx.borrow_and_update());
+                if let Some(e) = e.filter(|e| Some(e.frame_seq) != last_seq) {
+                    last_seq = Some(e.frame_seq);
+                    estimates.lock().expect("recorder lock").push(e);
+                }
+            }
+        })
+    };
+
+    let truth_rx = sim.subscribe_truth();
+    let sitl_task = tokio::spawn(sim.run(std::future::pending::<()>()));
+    let mut ticker = tokio::time::interval(progress_period);
+    ticker.tick().await;
+    let deadline = tokio::time::Instant::now() + limit;
+    tokio::pin!(sitl_task);
+    let report = loop {
+        tokio::select! {
+            r = &mut sitl_task => break r.context("SITL task")??,
+            _ = ticker.tick() => {
+                let truth = *truth_rx.borrow();
+                let (phase, latest) = {
+                    let s = status_view.borrow();
+                    (s.phase, FrameEstimate::from_status(&s))
+                };
+                let error_m = match (&truth, &latest) {
+                    (Some(t), Some(e)) if t.frame_seq == e.frame_seq => {
+                        Some((e.followed(estimate) - Vector2::from(t.target_ne_m)).norm())
+                    }
+                    _ => None,
+                };
+                let used = latest.as_ref().map_or(0.0, |e| e.energy_used_m);
+                progress(&Progress {
+                    wall_s: started.elapsed().as_secs_f64(),
+                    phase,
+                    truth,
+                    estimate: latest,
+                    error_m,
+                    residual_energy_m: budget.map_or(f64::INFINITY, |b| (b - used).max(0.0)),
+                });
+            }
+            _ = tokio::time::sleep_until(deadline) => {
+                sitl_task.abort();
+                let _ = stop_service.send(());
+                anyhow::bail!("the episode did not finish within {limit:?}");
+            }
+        }
+    };
+    let _ = stop_service.send(());
+    let status = tokio::time::timeout(Duration::from_secs(10), service_task)
+        .await
+        .context("the service did not stop within 10 s")?
+        .context("service task")??;
+    tokio::time::timeout(Duration::from_secs(5), recorder)
+        .await
+        .context("the recorder did not stop")?
+        .context("recorder task")?;
+    let recorded = std::mem::take(&mut *estimates.lock().expect("recorder lock"));
+
+    let truth = report.frames.clone();
+    let mut per_frame: Vec<Option<FrameEstimate>> = vec![None; truth.len()];
+    for e in recorded {
+        if let Some(slot) = per_frame.get_mut(e.frame_seq as usize) {
+            *slot = Some(e);
+        }
+    }
+    // A frame whose belief was not seen is scored with the latest one before it (and, before
+    // any, the prior mean).
+    let mut followed = prior_mean;
+    let error_m = truth
+        .iter()
+        .zip(&per_frame)
+        .map(|(t, e)| {
+            if let Some(e) = e {
+                followed = e.followed(estimate);
+            }
+            (followed - Vector2::from(t.target_ne_m)).norm()
+        })
+        .collect();
+    let residual = budget.map_or(f64::INFINITY, |b| (b - status.energy_used_m).max(0.0));
+    let result = EpisodeResult {
+        t_d: report.first_detection_frame.filter(|&t| t < frames),
+        out_of_energy: budget.is_some() && residual <= 0.0,
+        energy_used_m: status.energy_used_m,
+        residual_energy_m: residual,
+        frames: truth.len() as u32,
+        error_m,
+        focal_m,
+        reinitialisations: status.reinitialisations,
+    };
+    Ok(E2eEpisode {
+        result,
+        truth,
+        estimates: per_frame,
+        status,
+        sitl: report,
+        wall_s: started.elapsed().as_secs_f64(),
+    })
+}
+
+/// What the Monte Carlo predicts for one world: the detection frame over `replicas`
+/// independent estimator draws ([`crate::world::estimator_rngs`]; replica 0 is the Monte
+/// Carlo's own run), the world itself fixed.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Prediction {
+    /// Estimator replicas flown.
+    pub replicas: usize,
+    /// Replicas that detected the target within `T_W`.
+    pub detected: usize,
+    /// `detected / replicas`.
+    pub detect_rate: f64,
+    /// Median detection frame, counting a miss as later than any frame (None: over half
+    /// missed).
+    pub t_d_p50: Option<u32>,
+    /// 90th percentile of the detection frame, likewise (None: over 10 % missed).
+    pub t_d_p90: Option<u32>,
+    /// Detection frame per replica, replica 0 first.
+    pub t_d: Vec<Option<u32>>,
+}
+
+/// Run `strategy` of `scenario` in `world` with `replicas` estimator draws.
+pub fn predict(
+    exp: &ExperimentConfig,
+    scenario: &Scenario,
+    strategy: &Strategy,
+    world: &World,
+    replicas: usize,
+) -> Prediction {
+    use rayon::prelude::*;
+    let t_d: Vec<Option<u32>> = (0..replicas as u64)
+        .into_par_iter()
+        .map(|k| {
+            crate::episode::run_episode_replica(exp, scenario, strategy, world, k, |_, _| {}).t_d
+        })
+        .collect();
+    let mut sorted: Vec<u32> = t_d.iter().map(|t| t.unwrap_or(u32::MAX)).collect();
+    sorted.sort_unstable();
+    let quantile = |q: f64| {
+        let i = ((q * replicas as f64).ceil() as usize).clamp(1, replicas.max(1)) - 1;
+        sorted.get(i).copied().filter(|&t| t != u32::MAX)
+    };
+    let detected = t_d.iter().flatten().count();
+    Prediction {
+        replicas,
+        detected,
+        detect_rate: detected as f64 / replicas.max(1) as f64,
+        t_d_p50: quantile(0.5),
+        t_d_p90: quantile(0.9),
+        t_d,
+    }
+}
