@@ -69,3 +69,33 @@ def xcheck(bin_dir) -> Path:
     if not exe.exists():
         pytest.fail(f"{exe} not found: run `cargo build --release --examples` first")
     return exe
+
+
+@pytest.fixture
+def sitl_rig(tmp_path, bin_dir, rv):
+    """A factory of `harness.Rig`s (the real `radiovis` beside the real `radiovis-sim sitl`,
+    configured in tmp_path): `rig = sitl_rig(autopilot="px4", speedup=2, auto_start=True)`.
+    Teardown stops every process (SIGTERM, then SIGKILL) and closes every socket, even when
+    the test failed; it prints the logs' tails (shown by pytest for failed tests) and fails
+    if either binary panicked or the SITL rejected anything the service sent it."""
+    from harness import Rig
+
+    rigs = []
+
+    def start(**options):
+        rig = Rig(rv, bin_dir, tmp_path / f"rig{len(rigs)}", **options)
+        rigs.append(rig)
+        return rig.start()
+
+    yield start
+    problems = []
+    for rig in rigs:
+        rig.close()
+        print(rig.describe())
+        problems += rig.panics()
+        rejected = rig.sitl_rejections()
+        if rejected is None:
+            problems.append("radiovis-sim did not stop cleanly on SIGTERM")
+        elif rejected:
+            problems.append(f"radiovis-sim rejected inputs from the service: {rejected}")
+    assert not problems, "\n".join(problems)
