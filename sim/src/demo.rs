@@ -209,7 +209,7 @@ pub fn plot_map(
 ) -> anyhow::Result<()> {
     let truth = &ep.truth;
     anyhow::ensure!(!truth.is_empty(), "no camera frames to plot");
-    let clouds = cloud_frames(truth.len(), ep.result.t_d, 5);
+    let clouds = cloud_frames(truth.len(), ep.result.t_d, 4);
     let footprint = |t: &TruthRow| -> Option<Vec<(f64, f64)>> {
         let q =
             nalgebra::UnitQuaternion::from_euler_angles(0.0, t.gimbal_pitch_rad, t.gimbal_yaw_rad);
@@ -258,26 +258,42 @@ pub fn plot_map(
         .light_line_style(WHITE.mix(0.0))
         .draw()?;
 
-    let cloud_colour = RGBColor(148, 103, 189);
+    // Particle clouds, early to late in purple to orange, each labelled with its frame.
+    let palette = [
+        RGBColor(117, 112, 179),
+        RGBColor(152, 78, 163),
+        RGBColor(231, 41, 138),
+        RGBColor(217, 95, 2),
+        RGBColor(166, 118, 29),
+        RGBColor(102, 102, 102),
+    ];
     for (i, &k) in clouds.iter().enumerate() {
         let Some(Some(e)) = ep.estimates.get(k) else {
             continue;
         };
+        let colour = palette[i % palette.len()];
         let series = chart.draw_series(
             e.particles_ne_m
                 .iter()
-                .map(|p| Circle::new((p[1], p[0]), 1, cloud_colour.mix(0.45).filled())),
+                .map(|p| Circle::new((p[1], p[0]), 2, colour.mix(0.5).filled())),
         )?;
         if i == 0 {
             series
-                .label("particles (a few frames)")
-                .legend(move |(x, y)| Circle::new((x + 9, y), 3, cloud_colour.filled()));
+                .label("particles at the labelled frames")
+                .legend(move |(x, y)| Circle::new((x + 9, y), 3, colour.filled()));
         }
+        let m = e.mean_ne_m;
+        chart.draw_series(std::iter::once(Text::new(
+            format!("t={k}"),
+            (m[1], m[0]),
+            ("sans-serif", 13).into_font().color(&colour),
+        )))?;
     }
+    // Footprints every 10th frame and at the first detection (bold when detecting).
     let fov_colour = RGBColor(44, 160, 44);
     let mut labelled = false;
     for (k, t) in truth.iter().enumerate() {
-        if !(k % 5 == 0 || t.detected) {
+        if !(k % 10 == 0 || Some(k as u32) == ep.result.t_d) {
             continue;
         }
         let Some(mut poly) = footprint(t) else {
@@ -285,14 +301,14 @@ pub fn plot_map(
         };
         poly.push(poly[0]);
         let style = if t.detected {
-            fov_colour.mix(0.9).stroke_width(2)
+            fov_colour.stroke_width(2)
         } else {
-            fov_colour.mix(0.35).stroke_width(1)
+            fov_colour.mix(0.5).stroke_width(1)
         };
         let s = chart.draw_series(std::iter::once(PathElement::new(poly, style)))?;
         if !labelled {
             labelled = true;
-            s.label("field of view (every 5th frame; bold: detection)")
+            s.label("field of view, every 10th frame (bold: target detected)")
                 .legend(move |(x, y)| {
                     PathElement::new([(x, y), (x + 18, y)], fov_colour.stroke_width(2))
                 });

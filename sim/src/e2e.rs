@@ -341,6 +341,20 @@ pub async fn run(
             }
         }
     };
+    // The last frame is on the wire when the SITL stops: let the service fuse it.
+    if let Some(last) = report.frames.last().map(|t| t.frame_seq) {
+        let mut view = status_view.clone();
+        let fused = view.wait_for(|s| s.last_frame_seq.is_some_and(|q| q >= last));
+        if tokio::time::timeout(Duration::from_secs(2), fused)
+            .await
+            .is_err()
+        {
+            tracing::warn!(
+                frame_seq = last,
+                "the service did not report the last frame"
+            );
+        }
+    }
     let _ = stop_service.send(());
     let status = tokio::time::timeout(Duration::from_secs(10), service_task)
         .await

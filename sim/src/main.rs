@@ -306,12 +306,13 @@ fn main() -> anyhow::Result<()> {
                     done += 1;
                     eprintln!(
                         "[{done}/{n}] world {test}: t_D {} (Monte Carlo {}), {} frames, \
-                         {:.0} m flown, {:.1} s; dropped: service {}, SITL {}",
+                         {:.0} m flown, {:.1} s, {} RF-only steps; dropped: service {}, SITL {}",
                         fmt_td(ep.result.t_d),
                         fmt_td(mc.t_d),
                         ep.result.frames,
                         ep.result.energy_used_m,
                         ep.wall_s,
+                        ep.status.rf_only_steps,
                         ep.status.counters.drops_line(),
                         ep.sitl.drops
                     );
