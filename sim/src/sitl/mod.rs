@@ -344,7 +344,7 @@ impl Sitl {
             if engine.finished() {
                 info!(
                     sim_time_s = engine.sim_time_us() as f64 * 1e-6,
-                    "max_sim_s reached"
+                    "stop condition reached (max_sim_s, max_frames or stop_on_detection)"
                 );
                 break;
             }
