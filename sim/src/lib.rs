@@ -1,7 +1,8 @@
 //! # radiovis-sim
 //!
-//! The world beside the radiovis service: ground-truth models and the Monte Carlo experiment
-//! runner that reproduces the paper's Table I and Fig. 3 (the SITL over UDP joins later).
+//! The world beside the radiovis service: ground-truth models, the Monte Carlo experiment
+//! runner that reproduces the paper's Table I and Fig. 3, and the SITL that flies the same
+//! worlds through the real service over MAVLink/UDP.
 //!
 //! ## Layout
 //! - [`experiment`]: the TOML experiment file (world, models, controller, scenarios x strategies)
@@ -12,6 +13,10 @@
 //!   energy), using the pure core of `radiovis`.
 //! - [`mc`]: runs every row over the same worlds in parallel (rayon) and summarises.
 //! - [`report`]: `summary.json`, `tests.csv`, SVG plots and the printed table.
+//! - [`sitl`]: the simulated autopilot, gimbal, radio, camera and target over MAVLink/UDP.
+//! - [`e2e`]: one world flown end to end (SITL + service in process), and what the Monte
+//!   Carlo predicts for it; [`batch`]: a row of worlds end to end against the Monte Carlo;
+//!   [`demo`]: the demo's progress lines, summary and map.
 
 pub mod batch;
 pub mod demo;

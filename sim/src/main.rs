@@ -1,4 +1,4 @@
-//! `radiovis-sim`: the Monte Carlo runner (and, later, the SITL simulator and demo).
+//! `radiovis-sim`: the Monte Carlo runner, the SITL, the end-to-end demo and batches.
 
 use std::path::PathBuf;
 use std::sync::Arc;

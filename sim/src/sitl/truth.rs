@@ -1,10 +1,11 @@
 //! The hidden world of the SITL, with the same truth models as the Monte Carlo runner: the
-//! target's biased random walk ([`Gaussian2`], `p += q` per camera frame, frame 0 included),
-//! RSSI every `T_RF` frames from the true 3D distance ([`RadioModel::rssi_with_noise`]), and
-//! one detector output per frame: detected iff the target is in the field of view of the
-//! camera as it is now (vehicle position + gimbal attitude, [`CameraView`]) and `u < Upsilon`
-//! ([`DetectionModel`]). Random draws come from [`FrameDraws`] of `(seed, world.test)`, the
-//! same per-frame draws as the Monte Carlo's world of that test.
+//! target's biased random walk ([`radiovis::models::Gaussian2`], `p += q` per camera frame,
+//! frame 0 included), RSSI every `T_RF` frames from the true 3D distance
+//! ([`RadioModel::rssi_with_noise`]), and one detector output per frame: detected iff the
+//! target is in the field of view of the camera as it is now (vehicle position + gimbal
+//! attitude, [`CameraView`]) and `u < Upsilon` ([`DetectionModel`]). Random draws come from
+//! [`FrameDraws`] of `(seed, world.test)`, the same per-frame draws as the Monte Carlo's world
+//! of that test.
 
 use std::io::Write;
 
