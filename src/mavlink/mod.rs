@@ -1,5 +1,7 @@
 //! The MAVLink edge of the service (DESIGN §7): dialect, pure decode/encode, links, tlog.
 //!
+//! - [`consts`]: flight modes, severities, command and result numbers shared by the service,
+//!   the SITL and the tests.
 //! - [`dialect`]: [`Msg`], the standard `ardupilotmega` (+ `common`) messages joined by id with
 //!   the radiovis messages that `build.rs` generates from `radiovis.xml` (ids 61500..61502).
 //! - [`types`]: the typed boundary: [`Event`] (what arrived), [`Command`] (what to send),
@@ -22,6 +24,7 @@
 //! Everything except `link` and `tlog` is pure and tested against fixtures; `link` is tested on
 //! loopback (`tests/mavlink_wire.rs`) and against pymavlink (`tests/pymavlink/`).
 
+pub mod consts;
 pub mod decode;
 pub mod dialect;
 pub mod encode;

@@ -31,6 +31,7 @@ use tokio::time::Instant;
 use tracing::{debug, info, warn};
 
 use crate::config::Config;
+use crate::mavlink::consts::{command, result, severity};
 use crate::mavlink::encode::encode;
 use crate::mavlink::gimbal::pan_tilt_to_gimbal_q;
 use crate::mavlink::types::{Command, EstimateReport, Event, Source};
@@ -218,12 +219,6 @@ struct Core {
     hold_ned_m: Option<Vector3<f64>>,
 }
 
-const MAV_SEVERITY_WARNING: u8 = 4;
-const MAV_SEVERITY_NOTICE: u8 = 5;
-const MAV_SEVERITY_INFO: u8 = 6;
-const MAV_RESULT_ACCEPTED: u8 = 0;
-const MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE: u16 = 1001;
-
 impl Core {
     fn new(
         cfg: &Config,
@@ -329,10 +324,7 @@ impl Core {
             self.tracker.reset_vehicle();
             self.intervals_requested = false;
             self.gimbal.acked = false;
-            self.notice(
-                MAV_SEVERITY_WARNING,
-                "radiovis: autopilot reboot, state reset",
-            );
+            self.notice(severity::WARNING, "radiovis: autopilot reboot, state reset");
         }
         let from_autopilot = event.source() == self.autopilot;
         match &event {
@@ -364,8 +356,8 @@ impl Core {
             } => self.gimbal_pitch_limits_rad = Some((*pitch_min_rad, *pitch_max_rad)),
             Event::CommandAck {
                 command, result, ..
-            } if *command == MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE
-                && *result == MAV_RESULT_ACCEPTED =>
+            } if *command == command::DO_GIMBAL_MANAGER_CONFIGURE
+                && *result == result::ACCEPTED =>
             {
                 self.gimbal.acked = true;
             }
@@ -382,7 +374,7 @@ impl Core {
                 self.last_frame_us = Some(now);
                 if self.camera_warned {
                     self.camera_warned = false;
-                    self.notice(MAV_SEVERITY_NOTICE, "radiovis: camera frames back");
+                    self.notice(severity::NOTICE, "radiovis: camera frames back");
                 }
             }
             _ => {}
@@ -442,7 +434,7 @@ impl Core {
             let m = out.estimate.map_ne_m;
             info!(frame_seq = ?frame_seq, "first detection");
             self.notice(
-                MAV_SEVERITY_NOTICE,
+                severity::NOTICE,
                 &format!("radiovis: target detected at N{:.1} E{:.1}", m.x, m.y),
             );
         }
@@ -586,7 +578,7 @@ impl Core {
                     "no camera frames for {:.1} s: RF-only filter steps",
                     self.cfg.sensors.camera_timeout_s
                 );
-                self.notice(MAV_SEVERITY_WARNING, "radiovis: camera silent, RF-only");
+                self.notice(severity::WARNING, "radiovis: camera silent, RF-only");
             }
             if due(&mut self.next_rf_only_us, now, frame_period) {
                 self.frame(now, false, None, None);
@@ -638,8 +630,8 @@ impl Core {
                 Action::PhaseChanged { from, to } => {
                     info!(from = from.name(), to = to.name(), "phase");
                     let sev = match to {
-                        Phase::LinkLost | Phase::Exhausted => MAV_SEVERITY_WARNING,
-                        _ => MAV_SEVERITY_INFO,
+                        Phase::LinkLost | Phase::Exhausted => severity::WARNING,
+                        _ => severity::INFO,
                     };
                     self.notice(sev, &format!("radiovis: {}", to.name()));
                     if to == Phase::Engaged {
@@ -653,7 +645,7 @@ impl Core {
                 Action::CommandFailed { command, result } => {
                     warn!(command, ?result, "command failed after every attempt");
                     self.notice(
-                        MAV_SEVERITY_WARNING,
+                        severity::WARNING,
                         &format!("radiovis: command {command} failed"),
                     );
                 }
@@ -700,7 +692,7 @@ impl Core {
                 gimbal_device_id: 0,
             });
         }
-        self.notice(MAV_SEVERITY_NOTICE, "radiovis: shutting down, holding");
+        self.notice(severity::NOTICE, "radiovis: shutting down, holding");
     }
 
     fn particle_sample(&self) -> Arc<[[f64; 2]]> {

@@ -5,16 +5,7 @@
 use crate::config::{AutopilotChoice, EnergyAction};
 use crate::mavlink::types::{AutopilotKind, Command, Event};
 
-/// ArduPilot Copter GUIDED.
-pub const ARDUPILOT_GUIDED: u32 = 4;
-/// PX4 OFFBOARD (main mode 6 in bits 16..24).
-pub const PX4_OFFBOARD: u32 = 6 << 16;
-const MAV_CMD_DO_SET_MODE: u16 = 176;
-const MAV_CMD_COMPONENT_ARM_DISARM: u16 = 400;
-const MAV_CMD_NAV_TAKEOFF: u16 = 22;
-const MAV_CMD_NAV_RETURN_TO_LAUNCH: u16 = 20;
-const MAV_RESULT_ACCEPTED: u8 = 0;
-const MAV_RESULT_IN_PROGRESS: u8 = 5;
+use crate::mavlink::consts::{ardupilot, command, px4, result};
 
 /// Where the service stands.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -203,8 +194,8 @@ impl Supervisor {
 
     fn guided_mode(&self) -> Option<u32> {
         match self.kind? {
-            AutopilotKind::ArduPilot => Some(ARDUPILOT_GUIDED),
-            AutopilotKind::Px4 => Some(PX4_OFFBOARD),
+            AutopilotKind::ArduPilot => Some(ardupilot::GUIDED),
+            AutopilotKind::Px4 => Some(px4::OFFBOARD_MODE),
             AutopilotKind::Other => None,
         }
     }
@@ -212,8 +203,8 @@ impl Supervisor {
     fn in_guided_mode(&self) -> bool {
         match self.kind {
             // PX4: compare the main mode byte only.
-            Some(AutopilotKind::Px4) => self.custom_mode & 0x00ff_0000 == PX4_OFFBOARD,
-            Some(AutopilotKind::ArduPilot) => self.custom_mode == ARDUPILOT_GUIDED,
+            Some(AutopilotKind::Px4) => self.custom_mode & 0x00ff_0000 == px4::OFFBOARD_MODE,
+            Some(AutopilotKind::ArduPilot) => self.custom_mode == ardupilot::GUIDED,
             _ => false,
         }
     }
@@ -281,10 +272,10 @@ impl Supervisor {
             } if from_autopilot => {
                 if let Some(p) = &mut self.pending {
                     if p.id == *command {
-                        if *result == MAV_RESULT_ACCEPTED {
+                        if *result == result::ACCEPTED {
                             self.pending = None;
                             self.advance_start_on_ack(*command);
-                        } else if *result != MAV_RESULT_IN_PROGRESS {
+                        } else if *result != result::IN_PROGRESS {
                             // Denied or temporarily rejected: retry after the timeout.
                             p.last_result = Some(*result);
                         }
@@ -299,12 +290,12 @@ impl Supervisor {
 
     fn advance_start_on_ack(&mut self, command: u16) {
         self.start = match (self.start, command) {
-            (StartStep::SetMode, MAV_CMD_DO_SET_MODE) => StartStep::Arm,
-            (StartStep::Arm, MAV_CMD_COMPONENT_ARM_DISARM) => match self.kind {
+            (StartStep::SetMode, command::DO_SET_MODE) => StartStep::Arm,
+            (StartStep::Arm, command::COMPONENT_ARM_DISARM) => match self.kind {
                 Some(AutopilotKind::Px4) => StartStep::ArmConfirm,
                 _ => StartStep::Takeoff,
             },
-            (StartStep::Takeoff, MAV_CMD_NAV_TAKEOFF) => StartStep::Climb,
+            (StartStep::Takeoff, command::NAV_TAKEOFF) => StartStep::Climb,
             (s, _) => s,
         };
     }
@@ -343,7 +334,7 @@ impl Supervisor {
             self.rtl_sent = true;
             self.issue(
                 Command::ReturnToLaunch,
-                MAV_CMD_NAV_RETURN_TO_LAUNCH,
+                command::NAV_RETURN_TO_LAUNCH,
                 now_us,
                 &mut out,
             );
@@ -388,12 +379,12 @@ impl Supervisor {
                     autopilot: kind,
                     custom_mode: guided,
                 };
-                self.issue(cmd, MAV_CMD_DO_SET_MODE, now_us, out);
+                self.issue(cmd, command::DO_SET_MODE, now_us, out);
             }
             StartStep::Arm => {
                 if self.armed {
                     // Armed already (by us or an operator): skip the takeoff if airborne.
-                    self.advance_start_on_ack(MAV_CMD_COMPONENT_ARM_DISARM);
+                    self.advance_start_on_ack(command::COMPONENT_ARM_DISARM);
                     if self.altitude_up_m >= 0.8 * self.cfg.altitude_m {
                         self.start = StartStep::Done;
                     }
@@ -403,7 +394,7 @@ impl Supervisor {
                 if self.in_guided_mode() {
                     self.issue(
                         Command::Arm { arm: true },
-                        MAV_CMD_COMPONENT_ARM_DISARM,
+                        command::COMPONENT_ARM_DISARM,
                         now_us,
                         out,
                     );
@@ -416,7 +407,7 @@ impl Supervisor {
                 let altitude_m = self.cfg.altitude_m;
                 self.issue(
                     Command::Takeoff { altitude_m },
-                    MAV_CMD_NAV_TAKEOFF,
+                    command::NAV_TAKEOFF,
                     now_us,
                     out,
                 );

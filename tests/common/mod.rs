@@ -37,7 +37,7 @@ pub const AP_LOITER: u32 = 5;
 pub const AP_RTL: u32 = 6;
 /// PX4 main modes (bits 16..24).
 pub const PX4_POSCTL: u32 = 3 << 16;
-pub const PX4_OFFBOARD: u32 = 6 << 16;
+pub const PX4_OFFBOARD: u32 = radiovis::mavlink::consts::px4::OFFBOARD_MODE;
 
 pub const CMD_DO_SET_MODE: u16 = 176;
 pub const CMD_ARM: u16 = 400;

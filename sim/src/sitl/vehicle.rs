@@ -28,10 +28,7 @@ const KP_POS: f64 = 2.0;
 const REACHED_M: f64 = 0.1;
 /// ArduPilot stops after a velocity target this old, microseconds.
 const VELOCITY_TIMEOUT_US: u64 = 3_000_000;
-/// MAV_SEVERITY.
-const SEV_WARNING: u8 = 4;
-const SEV_NOTICE: u8 = 5;
-const SEV_INFO: u8 = 6;
+use radiovis::mavlink::consts::severity;
 
 /// Which flight stack's logic to follow.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -59,46 +56,7 @@ pub enum Behaviour {
     Land,
 }
 
-/// PX4 custom mode from main and sub mode.
-pub const fn px4_mode(main: u32, sub: u32) -> u32 {
-    (main << 16) | (sub << 24)
-}
-
-/// PX4 main modes and AUTO sub modes.
-pub mod px4 {
-    /// MANUAL.
-    pub const MANUAL: u32 = 1;
-    /// ALTCTL.
-    pub const ALTCTL: u32 = 2;
-    /// POSCTL.
-    pub const POSCTL: u32 = 3;
-    /// AUTO.
-    pub const AUTO: u32 = 4;
-    /// OFFBOARD.
-    pub const OFFBOARD: u32 = 6;
-    /// AUTO.TAKEOFF.
-    pub const SUB_TAKEOFF: u32 = 2;
-    /// AUTO.LOITER.
-    pub const SUB_LOITER: u32 = 3;
-    /// AUTO.RTL.
-    pub const SUB_RTL: u32 = 5;
-    /// AUTO.LAND.
-    pub const SUB_LAND: u32 = 6;
-}
-
-/// ArduPilot Copter modes.
-pub mod ardupilot {
-    /// STABILIZE.
-    pub const STABILIZE: u32 = 0;
-    /// GUIDED.
-    pub const GUIDED: u32 = 4;
-    /// LOITER.
-    pub const LOITER: u32 = 5;
-    /// RTL.
-    pub const RTL: u32 = 6;
-    /// LAND.
-    pub const LAND: u32 = 9;
-}
+pub use radiovis::mavlink::consts::{ardupilot, px4};
 
 /// The answer to a command: MAV_RESULT and an optional STATUSTEXT for the operator.
 #[derive(Debug, Clone, PartialEq)]
@@ -267,7 +225,7 @@ impl Vehicle {
         let start = Vector3::new(p.start_ne_m.x, p.start_ne_m.y, 0.0);
         let (custom_mode, behaviour) = match p.firmware {
             Firmware::ArduPilot => (ardupilot::STABILIZE, Behaviour::Manual),
-            Firmware::Px4 => (px4_mode(px4::MANUAL, 0), Behaviour::Manual),
+            Firmware::Px4 => (px4::mode(px4::MANUAL, 0), Behaviour::Manual),
         };
         Self {
             p,
@@ -391,21 +349,21 @@ impl Vehicle {
     fn hold_mode(&self) -> u32 {
         match self.p.firmware {
             Firmware::ArduPilot => ardupilot::LOITER,
-            Firmware::Px4 => px4_mode(px4::AUTO, px4::SUB_LOITER),
+            Firmware::Px4 => px4::mode(px4::AUTO, px4::SUB_LOITER),
         }
     }
 
     fn rtl_mode(&self) -> u32 {
         match self.p.firmware {
             Firmware::ArduPilot => ardupilot::RTL,
-            Firmware::Px4 => px4_mode(px4::AUTO, px4::SUB_RTL),
+            Firmware::Px4 => px4::mode(px4::AUTO, px4::SUB_RTL),
         }
     }
 
     fn land_mode(&self) -> u32 {
         match self.p.firmware {
             Firmware::ArduPilot => ardupilot::LAND,
-            Firmware::Px4 => px4_mode(px4::AUTO, px4::SUB_LAND),
+            Firmware::Px4 => px4::mode(px4::AUTO, px4::SUB_LAND),
         }
     }
 
@@ -439,21 +397,23 @@ impl Vehicle {
                 _ => None,
             },
             Firmware::Px4 => match (main, sub) {
-                (px4::MANUAL, _) | (px4::ALTCTL, _) => Some((px4_mode(main, 0), Behaviour::Manual)),
-                (px4::POSCTL, _) => Some((px4_mode(main, 0), Behaviour::Hold)),
-                (px4::AUTO, px4::SUB_TAKEOFF) => Some((px4_mode(main, sub), Behaviour::Takeoff)),
-                (px4::AUTO, 0) | (px4::AUTO, px4::SUB_LOITER) => {
-                    Some((px4_mode(main, px4::SUB_LOITER), Behaviour::Hold))
+                (px4::MANUAL, _) | (px4::ALTCTL, _) => {
+                    Some((px4::mode(main, 0), Behaviour::Manual))
                 }
-                (px4::AUTO, px4::SUB_RTL) => Some((px4_mode(main, sub), Behaviour::Rtl)),
-                (px4::AUTO, px4::SUB_LAND) => Some((px4_mode(main, sub), Behaviour::Land)),
-                (px4::OFFBOARD, _) => Some((px4_mode(main, 0), Behaviour::Guided)),
+                (px4::POSCTL, _) => Some((px4::mode(main, 0), Behaviour::Hold)),
+                (px4::AUTO, px4::SUB_TAKEOFF) => Some((px4::mode(main, sub), Behaviour::Takeoff)),
+                (px4::AUTO, 0) | (px4::AUTO, px4::SUB_LOITER) => {
+                    Some((px4::mode(main, px4::SUB_LOITER), Behaviour::Hold))
+                }
+                (px4::AUTO, px4::SUB_RTL) => Some((px4::mode(main, sub), Behaviour::Rtl)),
+                (px4::AUTO, px4::SUB_LAND) => Some((px4::mode(main, sub), Behaviour::Land)),
+                (px4::OFFBOARD, _) => Some((px4::mode(main, 0), Behaviour::Guided)),
                 _ => None,
             },
         };
         let Some((custom, behaviour)) = target else {
             self.say(
-                SEV_WARNING,
+                severity::WARNING,
                 format!("Mode change to {main}/{sub} failed: unsupported"),
             );
             return Outcome::with(MavResult::MAV_RESULT_UNSUPPORTED);
@@ -463,7 +423,7 @@ impl Vehicle {
             && !self.setpoint_stream_ok(now_us)
         {
             self.say(
-                SEV_WARNING,
+                severity::WARNING,
                 "Switching to Offboard is currently not available",
             );
             return Outcome::with(MavResult::MAV_RESULT_DENIED);
@@ -482,7 +442,7 @@ impl Vehicle {
                 return Outcome::accepted();
             }
             if !self.landed && !force {
-                self.say(SEV_WARNING, "Disarm denied: vehicle in the air");
+                self.say(severity::WARNING, "Disarm denied: vehicle in the air");
                 return Outcome::with(MavResult::MAV_RESULT_DENIED);
             }
             self.disarm("Disarmed by command");
@@ -493,7 +453,7 @@ impl Vehicle {
         }
         if now_us < self.p.arm_delay_us && !force {
             self.say(
-                SEV_WARNING,
+                severity::WARNING,
                 match self.p.firmware {
                     Firmware::ArduPilot => "PreArm: Need Position Estimate",
                     Firmware::Px4 => "Arming denied: Need Position Estimate",
@@ -502,12 +462,12 @@ impl Vehicle {
             return Outcome::with(MavResult::MAV_RESULT_DENIED);
         }
         if matches!(self.behaviour, Behaviour::Rtl | Behaviour::Land) && !force {
-            self.say(SEV_WARNING, "Arm: Mode not armable");
+            self.say(severity::WARNING, "Arm: Mode not armable");
             return Outcome::with(MavResult::MAV_RESULT_DENIED);
         }
         self.armed = true;
         self.on_ground_since_us = now_us;
-        self.say(SEV_INFO, "Arming motors");
+        self.say(severity::INFO, "Arming motors");
         Outcome::accepted()
     }
 
@@ -515,7 +475,7 @@ impl Vehicle {
         self.armed = false;
         self.takeoff_alt_m = None;
         let text = format!("{why}: disarming");
-        self.say(SEV_NOTICE, text);
+        self.say(severity::NOTICE, text);
     }
 
     /// MAV_CMD_NAV_TAKEOFF with param7.
@@ -523,19 +483,22 @@ impl Vehicle {
         match self.p.firmware {
             Firmware::ArduPilot => {
                 if self.behaviour != Behaviour::Guided || !self.armed || !self.landed {
-                    self.say(SEV_WARNING, "Takeoff: needs GUIDED, armed, on the ground");
+                    self.say(
+                        severity::WARNING,
+                        "Takeoff: needs GUIDED, armed, on the ground",
+                    );
                     return Outcome::with(MavResult::MAV_RESULT_FAILED);
                 }
                 if !(param7.is_finite() && param7 > 0.0) {
                     return Outcome::with(MavResult::MAV_RESULT_DENIED);
                 }
                 self.takeoff_alt_m = Some(param7);
-                self.say(SEV_INFO, format!("Takeoff to {param7:.1} m"));
+                self.say(severity::INFO, format!("Takeoff to {param7:.1} m"));
                 Outcome::accepted()
             }
             Firmware::Px4 => {
                 if !self.armed || !self.landed {
-                    self.say(SEV_WARNING, "Takeoff denied: disarmed or in the air");
+                    self.say(severity::WARNING, "Takeoff denied: disarmed or in the air");
                     return Outcome::with(MavResult::MAV_RESULT_DENIED);
                 }
                 // param7 is AMSL; a value at or below home altitude is read as relative.
@@ -552,7 +515,7 @@ impl Vehicle {
                 if !(alt.is_finite() && alt > 0.0) {
                     return Outcome::with(MavResult::MAV_RESULT_DENIED);
                 }
-                self.enter(px4_mode(px4::AUTO, px4::SUB_TAKEOFF), Behaviour::Takeoff);
+                self.enter(px4::mode(px4::AUTO, px4::SUB_TAKEOFF), Behaviour::Takeoff);
                 self.takeoff_alt_m = Some(alt);
                 Outcome::accepted()
             }
@@ -578,7 +541,7 @@ impl Vehicle {
         self.last_peer_heartbeat_us = Some(now_us);
         if self.link_lost {
             self.link_lost = false;
-            self.say(SEV_INFO, "Data link regained");
+            self.say(severity::INFO, "Data link regained");
         }
     }
 
@@ -814,7 +777,7 @@ impl Vehicle {
                         } else {
                             self.guided = GuidedTarget::Position(reached);
                         }
-                        self.say(SEV_INFO, "Takeoff complete");
+                        self.say(severity::INFO, "Takeoff complete");
                     }
                 }
             }
@@ -847,7 +810,10 @@ impl Vehicle {
         {
             let m = self.hold_mode();
             self.enter(m, Behaviour::Hold);
-            self.say(SEV_WARNING, "Failsafe: no offboard setpoints, holding");
+            self.say(
+                severity::WARNING,
+                "Failsafe: no offboard setpoints, holding",
+            );
         }
         // Data-link loss.
         if self.armed
@@ -858,7 +824,7 @@ impl Vehicle {
                 .is_some_and(|t| now_us.saturating_sub(t) > self.p.link_loss_us)
         {
             self.link_lost = true;
-            self.say(SEV_WARNING, "Failsafe: data link lost");
+            self.say(severity::WARNING, "Failsafe: data link lost");
             match self.p.link_loss_action {
                 LinkLossAction::None => {}
                 LinkLossAction::Hold => {
@@ -1010,7 +976,7 @@ mod tests {
         );
         // Stop streaming: after 1 s it holds in AUTO.LOITER.
         run(&mut v, &mut t, 1.2);
-        assert_eq!(v.custom_mode(), px4_mode(4, 3));
+        assert_eq!(v.custom_mode(), px4::mode(4, 3));
         assert_eq!(v.behaviour(), Behaviour::Hold);
         run(&mut v, &mut t, 3.0);
         assert_relative_eq!(
@@ -1033,7 +999,7 @@ mod tests {
         run(&mut v, &mut t, 1.5);
         v.peer_heartbeat(t);
         run(&mut v, &mut t, 2.5);
-        assert_eq!(v.custom_mode(), px4_mode(4, 6), "AUTO.LAND after the loss");
+        assert_eq!(v.custom_mode(), px4::mode(4, 6), "AUTO.LAND after the loss");
         run(&mut v, &mut t, 20.0);
         assert!(v.landed() && !v.armed());
     }

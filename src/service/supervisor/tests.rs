@@ -65,7 +65,7 @@ fn engages_only_armed_in_guided_with_a_position() {
     s.on_event(&hb(AutopilotKind::ArduPilot, 5, true), 0, true); // LOITER, armed
     assert_eq!(s.phase(), Phase::Standby);
     s.on_event(
-        &hb(AutopilotKind::ArduPilot, ARDUPILOT_GUIDED, true),
+        &hb(AutopilotKind::ArduPilot, ardupilot::GUIDED, true),
         10,
         true,
     );
@@ -81,7 +81,7 @@ fn engages_only_armed_in_guided_with_a_position() {
     }));
     // Back in GUIDED: resume.
     s.on_event(
-        &hb(AutopilotKind::ArduPilot, ARDUPILOT_GUIDED, true),
+        &hb(AutopilotKind::ArduPilot, ardupilot::GUIDED, true),
         40,
         true,
     );
@@ -108,7 +108,7 @@ fn ardupilot_auto_start_sets_guided_arms_retries_and_takes_off() {
         "arms only once the vehicle reports GUIDED"
     );
     s.on_event(
-        &hb(AutopilotKind::ArduPilot, ARDUPILOT_GUIDED, false),
+        &hb(AutopilotKind::ArduPilot, ardupilot::GUIDED, false),
         3,
         true,
     );
@@ -119,7 +119,7 @@ fn ardupilot_auto_start_sets_guided_arms_retries_and_takes_off() {
     assert_eq!(sent(&s.on_tick(4 + S)), vec![Command::Arm { arm: true }]);
     s.on_event(&ack(400, 0), 4 + S + 1, true);
     s.on_event(
-        &hb(AutopilotKind::ArduPilot, ARDUPILOT_GUIDED, true),
+        &hb(AutopilotKind::ArduPilot, ardupilot::GUIDED, true),
         4 + S + 2,
         true,
     );
@@ -171,17 +171,25 @@ fn px4_primes_setpoints_before_offboard() {
         sent(&s.on_tick(S + 1)),
         vec![Command::SetMode {
             autopilot: AutopilotKind::Px4,
-            custom_mode: PX4_OFFBOARD
+            custom_mode: px4::OFFBOARD_MODE
         }]
     );
     s.on_event(&ack(176, 0), S + 2, true);
-    s.on_event(&hb(AutopilotKind::Px4, PX4_OFFBOARD, false), S + 3, true);
+    s.on_event(
+        &hb(AutopilotKind::Px4, px4::OFFBOARD_MODE, false),
+        S + 3,
+        true,
+    );
     assert_eq!(sent(&s.on_tick(S + 4)), vec![Command::Arm { arm: true }]);
     s.on_event(&ack(400, 0), S + 5, true);
     // Accepted, not yet armed: still starting (no "standby" in between).
     s.on_tick(S + 5);
     assert_eq!(s.phase(), Phase::Starting);
-    s.on_event(&hb(AutopilotKind::Px4, PX4_OFFBOARD, true), S + 6, true);
+    s.on_event(
+        &hb(AutopilotKind::Px4, px4::OFFBOARD_MODE, true),
+        S + 6,
+        true,
+    );
     assert!(s.tracking(), "PX4 climbs by setpoints");
 }
 
@@ -189,7 +197,7 @@ fn px4_primes_setpoints_before_offboard() {
 fn link_loss_stops_commanding_until_a_fresh_heartbeat() {
     let mut s = Supervisor::new(cfg(AutopilotChoice::Auto, false));
     s.on_event(
-        &hb(AutopilotKind::ArduPilot, ARDUPILOT_GUIDED, true),
+        &hb(AutopilotKind::ArduPilot, ardupilot::GUIDED, true),
         0,
         true,
     );
@@ -204,7 +212,7 @@ fn link_loss_stops_commanding_until_a_fresh_heartbeat() {
     s.on_event(&hb(AutopilotKind::ArduPilot, 5, true), 3 * S + 1, true);
     assert_eq!(s.phase(), Phase::Standby);
     s.on_event(
-        &hb(AutopilotKind::ArduPilot, ARDUPILOT_GUIDED, true),
+        &hb(AutopilotKind::ArduPilot, ardupilot::GUIDED, true),
         3 * S + 2,
         true,
     );
@@ -215,7 +223,7 @@ fn link_loss_stops_commanding_until_a_fresh_heartbeat() {
 fn reboot_and_energy() {
     let mut s = Supervisor::new(cfg(AutopilotChoice::Auto, false));
     s.on_event(
-        &hb(AutopilotKind::ArduPilot, ARDUPILOT_GUIDED, true),
+        &hb(AutopilotKind::ArduPilot, ardupilot::GUIDED, true),
         0,
         true,
     );
@@ -227,7 +235,7 @@ fn reboot_and_energy() {
     assert!(s.holding() && !s.tracking());
     let mut r = Supervisor::new(cfg(AutopilotChoice::Auto, false));
     r.on_event(
-        &hb(AutopilotKind::ArduPilot, ARDUPILOT_GUIDED, true),
+        &hb(AutopilotKind::ArduPilot, ardupilot::GUIDED, true),
         0,
         true,
     );
