@@ -167,12 +167,14 @@ pub struct BatchRun {
 }
 
 /// Fly every world of `exp` (a [`single_row`] experiment) end to end at `speedup`, `jobs`
-/// episodes at a time, and run the Monte Carlo over the same worlds. `on_episode` sees each
-/// finished episode (in completion order) with the Monte Carlo's result for its world.
+/// episodes at a time, the service's filter seeded for estimator `replica`
+/// ([`e2e::service_seed`]), and run the Monte Carlo over the same worlds. `on_episode` sees
+/// each finished episode (in completion order) with the Monte Carlo's result for its world.
 pub async fn run(
     exp: &ExperimentConfig,
     speedup: f64,
     jobs: usize,
+    replica: u64,
     mut on_episode: impl FnMut(u64, &E2eEpisode, &EpisodeResult),
 ) -> anyhow::Result<BatchRun> {
     anyhow::ensure!(
@@ -194,7 +196,8 @@ pub async fn run(
         while running.len() < jobs.max(1) {
             let Some(test) = pending.next() else { break };
             let world = World::generate(exp, test);
-            let setup = e2e::setup(exp, scenario, &row.strategy, &world, speedup)?;
+            let mut setup = e2e::setup(exp, scenario, &row.strategy, &world, speedup)?;
+            setup.service.service.seed = e2e::service_seed(exp.seed, test, replica);
             running.spawn(async move {
                 let ep = e2e::run(setup, limit, Duration::from_secs(3600), |_| {}).await;
                 (test, ep)

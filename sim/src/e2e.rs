@@ -139,8 +139,7 @@ pub fn setup(
     sitl.detection = exp.detection;
 
     let mut service = Config::default();
-    // A seed per world for the service's filter, distinct from the Monte Carlo's streams.
-    service.service.seed = exp.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ world.test;
+    service.service.seed = service_seed(exp.seed, world.test, 0);
     service.service.status_period_s = 3600.0;
     service.autopilot.kind = AutopilotChoice::Ardupilot;
     service.autopilot.auto_start = true;
@@ -205,6 +204,13 @@ pub fn setup(
         focal_m: world.focal_m,
         frames: exp.frames,
     })
+}
+
+/// The service's filter seed for world `test` of master seed `seed`, estimator replica
+/// `replica` (0 by default; others fly the same world with other filter draws). Distinct from
+/// the Monte Carlo's streams.
+pub fn service_seed(seed: u64, test: u64, replica: u64) -> u64 {
+    seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ test ^ replica.wrapping_mul(0xD1B5_4A32_D192_ED03)
 }
 
 /// One progress sample of a running episode.

@@ -120,6 +120,9 @@ enum Command {
         /// Episodes flown at once (each has its own SITL, service and ports).
         #[arg(long, default_value_t = 2)]
         jobs: usize,
+        /// Seed the service's filter for this estimator replica (0: the default draws).
+        #[arg(long, default_value_t = 0)]
+        replica: u64,
         /// Output directory: summary.json, tests.csv and plots of the end-to-end run,
         /// comparison.json, and the Monte Carlo's summary in mc/.
         #[arg(long, default_value = "out/sitl-batch")]
@@ -274,6 +277,7 @@ fn main() -> anyhow::Result<()> {
             scenario,
             strategy,
             jobs,
+            replica,
             out,
         } => {
             radiovis_sim::sitl::init_tracing("warn");
@@ -302,17 +306,18 @@ fn main() -> anyhow::Result<()> {
                 &row,
                 speedup,
                 jobs,
+                replica,
                 |test, ep, mc| {
                     done += 1;
                     eprintln!(
                         "[{done}/{n}] world {test}: t_D {} (Monte Carlo {}), {} frames, \
-                         {:.0} m flown, {:.1} s, {} RF-only steps; dropped: service {}, SITL {}",
+                         {:.0} m flown, {:.1} s, {} RSSI fused; dropped: service {}, SITL {}",
                         fmt_td(ep.result.t_d),
                         fmt_td(mc.t_d),
                         ep.result.frames,
                         ep.result.energy_used_m,
                         ep.wall_s,
-                        ep.status.rf_only_steps,
+                        ep.status.rssi_fused,
                         ep.status.counters.drops_line(),
                         ep.sitl.drops
                     );

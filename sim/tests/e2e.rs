@@ -63,12 +63,20 @@ fn sitl_batch_success_matches_the_monte_carlo_on_the_same_worlds() {
     let runtime = tokio::runtime::Runtime::new().unwrap();
     let mut problems = Vec::new();
     let run = runtime
-        .block_on(batch::run(&exp, 30.0, 3, |test, ep, _mc| {
+        .block_on(batch::run(&exp, 30.0, 3, 0, |test, ep, _mc| {
             for p in unexpected_drops(ep) {
                 problems.push(format!("world {test}: {p}"));
             }
             assert_eq!(ep.result.frames as usize, ep.truth.len());
             assert!(ep.result.frames >= 1, "world {test}: no frame");
+            // Every RSSI sample (frames 0, T_RF, 2 T_RF, ...) is fused.
+            let rf_frames = ep.result.frames.div_ceil(exp.radio.period_frames);
+            if ep.status.rssi_fused != u64::from(rf_frames) {
+                problems.push(format!(
+                    "world {test}: {} RSSI fused, {rf_frames} sent",
+                    ep.status.rssi_fused
+                ));
+            }
             let missing = ep.estimates.iter().filter(|e| e.is_none()).count();
             if missing > 0 {
                 problems.push(format!("world {test}: {missing} frames without a belief"));

@@ -71,6 +71,8 @@ pub struct Status {
     pub energy_used_m: f64,
     /// Filter re-initialisations from the prior (every weight vanished).
     pub reinitialisations: u64,
+    /// RSSI samples fused.
+    pub rssi_fused: u64,
     /// Up to [`STATUS_PARTICLES`] particles (north, east) of the latest belief, evenly strided
     /// through the filter's arrays: a picture of the cloud for plots and ground stations.
     pub particles_ne_m: Arc<[[f64; 2]]>,
@@ -95,6 +97,7 @@ impl Status {
             first_detection_seq: None,
             energy_used_m: 0.0,
             reinitialisations: 0,
+            rssi_fused: 0,
             particles_ne_m: Arc::from(Vec::new()),
             counters: CounterSnapshot::default(),
         }
@@ -208,6 +211,7 @@ struct Core {
     frames: u64,
     rf_only_steps: u64,
     last_frame_seq: Option<u32>,
+    rssi_fused: u64,
     last_heartbeat_us: Option<u64>,
     next_setpoint_us: u64,
     next_gimbal_us: u64,
@@ -274,6 +278,7 @@ impl Core {
             frames: 0,
             rf_only_steps: 0,
             last_frame_seq: None,
+            rssi_fused: 0,
             last_heartbeat_us: None,
             next_setpoint_us: 0,
             next_gimbal_us: 0,
@@ -421,6 +426,7 @@ impl Core {
             debug!("frame before any vehicle position: skipped");
             return;
         };
+        self.rssi_fused += out.rssi_fused as u64;
         if camera_frame {
             self.frames += 1;
             self.last_frame_seq = frame_seq.or(self.last_frame_seq);
@@ -722,6 +728,7 @@ impl Core {
             first_detection_seq: self.tracker.first_detection_seq(),
             energy_used_m: self.tracker.energy().used_m(),
             reinitialisations: self.tracker.filter().stats().reinitialisations,
+            rssi_fused: self.rssi_fused,
             particles_ne_m: self.particle_sample(),
             counters: self.counters.snapshot(),
         };

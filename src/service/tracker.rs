@@ -289,6 +289,21 @@ impl Tracker {
         frame_seq: Option<u32>,
     ) -> Option<StepOutput> {
         let view = self.view_at(exposure_us)?;
+        if tracing::enabled!(tracing::Level::TRACE) {
+            let c = view.position_ned_m();
+            let axis =
+                view.ground_of_pixel(0.5 * self.camera.width_px, 0.5 * self.camera.height_px);
+            tracing::trace!(
+                frame_seq = ?frame_seq,
+                exposure_us,
+                c_n = c.x,
+                c_e = c.y,
+                c_d = c.z,
+                axis_ground = ?axis.map(|g| [g.x, g.y]),
+                detected = detection.is_some(),
+                "frame view"
+            );
+        }
         let rf: Vec<RfLikelihood> = self
             .rssi
             .drain(..)
