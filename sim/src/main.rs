@@ -253,7 +253,8 @@ fn main() -> anyhow::Result<()> {
             if let Some(l) = gcs_link {
                 cfg.links.gcs_link = l;
             }
-            cfg.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
+            cfg.validate_as(&config.display().to_string())
+                .map_err(|e| anyhow::anyhow!("{e}"))?;
             let runtime = tokio::runtime::Builder::new_multi_thread()
                 .enable_all()
                 .build()

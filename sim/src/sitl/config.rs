@@ -3,10 +3,10 @@
 //! Every field has a default; [`SitlConfig::validate`] reports every problem with its field
 //! path before any socket opens.
 
-use std::fmt;
 use std::path::{Path, PathBuf};
 
 use nalgebra::Vector2;
+use radiovis::config::ConfigError;
 use radiovis::mavlink::link::Endpoint;
 use radiovis::models::{Camera, DetectionModel, Gaussian2, PathLoss, RadioModel};
 use serde::{Deserialize, Serialize};
@@ -442,26 +442,9 @@ impl Default for Px4Section {
     }
 }
 
-/// Every problem found in a SITL configuration, each starting with its field path.
-#[derive(Debug, Clone, PartialEq)]
-pub struct SitlConfigError {
-    /// Where the configuration came from.
-    pub origin: String,
-    /// One line per problem.
-    pub problems: Vec<String>,
-}
-
-impl fmt::Display for SitlConfigError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        writeln!(f, "invalid SITL configuration {}:", self.origin)?;
-        for p in &self.problems {
-            writeln!(f, "  - {p}")?;
-        }
-        Ok(())
-    }
-}
-
-impl std::error::Error for SitlConfigError {}
+/// Every problem found in a SITL configuration: the service's [`ConfigError`], one line per
+/// problem with its field path.
+pub type SitlConfigError = ConfigError;
 
 impl SitlConfig {
     /// Read, parse and validate a TOML file.
