@@ -12,7 +12,8 @@ use std::time::Duration;
 use nalgebra::{UnitQuaternion, Vector3};
 use radiovis::mavlink::dialect::{apm, radiovis as rv, Msg};
 use radiovis::mavlink::link::{deframe, to_frame, Received};
-use radiovis::mavlink::MavHeader;
+use radiovis::mavlink::types::{Command, Source};
+use radiovis::mavlink::{encode, MavHeader};
 use radiovis_sim::sitl::{self, SitlAutopilot, SitlConfig, SitlReport};
 use tokio::net::UdpSocket;
 use tokio::sync::oneshot;
@@ -137,26 +138,19 @@ fn command_long(target: u8, command: apm::MavCmd, p: [f32; 7]) -> Msg {
     .into()
 }
 
+/// The service's own setpoint message (position only, local NED) for the autopilot 1/1.
 fn position_target(x: f32, y: f32, z: f32) -> Msg {
-    apm::MavMessage::SET_POSITION_TARGET_LOCAL_NED(apm::SET_POSITION_TARGET_LOCAL_NED_DATA {
-        time_boot_ms: 0,
-        x,
-        y,
-        z,
-        vx: 0.0,
-        vy: 0.0,
-        vz: 0.0,
-        afx: 0.0,
-        afy: 0.0,
-        afz: 0.0,
-        yaw: 0.0,
-        yaw_rate: 0.0,
-        type_mask: apm::PositionTargetTypemask::from_bits_retain(3576),
-        target_system: 1,
-        target_component: 1,
-        coordinate_frame: apm::MavFrame::MAV_FRAME_LOCAL_NED,
-    })
-    .into()
+    let cmd = Command::PositionTarget {
+        time_ms: 0,
+        position_ned_m: Vector3::new(f64::from(x), f64::from(y), f64::from(z)),
+    };
+    encode(
+        &cmd,
+        Source {
+            system: 1,
+            component: 1,
+        },
+    )
 }
 
 fn local_position(m: &Msg) -> Option<(u32, Vector3<f64>, Vector3<f64>)> {
