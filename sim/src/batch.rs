@@ -61,8 +61,12 @@ pub struct Comparison {
     pub mc_success_rate: f64,
     /// Pooled two-proportion z statistic (SITL minus Monte Carlo).
     pub z: f64,
-    /// Its two-sided p-value.
+    /// Its two-sided p-value (the test the issue asks for; it treats the two samples as
+    /// independent, which is conservative for paired worlds).
     pub p_value: f64,
+    /// Exact two-sided McNemar p-value on the discordant worlds (`sitl_only` vs `mc_only`):
+    /// the paired test.
+    pub mcnemar_p_value: f64,
     /// Worlds detected by both, by the SITL only, by the Monte Carlo only, by neither.
     pub both: usize,
     /// See `both`.
@@ -71,7 +75,7 @@ pub struct Comparison {
     pub mc_only: usize,
     /// See `both`.
     pub neither: usize,
-    /// Median detection frame end to end / in the Monte Carlo.
+    /// Median detection frame of the detected worlds, end to end / in the Monte Carlo.
     pub sitl_median_t_d: Option<f64>,
     /// See `sitl_median_t_d`.
     pub mc_median_t_d: Option<f64>,
@@ -97,6 +101,7 @@ impl Comparison {
             let mut t: Vec<f64> = r.iter().filter_map(|e| e.t_d).map(f64::from).collect();
             mc::median(&mut t)
         };
+        let (sitl_only, mc_only) = (count(&|s, m| s && !m), count(&|s, m| !s && m));
         Self {
             scenario: scenario.to_string(),
             strategy: row.label.clone(),
@@ -107,9 +112,10 @@ impl Comparison {
             mc_success_rate: km as f64 / n.max(1) as f64,
             z,
             p_value,
+            mcnemar_p_value: mcnemar_exact(sitl_only, mc_only),
             both: count(&|s, m| s && m),
-            sitl_only: count(&|s, m| s && !m),
-            mc_only: count(&|s, m| !s && m),
+            sitl_only,
+            mc_only,
             neither: count(&|s, m| !s && !m),
             sitl_median_t_d: median(sitl),
             mc_median_t_d: median(mc),
@@ -132,6 +138,26 @@ pub fn two_proportion_test(k1: usize, n1: usize, k2: usize, n2: usize) -> (f64, 
     }
     let z = (p1 - p2) / se;
     (z, erfc(z.abs() / std::f64::consts::SQRT_2))
+}
+
+/// Exact two-sided McNemar test: under equal rates each of the `b + c` discordant pairs is a
+/// fair coin, `p = min(1, 2 P(X <= min(b, c)))`, `X ~ Binomial(b + c, 1/2)`.
+pub fn mcnemar_exact(b: usize, c: usize) -> f64 {
+    let n = b + c;
+    if n == 0 {
+        return 1.0;
+    }
+    // P(X = i) = C(n, i) / 2^n, accumulated in the log domain.
+    let ln_half_n = n as f64 * 0.5f64.ln();
+    let mut ln_c = 0.0; // ln C(n, 0)
+    let mut tail = 0.0;
+    for i in 0..=b.min(c) {
+        if i > 0 {
+            ln_c += ((n - i + 1) as f64 / i as f64).ln();
+        }
+        tail += (ln_c + ln_half_n).exp();
+    }
+    (2.0 * tail).min(1.0)
 }
 
 /// Complementary error function, `|error| < 1.2e-7` (Numerical Recipes' `erfcc`, a Chebyshev
@@ -186,9 +212,7 @@ pub async fn run(
     let mc_run = mc::run(exp, || {});
     let mc_results = &mc_run.rows[0].episodes;
     let started = Instant::now();
-    // Worst case: take-off, every frame, then margin; in wall-clock time.
-    let sim_s = 60.0 + f64::from(exp.frames) * exp.e2e.frame_period_s;
-    let limit = Duration::from_secs_f64(sim_s / speedup + 30.0);
+    let limit = e2e::wall_limit(exp, speedup);
     let mut pending = 0..exp.tests as u64;
     let mut running = JoinSet::new();
     let mut results: Vec<Option<EpisodeResult>> = vec![None; exp.tests];
@@ -247,5 +271,16 @@ mod tests {
         assert_eq!(two_proportion_test(3, 0, 1, 5), (0.0, 1.0));
         let (z, _) = two_proportion_test(10, 60, 40, 60);
         assert!(z < -5.0, "{z}");
+    }
+
+    #[test]
+    fn mcnemar_by_hand() {
+        // 2 vs 8 discordant: 2 (1 + 10 + 45) / 1024 = 0.109375.
+        assert_relative_eq!(mcnemar_exact(2, 8), 0.109_375, epsilon = 1e-12);
+        assert_relative_eq!(mcnemar_exact(8, 2), 0.109_375, epsilon = 1e-12);
+        assert_eq!(mcnemar_exact(0, 0), 1.0);
+        assert_eq!(mcnemar_exact(5, 5), 1.0);
+        // 0 vs 10: 2 / 1024.
+        assert_relative_eq!(mcnemar_exact(0, 10), 2.0 / 1024.0, epsilon = 1e-15);
     }
 }

@@ -55,7 +55,7 @@ pub struct DemoSummary {
     pub frames: u32,
     /// Frame of the first detection.
     pub t_d: Option<u32>,
-    /// Simulation time of the first detection, seconds after frame 0.
+    /// Simulation time of the first detection, seconds after frame 0 (take-off excluded).
     pub t_d_sim_s: Option<f64>,
     /// Detections in all.
     pub detections: usize,
@@ -110,8 +110,8 @@ impl DemoSummary {
         let _ = match self.t_d {
             Some(t) => writeln!(
                 s,
-                "detected: yes, first at frame {t} ({:.0} s of flight; the Monte Carlo in this \
-                 world: {}); {} detections in {} frames",
+                "detected: yes, first at frame {t} ({:.0} s into the search; the Monte Carlo in \
+                 this world: {}); {} detections in {} frames",
                 self.t_d_sim_s.unwrap_or(f64::NAN),
                 self.mc_t_d
                     .map_or_else(|| "not detected".to_string(), |t| format!("frame {t}")),
@@ -180,8 +180,8 @@ pub fn frames_csv(ep: &E2eEpisode) -> String {
     s
 }
 
-/// Frames whose particle clouds the map shows: the first, the first detection, the last, and
-/// evenly spaced ones between (at most `n` in all).
+/// Frames whose particle clouds the map shows: `n` evenly spaced from the first to the last,
+/// plus the first detection (at most `n + 1` in all).
 fn cloud_frames(frames: usize, t_d: Option<u32>, n: usize) -> Vec<usize> {
     if frames == 0 {
         return Vec::new();

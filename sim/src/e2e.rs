@@ -25,6 +25,7 @@ use crate::experiment::{EpisodeEnd, EstimateKind, ExperimentConfig, Scenario, St
 use crate::sitl::{Sitl, SitlAutopilot, SitlConfig, SitlReport, TruthRow};
 use crate::world::World;
 use radiovis::config::{AutopilotChoice, Config, EstimateChoice, VisualLikelihoodChoice};
+use radiovis::models::EnergyBudget;
 use radiovis::service::{self, supervisor::Phase, RunOptions, Status};
 
 /// What the service believed after one camera frame.
@@ -70,6 +71,35 @@ impl FrameEstimate {
     }
 }
 
+/// Simulation time allowed for arming and take-off before frame 0, seconds.
+const TAKEOFF_ALLOWANCE_S: f64 = 60.0;
+
+/// The wall-clock time an episode of `exp` at `speedup` may take at most: take-off, every
+/// frame, and a margin.
+pub fn wall_limit(exp: &ExperimentConfig, speedup: f64) -> Duration {
+    let sim_s = TAKEOFF_ALLOWANCE_S + f64::from(exp.frames) * exp.e2e.frame_period_s;
+    Duration::try_from_secs_f64(sim_s / speedup + 30.0).unwrap_or(Duration::MAX)
+}
+
+/// A spawned task that is aborted when dropped, so no error path leaves one running.
+struct Task<T>(tokio::task::JoinHandle<T>);
+
+impl<T> Drop for Task<T> {
+    fn drop(&mut self) {
+        self.0.abort();
+    }
+}
+
+impl<T> std::future::Future for Task<T> {
+    type Output = Result<T, tokio::task::JoinError>;
+    fn poll(
+        mut self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<Self::Output> {
+        std::pin::Pin::new(&mut self.0).poll(cx)
+    }
+}
+
 /// The two configurations of one end-to-end episode.
 #[derive(Debug, Clone)]
 pub struct EpisodeSetup {
@@ -99,6 +129,16 @@ pub fn setup(
         strategy.fuse_rf && strategy.fuse_visual && strategy.receivers == 1,
         "the service fuses one receiver's RSSI and the camera: only RF+V strategies \
          (optionally with :G_c=0 or :G_psi=0) can run end to end"
+    );
+    anyhow::ensure!(
+        exp.max_receivers() == 1,
+        "the experiment's worlds draw RSSI noise for {} receivers per frame, the SITL for one: \
+         run one row alone (batch::single_row)",
+        exp.max_receivers()
+    );
+    anyhow::ensure!(
+        speedup.is_finite() && speedup > 0.0 && speedup <= 1000.0,
+        "speed-up {speedup}: must be in (0, 1000]"
     );
     let e2e = &exp.e2e;
     let h = exp.world.altitude_m;
@@ -148,6 +188,12 @@ pub fn setup(
     // RSSI interval of simulation time must not look like a jump into the future.
     let rf_interval_s = e2e.frame_period_s * f64::from(exp.radio.period_frames);
     service.sensors.max_future_s = service.sensors.max_future_s.max(5.0 + rf_interval_s);
+    // The camera failsafe (RF-only steps that also move the UAV) must not fire before frame 0
+    // (take-off, up to TAKEOFF_ALLOWANCE_S of simulation time) nor between frames.
+    service.sensors.camera_timeout_s = service
+        .sensors
+        .camera_timeout_s
+        .max((TAKEOFF_ALLOWANCE_S + 2.0 * e2e.frame_period_s) / speedup);
     service.mission.altitude_m = h;
     service.mission.energy_budget_m = scenario.energy_m;
     service.mission.geofence_north_m = [-1e4, 1e4];
@@ -284,20 +330,20 @@ pub async fn run(
     let (status_tx, mut status_rx) = watch::channel(Status::initial());
     let status_view = status_rx.clone();
     let (stop_service, stop_rx) = oneshot::channel::<()>();
-    let service_task = tokio::spawn(service::run_with_status(
+    let mut service_task = Task(tokio::spawn(service::run_with_status(
         service,
         RunOptions::default(),
         async move {
             let _ = stop_rx.await;
         },
         status_tx,
-    ));
+    )));
 
     // Every frame's belief, as the service publishes it.
     let estimates: Arc<Mutex<Vec<FrameEstimate>>> = Arc::default();
     let recorder = {
         let estimates = estimates.clone();
-        tokio::spawn(async move {
+        Task(tokio::spawn(async move {
             let mut last_seq = None;
             while status_rx.changed().await.is_ok() {
                 let e = FrameEstimate::from_status(&status_rx.borrow_and_update());
@@ -306,18 +352,21 @@ pub async fn run(
                     estimates.lock().expect("recorder lock").push(e);
                 }
             }
-        })
+        }))
     };
 
     let truth_rx = sim.subscribe_truth();
-    let sitl_task = tokio::spawn(sim.run(std::future::pending::<()>()));
-    let mut ticker = tokio::time::interval(progress_period);
+    let mut sitl_task = Task(tokio::spawn(sim.run(std::future::pending::<()>())));
+    let mut ticker = tokio::time::interval(progress_period.max(Duration::from_millis(10)));
     ticker.tick().await;
     let deadline = tokio::time::Instant::now() + limit;
-    tokio::pin!(sitl_task);
     let report = loop {
         tokio::select! {
             r = &mut sitl_task => break r.context("SITL task")??,
+            r = &mut service_task => {
+                let status = r.context("service task")??;
+                anyhow::bail!("the service stopped before the SITL, in phase {:?}", status.phase);
+            }
             _ = ticker.tick() => {
                 let truth = *truth_rx.borrow();
                 let (phase, latest) = {
@@ -341,8 +390,6 @@ pub async fn run(
                 });
             }
             _ = tokio::time::sleep_until(deadline) => {
-                sitl_task.abort();
-                let _ = stop_service.send(());
                 anyhow::bail!("the episode did not finish within {limit:?}");
             }
         }
@@ -362,7 +409,7 @@ pub async fn run(
         }
     }
     let _ = stop_service.send(());
-    let status = tokio::time::timeout(Duration::from_secs(10), service_task)
+    let status = tokio::time::timeout(Duration::from_secs(10), &mut service_task)
         .await
         .context("the service did not stop within 10 s")?
         .context("service task")??;
@@ -372,37 +419,26 @@ pub async fn run(
         .context("recorder task")?;
     let recorded = std::mem::take(&mut *estimates.lock().expect("recorder lock"));
 
-    let truth = report.frames.clone();
-    let mut per_frame: Vec<Option<FrameEstimate>> = vec![None; truth.len()];
-    for e in recorded {
-        if let Some(slot) = per_frame.get_mut(e.frame_seq as usize) {
-            *slot = Some(e);
-        }
+    if status.rf_only_steps > 0 {
+        tracing::warn!(
+            steps = status.rf_only_steps,
+            "the camera failsafe ran RF-only steps: this episode is not the Monte Carlo's"
+        );
     }
-    // A frame whose belief was not seen is scored with the latest one before it (and, before
-    // any, the prior mean).
-    let mut followed = prior_mean;
-    let error_m = truth
-        .iter()
-        .zip(&per_frame)
-        .map(|(t, e)| {
-            if let Some(e) = e {
-                followed = e.followed(estimate);
-            }
-            (followed - Vector2::from(t.target_ne_m)).norm()
-        })
-        .collect();
-    let residual = budget.map_or(f64::INFINITY, |b| (b - status.energy_used_m).max(0.0));
-    let result = EpisodeResult {
-        t_d: report.first_detection_frame.filter(|&t| t < frames),
-        out_of_energy: budget.is_some() && residual <= 0.0,
-        energy_used_m: status.energy_used_m,
-        residual_energy_m: residual,
-        frames: truth.len() as u32,
-        error_m,
-        focal_m,
-        reinitialisations: status.reinitialisations,
-    };
+    let truth = report.frames.clone();
+    let (result, per_frame) = score(
+        &truth,
+        recorded,
+        &Scoring {
+            estimate,
+            prior_mean,
+            budget,
+            frames,
+            focal_m,
+        },
+        &status,
+        report.first_detection_frame,
+    );
     Ok(E2eEpisode {
         result,
         truth,
@@ -411,6 +447,59 @@ pub async fn run(
         sitl: report,
         wall_s: started.elapsed().as_secs_f64(),
     })
+}
+
+/// What scoring an episode needs besides the records.
+struct Scoring {
+    estimate: EstimateKind,
+    prior_mean: Vector2<f64>,
+    budget: Option<f64>,
+    frames: u32,
+    focal_m: f64,
+}
+
+/// The Monte Carlo's record of an episode from the SITL's truth rows (row `k` is frame `k`)
+/// and the beliefs recorded (by frame_seq; a frame whose belief was not seen is scored with the
+/// latest one before it, and before any with the prior mean).
+fn score(
+    truth: &[TruthRow],
+    recorded: Vec<FrameEstimate>,
+    s: &Scoring,
+    status: &Status,
+    first_detection: Option<u32>,
+) -> (EpisodeResult, Vec<Option<FrameEstimate>>) {
+    let mut per_frame: Vec<Option<FrameEstimate>> = vec![None; truth.len()];
+    for e in recorded {
+        if let Some(slot) = per_frame.get_mut(e.frame_seq as usize) {
+            *slot = Some(e);
+        }
+    }
+    let mut followed = s.prior_mean;
+    let error_m = truth
+        .iter()
+        .zip(&per_frame)
+        .map(|(t, e)| {
+            if let Some(e) = e {
+                followed = e.followed(s.estimate);
+            }
+            (followed - Vector2::from(t.target_ne_m)).norm()
+        })
+        .collect();
+    let mut energy = s
+        .budget
+        .map_or_else(EnergyBudget::unlimited, EnergyBudget::new);
+    energy.spend(status.energy_used_m);
+    let result = EpisodeResult {
+        t_d: first_detection.filter(|&t| t < s.frames),
+        out_of_energy: energy.is_limited() && energy.is_exhausted(),
+        energy_used_m: status.energy_used_m,
+        residual_energy_m: energy.residual_m(),
+        frames: truth.len() as u32,
+        error_m,
+        focal_m: s.focal_m,
+        reinitialisations: status.reinitialisations,
+    };
+    (result, per_frame)
 }
 
 /// What the Monte Carlo predicts for one world: the detection frame over `replicas`
@@ -424,8 +513,8 @@ pub struct Prediction {
     pub detected: usize,
     /// `detected / replicas`.
     pub detect_rate: f64,
-    /// Median detection frame, counting a miss as later than any frame (None: over half
-    /// missed).
+    /// Median detection frame over all replicas (nearest rank, the lower middle), counting a
+    /// miss as later than any frame (None: the median replica missed).
     pub t_d_p50: Option<u32>,
     /// 90th percentile of the detection frame, likewise (None: over 10 % missed).
     pub t_d_p90: Option<u32>,
@@ -462,5 +551,83 @@ pub fn predict(
         t_d_p50: quantile(0.5),
         t_d_p90: quantile(0.9),
         t_d,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use approx::assert_relative_eq;
+
+    fn row(k: u32, target: [f64; 2]) -> TruthRow {
+        TruthRow {
+            sim_time_s: 3.0 * f64::from(k),
+            frame_seq: k,
+            target_ne_m: target,
+            uav_ned_m: [0.0, 0.0, -10.0],
+            gimbal_pitch_rad: -std::f64::consts::FRAC_PI_2,
+            gimbal_yaw_rad: 0.0,
+            pan_rad: 0.0,
+            tilt_rad: 0.0,
+            detected: false,
+            in_fov: false,
+            upsilon: 0.0,
+            rssi_dbm: None,
+            uv: None,
+        }
+    }
+
+    fn belief(k: u32, map: [f64; 2], mean: [f64; 2]) -> FrameEstimate {
+        FrameEstimate {
+            frame_seq: k,
+            map_ne_m: map,
+            mean_ne_m: mean,
+            cov_m2: [9.0, 0.0, 16.0],
+            particles_ne_m: Arc::from(Vec::new()),
+            energy_used_m: 0.0,
+        }
+    }
+
+    #[test]
+    fn frames_are_scored_with_their_own_belief_or_the_latest_before() {
+        let truth: Vec<TruthRow> = (0..4).map(|k| row(k, [f64::from(k), 0.0])).collect();
+        // Frame 0 unseen (prior mean), 1 seen, 2 unseen (carries 1's), 3 seen; a stray
+        // frame_seq beyond the truth is ignored.
+        let recorded = vec![
+            belief(1, [1.0, 3.0], [0.0, 0.0]),
+            belief(3, [3.0, 0.0], [7.0, 0.0]),
+            belief(9, [0.0, 0.0], [0.0, 0.0]),
+        ];
+        let mut status = Status::initial();
+        status.energy_used_m = 120.0;
+        let s = Scoring {
+            estimate: EstimateKind::Map,
+            prior_mean: Vector2::new(0.0, 4.0),
+            budget: Some(100.0),
+            frames: 4,
+            focal_m: 0.05,
+        };
+        let (r, per_frame) = score(&truth, recorded, &s, &status, Some(2));
+        assert_eq!(r.error_m, vec![4.0, 3.0, f64::hypot(1.0, 3.0), 0.0]);
+        assert_eq!(per_frame.iter().filter(|e| e.is_some()).count(), 2);
+        assert_eq!(r.t_d, Some(2));
+        assert_eq!(r.frames, 4);
+        assert!(r.out_of_energy && r.residual_energy_m == 0.0);
+        // Scoring the mean instead, no budget, a detection after T_W does not count.
+        let s = Scoring {
+            estimate: EstimateKind::Mean,
+            budget: None,
+            frames: 2,
+            ..s
+        };
+        let recorded = vec![
+            belief(0, [0.0; 2], [0.0, 0.0]),
+            belief(3, [0.0; 2], [7.0, 0.0]),
+        ];
+        let (r, per_frame) = score(&truth, recorded, &s, &status, Some(3));
+        assert_eq!(r.error_m, vec![0.0, 1.0, 2.0, 4.0]);
+        assert_eq!(r.t_d, None);
+        assert!(!r.out_of_energy && r.residual_energy_m.is_infinite());
+        assert_relative_eq!(per_frame[0].as_ref().unwrap().spread_m(), 5.0);
     }
 }

@@ -339,7 +339,7 @@ fn main() -> anyhow::Result<()> {
             println!(
                 "{} {}: end to end {}/{} ({:.1} %), Monte Carlo {}/{} ({:.1} %) on the same \
                  worlds; two-proportion z = {:.2}, p = {:.3}; both {}, SITL only {}, MC only {}, \
-                 neither {}",
+                 neither {} (exact McNemar p = {:.3})",
                 c.scenario,
                 c.strategy,
                 c.sitl_detected,
@@ -353,7 +353,8 @@ fn main() -> anyhow::Result<()> {
                 c.both,
                 c.sitl_only,
                 c.mc_only,
-                c.neither
+                c.neither,
+                c.mcnemar_p_value
             );
             println!(
                 "{:.0} s wall; wrote {}, comparison.json and mc/ to {}",
@@ -468,9 +469,7 @@ fn demo(
         cfg.frames,
         cfg.e2e.frame_period_s,
     );
-    let limit = std::time::Duration::from_secs_f64(
-        (60.0 + f64::from(cfg.frames) * cfg.e2e.frame_period_s) / speedup + 30.0,
-    );
+    let limit = e2e::wall_limit(&cfg, speedup);
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()

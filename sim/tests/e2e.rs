@@ -69,6 +69,12 @@ fn sitl_batch_success_matches_the_monte_carlo_on_the_same_worlds() {
             }
             assert_eq!(ep.result.frames as usize, ep.truth.len());
             assert!(ep.result.frames >= 1, "world {test}: no frame");
+            if ep.status.rf_only_steps > 0 {
+                problems.push(format!(
+                    "world {test}: {} RF-only steps",
+                    ep.status.rf_only_steps
+                ));
+            }
             // Every RSSI sample (frames 0, T_RF, 2 T_RF, ...) is fused.
             let rf_frames = ep.result.frames.div_ceil(exp.radio.period_frames);
             if ep.status.rssi_fused != u64::from(rf_frames) {

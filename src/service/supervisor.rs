@@ -127,6 +127,7 @@ pub struct Supervisor {
     pending: Option<Pending>,
     start: StartStep,
     prime_since_us: Option<u64>,
+    arm_confirm_since_us: Option<u64>,
     yielded: bool,
     was_engaged: bool,
     energy_exhausted: bool,
@@ -150,6 +151,7 @@ impl Supervisor {
             pending: None,
             start: StartStep::Prime,
             prime_since_us: None,
+            arm_confirm_since_us: None,
             yielded: false,
             was_engaged: false,
             energy_exhausted: false,
@@ -413,8 +415,15 @@ impl Supervisor {
                 );
             }
             StartStep::ArmConfirm => {
+                // Accepted but no armed HEARTBEAT within a command timeout (e.g. disarmed
+                // again at once): arm again, within the command's attempts.
+                let since = *self.arm_confirm_since_us.get_or_insert(now_us);
                 if self.armed {
                     self.start = StartStep::Done;
+                } else if now_us.saturating_sub(since) > self.cfg.command_timeout_us {
+                    self.arm_confirm_since_us = None;
+                    self.start = StartStep::Arm;
+                    self.drive_start(now_us, out);
                 }
             }
             StartStep::Climb => {

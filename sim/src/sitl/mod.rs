@@ -254,7 +254,8 @@ impl Sitl {
         }
     }
 
-    /// Run until `shutdown` completes or `max_sim_s` of simulation time has passed.
+    /// Run until `shutdown` completes, `max_sim_s` of simulation time has passed, `max_frames`
+    /// camera frames were sent, or (with `stop_on_detection`) the target was detected.
     pub async fn run(self, shutdown: impl Future<Output = ()>) -> anyhow::Result<SitlReport> {
         let Sitl {
             cfg,
@@ -385,7 +386,7 @@ impl Sitl {
     }
 }
 
-/// Open the links of `cfg` and run until `shutdown` or `max_sim_s` (see [`Sitl`]).
+/// Open the links of `cfg` and run until `shutdown` or a stop condition ([`Sitl::run`]).
 pub async fn run(
     cfg: SitlConfig,
     shutdown: impl Future<Output = ()>,

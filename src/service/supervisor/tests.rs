@@ -182,12 +182,18 @@ fn px4_primes_setpoints_before_offboard() {
     );
     assert_eq!(sent(&s.on_tick(S + 4)), vec![Command::Arm { arm: true }]);
     s.on_event(&ack(400, 0), S + 5, true);
-    // Accepted, not yet armed: still starting (no "standby" in between).
-    s.on_tick(S + 5);
+    // Accepted, not yet armed: still starting (no "standby" in between); no armed HEARTBEAT
+    // within a command timeout: ARM again.
+    assert!(sent(&s.on_tick(S + 5)).is_empty());
     assert_eq!(s.phase(), Phase::Starting);
+    assert_eq!(
+        sent(&s.on_tick(S + 5 + 2 * S)),
+        vec![Command::Arm { arm: true }]
+    );
+    s.on_event(&ack(400, 0), 3 * S + 6, true);
     s.on_event(
         &hb(AutopilotKind::Px4, px4::OFFBOARD_MODE, true),
-        S + 6,
+        3 * S + 7,
         true,
     );
     assert!(s.tracking(), "PX4 climbs by setpoints");
