@@ -123,6 +123,36 @@ impl Comparison {
     }
 }
 
+impl std::fmt::Display for Comparison {
+    /// One line: both rates, both tests, the per-world agreement, the median detection frames.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let median = |m: Option<f64>| m.map_or_else(|| "-".to_string(), |m| format!("{m:.1}"));
+        write!(
+            f,
+            "{} {}: end to end {}/{} ({:.1} %), Monte Carlo {}/{} ({:.1} %) on the same worlds; \
+             two-proportion z = {:.2}, p = {:.3}; both {}, SITL only {}, MC only {}, neither {} \
+             (exact McNemar p = {:.3}); median t_D of the detected {} vs {}",
+            self.scenario,
+            self.strategy,
+            self.sitl_detected,
+            self.episodes,
+            100.0 * self.sitl_success_rate,
+            self.mc_detected,
+            self.episodes,
+            100.0 * self.mc_success_rate,
+            self.z,
+            self.p_value,
+            self.both,
+            self.sitl_only,
+            self.mc_only,
+            self.neither,
+            self.mcnemar_p_value,
+            median(self.sitl_median_t_d),
+            median(self.mc_median_t_d),
+        )
+    }
+}
+
 /// Pooled two-proportion z test of `k1/n1` against `k2/n2`: `(z, two-sided p)`. Equal rates
 /// (including all-or-nothing in both) give `(0, 1)`.
 pub fn two_proportion_test(k1: usize, n1: usize, k2: usize, n2: usize) -> (f64, f64) {

@@ -336,26 +336,7 @@ fn main() -> anyhow::Result<()> {
             )
             .context("cannot write comparison.json")?;
             print!("{}", report::table(&summary));
-            println!(
-                "{} {}: end to end {}/{} ({:.1} %), Monte Carlo {}/{} ({:.1} %) on the same \
-                 worlds; two-proportion z = {:.2}, p = {:.3}; both {}, SITL only {}, MC only {}, \
-                 neither {} (exact McNemar p = {:.3})",
-                c.scenario,
-                c.strategy,
-                c.sitl_detected,
-                c.episodes,
-                100.0 * c.sitl_success_rate,
-                c.mc_detected,
-                c.episodes,
-                100.0 * c.mc_success_rate,
-                c.z,
-                c.p_value,
-                c.both,
-                c.sitl_only,
-                c.mc_only,
-                c.neither,
-                c.mcnemar_p_value
-            );
+            println!("{c}");
             println!(
                 "{:.0} s wall; wrote {}, comparison.json and mc/ to {}",
                 batch.sitl.wall_s,

@@ -90,23 +90,7 @@ fn sitl_batch_success_matches_the_monte_carlo_on_the_same_worlds() {
         }))
         .unwrap();
     let c = &run.comparison;
-    eprintln!(
-        "RF+V end to end {}/{} vs Monte Carlo {}/{}: z = {:.2}, p = {:.3} (both {}, SITL only \
-         {}, MC only {}, neither {}); median t_D {:?} vs {:?}; {:.0} s",
-        c.sitl_detected,
-        c.episodes,
-        c.mc_detected,
-        c.episodes,
-        c.z,
-        c.p_value,
-        c.both,
-        c.sitl_only,
-        c.mc_only,
-        c.neither,
-        c.sitl_median_t_d,
-        c.mc_median_t_d,
-        run.sitl.wall_s
-    );
+    eprintln!("{c}; {:.0} s", run.sitl.wall_s);
     assert!(problems.is_empty(), "{problems:#?}");
     assert_eq!(c.episodes, 60);
     assert!(
