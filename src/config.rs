@@ -404,23 +404,34 @@ impl fmt::Display for ConfigError {
 
 impl std::error::Error for ConfigError {}
 
+/// The text of the configuration file `path`, with the path as the error's origin.
+pub fn read_toml_file(path: &Path) -> Result<String, ConfigError> {
+    std::fs::read_to_string(path).map_err(|e| ConfigError {
+        origin: path.display().to_string(),
+        problems: vec![format!("cannot read the file: {e}")],
+    })
+}
+
+/// `text` parsed as a `T` (unknown fields and wrong types are one problem line, from `toml`).
+pub fn parse_toml<T: serde::de::DeserializeOwned>(
+    text: &str,
+    origin: &str,
+) -> Result<T, ConfigError> {
+    toml::from_str(text).map_err(|e| ConfigError {
+        origin: origin.to_string(),
+        problems: vec![e.to_string().trim().replace('\n', " ")],
+    })
+}
+
 impl Config {
     /// Read, parse and validate a TOML file.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
-        let origin = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|e| ConfigError {
-            origin: origin.clone(),
-            problems: vec![format!("cannot read the file: {e}")],
-        })?;
-        Self::from_toml(&text, &origin)
+        Self::from_toml(&read_toml_file(path)?, &path.display().to_string())
     }
 
     /// Parse and validate TOML text.
     pub fn from_toml(text: &str, origin: &str) -> Result<Self, ConfigError> {
-        let cfg: Self = toml::from_str(text).map_err(|e| ConfigError {
-            origin: origin.to_string(),
-            problems: vec![e.to_string().trim().replace('\n', " ")],
-        })?;
+        let cfg: Self = parse_toml(text, origin)?;
         cfg.validate(origin)?;
         Ok(cfg)
     }

@@ -6,7 +6,7 @@
 use std::path::{Path, PathBuf};
 
 use nalgebra::Vector2;
-use radiovis::config::ConfigError;
+use radiovis::config::{parse_toml, read_toml_file, ConfigError};
 use radiovis::mavlink::link::Endpoint;
 use radiovis::models::{Camera, DetectionModel, Gaussian2, PathLoss, RadioModel};
 use serde::{Deserialize, Serialize};
@@ -450,20 +450,12 @@ impl SitlConfig {
     /// Read, parse and validate a TOML file.
     pub fn load(path: impl AsRef<Path>) -> Result<Self, SitlConfigError> {
         let path = path.as_ref();
-        let origin = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|e| SitlConfigError {
-            origin: origin.clone(),
-            problems: vec![format!("cannot read the file: {e}")],
-        })?;
-        Self::from_toml(&text, &origin)
+        Self::from_toml(&read_toml_file(path)?, &path.display().to_string())
     }
 
     /// Parse and validate TOML text.
     pub fn from_toml(text: &str, origin: &str) -> Result<Self, SitlConfigError> {
-        let cfg: Self = toml::from_str(text).map_err(|e| SitlConfigError {
-            origin: origin.to_string(),
-            problems: vec![e.to_string().trim().replace('\n', " ")],
-        })?;
+        let cfg: Self = parse_toml(text, origin)?;
         cfg.validate_as(origin)?;
         Ok(cfg)
     }
