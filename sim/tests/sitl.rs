@@ -121,21 +121,16 @@ impl Peer {
     }
 }
 
+/// COMMAND_LONG for component `target` of system 1.
 fn command_long(target: u8, command: apm::MavCmd, p: [f32; 7]) -> Msg {
-    apm::MavMessage::COMMAND_LONG(apm::COMMAND_LONG_DATA {
-        param1: p[0],
-        param2: p[1],
-        param3: p[2],
-        param4: p[3],
-        param5: p[4],
-        param6: p[5],
-        param7: p[6],
+    radiovis::mavlink::encode::command_long(
+        Source {
+            system: 1,
+            component: target,
+        },
         command,
-        target_system: 1,
-        target_component: target,
-        confirmation: 0,
-    })
-    .into()
+        p,
+    )
 }
 
 /// The service's own setpoint message (position only, local NED) for the autopilot 1/1.
@@ -640,14 +635,14 @@ async fn garbage_is_counted_not_fatal() {
     ap.send_raw(&bad).await;
     // A setpoint with a NaN coordinate, a command for system 7, an empty datagram.
     ap.send(191, position_target(f32::NAN, 0.0, -10.0)).await;
-    let mut other = command_long(
-        1,
+    let other = radiovis::mavlink::encode::command_long(
+        Source {
+            system: 7,
+            component: 1,
+        },
         C::MAV_CMD_COMPONENT_ARM_DISARM,
         [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
     );
-    if let Msg::Std(apm::MavMessage::COMMAND_LONG(d)) = &mut other {
-        d.target_system = 7;
-    }
     ap.send(191, other).await;
     ap.send_raw(&[]).await;
     // A non-unit quaternion for the gimbal.

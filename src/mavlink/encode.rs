@@ -202,7 +202,8 @@ fn estimate(r: &EstimateReport) -> Msg {
     .into()
 }
 
-fn command_long(target: Source, command: apm::MavCmd, p: [f32; 7]) -> Msg {
+/// COMMAND_LONG of `command` with params `p` for `target` (confirmation 0).
+pub fn command_long(target: Source, command: apm::MavCmd, p: [f32; 7]) -> Msg {
     apm::MavMessage::COMMAND_LONG(apm::COMMAND_LONG_DATA {
         param1: p[0],
         param2: p[1],
