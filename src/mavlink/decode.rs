@@ -77,19 +77,7 @@ fn decode_std(src: Source, msg: &apm::MavMessage) -> Result<Event, DropReason> {
             rpy_rad: finite3(d.roll, d.pitch, d.yaw)?,
         }),
         M::GIMBAL_DEVICE_ATTITUDE_STATUS(d) => {
-            use apm::GimbalDeviceFlags as F;
-            // common.xml: YAW_IN_VEHICLE_FRAME / YAW_IN_EARTH_FRAME name the frame; if neither
-            // is set (older devices), YAW_LOCK means earth frame, else vehicle frame.
-            let earth_frame = if d.flags.contains(F::GIMBAL_DEVICE_FLAGS_YAW_IN_EARTH_FRAME) {
-                true
-            } else if d
-                .flags
-                .contains(F::GIMBAL_DEVICE_FLAGS_YAW_IN_VEHICLE_FRAME)
-            {
-                false
-            } else {
-                d.flags.contains(F::GIMBAL_DEVICE_FLAGS_YAW_LOCK)
-            };
+            let earth_frame = super::gimbal::yaw_in_earth_frame(d.flags);
             Ok(Event::GimbalAttitude {
                 src,
                 time_boot_ms: d.time_boot_ms,
@@ -419,6 +407,7 @@ mod tests {
             (64, true),       // YAW_IN_EARTH_FRAME
             (32, false),      // YAW_IN_VEHICLE_FRAME
             (16 | 32, false), // explicit vehicle frame wins over YAW_LOCK
+            (32 | 64, false), // and over YAW_IN_EARTH_FRAME (types.rs)
             (12, false),      // ROLL_LOCK | PITCH_LOCK (ArduPilot's device status)
         ] {
             match std(gimbal_status(q, flags)) {

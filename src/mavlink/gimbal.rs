@@ -12,8 +12,24 @@
 
 use nalgebra::{UnitQuaternion, Vector3};
 
+use super::apm::GimbalDeviceFlags;
+
 /// Horizontal component of the unit optical axis below which it counts as nadir.
 pub const NADIR_EPS: f64 = 1e-6;
+
+/// Whether a gimbal quaternion's yaw is relative to north, from GIMBAL_DEVICE_FLAGS (the
+/// GIMBAL_MANAGER_FLAGS bits are the same): YAW_IN_VEHICLE_FRAME and YAW_IN_EARTH_FRAME name
+/// the frame, the vehicle frame winning if both are set; with neither (older devices),
+/// YAW_LOCK means the earth frame.
+pub fn yaw_in_earth_frame(flags: GimbalDeviceFlags) -> bool {
+    use GimbalDeviceFlags as F;
+    if flags.contains(F::GIMBAL_DEVICE_FLAGS_YAW_IN_VEHICLE_FRAME) {
+        false
+    } else {
+        flags.contains(F::GIMBAL_DEVICE_FLAGS_YAW_IN_EARTH_FRAME)
+            || flags.contains(F::GIMBAL_DEVICE_FLAGS_YAW_LOCK)
+    }
+}
 
 /// Unit optical axis in NED of pan `pan_rad` and tilt `tilt_rad`.
 pub fn pan_tilt_axis_ned(pan_rad: f64, tilt_rad: f64) -> Vector3<f64> {
@@ -68,6 +84,28 @@ pub fn vehicle_relative_to_earth(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn manager_yaw_frame_bits_are_the_device_bits() {
+        use crate::mavlink::apm::GimbalManagerFlags as M;
+        use GimbalDeviceFlags as D;
+        for (m, d) in [
+            (
+                M::GIMBAL_MANAGER_FLAGS_YAW_LOCK,
+                D::GIMBAL_DEVICE_FLAGS_YAW_LOCK,
+            ),
+            (
+                M::GIMBAL_MANAGER_FLAGS_YAW_IN_VEHICLE_FRAME,
+                D::GIMBAL_DEVICE_FLAGS_YAW_IN_VEHICLE_FRAME,
+            ),
+            (
+                M::GIMBAL_MANAGER_FLAGS_YAW_IN_EARTH_FRAME,
+                D::GIMBAL_DEVICE_FLAGS_YAW_IN_EARTH_FRAME,
+            ),
+        ] {
+            assert_eq!(m.bits(), u32::from(d.bits()));
+        }
+    }
     use crate::models::{axis_ground_point, Camera, CameraView, Pose};
     use approx::assert_relative_eq;
     use nalgebra::Vector2;

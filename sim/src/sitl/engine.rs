@@ -6,6 +6,7 @@ use std::collections::{BTreeMap, HashSet};
 
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 use radiovis::mavlink::dialect::{apm, Msg};
+use radiovis::mavlink::gimbal::yaw_in_earth_frame;
 use radiovis::mavlink::link::Received;
 use radiovis::mavlink::types::{DropReason, Event, Source};
 use radiovis::mavlink::{decode, MavHeader};
@@ -702,16 +703,8 @@ impl Engine {
                     self.count_drop(DROP_NOT_FOR_US, "GIMBAL_DEVICE_SET_ATTITUDE", port);
                     return;
                 }
-                use apm::GimbalDeviceFlags as F;
-                let earth = !d
-                    .flags
-                    .contains(F::GIMBAL_DEVICE_FLAGS_YAW_IN_VEHICLE_FRAME)
-                    && (d.flags.contains(F::GIMBAL_DEVICE_FLAGS_YAW_LOCK)
-                        || d.flags.contains(F::GIMBAL_DEVICE_FLAGS_YAW_IN_EARTH_FRAME));
-                match wire_quaternion(d.q) {
-                    Ok(q) => self.gimbal.command_q(&q, earth),
-                    Err(reason) => self.count_drop(reason, "GIMBAL_DEVICE_SET_ATTITUDE", port),
-                }
+                let earth = yaw_in_earth_frame(d.flags);
+                self.command_gimbal(d.q, earth, "GIMBAL_DEVICE_SET_ATTITUDE", port);
             }
             M::LOCAL_POSITION_NED(_) | M::ATTITUDE(_) if self.vehicle.is_none() => {
                 let from_autopilot = sender
@@ -1066,14 +1059,18 @@ impl Engine {
             self.gimbal.command(0.0, YawTarget::Vehicle(0.0));
             return;
         }
-        let earth = !d
-            .flags
-            .contains(F::GIMBAL_MANAGER_FLAGS_YAW_IN_VEHICLE_FRAME)
-            && (d.flags.contains(F::GIMBAL_MANAGER_FLAGS_YAW_LOCK)
-                || d.flags.contains(F::GIMBAL_MANAGER_FLAGS_YAW_IN_EARTH_FRAME));
-        match wire_quaternion(d.q) {
+        // The manager's yaw-frame bits are the device's.
+        let earth = yaw_in_earth_frame(apm::GimbalDeviceFlags::from_bits_truncate(
+            d.flags.bits() as u16
+        ));
+        self.command_gimbal(d.q, earth, name, port);
+    }
+
+    /// Point the gimbal at the wire quaternion `q` (earth-frame yaw or not), or count it.
+    fn command_gimbal(&mut self, q: [f32; 4], earth: bool, what: &'static str, port: Port) {
+        match wire_quaternion(q) {
             Ok(q) => self.gimbal.command_q(&q, earth),
-            Err(reason) => self.count_drop(reason, name, port),
+            Err(reason) => self.count_drop(reason, what, port),
         }
     }
 
