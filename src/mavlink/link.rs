@@ -726,7 +726,7 @@ impl Link {
         } = self;
         let first_new = queue.len();
         match transport {
-            Transport::UdpIn { socket, peer } => {
+            Transport::UdpIn { socket, .. } | Transport::UdpOut { socket, .. } => {
                 let Some((n, from)) = recv_datagram(socket, rx_buf, label).await? else {
                     return Ok(());
                 };
@@ -738,27 +738,16 @@ impl Link {
                     Some(from),
                     queue,
                 );
-                // Reply only to senders of valid frames (garbage cannot redirect us).
-                if queue
-                    .iter()
-                    .skip(first_new)
-                    .any(|r| matches!(r, Received::Frame(_)))
-                {
-                    *peer = Some(from);
+                // udpin replies only to senders of valid frames (garbage cannot redirect it).
+                if let Transport::UdpIn { peer, .. } = transport {
+                    if queue
+                        .iter()
+                        .skip(first_new)
+                        .any(|r| matches!(r, Received::Frame(_)))
+                    {
+                        *peer = Some(from);
+                    }
                 }
-            }
-            Transport::UdpOut { socket, .. } => {
-                let Some((n, from)) = recv_datagram(socket, rx_buf, label).await? else {
-                    return Ok(());
-                };
-                deframe_into(
-                    &rx_buf[..n],
-                    true,
-                    in_garbage,
-                    signing.as_ref(),
-                    Some(from),
-                    queue,
-                );
             }
             Transport::Stream {
                 io, peer, pending, ..
