@@ -204,11 +204,10 @@ pub fn gimbal_device_attitude_status(
     .into()
 }
 
-/// GIMBAL_DEVICE_INFORMATION (the answer to MAV_CMD_REQUEST_MESSAGE(283)).
-pub fn gimbal_device_information(time_boot_ms: u32, l: &GimbalLimits) -> Msg {
-    use apm::GimbalDeviceCapFlags as C;
+/// What the simulated pitch/yaw gimbal can do (infinite yaw if its yaw range is a full turn).
+fn device_capabilities(l: &GimbalLimits) -> apm::GimbalDeviceCapFlagsU16 {
     use apm::GimbalDeviceCapFlagsU16 as C16;
-    let mut cap16 = C16::GIMBAL_DEVICE_CAP_FLAGS_HAS_NEUTRAL
+    let mut cap = C16::GIMBAL_DEVICE_CAP_FLAGS_HAS_NEUTRAL
         | C16::GIMBAL_DEVICE_CAP_FLAGS_HAS_ROLL_LOCK
         | C16::GIMBAL_DEVICE_CAP_FLAGS_HAS_PITCH_AXIS
         | C16::GIMBAL_DEVICE_CAP_FLAGS_HAS_PITCH_LOCK
@@ -217,8 +216,15 @@ pub fn gimbal_device_information(time_boot_ms: u32, l: &GimbalLimits) -> Msg {
         | C16::GIMBAL_DEVICE_CAP_FLAGS_HAS_YAW_LOCK
         | C16::GIMBAL_DEVICE_CAP_FLAGS_SUPPORTS_YAW_IN_EARTH_FRAME;
     if l.continuous_yaw() {
-        cap16 |= C16::GIMBAL_DEVICE_CAP_FLAGS_SUPPORTS_INFINITE_YAW;
+        cap |= C16::GIMBAL_DEVICE_CAP_FLAGS_SUPPORTS_INFINITE_YAW;
     }
+    cap
+}
+
+/// GIMBAL_DEVICE_INFORMATION (the answer to MAV_CMD_REQUEST_MESSAGE(283)).
+pub fn gimbal_device_information(time_boot_ms: u32, l: &GimbalLimits) -> Msg {
+    use apm::GimbalDeviceCapFlags as C;
+    let cap16 = device_capabilities(l);
     apm::MavMessage::GIMBAL_DEVICE_INFORMATION(apm::GIMBAL_DEVICE_INFORMATION_DATA {
         uid: 0x5256_5349_544c_0001,
         time_boot_ms,
@@ -243,18 +249,9 @@ pub fn gimbal_device_information(time_boot_ms: u32, l: &GimbalLimits) -> Msg {
 
 /// GIMBAL_MANAGER_INFORMATION from the autopilot.
 pub fn gimbal_manager_information(time_boot_ms: u32, l: &GimbalLimits, device_id: u8) -> Msg {
-    use apm::GimbalManagerCapFlags as C;
-    let mut cap = C::GIMBAL_MANAGER_CAP_FLAGS_HAS_NEUTRAL
-        | C::GIMBAL_MANAGER_CAP_FLAGS_HAS_ROLL_LOCK
-        | C::GIMBAL_MANAGER_CAP_FLAGS_HAS_PITCH_AXIS
-        | C::GIMBAL_MANAGER_CAP_FLAGS_HAS_PITCH_LOCK
-        | C::GIMBAL_MANAGER_CAP_FLAGS_HAS_YAW_AXIS
-        | C::GIMBAL_MANAGER_CAP_FLAGS_HAS_YAW_FOLLOW
-        | C::GIMBAL_MANAGER_CAP_FLAGS_HAS_YAW_LOCK
-        | C::GIMBAL_MANAGER_CAP_FLAGS_SUPPORTS_YAW_IN_EARTH_FRAME;
-    if l.continuous_yaw() {
-        cap |= C::GIMBAL_MANAGER_CAP_FLAGS_SUPPORTS_INFINITE_YAW;
-    }
+    // The manager's capability bits are the device's (common.xml).
+    let cap =
+        apm::GimbalManagerCapFlags::from_bits_truncate(u32::from(device_capabilities(l).bits()));
     apm::MavMessage::GIMBAL_MANAGER_INFORMATION(apm::GIMBAL_MANAGER_INFORMATION_DATA {
         time_boot_ms,
         cap_flags: cap,
@@ -345,4 +342,31 @@ pub fn name(msg: &Msg) -> String {
         .next()
         .unwrap_or("?")
         .to_string()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn manager_capabilities_are_the_device_capabilities() {
+        use apm::GimbalManagerCapFlags as C;
+        let l = GimbalLimits::from_section(&crate::sitl::SitlConfig::default().gimbal);
+        let Msg::Std(apm::MavMessage::GIMBAL_MANAGER_INFORMATION(d)) =
+            gimbal_manager_information(0, &l, 154)
+        else {
+            panic!("not GIMBAL_MANAGER_INFORMATION");
+        };
+        // The default gimbal yaws a full turn: infinite yaw.
+        let want = C::GIMBAL_MANAGER_CAP_FLAGS_HAS_NEUTRAL
+            | C::GIMBAL_MANAGER_CAP_FLAGS_HAS_ROLL_LOCK
+            | C::GIMBAL_MANAGER_CAP_FLAGS_HAS_PITCH_AXIS
+            | C::GIMBAL_MANAGER_CAP_FLAGS_HAS_PITCH_LOCK
+            | C::GIMBAL_MANAGER_CAP_FLAGS_HAS_YAW_AXIS
+            | C::GIMBAL_MANAGER_CAP_FLAGS_HAS_YAW_FOLLOW
+            | C::GIMBAL_MANAGER_CAP_FLAGS_HAS_YAW_LOCK
+            | C::GIMBAL_MANAGER_CAP_FLAGS_SUPPORTS_YAW_IN_EARTH_FRAME
+            | C::GIMBAL_MANAGER_CAP_FLAGS_SUPPORTS_INFINITE_YAW;
+        assert_eq!(d.cap_flags, want);
+    }
 }
