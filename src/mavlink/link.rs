@@ -11,14 +11,15 @@
 //! - [`Endpoint`]: `udpin:HOST:PORT`, `udpout:HOST:PORT`, `tcpout:HOST:PORT`, `serial:PATH:BAUD`.
 //! - [`Link::recv`] yields [`Received::Frame`] (header, message, raw bytes, signature state) or
 //!   [`Received::Dropped`]; it is cancel-safe (use it in `select!`).
-//! - [`Link::send`] writes MAVLink 2, signed when a key is configured, with the link's own
-//!   sequence counter. `udpin` replies to the last peer a valid frame came from and sends
-//!   nothing (`Ok(0)`) before one was heard.
+//! - [`Link::send`] writes MAVLink 2, signed when a key is configured, with a sequence counter
+//!   per sender (system, component): receivers count loss per component, and several
+//!   components may share a link. `udpin` replies to the last peer a valid frame came from and
+//!   sends nothing (`Ok(0)`) before one was heard.
 //! - [`RawSink`] (e.g. [`Tlog`](super::tlog::Tlog)) sees every accepted frame in and every
 //!   frame out.
 //! - [`deframe`] and [`to_frame`] are the pure byte-level halves, for tests and tools.
 
-use std::collections::VecDeque;
+use std::collections::{HashMap, VecDeque};
 use std::fmt;
 use std::io;
 use std::net::{IpAddr, Ipv4Addr, Ipv6Addr, SocketAddr, ToSocketAddrs};
@@ -569,12 +570,13 @@ enum Transport {
     },
 }
 
-/// A MAVLink link: one socket, its framing state, signing and sequence counter.
+/// A MAVLink link: one socket, its framing state, signing and a sequence counter per sender.
 pub struct Link {
     label: String,
     transport: Transport,
     signing: Option<Signing>,
-    sequence: u8,
+    /// The next sequence number of each (system, component) sending on this link.
+    sequences: HashMap<(u32, u8), u8>,
     queue: VecDeque<Received>,
     in_garbage: bool,
     rx_buf: Box<[u8]>,
@@ -661,7 +663,7 @@ impl Link {
             label,
             transport,
             signing: options.signing.as_ref().map(Signing::new),
-            sequence: 0,
+            sequences: HashMap::new(),
             queue: VecDeque::new(),
             in_garbage: false,
             rx_buf: vec![0u8; DATAGRAM_MAX].into_boxed_slice(),
@@ -779,14 +781,15 @@ impl Link {
     }
 
     /// Send `msg` as MAVLink 2 from `header`'s system/component (its sequence is replaced by
-    /// the link's counter), signed when a key is configured. Returns the bytes sent; `Ok(0)`
-    /// from `udpin` before any peer was heard.
+    /// that sender's counter on this link), signed when a key is configured. Returns the bytes
+    /// sent; `Ok(0)` from `udpin` before any peer was heard (no sequence number is used).
     pub async fn send(&mut self, header: MavHeader, msg: &Msg) -> Result<usize, LinkError> {
         if let Transport::UdpIn { peer: None, .. } = self.transport {
             return Ok(0);
         }
+        let sender = (header.system_id, header.component_id);
         let header = MavHeader {
-            sequence: self.sequence,
+            sequence: self.sequences.get(&sender).copied().unwrap_or(0),
             ..header
         };
         let bytes = to_frame(header, msg, self.signing.as_ref());
@@ -817,7 +820,8 @@ impl Link {
                 }
             }
         }
-        self.sequence = self.sequence.wrapping_add(1);
+        self.sequences
+            .insert(sender, header.sequence.wrapping_add(1));
         if let Some(sink) = &self.sink {
             sink.record(Direction::Out, &bytes);
         }
@@ -1063,6 +1067,37 @@ mod tests {
         assert_eq!(got[1], Received::Dropped(DropReason::Unsigned));
         // No signing: signed frames parse, unverified.
         assert!(matches!(&deframe(&signed, None)[0], Received::Frame(f) if !f.signed));
+    }
+
+    #[tokio::test]
+    async fn sequence_numbers_count_per_sender() {
+        use tokio::io::AsyncReadExt;
+        let (ours, mut theirs) = tokio::io::duplex(4096);
+        let mut link = Link::from_stream("duplex", ours, &LinkOptions::default());
+        let from = |component_id: u8| MavHeader {
+            system_id: 1,
+            component_id,
+            sequence: 200, // replaced by the sender's counter
+        };
+        // The autopilot, the gimbal and the autopilot again, interleaved on one link.
+        for comp in [1, 154, 1, 1, 154, 25] {
+            link.send(from(comp), &heartbeat()).await.unwrap();
+        }
+        drop(link);
+        let mut bytes = Vec::new();
+        theirs.read_to_end(&mut bytes).await.unwrap();
+        let seqs: Vec<(u8, u8)> = deframe(&bytes, None)
+            .into_iter()
+            .map(|r| match r {
+                Received::Frame(f) => (f.header.component_id, f.header.sequence),
+                other => panic!("{other:?}"),
+            })
+            .collect();
+        assert_eq!(
+            seqs,
+            [(1, 0), (154, 0), (1, 1), (1, 2), (154, 1), (25, 0)],
+            "one counter per (system, component), not per link"
+        );
     }
 
     #[test]
