@@ -53,6 +53,9 @@ pub struct ServiceSection {
     pub status_period_s: f64,
     /// Seed of the filter's random generator. Default 1.
     pub seed: u64,
+    /// Send the MAP estimate as an ADSB_VEHICLE marker (callsign RVTARGET, 1 Hz) on the GCS
+    /// link, for ground-station maps. Default true.
+    pub gcs_target_marker: bool,
 }
 
 /// MAVLink endpoints: `udpin:HOST:PORT`, `udpout:HOST:PORT`, `tcpout:HOST:PORT`,
@@ -112,6 +115,10 @@ pub struct AutopilotSection {
     pub command_attempts: u32,
     /// Action when the energy budget is spent. Default hold.
     pub on_energy_exhausted: EnergyAction,
+    /// Auto start waits this long for the autopilot to report itself ready (SYS_STATUS pre-arm
+    /// checks passed, EKF_STATUS_REPORT with an absolute position) before it tries to arm
+    /// anyway, seconds (> 0). Default 300.
+    pub ready_timeout_s: f64,
 }
 
 /// The sensor and gimbal components.
@@ -145,6 +152,9 @@ pub struct SensorsSection {
 pub struct MissionSection {
     /// Search altitude above the local origin, metres (> 0). Default 10.
     pub altitude_m: f64,
+    /// The search (frame 0) starts once the vehicle is airborne and no more than this below
+    /// the search altitude, metres (> 0, < altitude_m). Default 1.
+    pub altitude_tolerance_m: f64,
     /// Energy budget as planar path length under control, metres (> 0); absent: no limit.
     pub energy_budget_m: Option<f64>,
     /// Geofence in the local NED frame: north range, metres. Default [-500, 500].
@@ -155,8 +165,9 @@ pub struct MissionSection {
     pub setpoint_rate_hz: f64,
     /// GIMBAL_MANAGER_SET_ATTITUDE stream rate while engaged, Hz (>= 5). Default 10.
     pub gimbal_rate_hz: f64,
-    /// Largest horizontal speed commanded, m/s (> 0): caps the per-frame displacement.
-    /// Default 5.
+    /// Largest horizontal speed commanded, m/s (> 0): caps the per-frame displacement at
+    /// speed x frame period. The autopilot's own limit (ArduPilot WPNAV_SPEED, PX4
+    /// MPC_XY_VEL_MAX, read at connect) caps it further. Default 5.
     pub max_speed_mps: f64,
     /// Largest gimbal rate commanded, rad/s (> 0). Default 1.
     pub max_gimbal_rate_rps: f64,
@@ -284,6 +295,7 @@ impl Default for ServiceSection {
             log_level: "info".into(),
             status_period_s: 5.0,
             seed: 1,
+            gcs_target_marker: true,
         }
     }
 }
@@ -309,6 +321,7 @@ impl Default for AutopilotSection {
             command_timeout_s: 1.0,
             command_attempts: 10,
             on_energy_exhausted: EnergyAction::Hold,
+            ready_timeout_s: 300.0,
         }
     }
 }
@@ -332,6 +345,7 @@ impl Default for MissionSection {
     fn default() -> Self {
         Self {
             altitude_m: 10.0,
+            altitude_tolerance_m: 1.0,
             energy_budget_m: None,
             geofence_north_m: [-500.0, 500.0],
             geofence_east_m: [-500.0, 500.0],
@@ -496,6 +510,13 @@ impl Config {
             a.command_attempts >= 1,
             "autopilot.command_attempts: must be >= 1".into(),
         );
+        need(
+            pos(a.ready_timeout_s),
+            format!(
+                "autopilot.ready_timeout_s = {}: must be > 0",
+                a.ready_timeout_s
+            ),
+        );
         let s = &self.sensors;
         for (name, v) in [
             ("sensors.frame_period_s", s.frame_period_s),
@@ -509,6 +530,14 @@ impl Config {
         need(
             pos(m.altitude_m),
             format!("mission.altitude_m = {}: must be > 0", m.altitude_m),
+        );
+        need(
+            pos(m.altitude_tolerance_m)
+                && (!pos(m.altitude_m) || m.altitude_tolerance_m < m.altitude_m),
+            format!(
+                "mission.altitude_tolerance_m = {}: must be > 0 and below mission.altitude_m",
+                m.altitude_tolerance_m
+            ),
         );
         if let Some(e) = m.energy_budget_m {
             need(

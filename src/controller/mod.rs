@@ -241,6 +241,12 @@ impl Controller {
         &self.config
     }
 
+    /// Replace the per-frame planar displacement limit, metres (`None`: only the energy budget
+    /// limits it), e.g. once the vehicle's own speed limit is known.
+    pub fn set_max_step_m(&mut self, max_step_m: Option<f64>) {
+        self.config.max_step_m = max_step_m;
+    }
+
     /// One frame of control (eq. control_input): move `pose` to reduce `|g(s) - target|`,
     /// keeping the planar displacement within `residual_energy_m` (and `max_step_m`).
     /// `rng` is used only by the paper's random-axis fallback.

@@ -14,7 +14,7 @@
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 
 use super::dialect::{apm, radiovis, Msg};
-use super::types::{AutopilotKind, DropReason, Event, Source};
+use super::types::{AutopilotKind, DropReason, Event, LandedState, Source};
 
 /// RSSI and noise floor range accepted, dBm.
 pub const RSSI_RANGE_DBM: (f64, f64) = (-150.0, 0.0);
@@ -68,6 +68,7 @@ fn decode_std(src: Source, msg: &apm::MavMessage) -> Result<Event, DropReason> {
                 time_boot_ms: d.time_boot_ms,
                 lat_deg,
                 lon_deg,
+                alt_amsl_m: f64::from(d.alt) * 1e-3,
                 relative_alt_m: f64::from(d.relative_alt) * 1e-3,
             })
         }
@@ -101,6 +102,49 @@ fn decode_std(src: Source, msg: &apm::MavMessage) -> Result<Event, DropReason> {
                 yaw_max_rad,
             })
         }
+        M::SYS_STATUS(d) => {
+            let bit = apm::MavSysStatusSensor::MAV_SYS_STATUS_PREARM_CHECK;
+            Ok(Event::SysStatus {
+                src,
+                prearm_ok: d
+                    .onboard_control_sensors_present
+                    .contains(bit)
+                    .then(|| d.onboard_control_sensors_health.contains(bit)),
+            })
+        }
+        M::EXTENDED_SYS_STATE(d) => Ok(Event::ExtendedState {
+            src,
+            landed: match d.landed_state {
+                apm::MavLandedState::MAV_LANDED_STATE_ON_GROUND => LandedState::OnGround,
+                apm::MavLandedState::MAV_LANDED_STATE_IN_AIR => LandedState::InAir,
+                apm::MavLandedState::MAV_LANDED_STATE_TAKEOFF => LandedState::Takeoff,
+                apm::MavLandedState::MAV_LANDED_STATE_LANDING => LandedState::Landing,
+                apm::MavLandedState::MAV_LANDED_STATE_UNDEFINED => LandedState::Undefined,
+            },
+        }),
+        M::EKF_STATUS_REPORT(d) => {
+            use apm::EkfStatusFlags as F;
+            let good = F::EKF_POS_HORIZ_ABS | F::EKF_PRED_POS_HORIZ_ABS;
+            let bad = F::EKF_GPS_GLITCHING | F::EKF_UNINITIALIZED;
+            Ok(Event::EkfStatus {
+                src,
+                horizontal_position_ok: d.flags.contains(good) && !d.flags.intersects(bad),
+            })
+        }
+        M::PARAM_VALUE(d) => Ok(Event::ParamValue {
+            src,
+            name: param_name(&d.param_id)?,
+            value: d.param_value,
+            param_type: d.param_type as u8,
+        }),
+        M::GIMBAL_MANAGER_STATUS(d) => Ok(Event::GimbalManagerStatus {
+            src,
+            gimbal_device_id: d.gimbal_device_id,
+            primary: Source {
+                system: d.primary_control_sysid,
+                component: d.primary_control_compid,
+            },
+        }),
         M::COMMAND_ACK(d) => Ok(Event::CommandAck {
             src,
             command: d.command as u16,
@@ -159,6 +203,16 @@ fn decode_rv(src: Source, msg: &radiovis::MavMessage) -> Result<Event, DropReaso
         // Our own output: a second radiovis instance or a GCS echo is of no use to the filter.
         M::RADIOVIS_ESTIMATE(_) => Err(DropReason::Unused),
     }
+}
+
+/// A MAVLink parameter name: up to 16 bytes, NUL-padded (no NUL when all 16 are used), ASCII.
+fn param_name(raw: &[u8; 16]) -> Result<String, DropReason> {
+    let len = raw.iter().position(|&b| b == 0).unwrap_or(raw.len());
+    let name = &raw[..len];
+    if name.is_empty() || !name.iter().all(|b| b.is_ascii_graphic()) {
+        return Err(DropReason::OutOfRange);
+    }
+    Ok(String::from_utf8_lossy(name).into_owned())
 }
 
 fn finite(x: f32) -> Result<f64, DropReason> {
@@ -378,12 +432,14 @@ mod tests {
                 lat_deg,
                 lon_deg,
                 relative_alt_m,
+                alt_amsl_m,
                 time_boot_ms: 10,
                 ..
             }) => {
                 assert_relative_eq!(lat_deg, 45.5, epsilon = 1e-9);
                 assert_relative_eq!(lon_deg, 11.8, epsilon = 1e-9);
                 assert_relative_eq!(relative_alt_m, 10.25, epsilon = 1e-12);
+                assert_relative_eq!(alt_amsl_m, 50.0, epsilon = 1e-12);
             }
             other => panic!("{other:?}"),
         }
@@ -594,9 +650,113 @@ mod tests {
     }
 
     #[test]
+    fn readiness_landed_state_params_and_gimbal_control() {
+        use apm::MavSysStatusSensor as B;
+        let sys = |present: B, health: B| {
+            std(apm::MavMessage::SYS_STATUS(apm::SYS_STATUS_DATA {
+                onboard_control_sensors_present: present,
+                onboard_control_sensors_enabled: present,
+                onboard_control_sensors_health: health,
+                ..apm::SYS_STATUS_DATA::DEFAULT
+            }))
+        };
+        let prearm = B::MAV_SYS_STATUS_PREARM_CHECK;
+        let gps = B::MAV_SYS_STATUS_SENSOR_GPS;
+        let ok = |e: Result<Event, DropReason>| match e {
+            Ok(Event::SysStatus { prearm_ok, .. }) => prearm_ok,
+            other => panic!("{other:?}"),
+        };
+        assert_eq!(ok(sys(gps | prearm, gps | prearm)), Some(true));
+        assert_eq!(ok(sys(gps | prearm, gps)), Some(false));
+        assert_eq!(ok(sys(gps, gps)), None, "not reported");
+        for (wire, want) in [
+            (apm::MavLandedState::MAV_LANDED_STATE_ON_GROUND, LandedState::OnGround),
+            (apm::MavLandedState::MAV_LANDED_STATE_IN_AIR, LandedState::InAir),
+            (apm::MavLandedState::MAV_LANDED_STATE_TAKEOFF, LandedState::Takeoff),
+            (apm::MavLandedState::MAV_LANDED_STATE_LANDING, LandedState::Landing),
+            (apm::MavLandedState::MAV_LANDED_STATE_UNDEFINED, LandedState::Undefined),
+        ] {
+            let got = std(apm::MavMessage::EXTENDED_SYS_STATE(
+                apm::EXTENDED_SYS_STATE_DATA {
+                    landed_state: wire,
+                    ..apm::EXTENDED_SYS_STATE_DATA::DEFAULT
+                },
+            ));
+            assert!(
+                matches!(got, Ok(Event::ExtendedState { landed, .. }) if landed == want),
+                "{got:?}"
+            );
+        }
+        use apm::EkfStatusFlags as F;
+        let ekf = |flags: F| match std(apm::MavMessage::EKF_STATUS_REPORT(
+            apm::EKF_STATUS_REPORT_DATA {
+                flags,
+                ..apm::EKF_STATUS_REPORT_DATA::DEFAULT
+            },
+        )) {
+            Ok(Event::EkfStatus {
+                horizontal_position_ok,
+                ..
+            }) => horizontal_position_ok,
+            other => panic!("{other:?}"),
+        };
+        let good = F::EKF_ATTITUDE | F::EKF_POS_HORIZ_ABS | F::EKF_PRED_POS_HORIZ_ABS;
+        assert!(ekf(good));
+        assert!(!ekf(F::EKF_ATTITUDE | F::EKF_POS_HORIZ_ABS), "not predicted");
+        assert!(!ekf(good | F::EKF_GPS_GLITCHING));
+        let param = |name: &str| {
+            std(apm::MavMessage::PARAM_VALUE(apm::PARAM_VALUE_DATA {
+                param_value: 1000.0,
+                param_count: 10,
+                param_index: 3,
+                param_id: name.into(),
+                param_type: apm::MavParamType::MAV_PARAM_TYPE_REAL32,
+            }))
+        };
+        match param("WPNAV_SPEED") {
+            Ok(Event::ParamValue {
+                name,
+                value,
+                param_type,
+                ..
+            }) => {
+                assert_eq!(name, "WPNAV_SPEED");
+                assert_eq!(value, 1000.0);
+                assert_eq!(param_type, 9);
+            }
+            other => panic!("{other:?}"),
+        }
+        // All 16 bytes used (no NUL) is a valid name; an empty or non-ASCII one is not.
+        assert!(matches!(
+            param("ABCDEFGHIJKLMNOP"),
+            Ok(Event::ParamValue { name, .. }) if name == "ABCDEFGHIJKLMNOP"
+        ));
+        assert_eq!(param(""), Err(DropReason::OutOfRange));
+        let status = std(apm::MavMessage::GIMBAL_MANAGER_STATUS(
+            apm::GIMBAL_MANAGER_STATUS_DATA {
+                gimbal_device_id: 154,
+                primary_control_sysid: 255,
+                primary_control_compid: 190,
+                ..apm::GIMBAL_MANAGER_STATUS_DATA::DEFAULT
+            },
+        ));
+        assert!(matches!(
+            status,
+            Ok(Event::GimbalManagerStatus {
+                gimbal_device_id: 154,
+                primary: Source {
+                    system: 255,
+                    component: 190
+                },
+                ..
+            })
+        ));
+    }
+
+    #[test]
     fn unused_messages() {
         assert_eq!(
-            std(apm::MavMessage::SYS_STATUS(apm::SYS_STATUS_DATA::DEFAULT)),
+            std(apm::MavMessage::VFR_HUD(apm::VFR_HUD_DATA::DEFAULT)),
             Err(DropReason::Unused)
         );
         let est = Msg::Rv(radiovis::MavMessage::RADIOVIS_ESTIMATE(

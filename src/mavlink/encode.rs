@@ -179,6 +179,43 @@ pub fn encode(cmd: &Command, target: Source) -> Msg {
         })
         .into(),
         Command::Estimate(report) => estimate(report),
+        Command::ParamRequestRead { name } => {
+            M::PARAM_REQUEST_READ(apm::PARAM_REQUEST_READ_DATA {
+                param_index: -1,
+                target_system: target.system,
+                target_component: target.component,
+                param_id: padded::<16>(name).into(),
+            })
+            .into()
+        }
+        Command::TargetMarker {
+            icao,
+            lat_deg,
+            lon_deg,
+            alt_amsl_m,
+            callsign,
+        } => {
+            use apm::AdsbFlags as F;
+            M::ADSB_VEHICLE(apm::ADSB_VEHICLE_DATA {
+                ICAO_address: *icao,
+                lat: (lat_deg * 1e7).round() as i32,
+                lon: (lon_deg * 1e7).round() as i32,
+                altitude: (alt_amsl_m * 1e3).round() as i32,
+                heading: 0,
+                hor_velocity: 0,
+                ver_velocity: 0,
+                flags: F::ADSB_FLAGS_VALID_COORDS
+                    | F::ADSB_FLAGS_VALID_ALTITUDE
+                    | F::ADSB_FLAGS_VALID_CALLSIGN
+                    | F::ADSB_FLAGS_SIMULATED,
+                squawk: 0,
+                altitude_type: apm::AdsbAltitudeType::ADSB_ALTITUDE_TYPE_GEOMETRIC,
+                callsign: padded::<9>(callsign).into(),
+                emitter_type: apm::AdsbEmitterType::ADSB_EMITTER_TYPE_POINT_OBSTACLE,
+                tslc: 0,
+            })
+            .into()
+        }
     }
 }
 

@@ -25,6 +25,22 @@ pub enum AutopilotKind {
     Other,
 }
 
+/// Where the vehicle is with respect to the ground (EXTENDED_SYS_STATE.landed_state).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LandedState {
+    /// MAV_LANDED_STATE_UNDEFINED: the autopilot does not know.
+    Undefined,
+    /// MAV_LANDED_STATE_ON_GROUND (ArduPilot: `land_complete`, including a take-off's motor
+    /// spool-up before lift-off).
+    OnGround,
+    /// MAV_LANDED_STATE_IN_AIR.
+    InAir,
+    /// MAV_LANDED_STATE_TAKEOFF: airborne and climbing in a take-off.
+    Takeoff,
+    /// MAV_LANDED_STATE_LANDING.
+    Landing,
+}
+
 /// A decoded, validated input.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Event {
@@ -65,6 +81,8 @@ pub enum Event {
         lat_deg: f64,
         /// Longitude, degrees.
         lon_deg: f64,
+        /// Altitude above mean sea level, metres.
+        alt_amsl_m: f64,
         /// Altitude above home, metres.
         relative_alt_m: f64,
     },
@@ -102,6 +120,49 @@ pub enum Event {
         yaw_min_rad: f64,
         /// Yaw range, radians.
         yaw_max_rad: f64,
+    },
+    /// SYS_STATUS: what the autopilot says of its own readiness.
+    SysStatus {
+        /// Sender.
+        src: Source,
+        /// MAV_SYS_STATUS_PREARM_CHECK: `Some(true)` when the pre-arm checks pass, `None` when
+        /// the autopilot does not report them (the bit is not in `present`).
+        prearm_ok: Option<bool>,
+    },
+    /// EXTENDED_SYS_STATE.
+    ExtendedState {
+        /// Sender.
+        src: Source,
+        /// Landed state.
+        landed: LandedState,
+    },
+    /// EKF_STATUS_REPORT (ArduPilot): whether the EKF has an absolute horizontal position
+    /// (EKF_POS_HORIZ_ABS and EKF_PRED_POS_HORIZ_ABS set, GPS_GLITCHING and UNINITIALIZED clear).
+    EkfStatus {
+        /// Sender.
+        src: Source,
+        /// An absolute horizontal position is available now and predicted for arming.
+        horizontal_position_ok: bool,
+    },
+    /// PARAM_VALUE.
+    ParamValue {
+        /// Sender.
+        src: Source,
+        /// Parameter name (at most 16 ASCII characters).
+        name: String,
+        /// The value as sent (a REAL32 parameter's value; integers depend on the encoding).
+        value: f32,
+        /// MAV_PARAM_TYPE.
+        param_type: u8,
+    },
+    /// GIMBAL_MANAGER_STATUS: who controls the gimbal.
+    GimbalManagerStatus {
+        /// Sender.
+        src: Source,
+        /// Gimbal device id the status is for.
+        gimbal_device_id: u8,
+        /// Primary controller (system 0: nobody).
+        primary: Source,
     },
     /// COMMAND_ACK.
     CommandAck {
@@ -161,6 +222,11 @@ impl Event {
             | Event::Attitude { src, .. }
             | Event::GimbalAttitude { src, .. }
             | Event::GimbalLimits { src, .. }
+            | Event::SysStatus { src, .. }
+            | Event::ExtendedState { src, .. }
+            | Event::EkfStatus { src, .. }
+            | Event::ParamValue { src, .. }
+            | Event::GimbalManagerStatus { src, .. }
             | Event::CommandAck { src, .. }
             | Event::Battery { src, .. }
             | Event::Rssi { src, .. }
@@ -302,6 +368,26 @@ pub enum Command {
     },
     /// RADIOVIS_ESTIMATE.
     Estimate(EstimateReport),
+    /// PARAM_REQUEST_READ by name (param_index -1).
+    ParamRequestRead {
+        /// Parameter name (at most 16 characters).
+        name: &'static str,
+    },
+    /// ADSB_VEHICLE: the target estimate as a map marker that ground stations draw (MAVProxy's
+    /// adsb module, QGroundControl's ADS-B traffic layer). Only on the GCS link: an autopilot
+    /// with ADS-B avoidance would treat it as traffic.
+    TargetMarker {
+        /// ICAO address that identifies the marker.
+        icao: u32,
+        /// Latitude, degrees.
+        lat_deg: f64,
+        /// Longitude, degrees.
+        lon_deg: f64,
+        /// Altitude above mean sea level, metres.
+        alt_amsl_m: f64,
+        /// Callsign (at most 8 characters), e.g. "RVTARGET".
+        callsign: &'static str,
+    },
 }
 
 /// The content of RADIOVIS_ESTIMATE.

@@ -9,6 +9,7 @@
 pub mod camera;
 pub mod detection;
 pub mod energy;
+pub mod geodesy;
 pub mod motion;
 pub mod radio;
 

@@ -91,6 +91,11 @@ impl InputGate {
             | Event::GlobalPosition { .. }
             | Event::Attitude { .. }
             | Event::CommandAck { .. }
+            | Event::SysStatus { .. }
+            | Event::ExtendedState { .. }
+            | Event::EkfStatus { .. }
+            | Event::ParamValue { .. }
+            | Event::GimbalManagerStatus { .. }
             | Event::Battery { .. }
             | Event::GimbalLimits { .. } => src == s.autopilot,
             Event::GimbalAttitude { .. } => src == s.gimbal,

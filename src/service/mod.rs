@@ -25,7 +25,7 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
-use nalgebra::{UnitQuaternion, Vector3};
+use nalgebra::{UnitQuaternion, Vector2, Vector3};
 use tokio::sync::{mpsc, watch};
 use tokio::time::Instant;
 use tracing::{debug, info, warn};
@@ -34,7 +34,8 @@ use crate::config::Config;
 use crate::mavlink::consts::{command, result, severity};
 use crate::mavlink::encode::encode;
 use crate::mavlink::gimbal::pan_tilt_to_gimbal_q;
-use crate::mavlink::types::{Command, EstimateReport, Event, Source};
+use crate::mavlink::types::{AutopilotKind, Command, EstimateReport, Event, Source};
+use crate::models::geodesy;
 use counters::{CounterSnapshot, Counters};
 use gate::{InputGate, Sources, Verdict};
 use links::{LinkRole, Outbound};
@@ -76,8 +77,31 @@ pub struct Status {
     /// Up to [`STATUS_PARTICLES`] particles (north, east) of the latest belief, evenly strided
     /// through the filter's arrays: a picture of the cloud for plots and ground stations.
     pub particles_ne_m: Arc<[[f64; 2]]>,
+    /// Who holds primary control of the gimbal.
+    pub gimbal_control: GimbalControl,
+    /// Camera frames received before the search started (not fused: the vehicle was not yet
+    /// at the search altitude).
+    pub frames_before_search: u64,
+    /// The horizontal speed the per-frame step is limited by, m/s (configuration, capped by the
+    /// autopilot's own limit once read).
+    pub speed_limit_mps: f64,
     /// Counters.
     pub counters: CounterSnapshot,
+}
+
+/// Who holds primary control of the gimbal, as far as the service knows.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GimbalControl {
+    /// Not asked for (the service has not engaged yet).
+    Idle,
+    /// Asking for it (MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE, retried).
+    Requesting,
+    /// Ours: acknowledged, or named by GIMBAL_MANAGER_STATUS.
+    InControl,
+    /// Another component holds primary control: no gimbal commands until it lets go.
+    TakenBy(Source),
+    /// Every attempt went unanswered or was refused.
+    Failed,
 }
 
 /// Particles carried in [`Status::particles_ne_m`] at most.
@@ -99,6 +123,9 @@ impl Status {
             reinitialisations: 0,
             rssi_fused: 0,
             particles_ne_m: Arc::from(Vec::new()),
+            gimbal_control: GimbalControl::Idle,
+            frames_before_search: 0,
+            speed_limit_mps: 0.0,
             counters: CounterSnapshot::default(),
         }
     }
@@ -184,11 +211,46 @@ pub(crate) struct Inbound {
     pub event: Event,
 }
 
-struct GimbalControl {
-    acked: bool,
+/// The gimbal-manager handshake: who controls the gimbal and our attempts to take it.
+struct GimbalHandshake {
+    state: GimbalControl,
     last_sent_us: Option<u64>,
     attempts: u32,
 }
+
+/// The autopilot's horizontal speed limit parameter for the per-frame step.
+struct SpeedParam {
+    name: &'static str,
+    /// Parameter value -> m/s.
+    scale: f64,
+    attempts: u32,
+    last_sent_us: Option<u64>,
+    done: bool,
+}
+
+impl SpeedParam {
+    fn for_autopilot(kind: AutopilotKind) -> Option<Self> {
+        let (name, scale) = match kind {
+            AutopilotKind::ArduPilot => ("WPNAV_SPEED", 0.01), // cm/s
+            AutopilotKind::Px4 => ("MPC_XY_VEL_MAX", 1.0),     // m/s
+            AutopilotKind::Other => return None,
+        };
+        Some(Self {
+            name,
+            scale,
+            attempts: 0,
+            last_sent_us: None,
+            done: false,
+        })
+    }
+}
+
+/// PARAM_REQUEST_READ attempts for the speed limit.
+const SPEED_PARAM_ATTEMPTS: u32 = 5;
+/// ADSB_VEHICLE marker of the estimate on the GCS link: period, us.
+const MARKER_PERIOD_US: u64 = 1_000_000;
+/// ICAO address of the marker (in the range of no real aircraft: 0xRV...).
+const MARKER_ICAO: u32 = 0x00_52_56_01;
 
 struct Core {
     cfg: Config,
@@ -217,10 +279,20 @@ struct Core {
     next_gimbal_us: u64,
     last_status_us: u64,
     intervals_requested: bool,
-    gimbal: GimbalControl,
+    gimbal: GimbalHandshake,
     gimbal_pitch_limits_rad: Option<(f64, f64)>,
     gimbal_yaw_rad: f64,
+    /// Last gimbal command: pan, tilt (radians) and when, us; commands ramp from it at the
+    /// gimbal rate limit.
+    gimbal_cmd: Option<(f64, f64, u64)>,
     hold_ned_m: Option<Vector3<f64>>,
+    climb_ne_m: Option<Vector2<f64>>,
+    speed_param: Option<SpeedParam>,
+    speed_limit_mps: f64,
+    frames_before_search: u64,
+    /// The local frame's origin: latitude, longitude (degrees), altitude AMSL (metres).
+    origin: Option<(f64, f64, f64)>,
+    next_marker_us: u64,
 }
 
 impl Core {
@@ -257,6 +329,8 @@ impl Core {
                 command_timeout_us: (a.command_timeout_s * 1e6) as u64,
                 command_attempts: a.command_attempts,
                 altitude_m: cfg.mission.altitude_m,
+                altitude_tolerance_m: cfg.mission.altitude_tolerance_m,
+                ready_timeout_us: (a.ready_timeout_s * 1e6) as u64,
                 on_energy_exhausted: a.on_energy_exhausted,
             }),
             tracker: Tracker::new(cfg)?,
@@ -284,14 +358,21 @@ impl Core {
             next_gimbal_us: 0,
             last_status_us: 0,
             intervals_requested: false,
-            gimbal: GimbalControl {
-                acked: false,
+            gimbal: GimbalHandshake {
+                state: GimbalControl::Idle,
                 last_sent_us: None,
                 attempts: 0,
             },
             gimbal_pitch_limits_rad: None,
             gimbal_yaw_rad: 0.0,
+            gimbal_cmd: None,
             hold_ned_m: None,
+            climb_ne_m: None,
+            speed_param: None,
+            speed_limit_mps: cfg.mission.max_speed_mps,
+            frames_before_search: 0,
+            origin: None,
+            next_marker_us: 0,
         })
     }
 
@@ -328,7 +409,9 @@ impl Core {
             self.supervisor.autopilot_rebooted();
             self.tracker.reset_vehicle();
             self.intervals_requested = false;
-            self.gimbal.acked = false;
+            self.speed_param = None;
+            self.origin = None;
+            self.gimbal.state = GimbalControl::Idle;
             self.notice(severity::WARNING, "radiovis: autopilot reboot, state reset");
         }
         let from_autopilot = event.source() == self.autopilot;
@@ -364,7 +447,29 @@ impl Core {
             } if *command == command::DO_GIMBAL_MANAGER_CONFIGURE
                 && *result == result::ACCEPTED =>
             {
-                self.gimbal.acked = true;
+                if self.gimbal.state == GimbalControl::Requesting {
+                    self.set_gimbal_control(GimbalControl::InControl);
+                }
+            }
+            Event::GimbalManagerStatus { primary, .. } if from_autopilot => {
+                self.on_gimbal_manager_status(*primary);
+            }
+            Event::ParamValue { name, value, .. } if from_autopilot => {
+                self.on_param(name, *value);
+            }
+            Event::GlobalPosition {
+                lat_deg,
+                lon_deg,
+                alt_amsl_m,
+                ..
+            } if from_autopilot => {
+                // The local origin, from the same fix in both frames (a fix at 0/0 is none).
+                if let Some(p) = self.tracker.position() {
+                    if *lat_deg != 0.0 || *lon_deg != 0.0 {
+                        let (lat, lon) = geodesy::origin_of(*lat_deg, *lon_deg, p.x, p.y);
+                        self.origin = Some((lat, lon, alt_amsl_m + p.z));
+                    }
+                }
             }
             Event::Rssi { rssi_dbm, .. } => self.tracker.on_rssi(now, *rssi_dbm),
             Event::Detection {
@@ -375,7 +480,13 @@ impl Core {
             } => {
                 self.camera_clock.observe(*time_usec, now);
                 let exposure = self.camera_clock.to_local(*time_usec);
-                self.frame(exposure, true, *detection, Some(*frame_seq));
+                if self.supervisor.search_started() {
+                    self.frame(exposure, true, *detection, Some(*frame_seq));
+                } else {
+                    // Frame 0 of the search is the first one at the search altitude.
+                    self.frames_before_search += 1;
+                    debug!(frame_seq, "camera frame before the search started: not fused");
+                }
                 self.last_frame_us = Some(now);
                 if self.camera_warned {
                     self.camera_warned = false;
@@ -389,20 +500,150 @@ impl Core {
         if from_autopilot && !self.intervals_requested && self.supervisor.autopilot().is_some() {
             self.request_intervals();
         }
+        if self.speed_param.is_none() {
+            if let Some(kind) = self.supervisor.autopilot() {
+                self.speed_param = SpeedParam::for_autopilot(kind);
+            }
+        }
+    }
+
+    /// PARAM_VALUE: the vehicle's speed limit caps the per-frame step.
+    fn on_param(&mut self, name: &str, value: f32) {
+        let Some(p) = &mut self.speed_param else {
+            return;
+        };
+        if p.name != name {
+            return;
+        }
+        p.done = true;
+        let vehicle_mps = f64::from(value) * p.scale;
+        if !(vehicle_mps.is_finite() && vehicle_mps > 0.0) {
+            warn!(param = name, value, "autopilot speed limit unusable: keeping the configured one");
+            return;
+        }
+        let name = p.name;
+        self.speed_limit_mps = self.tracker.set_vehicle_speed_mps(vehicle_mps);
+        info!(
+            param = name,
+            vehicle_mps,
+            limit_mps = self.speed_limit_mps,
+            step_m = self.speed_limit_mps * self.cfg.sensors.frame_period_s,
+            "per-frame step limited by the vehicle's speed"
+        );
+    }
+
+    fn drive_speed_param(&mut self, now: u64) {
+        let timeout = (self.cfg.autopilot.command_timeout_s * 1e6) as u64;
+        let Some(p) = &mut self.speed_param else {
+            return;
+        };
+        if p.done || p.attempts >= SPEED_PARAM_ATTEMPTS {
+            return;
+        }
+        if p.last_sent_us.is_none_or(|t| now.saturating_sub(t) >= timeout) {
+            p.last_sent_us = Some(now);
+            p.attempts += 1;
+            let name = p.name;
+            if p.attempts == SPEED_PARAM_ATTEMPTS {
+                info!(
+                    param = name,
+                    "no answer for the autopilot's speed limit: using mission.max_speed_mps"
+                );
+            }
+            self.command_autopilot(Command::ParamRequestRead { name });
+        }
+    }
+
+    fn set_gimbal_control(&mut self, state: GimbalControl) {
+        if self.gimbal.state == state {
+            return;
+        }
+        let before = self.gimbal.state;
+        self.gimbal.state = state;
+        match state {
+            GimbalControl::InControl => info!("gimbal control: ours"),
+            GimbalControl::TakenBy(who) => {
+                warn!(
+                    system = who.system,
+                    component = who.component,
+                    "gimbal control taken by another component: no gimbal commands until it \
+                     lets go"
+                );
+                self.notice(
+                    severity::WARNING,
+                    &format!(
+                        "radiovis: gimbal taken by {}/{}",
+                        who.system, who.component
+                    ),
+                );
+            }
+            GimbalControl::Requesting => {
+                self.gimbal.attempts = 0;
+                self.gimbal.last_sent_us = None;
+                if matches!(before, GimbalControl::InControl | GimbalControl::TakenBy(_)) {
+                    warn!("gimbal control released by its holder: taking it again");
+                    self.notice(severity::NOTICE, "radiovis: retaking gimbal control");
+                }
+            }
+            GimbalControl::Failed => {
+                warn!("gimbal manager did not give us control (DO_GIMBAL_MANAGER_CONFIGURE)");
+                self.notice(severity::WARNING, "radiovis: no gimbal control");
+            }
+            GimbalControl::Idle => {}
+        }
+        self.publish();
+    }
+
+    /// GIMBAL_MANAGER_STATUS: who holds primary control now.
+    fn on_gimbal_manager_status(&mut self, primary: Source) {
+        let tracking = self.supervisor.tracking();
+        match self.gimbal.state {
+            _ if primary == self.own => {
+                if tracking {
+                    self.set_gimbal_control(GimbalControl::InControl);
+                }
+            }
+            // Nobody holds it (PX4 releases it to nobody after LAND): take it again.
+            GimbalControl::InControl | GimbalControl::TakenBy(_) if primary.system == 0 => {
+                if tracking {
+                    self.set_gimbal_control(GimbalControl::Requesting);
+                } else {
+                    self.set_gimbal_control(GimbalControl::Idle);
+                }
+            }
+            // Someone else took it from us: yield (a GCS operator's choice wins).
+            GimbalControl::InControl if primary.system != 0 => {
+                self.set_gimbal_control(GimbalControl::TakenBy(primary));
+            }
+            GimbalControl::TakenBy(holder) if primary.system != 0 && primary != holder => {
+                self.set_gimbal_control(GimbalControl::TakenBy(primary));
+            }
+            // While requesting, a status naming someone else predates our request.
+            _ => {}
+        }
     }
 
     fn request_intervals(&mut self) {
         self.intervals_requested = true;
-        // LOCAL_POSITION_NED and ATTITUDE at 20 Hz, GLOBAL_POSITION_INT 5 Hz, gimbal attitude
-        // 20 Hz, BATTERY_STATUS and GIMBAL_MANAGER_INFORMATION 1 Hz.
-        for (id, us) in [
+        // LOCAL_POSITION_NED and ATTITUDE at 20 Hz, GLOBAL_POSITION_INT 5 Hz,
+        // EXTENDED_SYS_STATE 2 Hz, SYS_STATUS, BATTERY_STATUS, GIMBAL_MANAGER_INFORMATION and
+        // GIMBAL_MANAGER_STATUS 1 Hz, and ArduPilot's EKF_STATUS_REPORT 1 Hz. Not the autopilot's
+        // copy of GIMBAL_DEVICE_ATTITUDE_STATUS: the service takes the device's own (routed to
+        // it by the autopilot) and drops copies from other components.
+        let mut streams = vec![
             (32, 50_000),
             (30, 50_000),
             (33, 200_000),
-            (285, 50_000),
+            (245, 500_000),
+            (1, 1_000_000),
             (147, 1_000_000),
             (280, 1_000_000),
-        ] {
+            (281, 1_000_000),
+        ];
+        if self.supervisor.autopilot() == Some(AutopilotKind::ArduPilot) {
+            streams.push((193, 1_000_000));
+        }
+        for (id, us) in streams {
             self.command_autopilot(Command::SetMessageInterval {
                 message_id: id,
                 interval_us: us,
@@ -466,6 +707,7 @@ impl Core {
             detected: self.tracker.first_detection_seq().is_some(),
         };
         self.out.send_status(self.own, &Command::Estimate(report));
+        self.send_marker(now, e.map_ne_m);
         let t = (now / 1000) as u32;
         for (name, value) in [
             ("rv_map_n", e.map_ne_m.x),
@@ -484,13 +726,35 @@ impl Core {
         self.publish();
     }
 
+    /// The MAP estimate as an ADSB_VEHICLE marker for the GCS map, at most once a second.
+    fn send_marker(&mut self, now: u64, map_ne_m: Vector2<f64>) {
+        let Some((lat0, lon0, alt0)) = self.origin else {
+            return;
+        };
+        if !self.cfg.service.gcs_target_marker || now < self.next_marker_us {
+            return;
+        }
+        self.next_marker_us = now + MARKER_PERIOD_US;
+        let (lat_deg, lon_deg) = geodesy::ned_to_lat_lon(lat0, lon0, map_ne_m.x, map_ne_m.y);
+        self.out.send_gcs(
+            self.own,
+            &Command::TargetMarker {
+                icao: MARKER_ICAO,
+                lat_deg,
+                lon_deg,
+                alt_amsl_m: alt0,
+                callsign: "RVTARGET",
+            },
+        );
+    }
+
     fn setpoint_ned(&self) -> Option<Vector3<f64>> {
         let m = &self.cfg.mission;
-        let fence = |p: Vector3<f64>| {
+        let fence = |p: Vector2<f64>, down_m: f64| {
             Vector3::new(
                 p.x.clamp(m.geofence_north_m[0], m.geofence_north_m[1]),
                 p.y.clamp(m.geofence_east_m[0], m.geofence_east_m[1]),
-                -m.altitude_m,
+                down_m,
             )
         };
         if self.supervisor.tracking() {
@@ -499,9 +763,15 @@ impl Core {
                 .last()
                 .map(|o| o.pose.c_ne_m)
                 .or_else(|| self.tracker.position().map(|p| p.xy()))?;
-            Some(fence(Vector3::new(c.x, c.y, 0.0)))
+            Some(fence(c, -m.altitude_m))
+        } else if self.supervisor.climbing() {
+            // Straight up from where the climb began.
+            self.climb_ne_m.map(|c| fence(c, -m.altitude_m))
+        } else if self.supervisor.phase() == Phase::Exhausted {
+            self.hold_ned_m.map(|h| fence(h.xy(), -m.altitude_m))
         } else {
-            self.hold_ned_m.map(fence)
+            // PX4's readiness stream: where the vehicle is, at its own altitude.
+            self.hold_ned_m.map(|h| fence(h.xy(), h.z))
         }
     }
 
@@ -517,14 +787,32 @@ impl Core {
     }
 
     fn send_gimbal(&mut self, now: u64) {
-        if !self.gimbal.acked {
+        if self.gimbal.state != GimbalControl::InControl {
             return;
         }
         let Some(out) = self.tracker.last() else {
             return;
         };
-        let (q, yaw) =
-            pan_tilt_to_gimbal_q(out.pose.pan_rad, out.pose.tilt_rad, self.gimbal_yaw_rad);
+        // Ramp from the last command (or the gimbal's reported attitude) to the controller's
+        // pan/tilt at the gimbal rate limit: no jumps the gimbal cannot follow.
+        let target = (out.pose.pan_rad, out.pose.tilt_rad);
+        let (pan, tilt) = match self.gimbal_cmd {
+            Some((pan, tilt, at)) => {
+                let dt_s = (now.saturating_sub(at) as f64 * 1e-6).min(1.0);
+                let max_step = self.cfg.mission.max_gimbal_rate_rps * dt_s;
+                let toward = |from: f64, to: f64| from + (to - from).clamp(-max_step, max_step);
+                (toward(pan, target.0), toward(tilt, target.1))
+            }
+            None => self.tracker.gimbal_pan_tilt().map_or(target, |(pan, tilt)| {
+                let (pan, tilt) = (pan, tilt);
+                let max_step = self.cfg.mission.max_gimbal_rate_rps
+                    / self.cfg.mission.gimbal_rate_hz;
+                let toward = |from: f64, to: f64| from + (to - from).clamp(-max_step, max_step);
+                (toward(pan, target.0), toward(tilt, target.1))
+            }),
+        };
+        self.gimbal_cmd = Some((pan, tilt, now));
+        let (q, yaw) = pan_tilt_to_gimbal_q(pan, tilt, self.gimbal_yaw_rad);
         self.gimbal_yaw_rad = yaw;
         let q = match self.gimbal_pitch_limits_rad {
             Some((lo, hi)) => {
@@ -552,8 +840,15 @@ impl Core {
             };
             self.out.send_all(self.own, &hb);
         }
+        self.drive_speed_param(now);
         let tracking = self.supervisor.tracking();
         let holding = self.supervisor.holding();
+        let climbing = self.supervisor.climbing();
+        if !climbing {
+            self.climb_ne_m = None;
+        } else if self.climb_ne_m.is_none() {
+            self.climb_ne_m = self.tracker.position().map(|p| p.xy());
+        }
         // An exhausted budget holds where it ran out; PX4's readiness stream holds wherever
         // the vehicle is now (so switching to OFFBOARD later does not fly back).
         if holding && (self.hold_ned_m.is_none() || self.supervisor.phase() != Phase::Exhausted) {
@@ -563,7 +858,7 @@ impl Core {
             self.hold_ned_m = None;
         }
         let sp_period = (1e6 / self.cfg.mission.setpoint_rate_hz) as u64;
-        if (tracking || holding) && due(&mut self.next_setpoint_us, now, sp_period) {
+        if (tracking || holding || climbing) && due(&mut self.next_setpoint_us, now, sp_period) {
             self.send_setpoint(now);
         }
         if tracking {
@@ -577,7 +872,10 @@ impl Core {
         let timeout = (self.cfg.sensors.camera_timeout_s * 1e6) as u64;
         let frame_period = (self.cfg.sensors.frame_period_s * 1e6) as u64;
         let silent_since = self.last_frame_us.unwrap_or(0);
-        if self.tracker.has_position() && now.saturating_sub(silent_since) > timeout {
+        if self.supervisor.search_started()
+            && self.tracker.has_position()
+            && now.saturating_sub(silent_since) > timeout
+        {
             if !self.camera_warned {
                 self.camera_warned = true;
                 warn!(
@@ -611,21 +909,23 @@ impl Core {
     }
 
     fn drive_gimbal_control(&mut self, now: u64) {
-        if self.gimbal.acked || self.gimbal.attempts >= self.cfg.autopilot.command_attempts {
+        if self.gimbal.state != GimbalControl::Requesting {
             return;
         }
         let timeout = (self.cfg.autopilot.command_timeout_s * 1e6) as u64;
         if self.gimbal.last_sent_us.is_none_or(|t| now - t >= timeout) {
+            if self.gimbal.attempts >= self.cfg.autopilot.command_attempts {
+                self.set_gimbal_control(GimbalControl::Failed);
+                return;
+            }
             self.gimbal.last_sent_us = Some(now);
             self.gimbal.attempts += 1;
+            self.gimbal_cmd = None;
             self.command_autopilot(Command::GimbalConfigure {
                 take: true,
                 own: self.own,
                 gimbal_device_id: 0,
             });
-            if self.gimbal.attempts == self.cfg.autopilot.command_attempts {
-                warn!("gimbal manager did not acknowledge DO_GIMBAL_MANAGER_CONFIGURE");
-            }
         }
     }
 
@@ -641,8 +941,11 @@ impl Core {
                     };
                     self.notice(sev, &format!("radiovis: {}", to.name()));
                     if to == Phase::Engaged {
+                        // Take gimbal control on every engage (PX4 keeps it after LAND).
+                        self.gimbal.state = GimbalControl::Requesting;
                         self.gimbal.attempts = 0;
                         self.gimbal.last_sent_us = None;
+                        self.gimbal_cmd = None;
                         let now = self.now_us();
                         self.send_setpoint(now);
                     }
@@ -691,7 +994,10 @@ impl Core {
                 });
             }
         }
-        if self.gimbal.acked || self.gimbal.attempts > 0 {
+        if matches!(
+            self.gimbal.state,
+            GimbalControl::InControl | GimbalControl::Requesting
+        ) {
             self.command_autopilot(Command::GimbalConfigure {
                 take: false,
                 own: self.own,
@@ -730,6 +1036,9 @@ impl Core {
             reinitialisations: self.tracker.filter().stats().reinitialisations,
             rssi_fused: self.rssi_fused,
             particles_ne_m: self.particle_sample(),
+            gimbal_control: self.gimbal.state,
+            frames_before_search: self.frames_before_search,
+            speed_limit_mps: self.speed_limit_mps,
             counters: self.counters.snapshot(),
         };
         self.status.send_replace(s.clone());

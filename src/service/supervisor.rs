@@ -1,9 +1,33 @@
 //! The autopilot state machine: when the service may command, and what it must say to get
 //! there (auto start), with acks checked, retries, timeouts and failsafes. Pure: the caller
 //! passes service time in microseconds and sends the [`Action`]s it returns.
+//!
+//! The rules, as the real autopilots need them:
+//! - The search runs only while the vehicle is armed, in the guided mode (ArduPilot GUIDED, PX4
+//!   OFFBOARD), **airborne** and at the search altitude. Airborne is EXTENDED_SYS_STATE's landed
+//!   state (IN_AIR or TAKEOFF) when the autopilot reports it, else an altitude above
+//!   [`AIRBORNE_M`]. ArduPilot replaces a NAV_TAKEOFF target with any setpoint that arrives while
+//!   it is still on the ground (and then disarms), so nothing is streamed to a landed vehicle:
+//!   armed in GUIDED on the ground is [`Phase::AwaitingTakeoff`]. Airborne but lower than the
+//!   search altitude (less the tolerance) is [`Phase::Climbing`]: a setpoint straight up.
+//! - Auto start first waits for the autopilot to say it is ready (HEARTBEAT past BOOT, SYS_STATUS
+//!   pre-arm checks passed, EKF_STATUS_REPORT with an absolute position where sent); mode changes
+//!   before that are the autopilot's own (ArduPilot switches to STABILIZE as it finishes
+//!   booting), not a pilot's. Then ArduPilot: GUIDED, arm, NAV_TAKEOFF, wait for the altitude.
+//!   PX4: AUTO.LOITER, arm, NAV_TAKEOFF (MIS_TAKEOFF_ALT), then one second of hold setpoints at
+//!   the vehicle's pose and OFFBOARD, then the climb to the search altitude.
 
 use crate::config::{AutopilotChoice, EnergyAction};
-use crate::mavlink::types::{AutopilotKind, Command, Event};
+use crate::mavlink::types::{AutopilotKind, Command, Event, LandedState};
+
+/// Without EXTENDED_SYS_STATE, a vehicle this high above the local origin counts as airborne,
+/// metres.
+pub const AIRBORNE_M: f64 = 1.0;
+/// Auto start waits at least this long after the first HEARTBEAT for SYS_STATUS to say whether
+/// the pre-arm checks pass, us.
+const READY_REPORT_WAIT_US: u64 = 5_000_000;
+/// MAV_STATE values of a booting autopilot (UNINIT, BOOT, CALIBRATING).
+const BOOTING_STATES: [u8; 3] = [0, 1, 2];
 
 use crate::mavlink::consts::{ardupilot, command, px4, result};
 
@@ -20,6 +44,11 @@ pub enum Phase {
     Starting,
     /// Not armed or not in the guided/offboard mode: nothing is commanded.
     Standby,
+    /// Armed in the guided mode but still on the ground: nothing is streamed (a setpoint would
+    /// replace ArduPilot's take-off); waiting for the operator's (or auto start's) take-off.
+    AwaitingTakeoff,
+    /// Airborne in the guided mode below the search altitude: a setpoint straight up.
+    Climbing,
     /// Armed, in the guided/offboard mode, position known: tracking.
     Engaged,
     /// Energy budget spent: holding (or returning to launch).
@@ -35,6 +64,8 @@ impl Phase {
             Phase::Recheck => "link back, rechecking mode",
             Phase::Starting => "auto start",
             Phase::Standby => "standby",
+            Phase::AwaitingTakeoff => "armed on the ground, waiting for take-off",
+            Phase::Climbing => "climbing to the search altitude",
             Phase::Engaged => "engaged",
             Phase::Exhausted => "energy exhausted",
         }
@@ -43,7 +74,7 @@ impl Phase {
     /// MAV_STATE for our HEARTBEAT.
     pub fn mav_state(self) -> u8 {
         match self {
-            Phase::Engaged => 4,  // ACTIVE
+            Phase::Engaged | Phase::Climbing => 4, // ACTIVE
             Phase::LinkLost => 5, // CRITICAL
             _ => 3,               // STANDBY
         }
@@ -82,13 +113,19 @@ struct Pending {
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum StartStep {
-    Prime,
+    /// Wait until the autopilot reports itself ready to arm.
+    WaitReady,
+    /// ArduPilot: GUIDED; PX4: AUTO.LOITER (arming and take-off happen there).
     SetMode,
     Arm,
     /// PX4: the ARM command was accepted; wait for a HEARTBEAT that says armed.
     ArmConfirm,
     Takeoff,
     Climb,
+    /// PX4: stream hold setpoints at the vehicle's pose before OFFBOARD (>= 2 Hz for 1 s).
+    Prime,
+    /// PX4: switch to OFFBOARD.
+    Offboard,
     Done,
 }
 
@@ -107,6 +144,11 @@ pub struct SupervisorConfig {
     pub command_attempts: u32,
     /// Search altitude, metres.
     pub altitude_m: f64,
+    /// The search starts within this of the search altitude, metres.
+    pub altitude_tolerance_m: f64,
+    /// Auto start tries to arm after this long even if the autopilot never said it is ready,
+    /// us.
+    pub ready_timeout_us: u64,
     /// Energy action.
     pub on_energy_exhausted: EnergyAction,
 }
@@ -124,6 +166,12 @@ pub struct Supervisor {
     heard_heartbeat_since_loss: bool,
     position_known: bool,
     altitude_up_m: f64,
+    system_status: u8,
+    landed: Option<LandedState>,
+    prearm_ok: Option<bool>,
+    ekf_ok: Option<bool>,
+    first_heartbeat_us: Option<u64>,
+    at_altitude: bool,
     pending: Option<Pending>,
     start: StartStep,
     prime_since_us: Option<u64>,
@@ -148,8 +196,14 @@ impl Supervisor {
             heard_heartbeat_since_loss: false,
             position_known: false,
             altitude_up_m: 0.0,
+            system_status: 0,
+            landed: None,
+            prearm_ok: None,
+            ekf_ok: None,
+            first_heartbeat_us: None,
+            at_altitude: false,
             pending: None,
-            start: StartStep::Prime,
+            start: StartStep::WaitReady,
             prime_since_us: None,
             arm_confirm_since_us: None,
             yielded: false,
@@ -179,17 +233,92 @@ impl Supervisor {
         self.phase == Phase::Engaged
     }
 
+    /// Whether the search has started: the vehicle has been engaged at the search altitude at
+    /// least once (camera frames before that are not fused).
+    pub fn search_started(&self) -> bool {
+        self.was_engaged
+    }
+
+    /// Whether the climb setpoint (straight up to the search altitude) should be streamed.
+    pub fn climbing(&self) -> bool {
+        self.phase == Phase::Climbing
+    }
+
     /// Whether hold setpoints should be streamed: PX4 needs a setpoint stream before it accepts
     /// OFFBOARD (auto start priming, or an operator about to switch), and an exhausted budget
-    /// holds position in the guided mode.
+    /// holds position in the guided mode. Never to a vehicle that is disarmed or on the ground:
+    /// such a stream would fly whoever arms it next.
     pub fn holding(&self) -> bool {
         match self.phase {
             Phase::Exhausted => {
                 self.cfg.on_energy_exhausted == EnergyAction::Hold && self.in_guided_mode()
             }
             Phase::Standby | Phase::Starting => {
-                self.kind == Some(AutopilotKind::Px4) && self.position_known
+                let priming = self.phase == Phase::Standby
+                    || matches!(self.start, StartStep::Prime | StartStep::Offboard);
+                priming
+                    && self.kind == Some(AutopilotKind::Px4)
+                    && self.position_known
+                    && self.armed
+                    && self.airborne()
             }
+            _ => false,
+        }
+    }
+
+    /// Whether the vehicle is in the air: EXTENDED_SYS_STATE when reported, else altitude.
+    pub fn airborne(&self) -> bool {
+        match self.landed {
+            Some(LandedState::InAir | LandedState::Takeoff | LandedState::Landing) => true,
+            Some(LandedState::OnGround) => false,
+            Some(LandedState::Undefined) | None => self.altitude_up_m > AIRBORNE_M,
+        }
+    }
+
+    /// Whether the vehicle is airborne within the tolerance of the search altitude.
+    fn reached_altitude(&self) -> bool {
+        self.airborne() && self.altitude_up_m >= self.cfg.altitude_m - self.cfg.altitude_tolerance_m
+    }
+
+    /// Whether the autopilot says it is ready to arm (see the module docs); `None` while auto
+    /// start should keep waiting.
+    fn ready(&self, now_us: u64) -> bool {
+        let Some(first) = self.first_heartbeat_us else {
+            return false;
+        };
+        let waited = now_us.saturating_sub(first);
+        if waited >= self.cfg.ready_timeout_us {
+            return true;
+        }
+        let booting = BOOTING_STATES.contains(&self.system_status);
+        let reported = self.prearm_ok.is_some() || waited >= READY_REPORT_WAIT_US;
+        !booting
+            && reported
+            && self.prearm_ok.unwrap_or(true)
+            && self.ekf_ok.unwrap_or(true)
+            && self.position_known
+    }
+
+    /// The mode auto start puts the vehicle in before arming.
+    fn start_mode(&self) -> Option<u32> {
+        match self.kind? {
+            AutopilotKind::ArduPilot => Some(ardupilot::GUIDED),
+            AutopilotKind::Px4 => Some(px4::mode(px4::AUTO, px4::SUB_LOITER)),
+            AutopilotKind::Other => None,
+        }
+    }
+
+    /// Whether the current mode is one auto start put the vehicle in, or one the autopilot
+    /// passes through by itself on the way (PX4's AUTO.TAKEOFF and AUTO.LOITER).
+    fn in_start_mode(&self) -> bool {
+        match self.kind {
+            Some(AutopilotKind::Px4) => {
+                let m = self.custom_mode;
+                m == px4::mode(px4::AUTO, px4::SUB_LOITER)
+                    || m == px4::mode(px4::AUTO, px4::SUB_TAKEOFF)
+                    || px4::main_mode(m) == px4::OFFBOARD
+            }
+            Some(AutopilotKind::ArduPilot) => self.custom_mode == ardupilot::GUIDED,
             _ => false,
         }
     }
@@ -216,6 +345,10 @@ impl Supervisor {
         self.armed = false;
         self.position_known = false;
         self.pending = None;
+        self.landed = None;
+        self.prearm_ok = None;
+        self.ekf_ok = None;
+        self.at_altitude = false;
     }
 
     /// The energy budget is spent.
@@ -234,8 +367,11 @@ impl Supervisor {
                 autopilot,
                 custom_mode,
                 armed,
+                system_status,
                 ..
             } if from_autopilot => {
+                self.first_heartbeat_us.get_or_insert(now_us);
+                self.system_status = *system_status;
                 let kind = match self.cfg.kind {
                     AutopilotChoice::Ardupilot => AutopilotKind::ArduPilot,
                     AutopilotChoice::Px4 => AutopilotKind::Px4,
@@ -243,21 +379,30 @@ impl Supervisor {
                 };
                 self.kind = Some(kind);
                 let was_guided = self.in_guided_mode();
+                let was_start_mode = self.in_start_mode();
                 self.custom_mode = *custom_mode;
                 self.armed = *armed;
                 if self.start == StartStep::ArmConfirm && self.armed {
-                    self.start = StartStep::Done;
+                    self.arm_confirm_since_us = None;
+                    self.start = StartStep::Takeoff;
                 }
                 if self.link_lost {
                     self.heard_heartbeat_since_loss = true;
                 }
                 // A pilot's or GCS's mode change wins: auto start never fights it, whether we
-                // were tracking or still arming and taking off.
+                // were tracking or still arming and taking off. Before auto start set a mode
+                // (waiting for readiness) a change is the autopilot's own, e.g. at boot.
                 let starting = matches!(
                     self.start,
-                    StartStep::Arm | StartStep::ArmConfirm | StartStep::Takeoff | StartStep::Climb
+                    StartStep::Arm
+                        | StartStep::ArmConfirm
+                        | StartStep::Takeoff
+                        | StartStep::Climb
+                        | StartStep::Prime
+                        | StartStep::Offboard
                 );
-                if was_guided && !self.in_guided_mode() && (self.was_engaged || starting) {
+                let left_start = starting && was_start_mode && !self.in_start_mode();
+                if (was_guided && !self.in_guided_mode() && self.was_engaged) || left_start {
                     self.yielded = true;
                     if starting {
                         self.start = StartStep::Done;
@@ -268,6 +413,22 @@ impl Supervisor {
             Event::LocalPosition { position_ned_m, .. } if from_autopilot => {
                 self.position_known = true;
                 self.altitude_up_m = -position_ned_m.z;
+            }
+            Event::ExtendedState { landed, .. } if from_autopilot => {
+                self.landed = Some(*landed);
+            }
+            Event::SysStatus { prearm_ok, .. } if from_autopilot => {
+                if prearm_ok.is_some() || self.prearm_ok.is_some() {
+                    // While armed ArduPilot reports the pre-arm bit healthy; keep the last
+                    // disarmed value otherwise meaningful.
+                    self.prearm_ok = *prearm_ok;
+                }
+            }
+            Event::EkfStatus {
+                horizontal_position_ok,
+                ..
+            } if from_autopilot => {
+                self.ekf_ok = Some(*horizontal_position_ok);
             }
             Event::CommandAck {
                 command, result, ..
@@ -298,6 +459,7 @@ impl Supervisor {
                 _ => StartStep::Takeoff,
             },
             (StartStep::Takeoff, command::NAV_TAKEOFF) => StartStep::Climb,
+            (StartStep::Offboard, command::DO_SET_MODE) => StartStep::Done,
             (s, _) => s,
         };
     }
@@ -308,7 +470,18 @@ impl Supervisor {
         // Retries and timeouts of the pending command.
         if let Some(p) = &mut self.pending {
             if now_us.saturating_sub(p.sent_us) >= self.cfg.command_timeout_us {
-                if p.attempts >= self.cfg.command_attempts {
+                let waiting_for_ready = p.id == command::COMPONENT_ARM_DISARM
+                    && self.start == StartStep::Arm
+                    && self
+                        .first_heartbeat_us
+                        .is_some_and(|t| now_us.saturating_sub(t) < self.cfg.ready_timeout_us);
+                if p.attempts >= self.cfg.command_attempts && waiting_for_ready {
+                    // Arming refused although the autopilot looked ready (e.g. ArduPilot's
+                    // "Need Position Estimate" is an arming-time check): wait and try again
+                    // until the readiness timeout.
+                    self.pending = None;
+                    self.start = StartStep::WaitReady;
+                } else if p.attempts >= self.cfg.command_attempts {
                     out.push(Action::CommandFailed {
                         command: p.id,
                         result: p.last_result,
@@ -357,43 +530,48 @@ impl Supervisor {
 
     fn drive_start(&mut self, now_us: u64, out: &mut Vec<Action>) {
         let Some(kind) = self.kind else { return };
-        let Some(guided) = self.guided_mode() else {
+        let (Some(start_mode), Some(guided)) = (self.start_mode(), self.guided_mode()) else {
             return;
         };
+        let px4 = kind == AutopilotKind::Px4;
         match self.start {
-            StartStep::Prime => {
-                // PX4 accepts OFFBOARD only after a setpoint stream (>= 2 Hz): prime for 1 s.
-                if kind == AutopilotKind::Px4 {
-                    let since = *self.prime_since_us.get_or_insert(now_us);
-                    if !self.position_known || now_us - since < 1_000_000 {
-                        return;
-                    }
+            StartStep::WaitReady => {
+                if self.armed {
+                    // Armed already (by an operator): take over from where the vehicle is.
+                    self.start = StartStep::Arm;
+                    return self.drive_start(now_us, out);
                 }
-                self.start = StartStep::SetMode;
-                self.drive_start(now_us, out);
+                if self.ready(now_us) {
+                    self.start = StartStep::SetMode;
+                    self.drive_start(now_us, out);
+                }
             }
             StartStep::SetMode => {
-                if self.in_guided_mode() {
+                if self.custom_mode == start_mode {
                     self.start = StartStep::Arm;
                     return self.drive_start(now_us, out);
                 }
                 let cmd = Command::SetMode {
                     autopilot: kind,
-                    custom_mode: guided,
+                    custom_mode: start_mode,
                 };
                 self.issue(cmd, command::DO_SET_MODE, now_us, out);
             }
             StartStep::Arm => {
                 if self.armed {
-                    // Armed already (by us or an operator): skip the takeoff if airborne.
+                    // Armed already (by us or an operator): skip the take-off if airborne.
                     self.advance_start_on_ack(command::COMPONENT_ARM_DISARM);
-                    if self.altitude_up_m >= 0.8 * self.cfg.altitude_m {
-                        self.start = StartStep::Done;
+                    if self.airborne() {
+                        self.start = if px4 {
+                            StartStep::Climb
+                        } else {
+                            StartStep::Done
+                        };
                     }
                     return self.drive_start(now_us, out);
                 }
-                // Arm only in the guided mode (as reported by the vehicle).
-                if self.in_guided_mode() {
+                // Arm only in the start mode (as reported by the vehicle).
+                if self.in_start_mode() {
                     self.issue(
                         Command::Arm { arm: true },
                         command::COMPONENT_ARM_DISARM,
@@ -402,11 +580,26 @@ impl Supervisor {
                     );
                 }
             }
+            StartStep::ArmConfirm => {
+                // Accepted but no armed HEARTBEAT within a command timeout (e.g. disarmed
+                // again at once): arm again, within the command's attempts.
+                let since = *self.arm_confirm_since_us.get_or_insert(now_us);
+                if self.armed {
+                    self.arm_confirm_since_us = None;
+                    self.start = StartStep::Takeoff;
+                    self.drive_start(now_us, out);
+                } else if now_us.saturating_sub(since) > self.cfg.command_timeout_us {
+                    self.arm_confirm_since_us = None;
+                    self.start = StartStep::Arm;
+                    self.drive_start(now_us, out);
+                }
+            }
             StartStep::Takeoff => {
-                if !self.in_guided_mode() || !self.armed {
+                if !self.armed || !self.in_start_mode() {
                     return;
                 }
-                let altitude_m = self.cfg.altitude_m;
+                // PX4: param7 is AMSL; NaN takes off to MIS_TAKEOFF_ALT and OFFBOARD climbs on.
+                let altitude_m = if px4 { f64::NAN } else { self.cfg.altitude_m };
                 self.issue(
                     Command::Takeoff { altitude_m },
                     command::NAV_TAKEOFF,
@@ -414,22 +607,42 @@ impl Supervisor {
                     out,
                 );
             }
-            StartStep::ArmConfirm => {
-                // Accepted but no armed HEARTBEAT within a command timeout (e.g. disarmed
-                // again at once): arm again, within the command's attempts.
-                let since = *self.arm_confirm_since_us.get_or_insert(now_us);
-                if self.armed {
-                    self.start = StartStep::Done;
-                } else if now_us.saturating_sub(since) > self.cfg.command_timeout_us {
-                    self.arm_confirm_since_us = None;
-                    self.start = StartStep::Arm;
+            StartStep::Climb => {
+                let done = if px4 {
+                    // AUTO.TAKEOFF ends in AUTO.LOITER at MIS_TAKEOFF_ALT.
+                    self.airborne()
+                        && self.custom_mode != px4::mode(px4::AUTO, px4::SUB_TAKEOFF)
+                        && self.landed != Some(LandedState::Takeoff)
+                } else {
+                    self.reached_altitude()
+                };
+                if done {
+                    self.start = if px4 {
+                        StartStep::Prime
+                    } else {
+                        StartStep::Done
+                    };
                     self.drive_start(now_us, out);
                 }
             }
-            StartStep::Climb => {
-                if self.altitude_up_m >= 0.8 * self.cfg.altitude_m {
-                    self.start = StartStep::Done;
+            StartStep::Prime => {
+                // PX4 accepts OFFBOARD only after a setpoint stream (>= 2 Hz): hold for 1 s.
+                let since = *self.prime_since_us.get_or_insert(now_us);
+                if now_us.saturating_sub(since) >= 1_000_000 {
+                    self.start = StartStep::Offboard;
+                    self.drive_start(now_us, out);
                 }
+            }
+            StartStep::Offboard => {
+                if self.in_guided_mode() {
+                    self.start = StartStep::Done;
+                    return;
+                }
+                let cmd = Command::SetMode {
+                    autopilot: kind,
+                    custom_mode: guided,
+                };
+                self.issue(cmd, command::DO_SET_MODE, now_us, out);
             }
             StartStep::Done => {}
         }
@@ -461,7 +674,13 @@ impl Supervisor {
         } else if self.energy_exhausted && (self.was_engaged || self.armed) {
             Phase::Exhausted
         } else if self.armed && self.in_guided_mode() && self.position_known && self.start_done() {
-            Phase::Engaged
+            if !self.airborne() {
+                Phase::AwaitingTakeoff
+            } else if self.at_altitude || self.reached_altitude() {
+                Phase::Engaged
+            } else {
+                Phase::Climbing
+            }
         } else if self.cfg.auto_start && !self.yielded && self.start != StartStep::Done {
             Phase::Starting
         } else {
@@ -469,6 +688,10 @@ impl Supervisor {
         };
         if next == Phase::Engaged {
             self.was_engaged = true;
+            self.at_altitude = true;
+        }
+        if !self.armed || (self.position_known && !self.airborne()) {
+            self.at_altitude = false;
         }
         if next != self.phase {
             out.push(Action::PhaseChanged {

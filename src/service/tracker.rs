@@ -130,6 +130,8 @@ pub struct Tracker {
     commanded: Option<Pose>,
     first_detection_seq: Option<u32>,
     last: Option<StepOutput>,
+    frame_period_s: f64,
+    max_speed_mps: f64,
 }
 
 impl Tracker {
@@ -174,6 +176,8 @@ impl Tracker {
             commanded: None,
             first_detection_seq: None,
             last: None,
+            frame_period_s: cfg.sensors.frame_period_s,
+            max_speed_mps: cfg.mission.max_speed_mps,
         })
     }
 
@@ -190,6 +194,21 @@ impl Tracker {
             self.last_flown_ne_m = None;
         }
         self.positions.push(t_us, position_ned_m);
+    }
+
+    /// The vehicle's own horizontal speed limit, m/s (its autopilot's parameter): the per-frame
+    /// step becomes `min(configured, vehicle) x frame period`, so the controller commands only
+    /// poses the vehicle can reach within a frame. Returns the speed now in force.
+    pub fn set_vehicle_speed_mps(&mut self, vehicle_mps: f64) -> f64 {
+        let speed = self.max_speed_mps.min(vehicle_mps);
+        self.controller
+            .set_max_step_m(Some(speed * self.frame_period_s));
+        speed
+    }
+
+    /// The latest reported gimbal attitude as pan/tilt, radians.
+    pub fn gimbal_pan_tilt(&self) -> Option<(f64, f64)> {
+        self.gimbal.latest().map(|q| gimbal_q_to_pan_tilt(&q))
     }
 
     /// The vehicle heading, radians (for gimbal attitudes relative to the vehicle).
