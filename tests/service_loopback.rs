@@ -191,10 +191,12 @@ async fn ardupilot_auto_start_sets_guided_arms_takes_off_then_tracks() {
     elapsed("ardupilot auto start", t_test);
 }
 
-/// PX4, auto start: hold setpoints stream (>= 2 Hz, for about a second) before DO_SET_MODE
-/// OFFBOARD (the fake refuses OFFBOARD without a stream), then ARM, no takeoff command. A pilot's
-/// switch to POSCTL stops tracking within 1 s (only a constant hold setpoint keeps streaming, as
-/// PX4 needs it) and the service does not switch back; back to OFFBOARD resumes.
+/// PX4, auto start: AUTO.LOITER, ARM, NAV_TAKEOFF (NaN: MIS_TAKEOFF_ALT) with nothing streamed
+/// while on the ground; once airborne, hold setpoints at the vehicle's own pose (>= 2 Hz, for
+/// about a second) before DO_SET_MODE OFFBOARD (the fake refuses OFFBOARD without a stream), then
+/// the climb to the search altitude. A pilot's switch to POSCTL stops tracking within 1 s (only
+/// a constant hold setpoint keeps streaming, as PX4 needs it) and the service does not switch
+/// back; back to OFFBOARD resumes.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn px4_auto_start_primes_setpoints_before_offboard_and_yields() {
     let t_test = Instant::now();
@@ -207,7 +209,7 @@ async fn px4_auto_start_primes_setpoints_before_offboard_and_yields() {
         RunOptions::default(),
     )
     .await;
-    h.wait_phase(8.0, Phase::Engaged).await;
+    h.wait_phase(15.0, Phase::Engaged).await;
     sleep(0.8).await;
     let t_yield = Instant::now();
     h.ap.set_mode(PX4_POSCTL);
@@ -221,13 +223,28 @@ async fn px4_auto_start_primes_setpoints_before_offboard_and_yields() {
 
     let rec = &h.ap.rec;
     let modes = rec.commands_of(CMD_DO_SET_MODE);
+    let wanted: Vec<(f32, f32, f32)> = modes
+        .iter()
+        .map(|(_, m)| (m.param1, m.param2, m.param3))
+        .collect();
     assert_eq!(
-        modes.len(),
-        1,
-        "one DO_SET_MODE, accepted at once, never re-sent: {modes:?}"
+        wanted,
+        vec![(1.0, 4.0, 3.0), (1.0, 6.0, 0.0)],
+        "AUTO.LOITER, then OFFBOARD, each accepted at once, never re-sent"
     );
-    let (t_mode, m) = &modes[0];
-    assert_eq!((m.param1, m.param2, m.param3), (1.0, 6.0, 0.0), "{m:?}");
+    let t_mode = &modes[1].0;
+    let arms = rec.commands_of(CMD_ARM);
+    assert_eq!(arms.len(), 1);
+    let takeoffs = rec.commands_of(CMD_TAKEOFF);
+    assert_eq!(takeoffs.len(), 1);
+    assert!(takeoffs[0].1.param7.is_nan(), "{:?}", takeoffs[0].1);
+    assert!(arms[0].0 < takeoffs[0].0 && takeoffs[0].0 < *t_mode);
+    let setpoints = rec.setpoints_with_vehicle();
+    let first = setpoints.first().expect("setpoints");
+    assert!(
+        first.2[2] < -0.5,
+        "first setpoint while the vehicle was on the ground: {first:?}"
+    );
     let primes: Vec<(Instant, apm::SET_POSITION_TARGET_LOCAL_NED_DATA)> = rec
         .setpoints()
         .into_iter()
@@ -250,19 +267,24 @@ async fn px4_auto_start_primes_setpoints_before_offboard_and_yields() {
         max_gap(&times)
     );
     for (_, d) in &primes {
-        assert_setpoint_shape(d, 10.0);
         assert!(
-            d.x.abs() < 1e-3 && d.y.abs() < 1e-3,
-            "hold above the vehicle: {d:?}"
+            d.x.abs() < 1e-3 && d.y.abs() < 1e-3 && (d.z + 2.5).abs() < 0.3,
+            "hold at the vehicle's own pose (2.5 m after the take-off): {d:?}"
         );
     }
-    let arms = rec.commands_of(CMD_ARM);
-    assert_eq!(arms.len(), 1);
-    assert!(arms[0].0 > *t_mode, "ARM before OFFBOARD");
-    assert!(
-        rec.commands_of(CMD_TAKEOFF).is_empty(),
-        "PX4 gets no NAV_TAKEOFF"
-    );
+    // After OFFBOARD: the climb to the search altitude, straight up.
+    let after: Vec<apm::SET_POSITION_TARGET_LOCAL_NED_DATA> = rec
+        .setpoints()
+        .into_iter()
+        .filter(|(t, _)| t > t_mode)
+        .map(|(_, d)| d)
+        .collect();
+    let climb = after
+        .iter()
+        .find(|d| (d.z + 10.0).abs() < 1e-4)
+        .expect("a climb setpoint after OFFBOARD");
+    assert_setpoint_shape(climb, 10.0);
+    assert!(climb.x.abs() < 1e-3 && climb.y.abs() < 1e-3, "{climb:?}");
 
     // Yield: gimbal and tracking setpoints stop within 1 s; a constant hold remains.
     let gimbal = rec.gimbal_sets();

@@ -172,6 +172,7 @@ pub struct Supervisor {
     ekf_ok: Option<bool>,
     first_heartbeat_us: Option<u64>,
     at_altitude: bool,
+    search_started: bool,
     pending: Option<Pending>,
     start: StartStep,
     prime_since_us: Option<u64>,
@@ -202,6 +203,7 @@ impl Supervisor {
             ekf_ok: None,
             first_heartbeat_us: None,
             at_altitude: false,
+            search_started: false,
             pending: None,
             start: StartStep::WaitReady,
             prime_since_us: None,
@@ -233,10 +235,11 @@ impl Supervisor {
         self.phase == Phase::Engaged
     }
 
-    /// Whether the search has started: the vehicle has been engaged at the search altitude at
-    /// least once (camera frames before that are not fused).
+    /// Whether the search has started: the vehicle has been armed and airborne at the search
+    /// altitude at least once (camera frames before that, e.g. on the ground or in the climb,
+    /// are not fused: frame 0 is the first at the search altitude).
     pub fn search_started(&self) -> bool {
-        self.was_engaged
+        self.search_started
     }
 
     /// Whether the climb setpoint (straight up to the search altitude) should be streamed.
@@ -689,6 +692,10 @@ impl Supervisor {
         if next == Phase::Engaged {
             self.was_engaged = true;
             self.at_altitude = true;
+        }
+        if next == Phase::Engaged || (self.armed && self.position_known && self.reached_altitude())
+        {
+            self.search_started = true;
         }
         if !self.armed || (self.position_known && !self.airborne()) {
             self.at_altitude = false;

@@ -810,6 +810,36 @@ fn telemetry(s: &mut ApState, n: u64) -> Vec<(u8, Msg)> {
             })),
         ));
     }
+    if s.heartbeats && n % 10 == 0 {
+        // Ready: pre-arm checks pass (as ArduPilot and PX4 report them), and the landed state.
+        let prearm = apm::MavSysStatusSensor::MAV_SYS_STATUS_PREARM_CHECK;
+        out.push((
+            1,
+            Msg::Std(apm::MavMessage::SYS_STATUS(apm::SYS_STATUS_DATA {
+                onboard_control_sensors_present: prearm,
+                onboard_control_sensors_enabled: prearm,
+                onboard_control_sensors_health: prearm,
+                ..apm::SYS_STATUS_DATA::DEFAULT
+            })),
+        ));
+        out.push((
+            1,
+            Msg::Std(apm::MavMessage::EXTENDED_SYS_STATE(
+                apm::EXTENDED_SYS_STATE_DATA {
+                    landed_state: if s.position_ned_m[2] < -0.5
+                        && s.target_ned_m.is_some_and(|t| t[2] < s.position_ned_m[2] - 0.1)
+                    {
+                        apm::MavLandedState::MAV_LANDED_STATE_TAKEOFF
+                    } else if s.position_ned_m[2] < -0.5 {
+                        apm::MavLandedState::MAV_LANDED_STATE_IN_AIR
+                    } else {
+                        apm::MavLandedState::MAV_LANDED_STATE_ON_GROUND
+                    },
+                    ..apm::EXTENDED_SYS_STATE_DATA::DEFAULT
+                },
+            )),
+        ));
+    }
     if s.telemetry {
         let t = s.time_boot_ms();
         s.last_position_ms = t;
@@ -936,7 +966,13 @@ fn handle_incoming(s: &mut ApState, r: &Rec) -> Option<Msg> {
                 CMD_TAKEOFF => {
                     if s.armed {
                         let p = s.position_ned_m;
-                        s.target_ned_m = Some([p[0], p[1], -(d.param7 as f64)]);
+                        // PX4: NaN takes off to MIS_TAKEOFF_ALT (2.5 m).
+                        let alt = if d.param7.is_nan() {
+                            2.5
+                        } else {
+                            d.param7 as f64
+                        };
+                        s.target_ned_m = Some([p[0], p[1], -alt]);
                     } else {
                         result = apm::MavResult::MAV_RESULT_DENIED;
                     }
