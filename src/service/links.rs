@@ -1,6 +1,7 @@
 //! Link tasks: one per configured endpoint. Each owns its [`Link`], decodes accepted frames to
 //! events for the core, counts what it drops, and sends what the core queues for it.
 
+use std::collections::HashSet;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -14,7 +15,7 @@ use super::{Inbound, RunOptions};
 use crate::config::Config;
 use crate::mavlink::encode::encode;
 use crate::mavlink::link::{load_key, Endpoint, Link, LinkOptions, Received, SigningOptions};
-use crate::mavlink::types::{Command, Source};
+use crate::mavlink::types::{Command, DropReason, Source};
 use crate::mavlink::{decode, MavHeader, Msg, Tlog};
 
 /// Which link an event came in on, or a frame goes out on.
@@ -239,6 +240,8 @@ async fn run_link(
     counters: &Counters,
     inbound: &mpsc::Sender<Inbound>,
 ) -> LinkEnd {
+    // Kinds of drop already logged at info: (reason, message id; u32::MAX for raw bytes).
+    let mut first_drops: HashSet<(DropReason, u32)> = HashSet::new();
     loop {
         tokio::select! {
             biased;
@@ -265,15 +268,38 @@ async fn run_link(
                         }
                         Err(reason) => {
                             counters.drop(reason);
-                            if reason != crate::mavlink::types::DropReason::Unused {
-                                debug!(link = link.label(), ?reason, id = mavlink::Message::message_id(&frame.msg), "dropped frame");
+                            let id = mavlink::Message::message_id(&frame.msg);
+                            let name = mavlink::Message::message_name(&frame.msg);
+                            let src = (frame.header.system_id, frame.header.component_id);
+                            if reason != DropReason::Unused && first_drops.insert((reason, id)) {
+                                info!(
+                                    link = link.label(),
+                                    reason = reason.name(),
+                                    message = name,
+                                    id,
+                                    ?src,
+                                    "dropped input (the first of its kind is logged here; \
+                                     later ones at debug, all in the drop counters)"
+                                );
+                            } else {
+                                debug!(link = link.label(), reason = reason.name(), message = name, ?src, "dropped frame");
                             }
                         }
                     }
                 }
                 Ok(Received::Dropped(reason)) => {
                     counters.drop(reason);
-                    debug!(link = link.label(), ?reason, "dropped bytes");
+                    if first_drops.insert((reason, u32::MAX)) {
+                        info!(
+                            link = link.label(),
+                            reason = reason.name(),
+                            "dropped bytes that are no valid MAVLink frame (bad CRC, an id \
+                             outside the dialect, truncated, or unsigned where signing is \
+                             required); later ones at debug"
+                        );
+                    } else {
+                        debug!(link = link.label(), reason = reason.name(), "dropped bytes");
+                    }
                 }
                 Err(crate::mavlink::link::LinkError::Closed(_)) => return LinkEnd::Closed,
                 Err(e) => {
