@@ -1806,3 +1806,197 @@ async fn clean_shutdown_holds_and_releases_the_gimbal() {
     );
     elapsed("shutdown", t_test);
 }
+
+// ---------------------------------------------------------------------------------------------
+// What a real autopilot adds: its speed limit, gimbal control taken by others, rate-limited
+// gimbal commands
+
+/// The autopilot's WPNAV_SPEED (here 2.5 m/s, below the configured 5 m/s) caps the per-frame
+/// step at speed x frame period; the service reads it once at connect by name, and never asks
+/// for the autopilot's copy of GIMBAL_DEVICE_ATTITUDE_STATUS (it takes the device's own).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_vehicles_speed_parameter_caps_the_per_frame_step() {
+    let t_test = Instant::now();
+    let mut cfg = base_config();
+    cfg.sensors.frame_period_s = 0.5;
+    cfg.sensors.camera_timeout_s = 2.0;
+    let frame_period_s = cfg.sensors.frame_period_s;
+    let ap = ApOptions {
+        wpnav_speed_cms: Some(250.0),
+        ..ApOptions::ardupilot_flying()
+    };
+    let sensors = SensorOptions {
+        period_s: 0.5,
+        ..SensorOptions::default()
+    };
+    let mut h = Harness::start(cfg, ap, sensors, RunOptions::default()).await;
+    h.wait_status(5.0, "speed limit read", |s| (s.speed_limit_mps - 2.5).abs() < 1e-9)
+        .await;
+    h.wait_phase(5.0, Phase::Engaged).await;
+    sleep(3.0).await;
+    h.stop().await;
+    let requests = h.ap.snapshot().param_requests;
+    assert_eq!(requests, vec!["WPNAV_SPEED".to_string()], "asked once, answered");
+    let steps: Vec<f64> = h
+        .ap
+        .rec
+        .setpoints_with_vehicle()
+        .iter()
+        .map(|(_, sp, vehicle)| {
+            (f64::from(sp[0]) - vehicle[0]).hypot(f64::from(sp[1]) - vehicle[1])
+        })
+        .collect();
+    assert!(steps.len() >= 5, "{steps:?}");
+    let max = steps.iter().cloned().fold(0.0, f64::max);
+    // Capped: 2.5 m/s x 0.5 s = 1.25 m (uncapped it would be 5 m/s x 0.5 s = 2.5 m); the
+    // position the step starts from is up to one telemetry period (50 ms at 5 m/s) old.
+    eprintln!("largest step {max:.2} m");
+    assert!(
+        max > 0.8 && max <= 2.5 * frame_period_s + 0.3,
+        "a setpoint {max:.2} m from the vehicle with a 2.5 m/s limit"
+    );
+    let intervals: Vec<f32> = h
+        .ap
+        .rec
+        .commands_of(CMD_SET_MESSAGE_INTERVAL)
+        .iter()
+        .map(|(_, d)| d.param1)
+        .collect();
+    assert!(!intervals.contains(&285.0), "{intervals:?}");
+    for id in [1.0, 245.0, 281.0] {
+        assert!(intervals.contains(&id), "no interval for {id}: {intervals:?}");
+    }
+    elapsed("speed parameter", t_test);
+}
+
+/// A GCS takes primary gimbal control (GIMBAL_MANAGER_STATUS names it): the service stops its
+/// gimbal commands at once, says so in its status and a STATUSTEXT, and keeps searching; when
+/// the GCS releases control (primary back to nobody) the service takes it again and resumes.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn gimbal_control_taken_by_a_gcs_is_noticed_yielded_and_retaken_when_released() {
+    use radiovis::mavlink::types::Source;
+    use radiovis::service::GimbalControl;
+    let t_test = Instant::now();
+    let ap = ApOptions {
+        manager_status: true,
+        ..ApOptions::ardupilot_flying()
+    };
+    let mut h = Harness::start(base_config(), ap, SensorOptions::default(), RunOptions::default())
+        .await;
+    h.wait_status(6.0, "gimbal control ours", |s| {
+        s.gimbal_control == GimbalControl::InControl
+    })
+    .await;
+    sleep(1.2).await;
+    let t_taken = Instant::now();
+    h.ap.with(|s| s.gimbal_owner = Some((255, 190)));
+    h.wait_status(2.5, "gimbal control taken", |s| {
+        s.gimbal_control
+            == GimbalControl::TakenBy(Source {
+                system: 255,
+                component: 190,
+            })
+    })
+    .await;
+    let t_noticed = Instant::now();
+    sleep(1.0).await;
+    let frames_while_taken = h.status().frames;
+    sleep(1.0).await;
+    assert!(h.status().frames > frames_while_taken, "the search goes on");
+    assert_eq!(h.status().phase, Phase::Engaged);
+    let t_released = Instant::now();
+    h.ap.with(|s| s.gimbal_owner = None);
+    h.wait_status(4.0, "gimbal control retaken", |s| {
+        s.gimbal_control == GimbalControl::InControl
+    })
+    .await;
+    sleep(1.0).await;
+    h.stop().await;
+    let rec = &h.ap.rec;
+    let during: Vec<f64> = rec
+        .gimbal_sets()
+        .iter()
+        .filter(|(t, _)| *t > t_noticed && *t < t_released)
+        .map(|(t, _)| secs(t_noticed, *t))
+        .collect();
+    assert!(
+        during.iter().all(|d| *d < 0.05),
+        "gimbal commands while another component held control: {during:?}"
+    );
+    assert!(
+        rec.text_after("radiovis: gimbal taken by 255/190", t_taken)
+            .is_some(),
+        "{:?}",
+        rec.texts()
+    );
+    let retakes = rec
+        .commands_of(CMD_GIMBAL_CONFIGURE)
+        .iter()
+        .filter(|(t, d)| *t > t_released && d.param1 == 1.0 && d.param2 == 191.0)
+        .count();
+    assert!(retakes >= 1, "no DO_GIMBAL_MANAGER_CONFIGURE after the release");
+    assert!(
+        rec.gimbal_sets().iter().any(|(t, _)| *t > t_released),
+        "gimbal commands resumed"
+    );
+    elapsed("gimbal control", t_test);
+}
+
+/// Consecutive GIMBAL_MANAGER_SET_ATTITUDE commands never differ by more than the gimbal rate
+/// limit allows between them (mission.max_gimbal_rate_rps / gimbal_rate_hz, plus timing
+/// jitter), even when the controller's pose jumps at a frame.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn gimbal_commands_ramp_at_the_rate_limit() {
+    let t_test = Instant::now();
+    let mut cfg = base_config();
+    cfg.mission.max_gimbal_rate_rps = 0.5;
+    let mut h = Harness::start(
+        cfg,
+        ApOptions::ardupilot_flying(),
+        SensorOptions::default(),
+        RunOptions::default(),
+    )
+    .await;
+    h.wait_phase(5.0, Phase::Engaged).await;
+    sleep(4.0).await;
+    h.stop().await;
+    let sets = h.ap.rec.gimbal_sets();
+    assert!(sets.len() >= 20, "{} gimbal commands", sets.len());
+    // Per axis of the pitch/yaw gimbal (yaw only where the axis is off nadir).
+    let yaw_pitch = |q: [f32; 4]| {
+        let q = UnitQuaternion::from_quaternion(Quaternion::new(
+            f64::from(q[0]),
+            f64::from(q[1]),
+            f64::from(q[2]),
+            f64::from(q[3]),
+        ));
+        let axis = q * nalgebra::Vector3::x();
+        let yaw = (axis.x.hypot(axis.y) > 1e-3).then(|| axis.y.atan2(axis.x));
+        (yaw, -axis.z.clamp(-1.0, 1.0).asin())
+    };
+    let (mut max_pitch_rate, mut max_yaw_rate): (f64, f64) = (0.0, 0.0);
+    let mut moved = 0.0;
+    for w in sets.windows(2) {
+        let (t0, a) = &w[0];
+        let (t1, b) = &w[1];
+        let (ya, pa) = yaw_pitch(a.q);
+        let (yb, pb) = yaw_pitch(b.q);
+        let dt = secs(*t0, *t1).max(0.05);
+        max_pitch_rate = max_pitch_rate.max((pb - pa).abs() / dt);
+        moved += (pb - pa).abs();
+        if let (Some(ya), Some(yb)) = (ya, yb) {
+            let d = (yb - ya + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
+                - std::f64::consts::PI;
+            max_yaw_rate = max_yaw_rate.max(d.abs() / dt);
+        }
+    }
+    eprintln!("gimbal: pitch {max_pitch_rate:.3} rad/s, yaw {max_yaw_rate:.3} rad/s, moved {moved:.3} rad");
+    assert!(moved > 0.05, "the gimbal was never moved");
+    // 1.5: jitter of the command times against the service's own clock.
+    assert!(
+        max_pitch_rate <= 0.5 * 1.5 && max_yaw_rate <= 0.5 * 1.5,
+        "gimbal command rates pitch {max_pitch_rate:.2}, yaw {max_yaw_rate:.2} rad/s with a \
+         0.5 rad/s limit"
+    );
+    elapsed("gimbal ramp", t_test);
+}

@@ -23,6 +23,7 @@ pub mod tracker;
 use std::future::Future;
 use std::path::PathBuf;
 use std::sync::Arc;
+use std::f64::consts::{PI, TAU};
 use std::time::Duration;
 
 use nalgebra::{UnitQuaternion, Vector2, Vector3};
@@ -33,7 +34,7 @@ use tracing::{debug, info, warn};
 use crate::config::Config;
 use crate::mavlink::consts::{command, result, severity};
 use crate::mavlink::encode::encode;
-use crate::mavlink::gimbal::pan_tilt_to_gimbal_q;
+use crate::mavlink::gimbal::{pan_tilt_axis_ned, NADIR_EPS};
 use crate::mavlink::types::{AutopilotKind, Command, EstimateReport, Event, Source};
 use crate::models::geodesy;
 use counters::{CounterSnapshot, Counters};
@@ -188,6 +189,18 @@ pub async fn run_with_status(
     Ok(final_status)
 }
 
+/// Yaw (from north) and pitch (nadir = -pi/2) of a pitch/yaw gimbal whose x axis is the unit
+/// optical axis `axis_ned`; at nadir the yaw is undefined and `prev_yaw_rad` is kept.
+fn gimbal_yaw_pitch(axis_ned: &Vector3<f64>, prev_yaw_rad: f64) -> (f64, f64) {
+    let horizontal = axis_ned.x.hypot(axis_ned.y);
+    let yaw = if horizontal < NADIR_EPS {
+        prev_yaw_rad
+    } else {
+        axis_ned.y.atan2(axis_ned.x)
+    };
+    (yaw, -axis_ned.z.clamp(-1.0, 1.0).asin())
+}
+
 /// Whether a periodic deadline `next` has come at `now`; advances it by `period` (or to one
 /// period after `now` when more than a period behind), so ticks' jitter does not slow the rate.
 fn due(next: &mut u64, now: u64, period: u64) -> bool {
@@ -282,8 +295,8 @@ struct Core {
     gimbal: GimbalHandshake,
     gimbal_pitch_limits_rad: Option<(f64, f64)>,
     gimbal_yaw_rad: f64,
-    /// Last gimbal command: pan, tilt (radians) and when, us; commands ramp from it at the
-    /// gimbal rate limit.
+    /// Last gimbal command: yaw (earth frame), pitch (radians) and when, us; commands ramp
+    /// from it at the gimbal rate limit.
     gimbal_cmd: Option<(f64, f64, u64)>,
     hold_ned_m: Option<Vector3<f64>>,
     climb_ne_m: Option<Vector2<f64>>,
@@ -794,26 +807,29 @@ impl Core {
             return;
         };
         // Ramp from the last command (or the gimbal's reported attitude) to the controller's
-        // pan/tilt at the gimbal rate limit: no jumps the gimbal cannot follow.
-        let target = (out.pose.pan_rad, out.pose.tilt_rad);
-        let (pan, tilt) = match self.gimbal_cmd {
-            Some((pan, tilt, at)) => {
-                let dt_s = (now.saturating_sub(at) as f64 * 1e-6).min(1.0);
-                let max_step = self.cfg.mission.max_gimbal_rate_rps * dt_s;
-                let toward = |from: f64, to: f64| from + (to - from).clamp(-max_step, max_step);
-                (toward(pan, target.0), toward(tilt, target.1))
-            }
-            None => self.tracker.gimbal_pan_tilt().map_or(target, |(pan, tilt)| {
-                let (pan, tilt) = (pan, tilt);
-                let max_step = self.cfg.mission.max_gimbal_rate_rps
-                    / self.cfg.mission.gimbal_rate_hz;
-                let toward = |from: f64, to: f64| from + (to - from).clamp(-max_step, max_step);
-                (toward(pan, target.0), toward(tilt, target.1))
-            }),
+        // pan/tilt at the gimbal rate limit, per axis of the pitch/yaw gimbal: no jumps it
+        // cannot follow (near nadir a small pan/tilt change can be a large yaw change).
+        let prev_yaw = self.gimbal_cmd.map_or(self.gimbal_yaw_rad, |(yaw, _, _)| yaw);
+        let (target_yaw, target_pitch) =
+            gimbal_yaw_pitch(&pan_tilt_axis_ned(out.pose.pan_rad, out.pose.tilt_rad), prev_yaw);
+        let rate = self.cfg.mission.max_gimbal_rate_rps;
+        let (from_yaw, from_pitch, dt_s) = match self.gimbal_cmd {
+            Some((yaw, pitch, at)) => (yaw, pitch, (now.saturating_sub(at) as f64 * 1e-6).min(1.0)),
+            None => match self.tracker.gimbal_attitude() {
+                Some(q) => {
+                    let (yaw, pitch) = gimbal_yaw_pitch(&(q * Vector3::x()), prev_yaw);
+                    (yaw, pitch, 1.0 / self.cfg.mission.gimbal_rate_hz)
+                }
+                None => (target_yaw, target_pitch, 0.0),
+            },
         };
-        self.gimbal_cmd = Some((pan, tilt, now));
-        let (q, yaw) = pan_tilt_to_gimbal_q(pan, tilt, self.gimbal_yaw_rad);
+        let max_step = rate * dt_s;
+        let d_yaw = (target_yaw - from_yaw + PI).rem_euclid(TAU) - PI;
+        let yaw = from_yaw + d_yaw.clamp(-max_step, max_step);
+        let pitch = from_pitch + (target_pitch - from_pitch).clamp(-max_step, max_step);
+        self.gimbal_cmd = Some((yaw, pitch, now));
         self.gimbal_yaw_rad = yaw;
+        let q = UnitQuaternion::from_euler_angles(0.0, pitch, yaw);
         let q = match self.gimbal_pitch_limits_rad {
             Some((lo, hi)) => {
                 let (roll, pitch, yaw) = q.euler_angles();

@@ -206,9 +206,9 @@ impl Tracker {
         speed
     }
 
-    /// The latest reported gimbal attitude as pan/tilt, radians.
-    pub fn gimbal_pan_tilt(&self) -> Option<(f64, f64)> {
-        self.gimbal.latest().map(|q| gimbal_q_to_pan_tilt(&q))
+    /// The latest reported gimbal attitude, earth frame.
+    pub fn gimbal_attitude(&self) -> Option<UnitQuaternion<f64>> {
+        self.gimbal.latest()
     }
 
     /// The vehicle heading, radians (for gimbal attitudes relative to the vehicle).

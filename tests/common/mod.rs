@@ -484,6 +484,10 @@ pub struct ApOptions {
     pub px4_needs_setpoint_stream: bool,
     /// Sign outgoing frames and verify the service's.
     pub signing: Option<SigningOptions>,
+    /// Answer PARAM_REQUEST_READ of WPNAV_SPEED with this value (cm/s, REAL32).
+    pub wpnav_speed_cms: Option<f32>,
+    /// Send GIMBAL_MANAGER_STATUS (primary control = `ApState::gimbal_owner`) at 1 Hz.
+    pub manager_status: bool,
 }
 
 impl ApOptions {
@@ -503,6 +507,8 @@ impl ApOptions {
             deny_arms: 0,
             px4_needs_setpoint_stream: true,
             signing: None,
+            wpnav_speed_cms: None,
+            manager_status: false,
         }
     }
 
@@ -557,6 +563,10 @@ pub struct ApState {
     pub climb_mps: f64,
     pub drift_mps: [f64; 2],
     pub gimbal_pitch_limits_rad: Option<(f32, f32)>,
+    pub wpnav_speed_cms: Option<f32>,
+    pub manager_status: bool,
+    /// PARAM_REQUEST_READ names received.
+    pub param_requests: Vec<String>,
 }
 
 impl ApState {
@@ -626,6 +636,9 @@ impl FakeAutopilot {
             climb_mps: opts.climb_mps,
             drift_mps: opts.drift_mps,
             gimbal_pitch_limits_rad: opts.gimbal_pitch_limits_rad,
+            wpnav_speed_cms: opts.wpnav_speed_cms,
+            manager_status: opts.manager_status,
+            param_requests: Vec::new(),
         }));
         let rec = Recorder::default();
         // Replies (COMMAND_ACK) go through this channel to a sender task.
@@ -877,6 +890,21 @@ fn telemetry(s: &mut ApState, n: u64) -> Vec<(u8, Msg)> {
             ));
         }
     }
+    if s.manager_status && n % 20 == 0 {
+        let (sys, comp) = s.gimbal_owner.unwrap_or((0, 0));
+        out.push((
+            1,
+            Msg::Std(apm::MavMessage::GIMBAL_MANAGER_STATUS(
+                apm::GIMBAL_MANAGER_STATUS_DATA {
+                    time_boot_ms: s.time_boot_ms(),
+                    gimbal_device_id: 154,
+                    primary_control_sysid: sys as u8,
+                    primary_control_compid: comp as u8,
+                    ..apm::GIMBAL_MANAGER_STATUS_DATA::DEFAULT
+                },
+            )),
+        ));
+    }
     if s.gimbal {
         if n % 20 == 0 {
             out.push((
@@ -927,6 +955,22 @@ fn handle_incoming(s: &mut ApState, r: &Rec) -> Option<Msg> {
         Msg::Std(M::GIMBAL_MANAGER_SET_ATTITUDE(d)) => {
             s.gimbal_q = d.q;
             None
+        }
+        Msg::Std(M::PARAM_REQUEST_READ(d)) => {
+            let name = d.param_id.to_str().unwrap_or("").to_string();
+            s.param_requests.push(name.clone());
+            match (name.as_str(), s.wpnav_speed_cms) {
+                ("WPNAV_SPEED", Some(v)) => {
+                    Some(Msg::Std(M::PARAM_VALUE(apm::PARAM_VALUE_DATA {
+                        param_value: v,
+                        param_count: 1,
+                        param_index: 0,
+                        param_id: d.param_id,
+                        param_type: apm::MavParamType::MAV_PARAM_TYPE_REAL32,
+                    })))
+                }
+                _ => None,
+            }
         }
         Msg::Std(M::COMMAND_LONG(d)) => {
             let id = d.command as u16;
