@@ -705,3 +705,93 @@ class Rig:
                 out += [f"{p.name}: {line}" for line in p.output().splitlines()
                         if "panicked" in line]
         return out
+
+
+# --- The SITL alone, for third-party ground stations (test_mavsdk.py, test_mavproxy.py) ---
+
+
+class UdpSink:
+    """A bound loopback UDP socket that reads and discards whatever arrives (the SITL's
+    autopilot link when no service runs), counting datagrams."""
+
+    def __init__(self):
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind((LOOPBACK, 0))
+        self.datagrams = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="udp-sink", daemon=True)
+        self._thread.start()
+
+    @property
+    def port(self) -> int:
+        return self.sock.getsockname()[1]
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                ready, _, _ = select.select([self.sock], [], [], 0.05)
+                if ready:
+                    self.sock.recv(65535)
+                    self.datagrams += 1
+            except (OSError, ValueError):
+                return
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2)
+        self.sock.close()
+
+
+class SitlOnly:
+    """`radiovis-sim sitl` without the service, for a ground station on its gcs link
+    (udpin on an OS-chosen loopback port, `gcs_port`): the autopilot link (with the sensors on
+    it) goes to a `UdpSink`. `sitl` is merged into the config ({section: {key: value}}), e.g.
+    {"vehicle": {"arm_delay_s": 1.0}}. `start()` returns at once (the link is udpin: it answers
+    whoever talks to it first); `close()` (always call it) stops the process."""
+
+    def __init__(self, bin_dir: Path, work_dir: Path, autopilot: str = "ardupilot",
+                 speedup: float = 4.0, seed: int = 1, sitl: Optional[dict] = None):
+        self.bin_dir = Path(bin_dir)
+        self.dir = Path(work_dir)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.autopilot = autopilot
+        self.speedup = speedup
+        self.seed = seed
+        self.sitl_config = dict(sitl or {})
+        (self.gcs_port,) = free_udp_ports(1)
+        self.sink: Optional[UdpSink] = None
+        self.sim: Optional[Proc] = None
+
+    def start(self) -> "SitlOnly":
+        exe = self.bin_dir / "radiovis-sim"
+        if not exe.exists():
+            raise FileNotFoundError(
+                f"{exe} not found: run `cargo build --release -p radiovis-sim` first")
+        self.sink = UdpSink()
+        cfg = merge(self.sitl_config, {"links": {
+            "autopilot_link": f"udpout:{LOOPBACK}:{self.sink.port}",
+            "sensors_link": "",
+            "gcs_link": f"udpin:{LOOPBACK}:{self.gcs_port}",
+        }})
+        toml = self.dir / "sitl.toml"
+        toml.write_text(toml_text(cfg))
+        self.sim = Proc("radiovis-sim", [
+            exe, "sitl", "--config", toml, "--speedup", self.speedup, "--seed", self.seed,
+            "--autopilot", self.autopilot, "--truth", self.dir / "truth.csv"], self.dir)
+        return self
+
+    def describe(self, tail: int = 40) -> str:
+        if self.sim is None:
+            return "radiovis-sim not started"
+        lines = self.sim.output().splitlines()[-tail:]
+        return f"--- radiovis-sim (exit {self.sim.popen.poll()}) ---\n" + "\n".join(lines)
+
+    def close(self) -> None:
+        if self.sim is not None:
+            try:
+                self.sim.stop(timeout=5)
+            finally:
+                self.sim.kill()
+        if self.sink is not None:
+            self.sink.close()
+            self.sink = None
