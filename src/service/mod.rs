@@ -262,6 +262,8 @@ impl SpeedParam {
 const SPEED_PARAM_ATTEMPTS: u32 = 5;
 /// ADSB_VEHICLE marker of the estimate on the GCS link: period, us.
 const MARKER_PERIOD_US: u64 = 1_000_000;
+/// The local origin is refined from GLOBAL_POSITION_INT only below this horizontal speed, m/s.
+const ORIGIN_MAX_SPEED_MPS: f64 = 1.0;
 /// ICAO address of the marker (in the range of no real aircraft: 0xRV...).
 const MARKER_ICAO: u32 = 0x00_52_56_01;
 
@@ -306,6 +308,7 @@ struct Core {
     /// The local frame's origin: latitude, longitude (degrees), altitude AMSL (metres).
     origin: Option<(f64, f64, f64)>,
     next_marker_us: u64,
+    vehicle_speed_mps: f64,
 }
 
 impl Core {
@@ -386,6 +389,7 @@ impl Core {
             frames_before_search: 0,
             origin: None,
             next_marker_us: 0,
+            vehicle_speed_mps: 0.0,
         })
     }
 
@@ -429,7 +433,12 @@ impl Core {
         }
         let from_autopilot = event.source() == self.autopilot;
         match &event {
-            Event::LocalPosition { position_ned_m, .. } => {
+            Event::LocalPosition {
+                position_ned_m,
+                velocity_ned_mps,
+                ..
+            } => {
+                self.vehicle_speed_mps = velocity_ned_mps.xy().norm();
                 let engaged = self.supervisor.tracking();
                 self.tracker.on_position(now, *position_ned_m, engaged);
                 if let Some(budget) = self.cfg.mission.energy_budget_m {
@@ -476,8 +485,12 @@ impl Core {
                 alt_amsl_m,
                 ..
             } if from_autopilot => {
-                // The local origin, from the same fix in both frames (a fix at 0/0 is none).
-                if let Some(p) = self.tracker.position() {
+                // The local origin from a global fix and the latest local position (a fix at
+                // 0/0 is none). The two streams are not simultaneous: refine it only while the
+                // vehicle is nearly still, where their time offset does not matter.
+                let still = self.vehicle_speed_mps < ORIGIN_MAX_SPEED_MPS;
+                if let (Some(p), true) = (self.tracker.position(), still || self.origin.is_none())
+                {
                     if *lat_deg != 0.0 || *lon_deg != 0.0 {
                         let (lat, lon) = geodesy::origin_of(*lat_deg, *lon_deg, p.x, p.y);
                         self.origin = Some((lat, lon, alt_amsl_m + p.z));

@@ -318,8 +318,11 @@ class MavPeer:
 class Gcs(MavPeer):
     """A ground station on the SITL's gcs link: commands the autopilot and checks the acks."""
 
-    def __init__(self, rv, sitl_gcs_port: int):
-        super().__init__(rv, f"udpout:{LOOPBACK}:{sitl_gcs_port}", "gcs", heartbeat_period=1.0)
+    def __init__(self, rv, sitl_gcs_port: int, spec: Optional[str] = None):
+        """On the SITL's gcs link (udpin at `sitl_gcs_port`), or on the endpoint `spec`
+        (e.g. `udpin:127.0.0.1:PORT` for a real ArduPilot's SERIAL0 udpclient)."""
+        super().__init__(rv, spec or f"udpout:{LOOPBACK}:{sitl_gcs_port}", "gcs",
+                         heartbeat_period=1.0)
 
     def command(self, command: int, *params: float, timeout: float = 5.0,
                 target=AUTOPILOT) -> int:
@@ -648,7 +651,9 @@ class Rig:
         change."""
         t0 = time.monotonic()
         assert self.gcs.set_mode(ARDUPILOT_GUIDED) == MAV_RESULT_ACCEPTED, "GUIDED"
-        assert self.gcs.arm() == MAV_RESULT_ACCEPTED, "arm"
+        # As an operator: retry ARM while ArduPilot refuses it ("Need Position Estimate").
+        wait_until(lambda: self.gcs.arm() == MAV_RESULT_ACCEPTED, timeout, "arming accepted",
+                   poll=0.5)
         assert self.gcs.takeoff(altitude_m) == MAV_RESULT_ACCEPTED, "takeoff"
         self.service_gcs.wait_notice(NOTICE_ENGAGED, timeout, since=t0)
         self.gcs.wait_altitude(altitude_m - 1.0, timeout, since=t0)
