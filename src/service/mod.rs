@@ -309,6 +309,7 @@ struct Core {
     origin: Option<(f64, f64, f64)>,
     next_marker_us: u64,
     vehicle_speed_mps: f64,
+    search_started_us: Option<u64>,
 }
 
 impl Core {
@@ -390,6 +391,7 @@ impl Core {
             origin: None,
             next_marker_us: 0,
             vehicle_speed_mps: 0.0,
+            search_started_us: None,
         })
     }
 
@@ -900,7 +902,15 @@ impl Core {
         // Camera failsafe: RF-only filter steps at the frame period.
         let timeout = (self.cfg.sensors.camera_timeout_s * 1e6) as u64;
         let frame_period = (self.cfg.sensors.frame_period_s * 1e6) as u64;
-        let silent_since = self.last_frame_us.unwrap_or(0);
+        if self.supervisor.search_started() && self.search_started_us.is_none() {
+            self.search_started_us = Some(now);
+        }
+        // Silent since the last frame, or since the search started if none came yet (frames
+        // from before the search, e.g. on the ground, do not count).
+        let silent_since = match (self.last_frame_us, self.search_started_us) {
+            (Some(f), Some(s)) => f.max(s),
+            (f, s) => f.or(s).unwrap_or(now),
+        };
         if self.supervisor.search_started()
             && self.tracker.has_position()
             && now.saturating_sub(silent_since) > timeout
