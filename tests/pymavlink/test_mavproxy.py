@@ -15,7 +15,9 @@ behind MAVProxy would).
 - parameters: MAVProxy's fetch at connect completes ("Received N parameters") and
   `param show WPNAV_SPEED` (PX4: MPC_XY_VEL_MAX) prints a value;
 - mode changes by name: ArduPilot GUIDED, BRAKE, LOITER; PX4 POSCTL, LOITER, OFFBOARD (the
-  last with the setpoint stream running);
+  last with the setpoint stream running) — on PX4 MAVProxy's `mode NAME` itself is broken
+  (PX4_MODE_NAME_BUG, strict xfail), so the same changes are also typed as
+  `long DO_SET_MODE ...` (both autopilots);
 - a STATUSTEXT from the autopilot is printed as text ("AP: ...").
 
 One SITL and one MAVProxy per autopilot mode (module-scoped, torn down whatever happened);
@@ -234,17 +236,30 @@ def test_parameters_loaded(session):
     assert math.isfinite(value) and value > 0, m[0]
 
 
-def test_mode_changes_by_name(session):
-    """`mode NAME` with MAVProxy's mode table for the vehicle: the autopilot's HEARTBEAT
-    reports the mode and MAVProxy prints it. PX4: a setpoint stream runs through MAVProxy
-    (from the peer on its --out) before OFFBOARD, as PX4 requires."""
+# MAVProxy's `mode NAME` on PX4: mavproxy_mode passes mode_mapping()[NAME] to
+# mavutil.set_mode(); for PX4 that is px4_map's (base_mode, main_mode, sub_mode) tuple, and
+# set_mode_px4() (like set_mode_apm(), used when the last HEARTBEAT is not PX4's) unpacks only
+# a *name*, so it packs the tuple as a float: "ERROR in command ['POSCTL']: required argument
+# is not a float". A client bug (any PX4, whatever its HEARTBEATs), kept visible as a strict
+# xfail so that a fixed MAVProxy/pymavlink shows up as XPASS; the SITL side of the same mode
+# changes is checked through MAVProxy by test_mode_changes_by_command.
+PX4_MODE_NAME_BUG = ("MAVProxy 1.8.75 + pymavlink 2.4.50: `mode NAME` on PX4 hands px4_map's "
+                     "tuple to set_mode_px4, which only unpacks names ('required argument is "
+                     "not a float')")
+
+
+def change_modes(session, command_of):
+    """Type `command_of(name)` for each of the autopilot's MODE_CHANGES; each must show in
+    the autopilot's HEARTBEAT (seen by the peer) and in MAVProxy's "Mode NAME" line, with no
+    error printed. PX4: a setpoint stream runs through MAVProxy (from the peer on its --out)
+    all along, as PX4 requires before OFFBOARD."""
     mp, peer = session.mavproxy, session.peer
     stream = SetpointStream(peer) if session.autopilot == "px4" else None
     try:
         if stream is not None:
             time.sleep(1.5)  # well over 1 s of sim time of >= 2 Hz setpoints
         for name, is_mode in MODE_CHANGES[session.autopilot]:
-            t = mp.send(f"mode {name}")
+            t = mp.send(command_of(name))
             try:
                 peer.wait(f"autopilot HEARTBEAT in {name}", 5, kind="HEARTBEAT", src=AUTOPILOT,
                           since=t, where=lambda hb: is_mode(hb.custom_mode))
@@ -258,6 +273,47 @@ def test_mode_changes_by_name(session):
     finally:
         if stream is not None:
             stream.stop()
+
+
+class MavproxyPx4ModeBug(AssertionError):
+    """The failure PX4_MODE_NAME_BUG describes (and only that one)."""
+
+
+def test_mode_changes_by_name(session, request):
+    """`mode NAME` with MAVProxy's mode table for the vehicle (ArduPilot copter: GUIDED,
+    BRAKE, LOITER; PX4: POSCTL, LOITER, OFFBOARD): the autopilot's HEARTBEAT reports each mode
+    and MAVProxy prints it. PX4: strict xfail on exactly PX4_MODE_NAME_BUG (any other failure
+    fails; a pass is an XPASS, which fails too)."""
+    if session.autopilot == "ardupilot":
+        change_modes(session, lambda name: f"mode {name}")
+        return
+    request.applymarker(pytest.mark.xfail(reason=PX4_MODE_NAME_BUG, strict=True,
+                                          raises=MavproxyPx4ModeBug))
+    t = time.monotonic()
+    try:
+        change_modes(session, lambda name: f"mode {name}")
+    except AssertionError as e:
+        printed = session.mavproxy.lines(since=t)
+        if any("required argument is not a float" in line for line in printed):
+            raise MavproxyPx4ModeBug(str(e)) from e
+        raise
+
+
+def test_mode_changes_by_command(session):
+    """The same mode changes typed as `long DO_SET_MODE base custom [sub]` (what PX4 operators
+    of this MAVProxy must use): PX4 with px4_map's numbers for POSCTL, LOITER, OFFBOARD (the
+    setpoint stream running), ArduPilot with the copter mode numbers; the HEARTBEAT and
+    MAVProxy's "Mode NAME" follow."""
+    from pymavlink import mavutil
+
+    def command_of(name):
+        if session.autopilot == "px4":
+            base, main, sub = mavutil.px4_map[name]
+            return f"long DO_SET_MODE {base} {main} {sub}"
+        number = mavutil.mode_mapping_byname(mavutil.mavlink.MAV_TYPE_QUADROTOR)[name]
+        return f"long DO_SET_MODE {mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED} {number}"
+
+    change_modes(session, command_of)
 
 
 def test_statustext_shown_as_text(session):
