@@ -42,10 +42,11 @@ MODES = ("ardupilot", "px4")
 SPEEDUP = 4.0
 # Sim seconds before arming is allowed: short, but long enough that "not ready" is visible.
 ARM_DELAY_S = 2.0
-SITL_CONFIG = {"vehicle": {"arm_delay_s": ARM_DELAY_S}}
+HOME = (45.4064, 11.8768, 12.0)  # lat, lon deg, alt m AMSL (config/sitl.toml's)
+SITL_CONFIG = {"vehicle": {"arm_delay_s": ARM_DELAY_S},
+               "home": {"lat_deg": HOME[0], "lon_deg": HOME[1], "alt_m": HOME[2]}}
 TEST_TIMEOUT_S = 40.0  # wall clock, per test
 STEP_S = 8.0  # default bound of one await
-HOME = (45.4064, 11.8768, 12.0)  # config/sitl.toml [home] (the SITL's defaults)
 
 # Per autopilot: the boot flight mode, a float parameter to read and set (value to set), an
 # int parameter and its expected value.
