@@ -16,6 +16,8 @@ pub mod ardupilot {
     pub const RTL: u32 = 6;
     /// LAND.
     pub const LAND: u32 = 9;
+    /// BRAKE: stop at the braking deceleration, then hold.
+    pub const BRAKE: u32 = 17;
 }
 
 /// PX4 custom modes: the main mode in bits 16..24 and the AUTO sub mode in bits 24..32 of

@@ -11,6 +11,13 @@ use radiovis::mavlink::link::Endpoint;
 use radiovis::models::{Camera, DetectionModel, Gaussian2, PathLoss, RadioModel};
 use serde::{Deserialize, Serialize};
 
+/// ArduPilot's default arming delay, seconds (its EKF uses GPS about 40 s after boot at
+/// speed-up 1, `../shared/ardupilot-sitl.md`).
+pub const ARDUPILOT_ARM_DELAY_S: f64 = 40.0;
+/// PX4's default arming delay, seconds ("Resolve system health failures first" for a few
+/// seconds after boot).
+pub const PX4_ARM_DELAY_S: f64 = 5.0;
+
 /// Which autopilot the SITL plays.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -129,30 +136,57 @@ pub struct HomeSection {
     pub alt_m: f64,
 }
 
-/// Vehicle kinematics (a point mass with speed and acceleration limits) and arming.
+/// Vehicle kinematics (a point mass with speed and acceleration limits), boot and arming.
+/// The defaults are an ArduPilot Copter's (4.7) as measured and as its parameters say.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct VehicleSection {
     /// Start position on the ground, north/east metres. Default [0, 0].
     pub start_ne_m: [f64; 2],
-    /// Largest horizontal speed, m/s (> 0). Default 5 (the service's `max_speed_mps`).
+    /// Largest horizontal speed, m/s (> 0). Default 10 (ArduPilot WPNAV_SPEED 1000 cm/s; PX4
+    /// reports it as MPC_XY_VEL_MAX).
     pub max_speed_mps: f64,
-    /// Largest acceleration, m/s^2 (> 0). Default 3.
+    /// Largest horizontal acceleration, m/s^2 (> 0). Default 2.5 (ArduPilot WPNAV_ACCEL
+    /// 250 cm/s^2; PX4 reports it as MPC_ACC_HOR).
     pub max_accel_mps2: f64,
-    /// Largest climb rate, m/s (> 0). Default 2.5 (ArduPilot PILOT_SPEED_UP).
+    /// Gain of the position loop, 1/s (> 0): the speed asked for is this times the distance to
+    /// the target (within the speed limit and the braking distance), so a moving setpoint is
+    /// trailed by 1/gain seconds. Default 0.77 (the 1.3 s lag measured on ArduPilot; its
+    /// trajectory gain is 0.5 x PSC_JERK_XY / WPNAV_ACCEL = 1.0 /s, its position loop adds the
+    /// rest). Setting WPNAV_ACCEL or PSC_JERK_XY over the parameter protocol scales it the same
+    /// way.
+    pub position_gain_per_s: f64,
+    /// Largest climb rate, m/s (> 0). Default 2.5 (ArduPilot WPNAV_SPEED_UP 250 cm/s).
     pub climb_rate_mps: f64,
-    /// Largest descent rate, m/s (> 0). Default 1.5.
+    /// Largest descent rate, m/s (> 0). Default 1.5 (ArduPilot WPNAV_SPEED_DN 150 cm/s).
     pub descent_rate_mps: f64,
     /// Final descent rate of LAND and RTL, m/s (> 0). Default 0.5 (ArduPilot LAND_SPEED).
     pub land_speed_mps: f64,
-    /// RTL climbs to at least this altitude before returning, metres (>= 0). Default 15.
+    /// RTL climbs to at least this altitude before returning, metres (>= 0). Default 15
+    /// (ArduPilot RTL_ALT 1500 cm).
     pub rtl_altitude_m: f64,
     /// Largest yaw rate, rad/s (> 0). Default 1.57.
     pub max_yaw_rate_rps: f64,
-    /// Arming is denied ("Need Position Estimate") for this much simulation time after
-    /// boot, seconds (>= 0). Default 0.
-    pub arm_delay_s: f64,
-    /// Armed on the ground without taking off for this long disarms, seconds (>= 0;
+    /// A take-off (NAV_TAKEOFF, or a PX4 OFFBOARD setpoint above the vehicle) first spools the
+    /// motors up for this long on the ground, seconds (>= 0). Default 1 (ArduPilot: MOT_SPOOL_TIME
+    /// 0.5 s, then the throttle ramps until the land detector sees the climb; PX4
+    /// COM_SPOOLUP_TIME 1 s).
+    pub takeoff_spool_s: f64,
+    /// ArduPilot only: the autopilot finishes booting at this simulation time, seconds (>= 0):
+    /// HEARTBEAT system_status is BOOT before, it says "ArduPilot Ready" and reads its flight
+    /// mode switch, which puts it in STABILIZE (a mode set before is overwritten). Default 5.
+    pub boot_mode_change_s: f64,
+    /// GPS_RAW_INT reports a 3D fix (10 satellites) from this simulation time on, seconds
+    /// (>= 0; never later than the arming delay). Default 5.
+    pub gps_fix_s: f64,
+    /// Arming is refused until the estimator uses GPS, seconds of simulation time (>= 0):
+    /// ArduPilot "PreArm: Need Position Estimate" (MAV_RESULT_FAILED), PX4 "Arming denied:
+    /// Resolve system health failures first" (MAV_RESULT_TEMPORARILY_REJECTED). Until then
+    /// SYS_STATUS reports the pre-arm check unhealthy, EKF_STATUS_REPORT has no absolute
+    /// position and no HOME_POSITION is sent. Absent: the firmware's, 40 (ArduPilot at
+    /// speed-up 1) or 5 (PX4).
+    pub arm_delay_s: Option<f64>,
+    /// Armed on the ground with the motors at idle for this long disarms, seconds (>= 0;
     /// 0 = never). Default 10 (ArduPilot DISARM_DELAY, PX4 COM_DISARM_PRFLT).
     pub disarm_delay_s: f64,
 }
@@ -182,7 +216,8 @@ pub struct GimbalSection {
 pub struct WorldSection {
     /// Target position before frame 0, north/east metres. Default [15, 15].
     pub target_start_ne_m: [f64; 2],
-    /// Drift `mu_q` per camera frame, metres. Default [1, 1] (the paper's).
+    /// Drift `mu_q` per camera frame, metres. Default [0, 0]: the service's filter assumes no
+    /// drift (its `filter.process_mean_m`); the paper's worlds drift [1, 1].
     pub target_drift_m: [f64; 2],
     /// Step covariance `Sigma_q`, m^2. Default 0.2^2 I.
     pub target_step_cov_m2: [[f64; 2]; 2],
@@ -191,7 +226,8 @@ pub struct WorldSection {
     pub test: u64,
     /// Hold the world until the vehicle first climbs to this altitude above home (metres, must
     /// be positive): no camera frames, RSSI or target motion before, so frame 0 is taken at the
-    /// search altitude as in the Monte Carlo. Absent: frames from simulation time 0.
+    /// search altitude as in the Monte Carlo. Absent: frames from simulation time 0. Default
+    /// 10 (the service's search altitude, `mission.altitude_m`).
     pub start_altitude_m: Option<f64>,
 }
 
@@ -352,14 +388,18 @@ impl Default for VehicleSection {
     fn default() -> Self {
         Self {
             start_ne_m: [0.0, 0.0],
-            max_speed_mps: 5.0,
-            max_accel_mps2: 3.0,
+            max_speed_mps: 10.0,
+            max_accel_mps2: 2.5,
+            position_gain_per_s: 0.77,
             climb_rate_mps: 2.5,
             descent_rate_mps: 1.5,
             land_speed_mps: 0.5,
             rtl_altitude_m: 15.0,
             max_yaw_rate_rps: 1.57,
-            arm_delay_s: 0.0,
+            takeoff_spool_s: 1.0,
+            boot_mode_change_s: 5.0,
+            gps_fix_s: 5.0,
+            arm_delay_s: None,
             disarm_delay_s: 10.0,
         }
     }
@@ -382,10 +422,10 @@ impl Default for WorldSection {
     fn default() -> Self {
         Self {
             target_start_ne_m: [15.0, 15.0],
-            target_drift_m: [1.0, 1.0],
+            target_drift_m: [0.0, 0.0],
             target_step_cov_m2: [[0.04, 0.0], [0.0, 0.04]],
             test: 0,
-            start_altitude_m: None,
+            start_altitude_m: Some(10.0),
         }
     }
 }
@@ -564,15 +604,24 @@ impl SitlConfig {
             ("vehicle.descent_rate_mps", v.descent_rate_mps),
             ("vehicle.land_speed_mps", v.land_speed_mps),
             ("vehicle.max_yaw_rate_rps", v.max_yaw_rate_rps),
+            ("vehicle.position_gain_per_s", v.position_gain_per_s),
         ] {
             need(pos(x), format!("{name} = {x}: must be > 0"));
         }
         for (name, x) in [
             ("vehicle.rtl_altitude_m", v.rtl_altitude_m),
-            ("vehicle.arm_delay_s", v.arm_delay_s),
             ("vehicle.disarm_delay_s", v.disarm_delay_s),
+            ("vehicle.takeoff_spool_s", v.takeoff_spool_s),
+            ("vehicle.boot_mode_change_s", v.boot_mode_change_s),
+            ("vehicle.gps_fix_s", v.gps_fix_s),
         ] {
             need(nonneg(x), format!("{name} = {x}: must be >= 0"));
+        }
+        if let Some(x) = v.arm_delay_s {
+            need(
+                nonneg(x),
+                format!("vehicle.arm_delay_s = {x}: must be >= 0 (omit it for the firmware's)"),
+            );
         }
 
         // Gimbal.
@@ -741,6 +790,15 @@ impl SitlConfig {
                 problems: p,
             })
         }
+    }
+
+    /// The arming delay, seconds: `vehicle.arm_delay_s`, or the firmware's when absent (40 s for
+    /// ArduPilot, whose EKF waits that long for GPS at speed-up 1; 5 s for PX4).
+    pub fn arm_delay_s(&self) -> f64 {
+        self.vehicle.arm_delay_s.unwrap_or(match self.autopilot {
+            SitlAutopilot::Px4 => PX4_ARM_DELAY_S,
+            SitlAutopilot::Ardupilot | SitlAutopilot::External => ARDUPILOT_ARM_DELAY_S,
+        })
     }
 
     /// The camera intrinsics.

@@ -125,6 +125,12 @@ impl Truth {
         self.target_ne_m
     }
 
+    /// Move the target by `offset` (north/east metres), e.g. to place the world relative to a
+    /// real vehicle.
+    pub fn translate(&mut self, offset: Vector2<f64>) {
+        self.target_ne_m += offset;
+    }
+
     /// The next frame's sequence number.
     pub fn next_seq(&self) -> u32 {
         self.next_seq
@@ -298,7 +304,8 @@ mod tests {
 
     #[test]
     fn same_seed_same_world() {
-        let cfg = SitlConfig::default();
+        let mut cfg = SitlConfig::default();
+        cfg.world.target_drift_m = [1.0, 1.0];
         let (mut a, mut b) = (Truth::new(&cfg), Truth::new(&cfg));
         let c = Vector3::new(15.0, 15.0, -10.0);
         for k in 0..20 {

@@ -1,33 +1,52 @@
 //! The simulated vehicle: a kinematic point mass with speed, climb and acceleration limits,
-//! and the mode/arming logic of an ArduPilot Copter or a PX4 multicopter, as far as a
-//! companion computer sees it. Pure: simulation time comes in as microseconds.
+//! and the boot, mode, arming and ground logic of an ArduPilot Copter or a PX4 multicopter, as
+//! far as a companion computer or a ground station sees it. Pure: simulation time comes in as
+//! microseconds.
 //!
-//! - ArduPilot: STABILIZE 0, GUIDED 4, LOITER 5, RTL 6, LAND 9. DO_SET_MODE is accepted while
-//!   disarmed; arming is denied for `arm_delay_s` after boot ("Need Position Estimate") and in
-//!   RTL/LAND; NAV_TAKEOFF only in GUIDED, armed, on the ground; position targets are followed
-//!   only in GUIDED, armed and airborne; LAND (and the end of RTL) touches down and disarms.
+//! - ArduPilot (ArduCopter 4.7): STABILIZE 0, GUIDED 4, LOITER 5, RTL 6, LAND 9, BRAKE 17.
+//!   It boots for `boot_mode_change_s` (HEARTBEAT BOOT), then says "ArduPilot Ready" and
+//!   reads its flight-mode switch: STABILIZE, whatever was set before. DO_SET_MODE is accepted
+//!   while disarmed; arming fails (MAV_RESULT_FAILED, "PreArm: Need Position Estimate") until
+//!   the EKF uses GPS (`arm_delay_s`), and in RTL/LAND/BRAKE ("Arm: Mode not armable").
+//!   NAV_TAKEOFF needs GUIDED, armed and landed; the motors spool up (`takeoff_spool_s`) and
+//!   only then does the copter leave the ground. A position or velocity target received in
+//!   GUIDED replaces the take-off target: before lift-off the copter stays on the ground (the
+//!   GUIDED position controller does nothing while landed, `ModeGuided::pos_control_run`), its
+//!   motors drop to idle and it disarms `disarm_delay_s` later (`Copter::auto_disarm_check`);
+//!   once climbing the target is followed. BRAKE stops at 7.5 m/s^2 and holds
+//!   (`BRAKE_MODE_DECEL_RATE`). LAND (and the end of RTL) touches down and disarms.
 //! - PX4: main mode in bits 16..24, sub mode in 24..32 (MANUAL 1, ALTCTL 2, POSCTL 3, AUTO 4
-//!   with TAKEOFF 2 / LOITER 3 / RTL 5 / LAND 6, OFFBOARD 6). OFFBOARD is denied unless
-//!   setpoints arrived at `offboard_min_rate_hz` during the last second; in OFFBOARD the
-//!   vehicle follows them (lifting off when they are above it); without a setpoint for
-//!   `offboard_loss_timeout_s` it switches to AUTO.LOITER; on data-link loss it applies
-//!   `link_loss_action`.
-//! - Both: armed on the ground for `disarm_delay_s` without lifting off disarms.
+//!   with TAKEOFF 2 / LOITER 3 / RTL 5 / LAND 6, OFFBOARD 6). Arming is temporarily rejected
+//!   ("Arming denied: Resolve system health failures first") for `arm_delay_s`. OFFBOARD is
+//!   denied unless setpoints arrived at `offboard_min_rate_hz` during the last second; in
+//!   OFFBOARD the vehicle follows them (spooling up and lifting off when they are above it);
+//!   without a setpoint for `offboard_loss_timeout_s` it switches to AUTO.LOITER; on data-link
+//!   loss it applies `link_loss_action`.
+//! - Both: armed on the ground with the motors at idle for `disarm_delay_s` disarms.
+//!
+//! The position loop asks for `gain x distance` (within the speed limit and the braking
+//! distance): a moving setpoint is trailed by `1 / gain` seconds (ArduPilot measured 1.3 s).
 
 use std::collections::VecDeque;
 
 use nalgebra::{Vector2, Vector3};
-use radiovis::mavlink::apm::MavResult;
+use radiovis::mavlink::apm::{MavLandedState, MavResult, MavState, MavVtolState};
 
 use super::config::{LinkLossAction, SitlConfig};
 
 const G_MPS2: f64 = 9.81;
-/// Proportional gain of the position controller, 1/s (beside the braking-distance limit).
-const KP_POS: f64 = 2.0;
 /// Position error below which a target counts as reached, metres.
 const REACHED_M: f64 = 0.1;
-/// ArduPilot stops after a velocity target this old, microseconds.
+/// ArduPilot stops after a velocity target this old (GUID_TIMEOUT), microseconds.
 const VELOCITY_TIMEOUT_US: u64 = 3_000_000;
+/// ArduPilot BRAKE: horizontal deceleration, m/s^2 (BRAKE_MODE_DECEL_RATE 750 cm/s^2).
+pub const BRAKE_DECEL_MPS2: f64 = 7.5;
+/// ArduPilot BRAKE: below this horizontal speed the vehicle has stopped and holds, m/s.
+const BRAKE_STOPPED_MPS: f64 = 0.05;
+/// Gain of the vertical position loop, 1/s (climbs and descents end in a short exponential).
+const VERTICAL_GAIN_PER_S: f64 = 2.0;
+/// ArduPilot's default PSC_JERK_XY, m/s^3 (`POSCONTROL_JERK_NE_MSSS`).
+pub const DEFAULT_JERK_MPS3: f64 = 5.0;
 use radiovis::mavlink::consts::severity;
 
 /// Which flight stack's logic to follow.
@@ -54,6 +73,8 @@ pub enum Behaviour {
     Rtl,
     /// Descend and land where it is.
     Land,
+    /// Stop at the braking deceleration, then hold (ArduPilot BRAKE).
+    Brake,
 }
 
 pub use radiovis::mavlink::consts::{ardupilot, px4};
@@ -103,7 +124,8 @@ enum RtlPhase {
     Descend,
 }
 
-/// Vehicle parameters (from [`SitlConfig`]).
+/// Vehicle parameters (from [`SitlConfig`]; some change at run time through the parameter
+/// protocol, see [`Vehicle::set_param`]).
 #[derive(Debug, Clone, PartialEq)]
 pub struct VehicleParams {
     /// ArduPilot or PX4.
@@ -112,8 +134,10 @@ pub struct VehicleParams {
     pub start_ne_m: Vector2<f64>,
     /// Horizontal speed limit, m/s.
     pub max_speed_mps: f64,
-    /// Acceleration limit, m/s^2.
+    /// Horizontal acceleration limit, m/s^2.
     pub max_accel_mps2: f64,
+    /// Position loop gain at the configured acceleration and jerk, 1/s.
+    pub position_gain_per_s: f64,
     /// Climb rate, m/s.
     pub climb_rate_mps: f64,
     /// Descent rate, m/s.
@@ -124,6 +148,12 @@ pub struct VehicleParams {
     pub rtl_altitude_m: f64,
     /// Yaw rate, rad/s.
     pub max_yaw_rate_rps: f64,
+    /// Motor spool-up before a take-off leaves the ground, us.
+    pub takeoff_spool_us: u64,
+    /// ArduPilot: end of boot (mode switch read), us.
+    pub boot_us: u64,
+    /// GPS 3D fix from this sim time, us.
+    pub gps_fix_us: u64,
     /// Arming denied before this sim time, us.
     pub arm_delay_us: u64,
     /// Auto-disarm on the ground after this long, us (0 = never).
@@ -146,26 +176,42 @@ pub struct VehicleParams {
     pub idle_endurance_s: f64,
 }
 
+fn us(s: f64) -> u64 {
+    (s * 1e6).round().max(0.0) as u64
+}
+
 impl VehicleParams {
     /// The parameters of `cfg` for `firmware`.
     pub fn from_config(cfg: &SitlConfig, firmware: Firmware) -> Self {
         let v = &cfg.vehicle;
+        let arm_delay_s = v.arm_delay_s.unwrap_or(match firmware {
+            Firmware::ArduPilot => super::config::ARDUPILOT_ARM_DELAY_S,
+            Firmware::Px4 => super::config::PX4_ARM_DELAY_S,
+        });
+        let arm_delay_us = us(arm_delay_s);
         Self {
             firmware,
             start_ne_m: Vector2::from(v.start_ne_m),
             max_speed_mps: v.max_speed_mps,
             max_accel_mps2: v.max_accel_mps2,
+            position_gain_per_s: v.position_gain_per_s,
             climb_rate_mps: v.climb_rate_mps,
             descent_rate_mps: v.descent_rate_mps,
             land_speed_mps: v.land_speed_mps,
             rtl_altitude_m: v.rtl_altitude_m,
             max_yaw_rate_rps: v.max_yaw_rate_rps,
-            arm_delay_us: (v.arm_delay_s * 1e6) as u64,
-            disarm_delay_us: (v.disarm_delay_s * 1e6) as u64,
+            takeoff_spool_us: us(v.takeoff_spool_s),
+            boot_us: match firmware {
+                Firmware::ArduPilot => us(v.boot_mode_change_s),
+                Firmware::Px4 => 0,
+            },
+            gps_fix_us: us(v.gps_fix_s).min(arm_delay_us),
+            arm_delay_us,
+            disarm_delay_us: us(v.disarm_delay_s),
             home_alt_m: cfg.home.alt_m,
-            offboard_loss_us: (cfg.px4.offboard_loss_timeout_s * 1e6) as u64,
+            offboard_loss_us: us(cfg.px4.offboard_loss_timeout_s),
             offboard_min_count: cfg.px4.offboard_min_rate_hz.ceil().max(1.0) as usize,
-            link_loss_us: (cfg.px4.link_loss_timeout_s * 1e6) as u64,
+            link_loss_us: us(cfg.px4.link_loss_timeout_s),
             link_loss_action: cfg.px4.link_loss_action,
             takeoff_altitude_m: cfg.px4.takeoff_altitude_m,
             armed_endurance_s: cfg.battery.armed_endurance_s,
@@ -174,16 +220,54 @@ impl VehicleParams {
     }
 }
 
+/// A vehicle setting the parameter protocol may change (see `super::params`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Setting {
+    /// Horizontal speed limit, m/s (ArduPilot WPNAV_SPEED, PX4 MPC_XY_VEL_MAX).
+    MaxSpeed,
+    /// Horizontal acceleration limit, m/s^2 (WPNAV_ACCEL, MPC_ACC_HOR); the position gain
+    /// scales with its inverse.
+    MaxAccel,
+    /// Horizontal jerk limit, m/s^3 (PSC_JERK_XY); the position gain scales with it.
+    Jerk,
+    /// Climb rate, m/s.
+    ClimbRate,
+    /// Descent rate, m/s.
+    DescentRate,
+    /// Final landing speed, m/s.
+    LandSpeed,
+    /// RTL altitude, metres.
+    RtlAltitude,
+    /// Auto-disarm delay on the ground, seconds (0 = never).
+    DisarmDelay,
+    /// PX4 NAV_TAKEOFF default altitude, metres.
+    TakeoffAltitude,
+    /// PX4 OFFBOARD loss timeout, seconds.
+    OffboardLoss,
+    /// PX4 data-link loss timeout, seconds.
+    LinkLossTimeout,
+    /// PX4 data-link loss action (NAV_DLL_ACT: 0 none, 1 hold, 2 RTL, 3 land, 6 disarm).
+    LinkLossAction,
+    /// Motor spool-up before a take-off, seconds (PX4 COM_SPOOLUP_TIME).
+    SpoolTime,
+}
+
 /// The vehicle.
 #[derive(Debug, Clone)]
 pub struct Vehicle {
     p: VehicleParams,
+    /// Configured acceleration and PSC_JERK_XY, for the gain scaling of [`Setting::MaxAccel`]
+    /// and [`Setting::Jerk`].
+    accel0_mps2: f64,
+    gain0_per_s: f64,
+    jerk_mps3: f64,
     position_ned_m: Vector3<f64>,
     velocity_ned_mps: Vector3<f64>,
     accel_ned_mps2: Vector3<f64>,
     yaw_rad: f64,
     yaw_rate_rps: f64,
     yaw_target_rad: Option<f64>,
+    booted: bool,
     armed: bool,
     landed: bool,
     custom_mode: u32,
@@ -191,6 +275,9 @@ pub struct Vehicle {
     hold_ned_m: Vector3<f64>,
     guided: GuidedTarget,
     takeoff_alt_m: Option<f64>,
+    /// Motors spooling up for a take-off until this time.
+    spool_until_us: Option<u64>,
+    brake_stopped: bool,
     rtl_phase: RtlPhase,
     rtl_alt_m: f64,
     on_ground_since_us: u64,
@@ -203,10 +290,10 @@ pub struct Vehicle {
     texts: Vec<(u8, String)>,
 }
 
-/// Unit vector times speed towards `err`: the speed limit, the braking distance under `a_max`
-/// and a proportional term near the target.
-fn approach_speed(dist: f64, v_max: f64, a_max: f64) -> f64 {
-    v_max.min((2.0 * a_max * dist).sqrt()).min(KP_POS * dist)
+/// Speed towards a target `dist` away: the speed limit, the braking distance under `a_max`
+/// and the position gain `kp` near the target.
+fn approach_speed(dist: f64, v_max: f64, a_max: f64, kp: f64) -> f64 {
+    v_max.min((2.0 * a_max * dist).sqrt()).min(kp * dist)
 }
 
 fn wrap_pi(a: f64) -> f64 {
@@ -220,7 +307,7 @@ fn wrap_pi(a: f64) -> f64 {
 }
 
 impl Vehicle {
-    /// A disarmed vehicle on the ground at its start position, in STABILIZE / MANUAL.
+    /// A disarmed vehicle on the ground at its start position, in STABILIZE / MANUAL, booting.
     pub fn new(p: VehicleParams) -> Self {
         let start = Vector3::new(p.start_ne_m.x, p.start_ne_m.y, 0.0);
         let (custom_mode, behaviour) = match p.firmware {
@@ -228,6 +315,10 @@ impl Vehicle {
             Firmware::Px4 => (px4::mode(px4::MANUAL, 0), Behaviour::Manual),
         };
         Self {
+            accel0_mps2: p.max_accel_mps2,
+            gain0_per_s: p.position_gain_per_s,
+            jerk_mps3: DEFAULT_JERK_MPS3,
+            booted: p.firmware == Firmware::Px4 || p.boot_us == 0,
             p,
             position_ned_m: start,
             velocity_ned_mps: Vector3::zeros(),
@@ -242,6 +333,8 @@ impl Vehicle {
             hold_ned_m: start,
             guided: GuidedTarget::Position(start),
             takeoff_alt_m: None,
+            spool_until_us: None,
+            brake_stopped: false,
             rtl_phase: RtlPhase::Climb,
             rtl_alt_m: 0.0,
             on_ground_since_us: 0,
@@ -258,6 +351,16 @@ impl Vehicle {
     /// The firmware.
     pub fn firmware(&self) -> Firmware {
         self.p.firmware
+    }
+
+    /// The parameters now (as changed by [`Vehicle::set_param`]).
+    pub fn params(&self) -> &VehicleParams {
+        &self.p
+    }
+
+    /// PSC_JERK_XY now, m/s^3.
+    pub fn jerk_mps3(&self) -> f64 {
+        self.jerk_mps3
     }
 
     /// Position, NED metres.
@@ -303,6 +406,11 @@ impl Vehicle {
         self.landed
     }
 
+    /// Booted (ArduPilot: past `boot_mode_change_s`; PX4: always).
+    pub fn booted(&self) -> bool {
+        self.booted
+    }
+
     /// The custom mode as in HEARTBEAT.
     pub fn custom_mode(&self) -> u32 {
         self.custom_mode
@@ -311,6 +419,64 @@ impl Vehicle {
     /// What the current mode does.
     pub fn behaviour(&self) -> Behaviour {
         self.behaviour
+    }
+
+    /// The pre-arm checks pass (the estimator uses GPS and the autopilot has booted): arming
+    /// would be accepted in an armable mode.
+    pub fn ready(&self, now_us: u64) -> bool {
+        self.booted && now_us >= self.p.arm_delay_us
+    }
+
+    /// The GPS has a 3D fix.
+    pub fn gps_fix(&self, now_us: u64) -> bool {
+        now_us >= self.p.gps_fix_us
+    }
+
+    /// Home is set (the estimator has an absolute position): HOME_POSITION is sent.
+    pub fn home_set(&self, now_us: u64) -> bool {
+        self.ready(now_us)
+    }
+
+    /// EXTENDED_SYS_STATE.landed_state, as each autopilot reports it (ArduPilot
+    /// `GCS_MAVLINK_Copter::landed_state`: landed first, then landing, then taking off; PX4
+    /// `EXTENDED_SYS_STATE.hpp`: landed, else in air, TAKEOFF/LANDING in those auto modes).
+    pub fn landed_state(&self) -> MavLandedState {
+        let landing = matches!(self.behaviour, Behaviour::Land)
+            || (self.behaviour == Behaviour::Rtl && self.rtl_phase == RtlPhase::Descend);
+        let taking_off = self.takeoff_alt_m.is_some()
+            && matches!(self.behaviour, Behaviour::Guided | Behaviour::Takeoff);
+        if self.landed {
+            MavLandedState::MAV_LANDED_STATE_ON_GROUND
+        } else if landing {
+            MavLandedState::MAV_LANDED_STATE_LANDING
+        } else if taking_off {
+            MavLandedState::MAV_LANDED_STATE_TAKEOFF
+        } else {
+            MavLandedState::MAV_LANDED_STATE_IN_AIR
+        }
+    }
+
+    /// EXTENDED_SYS_STATE.vtol_state: ArduPilot Copter says MC, PX4 says UNDEFINED for a
+    /// multicopter that is not a VTOL.
+    pub fn vtol_state(&self) -> MavVtolState {
+        match self.p.firmware {
+            Firmware::ArduPilot => MavVtolState::MAV_VTOL_STATE_MC,
+            Firmware::Px4 => MavVtolState::MAV_VTOL_STATE_UNDEFINED,
+        }
+    }
+
+    /// HEARTBEAT.system_status: ArduPilot BOOT while booting, STANDBY on the ground (armed or
+    /// not), ACTIVE in the air; PX4 UNINIT until the pre-flight checks pass, STANDBY disarmed,
+    /// ACTIVE armed.
+    pub fn system_status(&self, now_us: u64) -> MavState {
+        match self.p.firmware {
+            Firmware::ArduPilot if !self.booted => MavState::MAV_STATE_BOOT,
+            Firmware::ArduPilot if self.landed => MavState::MAV_STATE_STANDBY,
+            Firmware::ArduPilot => MavState::MAV_STATE_ACTIVE,
+            Firmware::Px4 if self.armed => MavState::MAV_STATE_ACTIVE,
+            Firmware::Px4 if self.ready(now_us) => MavState::MAV_STATE_STANDBY,
+            Firmware::Px4 => MavState::MAV_STATE_UNINIT,
+        }
     }
 
     /// Remaining battery charge, percent.
@@ -328,6 +494,48 @@ impl Vehicle {
         self.texts.push((severity, text.into()));
     }
 
+    /// The position loop gain now: the configured one, scaled like ArduPilot's trajectory gain
+    /// 0.5 x PSC_JERK_XY / WPNAV_ACCEL when those change.
+    pub fn position_gain_per_s(&self) -> f64 {
+        self.gain0_per_s
+            * (self.jerk_mps3 / DEFAULT_JERK_MPS3)
+            * (self.accel0_mps2 / self.p.max_accel_mps2)
+    }
+
+    /// Apply a parameter-protocol setting (validated: finite; speeds, rates and the jerk > 0,
+    /// delays and altitudes >= 0). Returns false if `value` is out of range (nothing changes).
+    pub fn set_param(&mut self, setting: Setting, value: f64) -> bool {
+        let positive = value.is_finite() && value > 0.0;
+        let nonneg = value.is_finite() && value >= 0.0;
+        let p = &mut self.p;
+        match setting {
+            Setting::MaxSpeed if positive => p.max_speed_mps = value,
+            Setting::MaxAccel if positive => p.max_accel_mps2 = value,
+            Setting::Jerk if positive => self.jerk_mps3 = value,
+            Setting::ClimbRate if positive => p.climb_rate_mps = value,
+            Setting::DescentRate if positive => p.descent_rate_mps = value,
+            Setting::LandSpeed if positive => p.land_speed_mps = value,
+            Setting::RtlAltitude if nonneg => p.rtl_altitude_m = value,
+            Setting::DisarmDelay if nonneg => p.disarm_delay_us = us(value),
+            Setting::TakeoffAltitude if positive => p.takeoff_altitude_m = value,
+            Setting::OffboardLoss if positive => p.offboard_loss_us = us(value),
+            Setting::LinkLossTimeout if positive => p.link_loss_us = us(value),
+            Setting::SpoolTime if nonneg => p.takeoff_spool_us = us(value),
+            Setting::LinkLossAction => {
+                p.link_loss_action = match value.round() as i64 {
+                    0 => LinkLossAction::None,
+                    1 => LinkLossAction::Hold,
+                    2 => LinkLossAction::Rtl,
+                    3 => LinkLossAction::Land,
+                    6 => LinkLossAction::Disarm,
+                    _ => return false,
+                }
+            }
+            _ => return false,
+        }
+        true
+    }
+
     fn enter(&mut self, custom_mode: u32, behaviour: Behaviour) {
         self.custom_mode = custom_mode;
         if behaviour == self.behaviour {
@@ -342,6 +550,7 @@ impl Vehicle {
                 self.rtl_phase = RtlPhase::Climb;
                 self.rtl_alt_m = self.p.rtl_altitude_m.max(-self.position_ned_m.z);
             }
+            Behaviour::Brake => self.brake_stopped = false,
             _ => {}
         }
     }
@@ -365,6 +574,15 @@ impl Vehicle {
             Firmware::ArduPilot => ardupilot::LAND,
             Firmware::Px4 => px4::mode(px4::AUTO, px4::SUB_LAND),
         }
+    }
+
+    /// MAV_RESULT of a refused arming or disarming: ArduPilot FAILED
+    /// (`handle_command_component_arm_disarm`), PX4 TEMPORARILY_REJECTED (Commander).
+    fn refused(&self) -> Outcome {
+        Outcome::with(match self.p.firmware {
+            Firmware::ArduPilot => MavResult::MAV_RESULT_FAILED,
+            Firmware::Px4 => MavResult::MAV_RESULT_TEMPORARILY_REJECTED,
+        })
     }
 
     /// Setpoints arrived at the OFFBOARD rate during the last second.
@@ -394,6 +612,7 @@ impl Vehicle {
                 ardupilot::LOITER => Some((main, Behaviour::Hold)),
                 ardupilot::RTL => Some((main, Behaviour::Rtl)),
                 ardupilot::LAND => Some((main, Behaviour::Land)),
+                ardupilot::BRAKE => Some((main, Behaviour::Brake)),
                 _ => None,
             },
             Firmware::Px4 => match (main, sub) {
@@ -443,7 +662,7 @@ impl Vehicle {
             }
             if !self.landed && !force {
                 self.say(severity::WARNING, "Disarm denied: vehicle in the air");
-                return Outcome::with(MavResult::MAV_RESULT_DENIED);
+                return self.refused();
             }
             self.disarm("Disarmed by command");
             return Outcome::accepted();
@@ -451,19 +670,23 @@ impl Vehicle {
         if self.armed {
             return Outcome::accepted();
         }
-        if now_us < self.p.arm_delay_us && !force {
+        if !self.ready(now_us) && !force {
             self.say(
                 severity::WARNING,
                 match self.p.firmware {
                     Firmware::ArduPilot => "PreArm: Need Position Estimate",
-                    Firmware::Px4 => "Arming denied: Need Position Estimate",
+                    Firmware::Px4 => "Arming denied: Resolve system health failures first",
                 },
             );
-            return Outcome::with(MavResult::MAV_RESULT_DENIED);
+            return self.refused();
         }
-        if matches!(self.behaviour, Behaviour::Rtl | Behaviour::Land) && !force {
+        if matches!(
+            self.behaviour,
+            Behaviour::Rtl | Behaviour::Land | Behaviour::Brake
+        ) && !force
+        {
             self.say(severity::WARNING, "Arm: Mode not armable");
-            return Outcome::with(MavResult::MAV_RESULT_DENIED);
+            return self.refused();
         }
         self.armed = true;
         self.on_ground_since_us = now_us;
@@ -474,6 +697,7 @@ impl Vehicle {
     fn disarm(&mut self, why: &str) {
         self.armed = false;
         self.takeoff_alt_m = None;
+        self.spool_until_us = None;
         let text = format!("{why}: disarming");
         self.say(severity::NOTICE, text);
     }
@@ -482,6 +706,7 @@ impl Vehicle {
     pub fn takeoff(&mut self, param7: f64, _now_us: u64) -> Outcome {
         match self.p.firmware {
             Firmware::ArduPilot => {
+                // `Mode::do_user_takeoff`: armed, landed, a mode with user take-off, above.
                 if self.behaviour != Behaviour::Guided || !self.armed || !self.landed {
                     self.say(
                         severity::WARNING,
@@ -490,7 +715,7 @@ impl Vehicle {
                     return Outcome::with(MavResult::MAV_RESULT_FAILED);
                 }
                 if !(param7.is_finite() && param7 > 0.0) {
-                    return Outcome::with(MavResult::MAV_RESULT_DENIED);
+                    return Outcome::with(MavResult::MAV_RESULT_FAILED);
                 }
                 self.takeoff_alt_m = Some(param7);
                 self.say(severity::INFO, format!("Takeoff to {param7:.1} m"));
@@ -545,7 +770,12 @@ impl Vehicle {
         }
     }
 
-    /// SET_POSITION_TARGET_LOCAL_NED (validated). Returns whether it is being followed.
+    /// SET_POSITION_TARGET_LOCAL_NED (validated). Returns whether the vehicle is following it
+    /// (armed and airborne, or a PX4 about to lift off).
+    ///
+    /// In GUIDED (OFFBOARD) the target replaces the current one, armed or not, and replaces a
+    /// take-off in progress: an ArduPilot that has not left the ground stays there (its motors
+    /// spool down) and disarms after `disarm_delay_s`.
     pub fn setpoint(&mut self, sp: &Setpoint, now_us: u64) -> bool {
         self.setpoints.push_back(now_us);
         while self
@@ -556,10 +786,7 @@ impl Vehicle {
             self.setpoints.pop_front();
         }
         self.last_setpoint_us = Some(now_us);
-        let may_follow = self.behaviour == Behaviour::Guided
-            && self.armed
-            && (!self.landed || self.p.firmware == Firmware::Px4);
-        if !may_follow {
+        if self.behaviour != Behaviour::Guided {
             return false;
         }
         let here = self.position_ned_m;
@@ -579,9 +806,38 @@ impl Vehicle {
         if let Some(y) = sp.yaw_rad {
             self.yaw_target_rad = Some(y);
         }
-        // A setpoint replaces a takeoff in progress (ArduPilot).
+        // A target replaces a take-off in progress (ArduPilot `set_destination` ->
+        // `pos_control_start`; on the ground `pos_control_run` then does nothing).
         self.takeoff_alt_m = None;
-        true
+        self.armed && (!self.landed || self.p.firmware == Firmware::Px4)
+    }
+
+    /// The vehicle, landed and armed, is asked to leave the ground.
+    fn wants_lift_off(&self) -> bool {
+        if self.takeoff_alt_m.is_some()
+            && matches!(self.behaviour, Behaviour::Guided | Behaviour::Takeoff)
+        {
+            return true;
+        }
+        self.p.firmware == Firmware::Px4
+            && self.behaviour == Behaviour::Guided
+            && match self.guided {
+                GuidedTarget::Position(t) => t.z < self.position_ned_m.z - 0.3,
+                GuidedTarget::Velocity(v, _) => v.z < -0.1,
+            }
+    }
+
+    fn boot(&mut self, now_us: u64) {
+        if self.booted || now_us < self.p.boot_us {
+            return;
+        }
+        self.booted = true;
+        // `AP_Vehicle::setup` ends with "ArduPilot Ready"; then the flight mode switch is read
+        // (`RC_Channel::read_mode_switch` -> `mode_switch_changed`): STABILIZE by default.
+        self.say(severity::INFO, "ArduPilot Ready");
+        if self.custom_mode != ardupilot::STABILIZE {
+            self.enter(ardupilot::STABILIZE, Behaviour::Manual);
+        }
     }
 
     /// Advance by `dt_us` to simulation time `now_us`.
@@ -592,6 +848,7 @@ impl Vehicle {
         } else {
             self.idle_s += dt;
         }
+        self.boot(now_us);
         self.failsafes(now_us);
 
         if !self.armed {
@@ -607,16 +864,24 @@ impl Vehicle {
         }
 
         if self.landed {
-            let lift_off = self.takeoff_alt_m.is_some()
-                || (self.p.firmware == Firmware::Px4
-                    && self.behaviour == Behaviour::Guided
-                    && match self.guided {
-                        GuidedTarget::Position(t) => t.z < self.position_ned_m.z - 0.3,
-                        GuidedTarget::Velocity(v, _) => v.z < -0.1,
-                    });
-            if !lift_off {
-                self.velocity_ned_mps = Vector3::zeros();
-                self.accel_ned_mps2 = Vector3::zeros();
+            self.velocity_ned_mps = Vector3::zeros();
+            self.accel_ned_mps2 = Vector3::zeros();
+            if self.wants_lift_off() {
+                let until = *self
+                    .spool_until_us
+                    .get_or_insert(now_us + self.p.takeoff_spool_us);
+                // Spinning up: no auto-disarm (`auto_disarm_check` above GROUND_IDLE).
+                self.on_ground_since_us = now_us;
+                if now_us < until {
+                    return;
+                }
+                self.spool_until_us = None;
+                self.landed = false;
+            } else {
+                if self.spool_until_us.take().is_some() {
+                    // The take-off was replaced before lift-off: back to ground idle.
+                    self.on_ground_since_us = now_us;
+                }
                 if self.p.disarm_delay_us > 0
                     && now_us.saturating_sub(self.on_ground_since_us) >= self.p.disarm_delay_us
                 {
@@ -624,11 +889,10 @@ impl Vehicle {
                 }
                 return;
             }
-            self.landed = false;
         }
 
         let v_des = self.desired_velocity(now_us);
-        let a_max = self.p.max_accel_mps2;
+        let a_max = self.accel_limit();
         let dv_max = a_max * dt;
         let v = self.velocity_ned_mps;
         let mut dv_xy = v_des.xy() - v.xy();
@@ -657,6 +921,14 @@ impl Vehicle {
         self.after_step(now_us);
     }
 
+    /// The acceleration limit of the current behaviour (BRAKE brakes harder).
+    fn accel_limit(&self) -> f64 {
+        match self.behaviour {
+            Behaviour::Brake => BRAKE_DECEL_MPS2,
+            _ => self.p.max_accel_mps2,
+        }
+    }
+
     fn integrate(&mut self, dt: f64, now_us: u64) {
         self.position_ned_m += self.velocity_ned_mps * dt;
         if self.position_ned_m.z >= 0.0 {
@@ -681,11 +953,12 @@ impl Vehicle {
 
     fn position_velocity(&self, target: Vector3<f64>) -> Vector3<f64> {
         let p = self.position_ned_m;
-        let a = self.p.max_accel_mps2;
+        let a = self.accel_limit();
+        let kp = self.position_gain_per_s();
         let err = target.xy() - p.xy();
         let d = err.norm();
         let v_xy = if d > 1e-9 {
-            err / d * approach_speed(d, self.p.max_speed_mps, a)
+            err / d * approach_speed(d, self.p.max_speed_mps, a, kp)
         } else {
             Vector2::zeros()
         };
@@ -695,7 +968,7 @@ impl Vehicle {
         } else {
             self.p.descent_rate_mps
         };
-        let v_z = ez.signum() * approach_speed(ez.abs(), vz_max, a);
+        let v_z = ez.signum() * approach_speed(ez.abs(), vz_max, a, VERTICAL_GAIN_PER_S);
         Vector3::new(v_xy.x, v_xy.y, v_z)
     }
 
@@ -703,6 +976,21 @@ impl Vehicle {
         let p = self.position_ned_m;
         match self.behaviour {
             Behaviour::Manual | Behaviour::Hold => self.position_velocity(self.hold_ned_m),
+            Behaviour::Brake => {
+                if !self.brake_stopped {
+                    if self.velocity_ned_mps.xy().norm() > BRAKE_STOPPED_MPS {
+                        // Decelerate to a stop (at the braking limit), holding the altitude.
+                        let mut v =
+                            self.position_velocity(Vector3::new(p.x, p.y, self.hold_ned_m.z));
+                        v.x = 0.0;
+                        v.y = 0.0;
+                        return v;
+                    }
+                    self.brake_stopped = true;
+                    self.hold_ned_m = Vector3::new(p.x, p.y, self.hold_ned_m.z);
+                }
+                self.position_velocity(self.hold_ned_m)
+            }
             Behaviour::Guided | Behaviour::Takeoff => {
                 if let Some(alt) = self.takeoff_alt_m {
                     let t = Vector3::new(self.hold_ned_m.x, self.hold_ned_m.y, -alt);
@@ -850,8 +1138,12 @@ mod tests {
 
     const DT: u64 = 20_000;
 
-    fn vehicle(fw: Firmware) -> Vehicle {
-        Vehicle::new(VehicleParams::from_config(&SitlConfig::default(), fw))
+    /// A vehicle of the default configuration with the arming delay and boot shortened.
+    fn quick(fw: Firmware) -> Vehicle {
+        let mut cfg = SitlConfig::default();
+        cfg.vehicle.arm_delay_s = Some(0.0);
+        cfg.vehicle.boot_mode_change_s = 0.0;
+        Vehicle::new(VehicleParams::from_config(&cfg, fw))
     }
 
     fn run(v: &mut Vehicle, t: &mut u64, seconds: f64) {
@@ -871,10 +1163,28 @@ mod tests {
         }
     }
 
+    /// GUIDED, armed, NAV_TAKEOFF to 10 m, and the climb to it.
+    fn airborne(v: &mut Vehicle, t: &mut u64) {
+        run(v, t, 0.1);
+        assert_eq!(
+            v.set_mode(1, 4, 0, *t).result,
+            MavResult::MAV_RESULT_ACCEPTED
+        );
+        assert_eq!(
+            v.arm(true, false, *t).result,
+            MavResult::MAV_RESULT_ACCEPTED
+        );
+        assert_eq!(v.takeoff(10.0, *t).result, MavResult::MAV_RESULT_ACCEPTED);
+        run(v, t, 8.0);
+        assert!(!v.landed());
+        assert_relative_eq!(v.position_ned_m().z, -10.0, epsilon = 0.1);
+    }
+
     #[test]
     fn ardupilot_guided_takeoff_goto_and_land() {
-        let mut v = vehicle(Firmware::ArduPilot);
+        let mut v = quick(Firmware::ArduPilot);
         let mut t = 0;
+        run(&mut v, &mut t, 0.1);
         assert_eq!(
             v.takeoff(10.0, t).result,
             MavResult::MAV_RESULT_FAILED,
@@ -892,48 +1202,299 @@ mod tests {
         assert!(!v.setpoint(&pos_sp(5.0, 0.0, -10.0), t));
         assert_eq!(v.arm(true, false, t).result, MavResult::MAV_RESULT_ACCEPTED);
         assert!(!v.setpoint(&pos_sp(5.0, 0.0, -10.0), t), "on the ground");
+        run(&mut v, &mut t, 2.0);
+        assert!(v.landed(), "a setpoint never lifts an ArduPilot off");
         assert_eq!(v.takeoff(10.0, t).result, MavResult::MAV_RESULT_ACCEPTED);
         run(&mut v, &mut t, 8.0);
         assert!(!v.landed());
         assert_relative_eq!(v.position_ned_m().z, -10.0, epsilon = 0.1);
-        assert!(v.setpoint(&pos_sp(30.0, 0.0, -10.0), t));
+        assert!(v.setpoint(&pos_sp(60.0, 0.0, -10.0), t));
         let mut max_speed: f64 = 0.0;
-        for _ in 0..500 {
+        for _ in 0..1500 {
             t += DT;
             v.step(DT, t);
             max_speed = max_speed.max(v.velocity_ned_mps().xy().norm());
         }
-        assert!(max_speed <= 5.0 + 1e-9 && max_speed > 4.9, "{max_speed}");
-        assert_relative_eq!(v.position_ned_m().x, 30.0, epsilon = 0.05);
-        assert_eq!(v.arm(false, false, t).result, MavResult::MAV_RESULT_DENIED);
+        // WPNAV_SPEED 1000 cm/s.
+        assert!(max_speed <= 10.0 + 1e-9 && max_speed > 9.9, "{max_speed}");
+        assert_relative_eq!(v.position_ned_m().x, 60.0, epsilon = 0.05);
+        assert_eq!(
+            v.arm(false, false, t).result,
+            MavResult::MAV_RESULT_FAILED,
+            "no disarm in the air"
+        );
         assert_eq!(v.land().result, MavResult::MAV_RESULT_ACCEPTED);
         assert_eq!(v.custom_mode(), ardupilot::LAND);
+        assert_eq!(v.landed_state(), MavLandedState::MAV_LANDED_STATE_LANDING);
         run(&mut v, &mut t, 30.0);
         assert!(v.landed() && !v.armed());
-        assert_relative_eq!(v.position_ned_m().x, 30.0, epsilon = 0.05);
+        assert_relative_eq!(v.position_ned_m().x, 60.0, epsilon = 0.05);
     }
 
     #[test]
-    fn arm_delay_rtl_and_auto_disarm() {
-        let mut cfg = SitlConfig::default();
-        cfg.vehicle.arm_delay_s = 2.0;
-        let mut v = Vehicle::new(VehicleParams::from_config(&cfg, Firmware::ArduPilot));
-        let mut t = 0;
-        v.set_mode(1, 4, 0, t);
-        assert_eq!(v.arm(true, false, t).result, MavResult::MAV_RESULT_DENIED);
+    fn ardupilot_takeoff_spools_up_then_climbs() {
+        let mut v = quick(Firmware::ArduPilot);
+        let mut t = 100_000;
+        v.set_mode(1, ardupilot::GUIDED, 0, t);
+        v.arm(true, false, t);
+        v.takeoff(10.0, t);
+        let t0 = t;
+        let mut lift_off = None;
+        while t - t0 < 3_000_000 {
+            t += DT;
+            v.step(DT, t);
+            if lift_off.is_none() && v.position_ned_m().z < -0.01 {
+                lift_off = Some(t - t0);
+            }
+            if t - t0 < 1_000_000 {
+                assert!(v.landed(), "spooling up at {} us", t - t0);
+                assert_eq!(v.landed_state(), MavLandedState::MAV_LANDED_STATE_ON_GROUND);
+            }
+        }
+        // takeoff_spool_s = 1 s, then the climb (2.5 m/s^2 to 2.5 m/s).
+        let lift_off = lift_off.expect("lifted off");
+        assert!((1_000_000..=1_200_000).contains(&lift_off), "{lift_off} us");
+        assert_eq!(v.landed_state(), MavLandedState::MAV_LANDED_STATE_TAKEOFF);
+        run(&mut v, &mut t, 8.0);
+        assert_eq!(v.landed_state(), MavLandedState::MAV_LANDED_STATE_IN_AIR);
+        assert!(v.take_texts().iter().any(|(_, s)| s == "Takeoff complete"));
+    }
+
+    /// The measured failure: a companion streaming z = -10 at 4 Hz from arming; NAV_TAKEOFF is
+    /// accepted, the next setpoint replaces it, the copter stays on the ground and disarms
+    /// DISARM_DELAY later.
+    #[test]
+    fn ardupilot_setpoints_on_the_ground_replace_the_takeoff_and_it_disarms() {
+        let mut v = quick(Firmware::ArduPilot);
+        let mut t = 100_000;
+        v.set_mode(1, ardupilot::GUIDED, 0, t);
+        v.arm(true, false, t);
+        let mut replaced_at = None;
+        let mut disarmed_at = None;
+        for k in 0..(20 * 4) {
+            // 4 Hz setpoints; NAV_TAKEOFF half a second after arming.
+            assert!(!v.setpoint(&pos_sp(0.0, 0.0, -10.0), t), "not followed");
+            if k == 2 {
+                assert_eq!(v.takeoff(10.0, t).result, MavResult::MAV_RESULT_ACCEPTED);
+            }
+            if k == 3 {
+                replaced_at = Some(t);
+            }
+            for _ in 0..(250_000 / DT) {
+                t += DT;
+                v.step(DT, t);
+                assert!(v.landed() && v.position_ned_m().norm() < 1e-9, "moved");
+                if !v.armed() && disarmed_at.is_none() {
+                    disarmed_at = Some(t);
+                }
+            }
+        }
+        let after = disarmed_at.expect("disarmed") - replaced_at.unwrap();
+        // DISARM_DELAY 10 s after the motors dropped to idle (the real one: 7-10 s).
+        assert!(
+            (9_900_000..=10_300_000).contains(&after),
+            "disarmed {after} us after the take-off was replaced"
+        );
         assert!(v
             .take_texts()
             .iter()
-            .any(|(_, s)| s.contains("Need Position Estimate")));
+            .any(|(_, s)| s.contains("Auto disarm")));
+    }
+
+    #[test]
+    fn ardupilot_a_setpoint_during_the_climb_replaces_the_takeoff_and_is_followed() {
+        let mut v = quick(Firmware::ArduPilot);
+        let mut t = 100_000;
+        v.set_mode(1, ardupilot::GUIDED, 0, t);
+        v.arm(true, false, t);
+        v.takeoff(10.0, t);
         run(&mut v, &mut t, 2.0);
+        assert!(!v.landed() && v.position_ned_m().z < -0.5);
+        assert!(v.setpoint(&pos_sp(5.0, 0.0, -10.0), t), "followed");
+        run(&mut v, &mut t, 15.0);
+        assert_relative_eq!(
+            v.position_ned_m(),
+            Vector3::new(5.0, 0.0, -10.0),
+            epsilon = 0.05
+        );
+        assert!(v.armed());
+    }
+
+    #[test]
+    fn ardupilot_boots_into_stabilize_and_refuses_arming_until_the_ekf_is_ready() {
+        let mut v = Vehicle::new(VehicleParams::from_config(
+            &SitlConfig::default(),
+            Firmware::ArduPilot,
+        ));
+        let mut t = 0;
+        assert_eq!(v.system_status(t), MavState::MAV_STATE_BOOT);
+        run(&mut v, &mut t, 1.0);
+        assert_eq!(
+            v.set_mode(1, ardupilot::GUIDED, 0, t).result,
+            MavResult::MAV_RESULT_ACCEPTED
+        );
+        assert_eq!(v.custom_mode(), ardupilot::GUIDED);
+        run(&mut v, &mut t, 3.9);
+        assert_eq!(v.custom_mode(), ardupilot::GUIDED, "still booting at 4.9 s");
+        assert!(v.take_texts().is_empty());
+        run(&mut v, &mut t, 0.2);
+        assert_eq!(
+            v.custom_mode(),
+            ardupilot::STABILIZE,
+            "the mode switch at 5 s"
+        );
+        assert_eq!(v.system_status(t), MavState::MAV_STATE_STANDBY);
+        assert!(v.take_texts().iter().any(|(_, s)| s == "ArduPilot Ready"));
+        // The EKF uses GPS from 40 s.
+        assert!(v.gps_fix(t) && !v.ready(t));
+        assert_eq!(v.arm(true, false, t).result, MavResult::MAV_RESULT_FAILED);
+        assert!(v
+            .take_texts()
+            .iter()
+            .any(|(_, s)| s == "PreArm: Need Position Estimate"));
+        run(&mut v, &mut t, 34.8);
+        assert_eq!(
+            v.arm(true, false, t).result,
+            MavResult::MAV_RESULT_FAILED,
+            "39.9 s"
+        );
+        run(&mut v, &mut t, 0.2);
+        assert!(v.ready(t) && v.home_set(t));
+        assert_eq!(v.arm(true, false, t).result, MavResult::MAV_RESULT_ACCEPTED);
+        assert_eq!(v.system_status(t), MavState::MAV_STATE_STANDBY, "landed");
+    }
+
+    #[test]
+    fn px4_arming_is_temporarily_rejected_for_a_few_seconds() {
+        let cfg = SitlConfig {
+            autopilot: crate::sitl::SitlAutopilot::Px4,
+            ..SitlConfig::default()
+        };
+        assert_eq!(cfg.arm_delay_s(), 5.0);
+        let mut v = Vehicle::new(VehicleParams::from_config(&cfg, Firmware::Px4));
+        let mut t = 0;
+        assert_eq!(v.system_status(t), MavState::MAV_STATE_UNINIT);
+        run(&mut v, &mut t, 4.9);
+        assert_eq!(
+            v.arm(true, false, t).result,
+            MavResult::MAV_RESULT_TEMPORARILY_REJECTED
+        );
+        assert!(v
+            .take_texts()
+            .iter()
+            .any(|(_, s)| s == "Arming denied: Resolve system health failures first"));
+        run(&mut v, &mut t, 0.2);
+        assert_eq!(v.system_status(t), MavState::MAV_STATE_STANDBY);
+        assert_eq!(v.arm(true, false, t).result, MavResult::MAV_RESULT_ACCEPTED);
+        assert_eq!(v.system_status(t), MavState::MAV_STATE_ACTIVE);
+        assert_eq!(
+            v.custom_mode(),
+            px4::mode(px4::MANUAL, 0),
+            "no boot mode change"
+        );
+    }
+
+    #[test]
+    fn a_moving_setpoint_is_trailed_by_the_inverse_position_gain() {
+        let mut v = quick(Firmware::ArduPilot);
+        let mut t = 0;
+        airborne(&mut v, &mut t);
+        // A setpoint moving north at 3 m/s, sent at 10 Hz for 30 s.
+        let speed = 3.0;
+        let t0 = t;
+        let (mut lag_s, mut xs) = (Vec::new(), Vec::new());
+        for k in 0..300 {
+            let target_x = speed * (t - t0) as f64 * 1e-6;
+            v.setpoint(&pos_sp(target_x, 0.0, -10.0), t);
+            run(&mut v, &mut t, 0.1);
+            if k > 200 {
+                let target_now = speed * (t - t0) as f64 * 1e-6;
+                lag_s.push((target_now - v.position_ned_m().x) / speed);
+                xs.push(v.position_ned_m().x);
+            }
+        }
+        let mean = |x: &[f64]| x.iter().sum::<f64>() / x.len() as f64;
+        // It keeps up: the same speed over the last 10 s.
+        let travelled = xs.last().unwrap() - xs.first().unwrap();
+        assert_relative_eq!(
+            travelled / (0.1 * (xs.len() - 1) as f64),
+            speed,
+            epsilon = 0.02
+        );
+        let lag = mean(&lag_s);
+        // 1 / 0.77 = 1.30 s, plus up to one 0.1 s setpoint period of staleness.
+        assert!((1.28..=1.42).contains(&lag), "lag {lag} s");
+    }
+
+    #[test]
+    fn wpnav_accel_and_psc_jerk_scale_the_position_gain_like_ardupilot() {
+        let mut v = quick(Firmware::ArduPilot);
+        assert_relative_eq!(v.position_gain_per_s(), 0.77);
+        assert!(v.set_param(Setting::MaxAccel, 10.0)); // WPNAV_ACCEL 1000
+        assert_relative_eq!(v.position_gain_per_s(), 0.77 / 4.0);
+        assert!(v.set_param(Setting::Jerk, 30.0)); // PSC_JERK_XY 30
+        assert_relative_eq!(v.position_gain_per_s(), 0.77 * 6.0 / 4.0);
+        assert!(v.set_param(Setting::MaxSpeed, 20.0));
+        assert_eq!(v.params().max_speed_mps, 20.0);
+        assert!(!v.set_param(Setting::MaxSpeed, 0.0), "refused");
+        assert!(!v.set_param(Setting::MaxAccel, f64::NAN), "refused");
+        assert_eq!(v.params().max_speed_mps, 20.0);
+        assert!(v.set_param(Setting::DisarmDelay, 0.0));
+        assert_eq!(v.params().disarm_delay_us, 0);
+        assert!(v.set_param(Setting::LinkLossAction, 2.0));
+        assert_eq!(v.params().link_loss_action, LinkLossAction::Rtl);
+        assert!(!v.set_param(Setting::LinkLossAction, 4.0));
+    }
+
+    #[test]
+    fn brake_stops_at_the_braking_deceleration_and_holds() {
+        let mut v = quick(Firmware::ArduPilot);
+        let mut t = 0;
+        airborne(&mut v, &mut t);
+        v.setpoint(&pos_sp(500.0, 0.0, -10.0), t);
+        run(&mut v, &mut t, 10.0);
+        assert_relative_eq!(v.velocity_ned_mps().x, 10.0, epsilon = 1e-6);
+        let x0 = v.position_ned_m().x;
+        assert_eq!(
+            v.set_mode(1, ardupilot::BRAKE, 0, t).result,
+            MavResult::MAV_RESULT_ACCEPTED
+        );
+        assert_eq!(v.custom_mode(), 17);
+        let mut stop_time = None;
+        for k in 0..500 {
+            t += DT;
+            v.step(DT, t);
+            if stop_time.is_none() && v.velocity_ned_mps().xy().norm() < 1e-6 {
+                stop_time = Some(k as f64 * DT as f64 * 1e-6);
+            }
+        }
+        // 10 m/s at 7.5 m/s^2: 1.33 s and 6.7 m.
+        let stop_time = stop_time.expect("stopped");
+        assert!((1.3..=1.45).contains(&stop_time), "{stop_time} s");
+        let travelled = v.position_ned_m().x - x0;
+        assert!((6.4..=7.0).contains(&travelled), "{travelled} m");
+        let held = v.position_ned_m();
+        run(&mut v, &mut t, 5.0);
+        assert_relative_eq!(v.position_ned_m(), held, epsilon = 0.05);
+        assert_relative_eq!(held.z, -10.0, epsilon = 0.05);
+        // Not armable in BRAKE.
+        let mut w = quick(Firmware::ArduPilot);
+        w.set_mode(1, ardupilot::BRAKE, 0, 0);
+        assert_eq!(w.arm(true, false, 0).result, MavResult::MAV_RESULT_FAILED);
+    }
+
+    #[test]
+    fn rtl_and_auto_disarm() {
+        let mut v = quick(Firmware::ArduPilot);
+        let mut t = 0;
+        run(&mut v, &mut t, 0.1);
+        v.set_mode(1, 4, 0, t);
         assert_eq!(v.arm(true, false, t).result, MavResult::MAV_RESULT_ACCEPTED);
         run(&mut v, &mut t, 10.5);
         assert!(!v.armed(), "auto disarm after 10 s on the ground");
-        v.arm(true, false, t);
-        v.takeoff(10.0, t);
-        run(&mut v, &mut t, 6.0);
+        airborne(&mut v, &mut t);
         v.setpoint(&pos_sp(20.0, 10.0, -10.0), t);
-        run(&mut v, &mut t, 10.0);
+        run(&mut v, &mut t, 15.0);
         v.return_to_launch();
         run(&mut v, &mut t, 60.0);
         assert!(v.landed() && !v.armed());
@@ -946,7 +1507,7 @@ mod tests {
 
     #[test]
     fn px4_offboard_needs_a_stream_and_falls_back_to_hold() {
-        let mut v = vehicle(Firmware::Px4);
+        let mut v = quick(Firmware::Px4);
         let mut t = 0;
         let offboard = |v: &mut Vehicle, t| v.set_mode(1, 6, 0, t).result;
         assert_eq!(offboard(&mut v, t), MavResult::MAV_RESULT_DENIED);
@@ -961,8 +1522,8 @@ mod tests {
         assert_eq!(offboard(&mut v, t), MavResult::MAV_RESULT_ACCEPTED);
         assert_eq!(v.custom_mode(), 6 << 16);
         assert_eq!(v.arm(true, false, t).result, MavResult::MAV_RESULT_ACCEPTED);
-        // Keep streaming: it climbs from the ground to the setpoint.
-        for _ in 0..200 {
+        // Keep streaming: it spools up and climbs from the ground to the setpoint.
+        for _ in 0..300 {
             for _ in 0..5 {
                 t += DT;
                 v.step(DT, t);
@@ -974,6 +1535,8 @@ mod tests {
             Vector3::new(3.0, 0.0, -5.0),
             epsilon = 0.05
         );
+        assert_eq!(v.landed_state(), MavLandedState::MAV_LANDED_STATE_IN_AIR);
+        assert_eq!(v.vtol_state(), MavVtolState::MAV_VTOL_STATE_UNDEFINED);
         // Stop streaming: after 1 s it holds in AUTO.LOITER.
         run(&mut v, &mut t, 1.2);
         assert_eq!(v.custom_mode(), px4::mode(4, 3));
@@ -989,6 +1552,7 @@ mod tests {
     #[test]
     fn px4_link_loss_action() {
         let mut cfg = SitlConfig::default();
+        cfg.vehicle.arm_delay_s = Some(0.0);
         cfg.px4.link_loss_action = LinkLossAction::Land;
         cfg.px4.link_loss_timeout_s = 2.0;
         let mut v = Vehicle::new(VehicleParams::from_config(&cfg, Firmware::Px4));
@@ -996,7 +1560,9 @@ mod tests {
         v.peer_heartbeat(t);
         v.arm(true, false, t);
         v.takeoff(f64::NAN, t);
+        assert_eq!(v.landed_state(), MavLandedState::MAV_LANDED_STATE_ON_GROUND);
         run(&mut v, &mut t, 1.5);
+        assert_eq!(v.landed_state(), MavLandedState::MAV_LANDED_STATE_TAKEOFF);
         v.peer_heartbeat(t);
         run(&mut v, &mut t, 2.5);
         assert_eq!(v.custom_mode(), px4::mode(4, 6), "AUTO.LAND after the loss");
