@@ -4,7 +4,7 @@
 
 use std::collections::{BTreeMap, HashSet};
 
-use nalgebra::{Quaternion, UnitQuaternion, Vector3};
+use nalgebra::{Quaternion, UnitQuaternion, Vector2, Vector3};
 use radiovis::mavlink::dialect::{apm, Msg};
 use radiovis::mavlink::gimbal::yaw_in_earth_frame;
 use radiovis::mavlink::link::Received;
@@ -15,6 +15,8 @@ use tracing::{debug, info, warn};
 use super::config::{SitlAutopilot, SitlConfig};
 use super::gimbal::{Gimbal, GimbalLimits, YawTarget};
 use super::messages as m;
+use super::params::ParamTable;
+use super::routing;
 use super::truth::{Truth, TruthCsv, TruthRow};
 use super::vehicle::{Firmware, Setpoint, Vehicle, VehicleParams};
 use super::{Drops, VehicleSummary};
@@ -29,17 +31,25 @@ pub const DROP_NOT_IN_CONTROL: &str = "not_in_control";
 /// The world starts when the vehicle is this close below `world.start_altitude_m`.
 const START_ALTITUDE_TOLERANCE_M: f64 = 0.1;
 const ID_HEARTBEAT: u32 = 0;
+const ID_SYS_STATUS: u32 = 1;
+const ID_GPS_RAW_INT: u32 = 24;
 const ID_ATTITUDE: u32 = 30;
 const ID_LOCAL_POSITION_NED: u32 = 32;
 const ID_GLOBAL_POSITION_INT: u32 = 33;
+const ID_AUTOPILOT_VERSION: u32 = 148;
 const ID_BATTERY_STATUS: u32 = 147;
+const ID_EKF_STATUS_REPORT: u32 = 193;
+const ID_HOME_POSITION: u32 = 242;
+const ID_EXTENDED_SYS_STATE: u32 = 245;
 const ID_GIMBAL_MANAGER_INFORMATION: u32 = 280;
 const ID_GIMBAL_MANAGER_STATUS: u32 = 281;
 const ID_GIMBAL_DEVICE_INFORMATION: u32 = 283;
 const ID_GIMBAL_DEVICE_ATTITUDE_STATUS: u32 = 285;
 
-/// Streams of the autopilot (and of the gimbal device, 285) with their default intervals, us.
-const AUTOPILOT_STREAMS: [(u32, u64); 7] = [
+/// Streams of the autopilot with their default intervals, us (EKF_STATUS_REPORT is
+/// ArduPilot's only; GIMBAL_DEVICE_ATTITUDE_STATUS is the device's own stream, or in
+/// ArduPilot mode, asked of the autopilot, the manager's copy).
+const AUTOPILOT_STREAMS: [(u32, u64); 12] = [
     (ID_LOCAL_POSITION_NED, 100_000),
     (ID_ATTITUDE, 100_000),
     (ID_GLOBAL_POSITION_INT, 200_000),
@@ -47,8 +57,14 @@ const AUTOPILOT_STREAMS: [(u32, u64); 7] = [
     (ID_GIMBAL_MANAGER_INFORMATION, 1_000_000),
     (ID_GIMBAL_MANAGER_STATUS, 1_000_000),
     (ID_GIMBAL_DEVICE_ATTITUDE_STATUS, 100_000),
+    (ID_SYS_STATUS, 1_000_000),
+    (ID_GPS_RAW_INT, 1_000_000),
+    (ID_EXTENDED_SYS_STATE, 1_000_000),
+    (ID_HOME_POSITION, 2_000_000),
+    (ID_EKF_STATUS_REPORT, 1_000_000),
 ];
 const GIMBAL_STATUS_DEFAULT_US: u64 = 100_000;
+
 const HEARTBEAT_US: u64 = 1_000_000;
 /// External mode: re-request the autopilot's pose streams when silent for this long.
 const EXTERNAL_POSE_STALE_US: u64 = 2_000_000;
@@ -70,7 +86,7 @@ pub enum Port {
 pub struct Out {
     /// The link.
     pub port: Port,
-    /// Sender (sequence is the link's).
+    /// Sender (the link numbers each sender's frames itself).
     pub header: MavHeader,
     /// The message.
     pub msg: Msg,
@@ -82,11 +98,18 @@ struct Stream {
     next_us: u64,
 }
 
+/// A stream: the sending component and the message id.
+type StreamKey = (u8, u32);
+
 #[derive(Debug, Clone, Default)]
 struct PortState {
     present: bool,
-    streams: BTreeMap<u32, Stream>,
+    streams: BTreeMap<StreamKey, Stream>,
     next_heartbeat_us: u64,
+    /// Senders heard on this link (ArduPilot's learned routes).
+    routes: HashSet<Source>,
+    /// HEARTBEATs forwarded to this link, sent just before our own (see `heartbeats`).
+    forwarded_heartbeats: Vec<(MavHeader, Msg)>,
 }
 
 #[derive(Debug, Clone, Default)]
@@ -146,6 +169,50 @@ pub struct Engine {
     frames_in: u64,
     first_detection: Option<u32>,
     consumed_mah: f64,
+    params: Option<ParamTable>,
+    version: Option<m::VersionInfo>,
+    home_announced: bool,
+    forwarded: u64,
+    world_offset_ne_m: Option<Vector2<f64>>,
+    start_ne_m: Vector2<f64>,
+}
+
+/// AUTOPILOT_VERSION of each firmware: the capability bits its source sets
+/// (`GCS_MAVLINK_Copter::capabilities` + `GCS_MAVLINK::capabilities`; PX4
+/// `Mavlink::send_autopilot_capabilities`), less FTP, which the SITL does not serve, and with
+/// ArduPilot's parameter encoding stated (PARAM_ENCODE_C_CAST; ArduPilot 4.7 sets only the
+/// older PARAM_FLOAT bit); ArduCopter 4.7.0-dev and PX4 1.16.0-dev.
+#[allow(deprecated)] // MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT: ArduPilot and PX4 still set it.
+fn version_info(firmware: Firmware) -> m::VersionInfo {
+    use apm::MavProtocolCapability as C;
+    let common = C::MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
+        | C::MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+        | C::MAV_PROTOCOL_CAPABILITY_MISSION_INT
+        | C::MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+        | C::MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+        | C::MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+        | C::MAV_PROTOCOL_CAPABILITY_FLIGHT_TERMINATION
+        | C::MAV_PROTOCOL_CAPABILITY_MAVLINK2
+        | C::MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
+        | C::MAV_PROTOCOL_CAPABILITY_MISSION_RALLY;
+    const DEV: u32 = 0; // FIRMWARE_VERSION_TYPE_DEV
+    match firmware {
+        Firmware::ArduPilot => m::VersionInfo {
+            capabilities: common
+                | C::MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
+                | C::MAV_PROTOCOL_CAPABILITY_COMPASS_CALIBRATION
+                | C::MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST,
+            flight_sw_version: (4 << 24) | (7 << 16) | DEV,
+            uid: 0x5256_5349_544c_4150, // "RVSITLAP"
+        },
+        Firmware::Px4 => m::VersionInfo {
+            capabilities: common
+                | C::MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+                | C::MAV_PROTOCOL_CAPABILITY_COMPONENT_IMPLEMENTS_GIMBAL_MANAGER,
+            flight_sw_version: (1 << 24) | (16 << 16) | DEV,
+            uid: 0x5256_5349_544c_5834, // "RVSITLX4"
+        },
+    }
 }
 
 fn src_of(h: &MavHeader) -> Option<Source> {
@@ -184,37 +251,49 @@ impl Engine {
             SitlAutopilot::External => None,
         };
         let vehicle = firmware.map(|f| Vehicle::new(VehicleParams::from_config(cfg, f)));
+        let params = firmware.map(|f| ParamTable::new(cfg, f));
+        let version = firmware.map(version_info);
         let limits = GimbalLimits::from_section(&cfg.gimbal);
         let gimbal = Gimbal::new(limits, cfg.gimbal.initial_pitch_deg.to_radians());
         let mut ports: [PortState; 3] = Default::default();
         for (p, on) in ports.iter_mut().zip(present) {
             p.present = on;
         }
-        let internal = vehicle.is_some();
+        let ap_comp = cfg.ids.autopilot_component_id;
+        let gimbal_comp = cfg.ids.gimbal_component_id;
         for port in [Port::Autopilot, Port::Gcs] {
             let st = &mut ports[port as usize];
             if !st.present {
                 continue;
             }
-            if internal && cfg.stream_defaults {
-                for (id, iv) in AUTOPILOT_STREAMS {
-                    st.streams.insert(
-                        id,
-                        Stream {
-                            interval_us: iv,
-                            next_us: 0,
-                        },
-                    );
-                }
-            } else {
-                // The mount is healthy only with attitude status at >= 1 Hz (DESIGN §7).
-                st.streams.insert(
-                    ID_GIMBAL_DEVICE_ATTITUDE_STATUS,
-                    Stream {
-                        interval_us: GIMBAL_STATUS_DEFAULT_US,
-                        next_us: 0,
-                    },
-                );
+            let stream = |interval_us| Stream {
+                interval_us,
+                next_us: 0,
+            };
+            // The device streams its attitude by itself: the mount is healthy only with it at
+            // >= 1 Hz (DESIGN §7).
+            st.streams.insert(
+                (gimbal_comp, ID_GIMBAL_DEVICE_ATTITUDE_STATUS),
+                stream(GIMBAL_STATUS_DEFAULT_US),
+            );
+            let Some(fw) = firmware.filter(|_| cfg.stream_defaults) else {
+                continue;
+            };
+            for (id, iv) in AUTOPILOT_STREAMS {
+                let key = match (id, fw) {
+                    (ID_EKF_STATUS_REPORT, Firmware::Px4) => continue,
+                    // ArduPilot's copy of the device attitude is part of its GCS streams
+                    // (SRn_EXTRA3); the companion's link leaves it out (the service uses the
+                    // device's own).
+                    (ID_GIMBAL_DEVICE_ATTITUDE_STATUS, Firmware::ArduPilot)
+                        if port == Port::Gcs =>
+                    {
+                        (ap_comp, id)
+                    }
+                    (ID_GIMBAL_DEVICE_ATTITUDE_STATUS, _) => continue,
+                    _ => (ap_comp, id),
+                };
+                st.streams.insert(key, stream(iv));
             }
         }
         let sensors_port = if present[Port::Sensors as usize] {
@@ -250,7 +329,7 @@ impl Engine {
             primary: None,
             secondary: None,
             truth: Truth::new(cfg),
-            next_frame_us: cfg.world.start_altitude_m.is_none().then_some(0),
+            next_frame_us: None,
             start_altitude_m: cfg.world.start_altitude_m,
             max_frames: cfg.max_frames,
             stop_on_detection: cfg.stop_on_detection,
@@ -264,6 +343,12 @@ impl Engine {
             frames_in: 0,
             first_detection: None,
             consumed_mah: 0.0,
+            params,
+            version,
+            home_announced: false,
+            forwarded: 0,
+            world_offset_ne_m: None,
+            start_ne_m: Vector2::from(cfg.vehicle.start_ne_m),
         }
     }
 
@@ -291,8 +376,13 @@ impl Engine {
     }
 
     fn push(&mut self, port: Port, component: u8, msg: Msg) {
+        let header = self.header(component);
+        self.push_from(port, header, msg);
+    }
+
+    /// Queue `msg` from any sender (a forwarded frame keeps its sender).
+    fn push_from(&mut self, port: Port, header: MavHeader, msg: Msg) {
         if self.ports[port as usize].present {
-            let header = self.header(component);
             self.outbox.push(Out { port, header, msg });
         }
     }
@@ -340,6 +430,30 @@ impl Engine {
         }
     }
 
+    /// The vehicle's pose is known: always for our own vehicle, after the first
+    /// LOCAL_POSITION_NED of a real one.
+    fn pose_known(&self) -> bool {
+        self.vehicle.is_some() || self.ext.last_position_us.is_some()
+    }
+
+    /// External autopilot: the world was drawn around `vehicle.start_ne_m`; the real vehicle is
+    /// at `at` when the world starts. Move the world (the target) by the difference, so the
+    /// target is where the world put it relative to the vehicle.
+    fn place_world(&mut self, at: Vector2<f64>) {
+        let offset = at - self.start_ne_m;
+        self.truth.translate(offset);
+        self.world_offset_ne_m = Some(offset);
+        info!(
+            offset_north_m = offset.x,
+            offset_east_m = offset.y,
+            vehicle_north_m = at.x,
+            vehicle_east_m = at.y,
+            target_north_m = self.truth.target_ne_m().x,
+            target_east_m = self.truth.target_ne_m().y,
+            "world placed relative to the real vehicle (target and UAV start moved by the offset)"
+        );
+    }
+
     fn vehicle_pose(&self) -> (Vector3<f64>, f64) {
         match &self.vehicle {
             Some(v) => (v.position_ned_m(), v.yaw_rad()),
@@ -379,10 +493,19 @@ impl Engine {
             st.next_heartbeat_us = t + HEARTBEAT_US;
             self.heartbeats(port);
         }
+        // HOME_POSITION once, on every link, when home is set (`AP_AHRS::set_home`).
+        if !self.home_announced && self.vehicle.as_ref().is_some_and(|v| v.home_set(t)) {
+            self.home_announced = true;
+            for port in [Port::Autopilot, Port::Gcs] {
+                if let Some(msg) = self.message(self.ap_comp, ID_HOME_POSITION) {
+                    self.push(port, self.ap_comp, msg);
+                }
+            }
+        }
         // Streams.
         let dt_us = self.dt_us;
         for port in [Port::Autopilot, Port::Gcs] {
-            let due: Vec<u32> = self.ports[port as usize]
+            let due: Vec<StreamKey> = self.ports[port as usize]
                 .streams
                 .iter_mut()
                 .filter(|(_, s)| t >= s.next_us)
@@ -397,23 +520,29 @@ impl Engine {
                     *id
                 })
                 .collect();
-            for id in due {
-                if let Some((comp, msg)) = self.message(id) {
+            for (comp, id) in due {
+                if let Some(msg) = self.message(comp, id) {
                     self.push(port, comp, msg);
                 }
             }
         }
-        // Camera frames (and RSSI every T_RF of them), once the world has started.
-        if self.next_frame_us.is_none() {
+        // Camera frames (and RSSI every T_RF of them), once the world has started: at the
+        // search altitude (or at once without one), beside a real autopilot once its position
+        // is known.
+        if self.next_frame_us.is_none() && self.pose_known() {
             let (c, _) = self.vehicle_pose();
             if self
                 .start_altitude_m
-                .is_some_and(|a| -c.z >= a - START_ALTITUDE_TOLERANCE_M)
+                .is_none_or(|a| -c.z >= a - START_ALTITUDE_TOLERANCE_M)
             {
                 info!(
                     sim_time_s = t as f64 * 1e-6,
-                    "world started at the search altitude"
+                    altitude_m = -c.z,
+                    "world started"
                 );
+                if self.vehicle.is_none() {
+                    self.place_world(c.xy());
+                }
                 self.next_frame_us = Some(t);
             }
         }
@@ -451,35 +580,26 @@ impl Engine {
         }
     }
 
+    /// The HEARTBEATs of one link, the autopilot's last: pymavlink's `set_mode` picks its mode
+    /// table from the autopilot field of the last HEARTBEAT of the system (`mavutil.py`
+    /// `field('HEARTBEAT', 'autopilot')`), so the gimbal's, the radio's and the camera's
+    /// (autopilot INVALID, as MAVSDK and pymavlink's `probably_vehicle_heartbeat` need them),
+    /// and the companion's forwarded ones, go first.
     fn heartbeats(&mut self, port: Port) {
         use apm::{MavAutopilot as A, MavState as S, MavType as T};
-        let gimbal_hb = m::heartbeat(
-            T::MAV_TYPE_GIMBAL,
-            A::MAV_AUTOPILOT_INVALID,
-            0,
-            false,
-            S::MAV_STATE_ACTIVE,
-        );
+        let t = self.t_us;
+        for (header, msg) in std::mem::take(&mut self.ports[port as usize].forwarded_heartbeats) {
+            self.forwarded += 1;
+            self.push_from(port, header, msg);
+        }
         if matches!(port, Port::Autopilot | Port::Gcs) {
-            if let Some(v) = &self.vehicle {
-                let autopilot = match v.firmware() {
-                    Firmware::ArduPilot => A::MAV_AUTOPILOT_ARDUPILOTMEGA,
-                    Firmware::Px4 => A::MAV_AUTOPILOT_PX4,
-                };
-                let state = if v.armed() {
-                    S::MAV_STATE_ACTIVE
-                } else {
-                    S::MAV_STATE_STANDBY
-                };
-                let hb = m::heartbeat(
-                    T::MAV_TYPE_QUADROTOR,
-                    autopilot,
-                    v.custom_mode(),
-                    v.armed(),
-                    state,
-                );
-                self.push(port, self.ap_comp, hb);
-            }
+            let gimbal_hb = m::heartbeat(
+                T::MAV_TYPE_GIMBAL,
+                A::MAV_AUTOPILOT_INVALID,
+                0,
+                false,
+                S::MAV_STATE_ACTIVE,
+            );
             self.push(port, self.gimbal_comp, gimbal_hb);
         }
         // The sensors' own link, and the GCS (as a router would forward them).
@@ -501,6 +621,22 @@ impl Engine {
             self.push(port, self.radio_comp, radio);
             self.push(port, self.camera_comp, camera);
         }
+        if matches!(port, Port::Autopilot | Port::Gcs) {
+            if let Some(v) = &self.vehicle {
+                let autopilot = match v.firmware() {
+                    Firmware::ArduPilot => A::MAV_AUTOPILOT_ARDUPILOTMEGA,
+                    Firmware::Px4 => A::MAV_AUTOPILOT_PX4,
+                };
+                let hb = m::heartbeat(
+                    T::MAV_TYPE_QUADROTOR,
+                    autopilot,
+                    v.custom_mode(),
+                    v.armed(),
+                    v.system_status(t),
+                );
+                self.push(port, self.ap_comp, hb);
+            }
+        }
     }
 
     fn manager_device_id(&self) -> u8 {
@@ -510,76 +646,113 @@ impl Engine {
         }
     }
 
-    /// The message `id` as its sender would send it now: (component, message).
-    fn message(&self, id: u32) -> Option<(u8, Msg)> {
+    /// Battery: (remaining percent, volts, amperes).
+    fn battery_state(&self, v: &Vehicle) -> (f64, f64, f64) {
+        let pct = v.battery_pct();
+        let volts =
+            self.battery_empty_v + (self.battery_full_v - self.battery_empty_v) * pct / 100.0;
+        let amps = if v.armed() {
+            self.battery_current_a
+        } else {
+            0.2
+        };
+        (pct, volts, amps)
+    }
+
+    /// The message `id` as component `comp` would send it now.
+    fn message(&self, comp: u8, id: u32) -> Option<Msg> {
         let ms = self.time_boot_ms();
+        let t = self.t_us;
         let (_, vehicle_yaw) = self.vehicle_pose();
         let g = &self.gimbal;
-        match id {
-            ID_GIMBAL_DEVICE_ATTITUDE_STATUS => {
-                // Earth frame beside our own autopilot; beside a real one, as ArduPilot expects
-                // from a Gimbal v2 device: yaw relative to the vehicle.
-                let earth = self.vehicle.is_some();
-                let q = if earth {
-                    g.q_earth(vehicle_yaw)
-                } else {
-                    g.q_vehicle()
-                };
-                let msg = m::gimbal_device_attitude_status(
-                    ms,
-                    &q,
-                    earth,
-                    g.yaw_locked(),
-                    g.rates_rps(),
-                    vehicle_yaw,
-                );
-                Some((self.gimbal_comp, msg))
-            }
-            ID_GIMBAL_DEVICE_INFORMATION => Some((
-                self.gimbal_comp,
-                m::gimbal_device_information(ms, g.limits()),
-            )),
-            _ => {
-                let v = self.vehicle.as_ref()?;
-                let msg = match id {
-                    ID_HEARTBEAT => return None,
-                    ID_LOCAL_POSITION_NED => {
-                        m::local_position(ms, v.position_ned_m(), v.velocity_ned_mps())
-                    }
-                    ID_ATTITUDE => m::attitude(ms, v.attitude_rpy_rad(), v.yaw_rate_rps()),
-                    ID_GLOBAL_POSITION_INT => m::global_position(
+        if comp == self.gimbal_comp {
+            return match id {
+                ID_GIMBAL_DEVICE_ATTITUDE_STATUS => {
+                    // Earth frame beside our own autopilot; beside a real one, as ArduPilot
+                    // expects from a Gimbal v2 device: yaw relative to the vehicle.
+                    let earth = self.vehicle.is_some();
+                    let q = if earth {
+                        g.q_earth(vehicle_yaw)
+                    } else {
+                        g.q_vehicle()
+                    };
+                    Some(m::gimbal_device_attitude_status(
                         ms,
-                        self.home,
-                        v.position_ned_m(),
-                        v.velocity_ned_mps(),
-                        v.yaw_rad(),
-                    ),
-                    ID_BATTERY_STATUS => {
-                        let pct = v.battery_pct();
-                        let volts = self.battery_empty_v
-                            + (self.battery_full_v - self.battery_empty_v) * pct / 100.0;
-                        let amps = if v.armed() {
-                            self.battery_current_a
-                        } else {
-                            0.2
-                        };
-                        m::battery(pct, volts, amps, self.consumed_mah)
-                    }
-                    ID_GIMBAL_MANAGER_INFORMATION => {
-                        m::gimbal_manager_information(ms, g.limits(), self.manager_device_id())
-                    }
-                    ID_GIMBAL_MANAGER_STATUS => m::gimbal_manager_status(
-                        ms,
+                        &q,
+                        earth,
                         g.yaw_locked(),
-                        self.manager_device_id(),
-                        self.primary,
-                        self.secondary,
-                    ),
-                    _ => return None,
-                };
-                Some((self.ap_comp, msg))
-            }
+                        g.rates_rps(),
+                        vehicle_yaw,
+                        0,
+                    ))
+                }
+                ID_GIMBAL_DEVICE_INFORMATION => Some(m::gimbal_device_information(ms, g.limits())),
+                _ => None,
+            };
         }
+        if comp != self.ap_comp {
+            return None;
+        }
+        let v = self.vehicle.as_ref()?;
+        let ardupilot = v.firmware() == Firmware::ArduPilot;
+        Some(match id {
+            ID_HEARTBEAT => return None,
+            ID_LOCAL_POSITION_NED => {
+                m::local_position(ms, v.position_ned_m(), v.velocity_ned_mps())
+            }
+            ID_ATTITUDE => m::attitude(ms, v.attitude_rpy_rad(), v.yaw_rate_rps()),
+            ID_GLOBAL_POSITION_INT => m::global_position(
+                ms,
+                self.home,
+                v.position_ned_m(),
+                v.velocity_ned_mps(),
+                v.yaw_rad(),
+            ),
+            ID_BATTERY_STATUS => {
+                let (pct, volts, amps) = self.battery_state(v);
+                m::battery(pct, volts, amps, self.consumed_mah)
+            }
+            ID_SYS_STATUS => {
+                let (pct, volts, amps) = self.battery_state(v);
+                m::sys_status(v.gps_fix(t), v.armed() || v.ready(t), volts, amps, pct)
+            }
+            ID_GPS_RAW_INT => m::gps_raw_int(
+                t,
+                self.home,
+                v.position_ned_m(),
+                v.velocity_ned_mps(),
+                v.gps_fix(t),
+            ),
+            ID_EKF_STATUS_REPORT if ardupilot => m::ekf_status_report(v.ready(t)),
+            ID_EXTENDED_SYS_STATE => m::extended_sys_state(v.vtol_state(), v.landed_state()),
+            ID_HOME_POSITION if v.home_set(t) => {
+                let start = self.start_ne_m;
+                m::home_position(t, self.home, Vector3::new(start.x, start.y, 0.0))
+            }
+            ID_AUTOPILOT_VERSION => m::autopilot_version(self.version.as_ref()?),
+            ID_GIMBAL_MANAGER_INFORMATION => {
+                m::gimbal_manager_information(ms, g.limits(), self.manager_device_id())
+            }
+            ID_GIMBAL_MANAGER_STATUS => m::gimbal_manager_status(
+                ms,
+                g.yaw_locked(),
+                self.manager_device_id(),
+                self.primary,
+                self.secondary,
+            ),
+            // ArduPilot re-broadcasts its mount's attitude as its own, instance 1, yaw in the
+            // vehicle frame, delta_yaw unknown.
+            ID_GIMBAL_DEVICE_ATTITUDE_STATUS if ardupilot => m::gimbal_device_attitude_status(
+                ms,
+                &g.q_vehicle(),
+                false,
+                g.yaw_locked(),
+                g.rates_rps(),
+                f64::NAN,
+                1,
+            ),
+            _ => return None,
+        })
     }
 
     fn frame(&mut self, at_us: u64) {
@@ -626,9 +799,59 @@ impl Engine {
             Received::Dropped(reason) => self.count_drop(reason.name(), "bytes", port),
             Received::Frame(f) => {
                 self.frames_in += 1;
-                self.on_frame(port, &f.header, &f.msg);
+                if self.route(port, &f.header, &f.msg) {
+                    self.on_frame(port, &f.header, &f.msg);
+                }
             }
         }
+    }
+
+    /// ArduPilot's routing between the companion (autopilot) link and the GCS link
+    /// ([`super::routing`]): learn the sender's route, forward what is for the other side.
+    /// Returns whether the SITL's own components should handle the frame.
+    fn route(&mut self, port: Port, header: &MavHeader, msg: &Msg) -> bool {
+        let other = match port {
+            Port::Autopilot => Port::Gcs,
+            Port::Gcs => Port::Autopilot,
+            Port::Sensors => return true,
+        };
+        let Some(sender) = src_of(header) else {
+            return true;
+        };
+        if self.vehicle.is_none() || self.ours(sender) || sender.system == 0 {
+            return true;
+        }
+        self.ports[port as usize].routes.insert(sender);
+        if routing::never_forwarded(msg) || !self.ports[other as usize].present {
+            return true;
+        }
+        if let Msg::Std(apm::MavMessage::HEARTBEAT(_)) = msg {
+            let out = &mut self.ports[other as usize];
+            if !out.routes.contains(&sender) {
+                let from = |h: &MavHeader| (h.system_id, h.component_id);
+                out.forwarded_heartbeats
+                    .retain(|(h, _)| from(h) != from(header));
+                out.forwarded_heartbeats.push((*header, msg.clone()));
+            }
+            return true;
+        }
+        let own = [
+            self.ap_comp,
+            self.gimbal_comp,
+            self.radio_comp,
+            self.camera_comp,
+        ];
+        let d = routing::decide(
+            self.sys,
+            &own,
+            routing::targets(msg),
+            &self.ports[other as usize].routes,
+        );
+        if d.forward {
+            self.forwarded += 1;
+            self.push_from(other, *header, msg.clone());
+        }
+        d.local
     }
 
     fn ours(&self, s: Source) -> bool {
@@ -696,6 +919,28 @@ impl Engine {
             }
             #[allow(deprecated)] // pymavlink's set_mode() for ArduPilot still sends SET_MODE
             M::SET_MODE(d) => self.set_mode_message(port, d),
+            M::PARAM_REQUEST_LIST(d) if self.for_autopilot(d.target_system, d.target_component) => {
+                self.param_list(port);
+            }
+            M::PARAM_REQUEST_READ(d) if self.for_autopilot(d.target_system, d.target_component) => {
+                let name = d.param_id.to_str().unwrap_or("");
+                self.param_read(port, d.param_index, name);
+            }
+            M::PARAM_SET(d) if self.for_autopilot(d.target_system, d.target_component) => {
+                let name = d.param_id.to_str().unwrap_or("");
+                self.param_set(port, name, d.param_value);
+            }
+            M::MISSION_REQUEST_LIST(d)
+                if self.for_autopilot(d.target_system, d.target_component) =>
+            {
+                // No missions: an empty list, so a ground station's download ends at once.
+                self.push(port, self.ap_comp, m::mission_count(sender, d.mission_type));
+            }
+            M::FILE_TRANSFER_PROTOCOL(d)
+                if self.for_autopilot(d.target_system, d.target_component) =>
+            {
+                self.push(port, self.ap_comp, m::ftp_nak(sender, &d.payload));
+            }
             M::SET_POSITION_TARGET_LOCAL_NED(d) => self.setpoint(port, d),
             M::GIMBAL_MANAGER_SET_ATTITUDE(d) => self.manager_set_attitude(port, sender, d),
             M::GIMBAL_DEVICE_SET_ATTITUDE(d) => {
@@ -755,6 +1000,103 @@ impl Engine {
         self.emit_texts();
     }
 
+    /// A message for our own autopilot (broadcast component included).
+    fn for_autopilot(&self, target_system: u8, target_component: u8) -> bool {
+        self.vehicle.is_some() && self.addressed(target_system, target_component, self.ap_comp)
+    }
+
+    /// PARAM_VALUE of parameter `index` with PARAM_VALUE.param_index `reply_index`.
+    fn param_value(&self, index: usize, reply_index: u16) -> Option<Msg> {
+        let t = self.params.as_ref()?;
+        let p = t.get(index)?;
+        Some(m::param_value(
+            p.name,
+            t.wire_value(index)?,
+            p.kind.mav_type(),
+            t.len(),
+            reply_index,
+        ))
+    }
+
+    /// PARAM_REQUEST_LIST: every parameter with its index and the count, on this link.
+    fn param_list(&mut self, port: Port) {
+        let n = self.params.as_ref().map_or(0, ParamTable::len);
+        debug!(?port, count = n, "PARAM_REQUEST_LIST");
+        for i in 0..n {
+            if let Some(msg) = self.param_value(i, i as u16) {
+                self.push(port, self.ap_comp, msg);
+            }
+        }
+    }
+
+    /// PARAM_REQUEST_READ by index (>= 0) or name, answered on this link. ArduPilot echoes the
+    /// requested index (-1 for a read by name, `GCS_MAVLINK::param_io_timer`); PX4 gives the
+    /// parameter's own. Unknown names get no answer, as from both firmwares.
+    fn param_read(&mut self, port: Port, index: i16, name: &str) {
+        let Some(t) = &self.params else {
+            return;
+        };
+        let found = match usize::try_from(index) {
+            Ok(i) => (i < t.len()).then_some(i),
+            Err(_) => t.find(name),
+        };
+        let Some(i) = found else {
+            self.count_drop(
+                DROP_UNSUPPORTED,
+                "PARAM_REQUEST_READ of an unknown parameter",
+                port,
+            );
+            return;
+        };
+        let reply_index = match self.vehicle.as_ref().map(Vehicle::firmware) {
+            Some(Firmware::ArduPilot) => index as u16,
+            _ => i as u16,
+        };
+        debug!(?port, name = t.get(i).map(|p| p.name), "PARAM_REQUEST_READ");
+        if let Some(msg) = self.param_value(i, reply_index) {
+            self.push(port, self.ap_comp, msg);
+        }
+    }
+
+    /// PARAM_SET: store the value (driving the vehicle where it maps onto the simulation) and
+    /// send the PARAM_VALUE to every link (`GCS::send_parameter_value`). A value the vehicle
+    /// cannot take (NaN, a speed <= 0) is refused and the old value echoed.
+    fn param_set(&mut self, port: Port, name: &str, wire: f32) {
+        let (Some(t), Some(v)) = (&mut self.params, &mut self.vehicle) else {
+            return;
+        };
+        let Some(i) = t.find(name) else {
+            self.count_drop(DROP_UNSUPPORTED, "PARAM_SET of an unknown parameter", port);
+            return;
+        };
+        let p = t.get(i).expect("found").clone();
+        let accepted = match t.decode(i, wire) {
+            None => false,
+            Some(value) => match p.setting {
+                Some((setting, scale)) => {
+                    v.set_param(setting, value * scale) && t.set(i, value).is_some()
+                }
+                None => t.set(i, value).is_some(),
+            },
+        };
+        let now = t.get(i).map(|q| q.value);
+        let reply_index = match v.firmware() {
+            Firmware::ArduPilot => u16::MAX,
+            Firmware::Px4 => i as u16,
+        };
+        if accepted {
+            info!(name = p.name, value = now, "parameter set");
+        } else {
+            warn!(name = p.name, wire, "parameter value refused");
+            self.count_drop(DropReason::OutOfRange.name(), "PARAM_SET", port);
+        }
+        for out in [Port::Autopilot, Port::Gcs] {
+            if let Some(msg) = self.param_value(i, reply_index) {
+                self.push(out, self.ap_comp, msg);
+            }
+        }
+    }
+
     fn addressed(&self, target_system: u8, target_component: u8, component: u8) -> bool {
         (target_system == 0 || target_system == self.sys)
             && (target_component == 0 || target_component == component)
@@ -811,21 +1153,30 @@ impl Engine {
                 } else {
                     u32::MAX
                 };
-                let allowed = match handler {
-                    Handler::GimbalDevice => matches!(
-                        id,
-                        ID_GIMBAL_DEVICE_INFORMATION | ID_GIMBAL_DEVICE_ATTITUDE_STATUS
-                    ),
-                    Handler::Autopilot => true,
-                };
-                match self.message(id).filter(|_| allowed) {
-                    Some((comp, msg)) => {
+                let comp = self.stream_component(handler, id);
+                match self.message(comp, id) {
+                    Some(msg) => {
                         self.ack(port, from, cmd, R::MAV_RESULT_ACCEPTED, sender);
                         self.push(port, comp, msg);
                         return;
                     }
-                    None => R::MAV_RESULT_UNSUPPORTED,
+                    // Known, not available yet (HOME_POSITION before home is set): ArduPilot
+                    // accepts and sends nothing.
+                    None if handler == Handler::Autopilot && id == ID_HOME_POSITION => {
+                        R::MAV_RESULT_ACCEPTED
+                    }
+                    // An id the component does not send: both firmwares say FAILED
+                    // (`handle_command_request_message`, PX4 `mavlink_receiver`).
+                    None => R::MAV_RESULT_FAILED,
                 }
+            }
+            #[allow(deprecated)] // MAVSDK still asks for the capabilities this way.
+            (Handler::Autopilot, C::MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES) => {
+                self.ack(port, from, cmd, R::MAV_RESULT_ACCEPTED, sender);
+                if let Some(msg) = self.message(self.ap_comp, ID_AUTOPILOT_VERSION) {
+                    self.push(port, self.ap_comp, msg);
+                }
+                return;
             }
             (Handler::Autopilot, C::MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE) => {
                 if !(finite(0) && finite(1) && finite(2) && finite(3)) {
@@ -840,8 +1191,8 @@ impl Engine {
                     self.secondary = configure(self.secondary, p[2], p[3], sender);
                     info!(primary = ?self.primary, secondary = ?self.secondary, "gimbal manager control");
                     self.ack(port, from, cmd, R::MAV_RESULT_ACCEPTED, sender);
-                    if let Some((comp, msg)) = self.message(ID_GIMBAL_MANAGER_STATUS) {
-                        self.push(port, comp, msg);
+                    if let Some(msg) = self.message(self.ap_comp, ID_GIMBAL_MANAGER_STATUS) {
+                        self.push(port, self.ap_comp, msg);
                     }
                     return;
                 }
@@ -918,6 +1269,26 @@ impl Engine {
         }
     }
 
+    /// The component whose stream (or message) `id` is when asked of `handler`: the device's
+    /// own attitude status, unless ArduPilot's autopilot is asked (its copy, from 1/1); PX4
+    /// forwards its device's.
+    fn stream_component(&self, handler: Handler, id: u32) -> u8 {
+        match handler {
+            Handler::GimbalDevice => self.gimbal_comp,
+            Handler::Autopilot => {
+                let px4 = self
+                    .vehicle
+                    .as_ref()
+                    .is_some_and(|v| v.firmware() == Firmware::Px4);
+                if id == ID_GIMBAL_DEVICE_ATTITUDE_STATUS && px4 {
+                    self.gimbal_comp
+                } else {
+                    self.ap_comp
+                }
+            }
+        }
+    }
+
     fn set_interval(
         &mut self,
         port: Port,
@@ -926,23 +1297,28 @@ impl Engine {
         interval: f32,
     ) -> apm::MavResult {
         use apm::MavResult as R;
-        let id = id.round() as i64;
+        let Ok(id) = u32::try_from(id.round() as i64) else {
+            return R::MAV_RESULT_FAILED;
+        };
+        let comp = self.stream_component(handler, id);
         let default_us = match handler {
-            Handler::GimbalDevice => (id == i64::from(ID_GIMBAL_DEVICE_ATTITUDE_STATUS))
-                .then_some(GIMBAL_STATUS_DEFAULT_US),
+            Handler::GimbalDevice => {
+                (id == ID_GIMBAL_DEVICE_ATTITUDE_STATUS).then_some(GIMBAL_STATUS_DEFAULT_US)
+            }
             Handler::Autopilot => AUTOPILOT_STREAMS
                 .iter()
-                .find(|(s, _)| i64::from(*s) == id)
-                .map(|(_, iv)| *iv),
+                .find(|(s, _)| *s == id)
+                .map(|(_, iv)| *iv)
+                .filter(|_| self.message(comp, id).is_some() || id == ID_HOME_POSITION),
         };
         let Some(default_us) = default_us else {
-            return R::MAV_RESULT_UNSUPPORTED;
+            // Not a stream of this component: FAILED, as both firmwares answer.
+            return R::MAV_RESULT_FAILED;
         };
-        let id = id as u32;
         let t = self.t_us;
         let streams = &mut self.ports[port as usize].streams;
         if interval < -0.5 {
-            streams.remove(&id);
+            streams.remove(&(comp, id));
         } else {
             let interval_us = if interval < 0.5 {
                 default_us
@@ -950,7 +1326,7 @@ impl Engine {
                 (interval.round() as u64).max(1)
             };
             streams.insert(
-                id,
+                (comp, id),
                 Stream {
                     interval_us,
                     next_us: t,
@@ -1086,6 +1462,8 @@ impl Engine {
             }
         });
         EngineResult {
+            forwarded: self.forwarded,
+            world_offset_ne_m: self.world_offset_ne_m.map(|o| [o.x, o.y]),
             rows: self.rows,
             drops: self.drops,
             first_detection: self.first_detection,
@@ -1099,6 +1477,10 @@ impl Engine {
 
 /// What [`Engine::finish`] returns.
 pub struct EngineResult {
+    /// Frames forwarded between the autopilot and GCS links.
+    pub forwarded: u64,
+    /// External autopilot: how far the world was moved (north, east metres).
+    pub world_offset_ne_m: Option<[f64; 2]>,
     /// Truth rows.
     pub rows: Vec<TruthRow>,
     /// Drops per reason.
@@ -1129,5 +1511,522 @@ fn configure(cur: Option<Source>, sysid: f32, compid: f32, sender: Source) -> Op
             component: compid.round().clamp(0.0, 255.0) as u8,
         }),
         _ => cur,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use radiovis::mavlink::encode::command_long;
+    use radiovis::mavlink::link::{deframe, to_frame};
+
+    const GCS: Source = Source {
+        system: 255,
+        component: 190,
+    };
+    const COMPANION: Source = Source {
+        system: 1,
+        component: 191,
+    };
+    const AP: Source = Source {
+        system: 1,
+        component: 1,
+    };
+
+    fn engine(autopilot: SitlAutopilot) -> Engine {
+        let mut cfg = SitlConfig {
+            autopilot,
+            ..SitlConfig::default()
+        };
+        cfg.world.start_altitude_m = None;
+        Engine::new(&cfg, [true, true, true], None)
+    }
+
+    /// `msg` as it arrives from `from` (through the real framing).
+    fn rx(from: Source, msg: &Msg) -> Received {
+        let header = MavHeader {
+            system_id: u32::from(from.system),
+            component_id: from.component,
+            sequence: 0,
+        };
+        deframe(&to_frame(header, msg, None), None).remove(0)
+    }
+
+    fn take(e: &mut Engine, port: Port) -> Vec<(u8, Msg)> {
+        let (ours, rest): (Vec<Out>, Vec<Out>) = e.outbox.drain(..).partition(|o| o.port == port);
+        e.outbox = rest;
+        ours.into_iter()
+            .map(|o| (o.header.component_id, o.msg))
+            .collect()
+    }
+
+    fn heartbeat_of(kind: apm::MavType) -> Msg {
+        m::heartbeat(
+            kind,
+            apm::MavAutopilot::MAV_AUTOPILOT_INVALID,
+            0,
+            false,
+            apm::MavState::MAV_STATE_ACTIVE,
+        )
+    }
+
+    fn param_request_read(name: &str, index: i16) -> Msg {
+        Msg::Std(apm::MavMessage::PARAM_REQUEST_READ(
+            apm::PARAM_REQUEST_READ_DATA {
+                param_index: index,
+                target_system: 1,
+                target_component: 1,
+                param_id: name.into(),
+            },
+        ))
+    }
+
+    fn param_values(out: &[(u8, Msg)]) -> Vec<apm::PARAM_VALUE_DATA> {
+        out.iter()
+            .filter_map(|(_, m)| match m {
+                Msg::Std(apm::MavMessage::PARAM_VALUE(d)) => Some(d.clone()),
+                _ => None,
+            })
+            .collect()
+    }
+
+    #[test]
+    fn frames_are_routed_between_the_companion_and_the_gcs_like_ardupilot() {
+        let mut e = engine(SitlAutopilot::Ardupilot);
+        e.advance(0);
+        e.outbox.clear();
+        // Both sides introduce themselves.
+        e.on_received(
+            Port::Gcs,
+            rx(GCS, &heartbeat_of(apm::MavType::MAV_TYPE_GCS)),
+        );
+        e.on_received(
+            Port::Autopilot,
+            rx(
+                COMPANION,
+                &heartbeat_of(apm::MavType::MAV_TYPE_ONBOARD_CONTROLLER),
+            ),
+        );
+        // The service's STATUSTEXT reaches the GCS; its RADIOVIS_ESTIMATE does not.
+        e.on_received(
+            Port::Autopilot,
+            rx(COMPANION, &m::status_text(6, "radiovis: hi")),
+        );
+        e.on_received(
+            Port::Autopilot,
+            rx(COMPANION, &m::detection(5, 1, None, 0.0, 0)),
+        );
+        let to_gcs = take(&mut e, Port::Gcs);
+        assert_eq!(to_gcs.len(), 1, "{to_gcs:?}");
+        assert_eq!(to_gcs[0].0, 191, "forwarded frames keep their sender");
+        assert!(matches!(
+            to_gcs[0].1,
+            Msg::Std(apm::MavMessage::STATUSTEXT(_))
+        ));
+        // A GCS command for the companion goes to it; the SITL neither acks nor drops it.
+        let cmd = command_long(COMPANION, apm::MavCmd::MAV_CMD_DO_SET_MODE, [0.0; 7]);
+        e.on_received(Port::Gcs, rx(GCS, &cmd));
+        let to_companion = take(&mut e, Port::Autopilot);
+        assert_eq!(to_companion.len(), 1);
+        assert_eq!(to_companion[0], (190, cmd), "from the GCS");
+        assert!(
+            take(&mut e, Port::Gcs).is_empty(),
+            "no COMMAND_ACK from the SITL"
+        );
+        // The companion's ack to the GCS goes back.
+        let ack = m::command_ack(
+            apm::MavCmd::MAV_CMD_DO_SET_MODE,
+            apm::MavResult::MAV_RESULT_ACCEPTED,
+            GCS,
+        );
+        e.on_received(Port::Autopilot, rx(COMPANION, &ack));
+        assert_eq!(take(&mut e, Port::Gcs), vec![(191, ack)]);
+        // A command for our autopilot stays here.
+        let arm = command_long(AP, apm::MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, [0.0; 7]);
+        e.on_received(Port::Gcs, rx(GCS, &arm));
+        assert!(take(&mut e, Port::Autopilot).is_empty());
+        assert_eq!(e.forwarded, 3);
+        assert_eq!(e.drops.get(DROP_NOT_FOR_US), 0, "{}", e.drops);
+        // Heartbeats cross too, just before the autopilot's own, which comes last.
+        e.advance(1_000_000);
+        let burst: Vec<u8> = take(&mut e, Port::Gcs)
+            .into_iter()
+            .filter(|(_, m)| matches!(m, Msg::Std(apm::MavMessage::HEARTBEAT(_))))
+            .map(|(c, _)| c)
+            .collect();
+        assert_eq!(
+            burst,
+            vec![191, 154, 25, 100, 1],
+            "the autopilot's HEARTBEAT is last"
+        );
+        let burst: Vec<u8> = take(&mut e, Port::Autopilot)
+            .into_iter()
+            .filter(|(_, m)| matches!(m, Msg::Std(apm::MavMessage::HEARTBEAT(_))))
+            .map(|(c, _)| c)
+            .collect();
+        assert_eq!(
+            burst,
+            vec![190, 154, 1],
+            "the GCS's HEARTBEAT reaches the companion"
+        );
+        assert_eq!(e.forwarded, 5);
+    }
+
+    #[test]
+    fn ardupilot_parameters_over_the_parameter_protocol() {
+        let mut e = engine(SitlAutopilot::Ardupilot);
+        e.advance(0);
+        e.outbox.clear();
+        let list = Msg::Std(apm::MavMessage::PARAM_REQUEST_LIST(
+            apm::PARAM_REQUEST_LIST_DATA {
+                target_system: 1,
+                target_component: 1,
+            },
+        ));
+        e.on_received(Port::Gcs, rx(GCS, &list));
+        let all = param_values(&take(&mut e, Port::Gcs));
+        let n = e.params.as_ref().unwrap().len();
+        assert!(n >= 20 && all.len() == n);
+        for (i, p) in all.iter().enumerate() {
+            assert_eq!(
+                (usize::from(p.param_index), usize::from(p.param_count)),
+                (i, n)
+            );
+        }
+        assert!(
+            take(&mut e, Port::Autopilot).is_empty(),
+            "only on the asking link"
+        );
+        // The service reads WPNAV_SPEED by name on its link: cm/s, a C-cast float.
+        e.on_received(
+            Port::Autopilot,
+            rx(COMPANION, &param_request_read("WPNAV_SPEED", -1)),
+        );
+        let got = param_values(&take(&mut e, Port::Autopilot));
+        assert_eq!(got.len(), 1);
+        assert_eq!(got[0].param_id.to_str().unwrap(), "WPNAV_SPEED");
+        assert_eq!(got[0].param_value, 1000.0);
+        assert_eq!(got[0].param_type, apm::MavParamType::MAV_PARAM_TYPE_REAL32);
+        assert_eq!(got[0].param_index, u16::MAX, "ArduPilot echoes index -1");
+        assert!(take(&mut e, Port::Gcs).is_empty());
+        // By index.
+        e.on_received(Port::Gcs, rx(GCS, &param_request_read("", 0)));
+        let got = param_values(&take(&mut e, Port::Gcs));
+        assert_eq!(got[0].param_id.to_str().unwrap(), "ANGLE_MAX");
+        assert_eq!(got[0].param_type, apm::MavParamType::MAV_PARAM_TYPE_INT16);
+        // PARAM_SET WPNAV_SPEED 2000: the speed limit becomes 20 m/s; echoed on every link.
+        let set = Msg::Std(apm::MavMessage::PARAM_SET(apm::PARAM_SET_DATA {
+            param_value: 2000.0,
+            target_system: 1,
+            target_component: 1,
+            param_id: "WPNAV_SPEED".into(),
+            param_type: apm::MavParamType::MAV_PARAM_TYPE_REAL32,
+        }));
+        e.on_received(Port::Gcs, rx(GCS, &set));
+        assert_eq!(e.vehicle.as_ref().unwrap().params().max_speed_mps, 20.0);
+        for port in [Port::Gcs, Port::Autopilot] {
+            let echo = param_values(&take(&mut e, port));
+            assert_eq!(echo.len(), 1, "{port:?}");
+            assert_eq!(echo[0].param_value, 2000.0);
+        }
+        // An unknown name: no answer.
+        e.on_received(Port::Gcs, rx(GCS, &param_request_read("NO_SUCH", -1)));
+        assert!(param_values(&take(&mut e, Port::Gcs)).is_empty());
+    }
+
+    #[test]
+    fn px4_parameters_are_bytewise() {
+        let mut e = engine(SitlAutopilot::Px4);
+        e.advance(0);
+        e.outbox.clear();
+        e.on_received(
+            Port::Autopilot,
+            rx(COMPANION, &param_request_read("MPC_XY_VEL_MAX", -1)),
+        );
+        let got = param_values(&take(&mut e, Port::Autopilot));
+        assert_eq!(got[0].param_value, 10.0);
+        let index = usize::from(got[0].param_index);
+        assert_eq!(
+            e.params.as_ref().unwrap().find("MPC_XY_VEL_MAX"),
+            Some(index)
+        );
+        let set = Msg::Std(apm::MavMessage::PARAM_SET(apm::PARAM_SET_DATA {
+            param_value: f32::from_bits(2),
+            target_system: 1,
+            target_component: 1,
+            param_id: "NAV_DLL_ACT".into(),
+            param_type: apm::MavParamType::MAV_PARAM_TYPE_INT32,
+        }));
+        e.on_received(Port::Gcs, rx(GCS, &set));
+        let echo = param_values(&take(&mut e, Port::Gcs));
+        assert_eq!(echo[0].param_value.to_bits(), 2);
+        assert_eq!(echo[0].param_type, apm::MavParamType::MAV_PARAM_TYPE_INT32);
+        assert_eq!(
+            e.vehicle.as_ref().unwrap().params().link_loss_action,
+            super::super::config::LinkLossAction::Rtl
+        );
+    }
+
+    fn find<'a, T>(out: &'a [(u8, Msg)], f: impl Fn(&'a Msg) -> Option<T>) -> Vec<(u8, T)> {
+        out.iter()
+            .filter_map(|(c, m)| f(m).map(|x| (*c, x)))
+            .collect()
+    }
+
+    #[test]
+    fn readiness_on_the_wire_follows_the_ekf() {
+        use apm::MavMessage as M;
+        let mut e = engine(SitlAutopilot::Ardupilot);
+        e.advance(0);
+        e.advance(10_000_000);
+        let out = take(&mut e, Port::Autopilot);
+        let sys = find(&out, |m| match m {
+            Msg::Std(M::SYS_STATUS(d)) => Some(d.clone()),
+            _ => None,
+        });
+        assert!((10..=12).contains(&sys.len()), "1 Hz: {}", sys.len());
+        let prearm = apm::MavSysStatusSensor::MAV_SYS_STATUS_PREARM_CHECK;
+        let gps = apm::MavSysStatusSensor::MAV_SYS_STATUS_SENSOR_GPS;
+        let last = &sys.last().unwrap().1;
+        assert!(last.onboard_control_sensors_present.contains(prearm | gps));
+        assert!(
+            !last.onboard_control_sensors_health.contains(prearm),
+            "EKF not ready"
+        );
+        assert!(
+            last.onboard_control_sensors_health.contains(gps),
+            "GPS fix from 5 s"
+        );
+        assert!(!sys[0].1.onboard_control_sensors_health.contains(gps));
+        let ekf = find(&out, |m| match m {
+            Msg::Std(M::EKF_STATUS_REPORT(d)) => Some(d.flags),
+            _ => None,
+        });
+        let abs =
+            apm::EkfStatusFlags::EKF_POS_HORIZ_ABS | apm::EkfStatusFlags::EKF_PRED_POS_HORIZ_ABS;
+        assert!(ekf.iter().all(|(_, f)| !f.intersects(abs)));
+        let home = find(&out, |m| {
+            matches!(m, Msg::Std(M::HOME_POSITION(_))).then_some(())
+        });
+        assert!(home.is_empty(), "no home before the EKF is ready");
+        let landed = find(&out, |m| match m {
+            Msg::Std(M::EXTENDED_SYS_STATE(d)) => Some((d.vtol_state, d.landed_state)),
+            _ => None,
+        });
+        assert_eq!(
+            landed.last().unwrap().1,
+            (
+                apm::MavVtolState::MAV_VTOL_STATE_MC,
+                apm::MavLandedState::MAV_LANDED_STATE_ON_GROUND
+            )
+        );
+        let gps_raw = find(&out, |m| match m {
+            Msg::Std(M::GPS_RAW_INT(d)) => Some((d.fix_type, d.satellites_visible)),
+            _ => None,
+        });
+        assert_eq!(
+            gps_raw.last().unwrap().1,
+            (apm::GpsFixType::GPS_FIX_TYPE_3D_FIX, 10)
+        );
+        // At 40 s: pre-arm healthy, absolute position, home announced once on every link.
+        e.advance(40_020_000);
+        let out = take(&mut e, Port::Autopilot);
+        let homes = find(&out, |m| match m {
+            Msg::Std(M::HOME_POSITION(d)) => Some(d.latitude),
+            _ => None,
+        });
+        assert!(!homes.is_empty());
+        assert_eq!(homes[0].1, (45.4064f64 * 1e7).round() as i32);
+        let sys = find(&out, |m| match m {
+            Msg::Std(M::SYS_STATUS(d)) => Some(d.onboard_control_sensors_health),
+            _ => None,
+        });
+        assert!(sys.last().unwrap().1.contains(prearm));
+        let ekf = find(&out, |m| match m {
+            Msg::Std(M::EKF_STATUS_REPORT(d)) => Some(d.flags),
+            _ => None,
+        });
+        assert_eq!(ekf.last().unwrap().1.bits(), 0x33f);
+        let gcs_homes = find(&take(&mut e, Port::Gcs), |m| {
+            matches!(m, Msg::Std(M::HOME_POSITION(_))).then_some(())
+        });
+        assert!(!gcs_homes.is_empty(), "home announced on the GCS link too");
+    }
+
+    #[test]
+    fn autopilot_version_on_request_message_and_request_autopilot_capabilities() {
+        use apm::MavProtocolCapability as C;
+        for (autopilot, encoding) in [
+            (
+                SitlAutopilot::Ardupilot,
+                C::MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST,
+            ),
+            (
+                SitlAutopilot::Px4,
+                C::MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE,
+            ),
+        ] {
+            let mut e = engine(autopilot);
+            e.advance(0);
+            e.outbox.clear();
+            let request = command_long(
+                AP,
+                apm::MavCmd::MAV_CMD_REQUEST_MESSAGE,
+                [148.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+            );
+            #[allow(deprecated)]
+            let capabilities = command_long(
+                AP,
+                apm::MavCmd::MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
+                [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+            );
+            for cmd in [request, capabilities] {
+                e.on_received(Port::Gcs, rx(GCS, &cmd));
+                let out = take(&mut e, Port::Gcs);
+                let acks = find(&out, |m| match m {
+                    Msg::Std(apm::MavMessage::COMMAND_ACK(d)) => Some(d.result),
+                    _ => None,
+                });
+                assert_eq!(acks, vec![(1, apm::MavResult::MAV_RESULT_ACCEPTED)]);
+                let v = find(&out, |m| match m {
+                    Msg::Std(apm::MavMessage::AUTOPILOT_VERSION(d)) => Some(d.clone()),
+                    _ => None,
+                });
+                assert_eq!(v.len(), 1, "{autopilot:?}");
+                let caps = v[0].1.capabilities;
+                assert!(caps.contains(
+                    C::MAV_PROTOCOL_CAPABILITY_MAVLINK2
+                        | C::MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+                        | C::MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                        | C::MAV_PROTOCOL_CAPABILITY_MISSION_INT
+                        | encoding
+                ));
+                assert!(
+                    !caps.contains(C::MAV_PROTOCOL_CAPABILITY_FTP),
+                    "no FTP served"
+                );
+                assert_ne!(v[0].1.uid, 0);
+                let major = v[0].1.flight_sw_version >> 24;
+                assert_eq!(
+                    major,
+                    if autopilot == SitlAutopilot::Px4 {
+                        1
+                    } else {
+                        4
+                    }
+                );
+            }
+            // Unknown ids: FAILED, as from both firmwares.
+            let bogus = command_long(
+                AP,
+                apm::MavCmd::MAV_CMD_REQUEST_MESSAGE,
+                [264.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+            );
+            e.on_received(Port::Gcs, rx(GCS, &bogus));
+            let acks = find(&take(&mut e, Port::Gcs), |m| match m {
+                Msg::Std(apm::MavMessage::COMMAND_ACK(d)) => Some(d.result),
+                _ => None,
+            });
+            assert_eq!(acks, vec![(1, apm::MavResult::MAV_RESULT_FAILED)]);
+        }
+    }
+
+    /// MAVSDK's `gimbal_device_message_matches` (gimbal_device_matching.cpp, the rule of the
+    /// mavsdk 4.1.0 wheel): a device message with id 0 matches the manager that advertised the
+    /// message's component; with id 1..6 it must come from the manager's component.
+    fn mavsdk_matches(manager: u8, advertised: u8, device_comp: u8, device_id: u8) -> bool {
+        if device_id == 0 {
+            advertised == device_comp
+        } else {
+            manager == device_comp && advertised == device_id
+        }
+    }
+
+    #[test]
+    fn mavsdk_sees_exactly_one_gimbal_in_both_modes() {
+        use apm::MavMessage as M;
+        for autopilot in [SitlAutopilot::Ardupilot, SitlAutopilot::Px4] {
+            let mut e = engine(autopilot);
+            e.advance(0);
+            e.advance(2_000_000);
+            let out = take(&mut e, Port::Gcs);
+            let managers = find(&out, |m| match m {
+                Msg::Std(M::GIMBAL_MANAGER_INFORMATION(d)) => Some(d.gimbal_device_id),
+                _ => None,
+            });
+            let statuses = find(&out, |m| match m {
+                Msg::Std(M::GIMBAL_DEVICE_ATTITUDE_STATUS(d)) => Some(d.gimbal_device_id),
+                _ => None,
+            });
+            let (manager, advertised) = managers[0];
+            assert_eq!(manager, 1);
+            let matched: HashSet<(u8, u8)> = statuses
+                .iter()
+                .filter(|(c, id)| mavsdk_matches(manager, advertised, *c, *id))
+                .copied()
+                .collect();
+            assert_eq!(matched.len(), 1, "{autopilot:?}: {statuses:?}");
+            match autopilot {
+                SitlAutopilot::Ardupilot => {
+                    assert_eq!(advertised, 1);
+                    assert_eq!(matched, HashSet::from([(1, 1)]), "the manager's copy");
+                    assert!(statuses.contains(&(154, 0)), "the device keeps its own");
+                }
+                _ => {
+                    assert_eq!(advertised, 154);
+                    assert_eq!(matched, HashSet::from([(154, 0)]));
+                }
+            }
+            // The companion's link carries only the device's own.
+            let to_companion = take(&mut e, Port::Autopilot);
+            let statuses = find(&to_companion, |m| match m {
+                Msg::Std(M::GIMBAL_DEVICE_ATTITUDE_STATUS(d)) => Some(d.gimbal_device_id),
+                _ => None,
+            });
+            assert!(!statuses.is_empty() && statuses.iter().all(|s| *s == (154, 0)));
+        }
+    }
+
+    #[test]
+    fn external_mode_places_the_world_at_the_real_vehicle() {
+        let mut cfg = SitlConfig {
+            autopilot: SitlAutopilot::External,
+            ..SitlConfig::default()
+        };
+        cfg.vehicle.start_ne_m = [-20.0, 13.0];
+        cfg.world.target_start_ne_m = [5.0, 5.0];
+        let mut e = Engine::new(&cfg, [true, true, false], None);
+        e.advance(0);
+        // The real vehicle climbs at its own home, 30 m north and 20 m west of its origin.
+        for (k, z) in [(1u64, -2.0f32), (2, -9.95)] {
+            let pos = Msg::Std(apm::MavMessage::LOCAL_POSITION_NED(
+                apm::LOCAL_POSITION_NED_DATA {
+                    time_boot_ms: k as u32 * 1000,
+                    x: 30.0,
+                    y: -20.0,
+                    z,
+                    vx: 0.0,
+                    vy: 0.0,
+                    vz: 0.0,
+                },
+            ));
+            e.advance(k * 1_000_000);
+            e.on_received(Port::Autopilot, rx(AP, &pos));
+            e.advance(k * 1_000_000 + 20_000);
+            if k == 1 {
+                assert!(e.rows().is_empty(), "below the search altitude");
+            }
+        }
+        let offset = e.world_offset_ne_m.expect("world started");
+        assert_eq!(offset, Vector2::new(50.0, -33.0));
+        let row = e.rows()[0];
+        assert_eq!(
+            row.uav_ned_m[..2],
+            [30.0, -20.0],
+            "truth follows the real vehicle"
+        );
+        // Frame 0 moved the target by one step of 0.2 m sd from (5, 5) + offset.
+        let moved = Vector2::from(row.target_ne_m) - Vector2::new(55.0, -28.0);
+        assert!(moved.norm() < 1.5, "{:?}", row.target_ne_m);
     }
 }

@@ -167,15 +167,19 @@ fn wxyz(q: &UnitQuaternion<f64>) -> [f32; 4] {
     [q.w as f32, q.i as f32, q.j as f32, q.k as f32]
 }
 
-/// GIMBAL_DEVICE_ATTITUDE_STATUS from the device: `q` in the earth frame (yaw relative to
-/// north, flag YAW_IN_EARTH_FRAME) or relative to the vehicle heading (YAW_IN_VEHICLE_FRAME).
+/// GIMBAL_DEVICE_ATTITUDE_STATUS: `q` in the earth frame (yaw relative to north, flag
+/// YAW_IN_EARTH_FRAME) or relative to the vehicle heading (YAW_IN_VEHICLE_FRAME).
+/// `gimbal_device_id` is 0 from a separate gimbal device component and 1..6 from a gimbal
+/// manager that re-broadcasts its device (ArduPilot's copy from 1/1 says 1, with `delta_yaw`
+/// NaN: `AP_Mount_Backend::send_gimbal_device_attitude_status`).
 pub fn gimbal_device_attitude_status(
     time_boot_ms: u32,
     q: &UnitQuaternion<f64>,
     earth_frame: bool,
     yaw_locked: bool,
     rates_rps: (f64, f64),
-    vehicle_yaw_rad: f64,
+    delta_yaw_rad: f64,
+    gimbal_device_id: u8,
 ) -> Msg {
     use apm::GimbalDeviceFlags as F;
     let mut flags = F::GIMBAL_DEVICE_FLAGS_ROLL_LOCK | F::GIMBAL_DEVICE_FLAGS_PITCH_LOCK;
@@ -197,9 +201,9 @@ pub fn gimbal_device_attitude_status(
         flags,
         target_system: 0,
         target_component: 0,
-        delta_yaw: vehicle_yaw_rad as f32,
+        delta_yaw: delta_yaw_rad as f32,
         delta_yaw_velocity: f32::NAN,
-        gimbal_device_id: 0,
+        gimbal_device_id,
     })
     .into()
 }
@@ -290,6 +294,249 @@ pub fn gimbal_manager_status(
         primary_control_compid: pc,
         secondary_control_sysid: ss,
         secondary_control_compid: sc,
+    })
+    .into()
+}
+
+/// MAV_SYS_STATUS_SENSOR bits the simulated autopilot has: gyro, accelerometer, compass,
+/// barometer, GPS, AHRS, motor outputs, battery (ArduPilot's `GCS::update_sensor_status_flags`
+/// has these for a SITL copter without RC).
+pub fn sensors_present() -> apm::MavSysStatusSensor {
+    use apm::MavSysStatusSensor as S;
+    S::MAV_SYS_STATUS_SENSOR_3D_GYRO
+        | S::MAV_SYS_STATUS_SENSOR_3D_ACCEL
+        | S::MAV_SYS_STATUS_SENSOR_3D_MAG
+        | S::MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+        | S::MAV_SYS_STATUS_SENSOR_GPS
+        | S::MAV_SYS_STATUS_AHRS
+        | S::MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+        | S::MAV_SYS_STATUS_SENSOR_BATTERY
+}
+
+/// SYS_STATUS: every sensor of [`sensors_present`] present, enabled and healthy, except the GPS
+/// before its fix; the pre-arm check (MAV_SYS_STATUS_PREARM_CHECK) present and enabled, and
+/// healthy when `prearm_ok` (armed, or arming would be accepted).
+pub fn sys_status(
+    gps_fix: bool,
+    prearm_ok: bool,
+    voltage_v: f64,
+    current_a: f64,
+    remaining_pct: f64,
+) -> Msg {
+    use apm::MavSysStatusSensor as S;
+    let present = sensors_present() | S::MAV_SYS_STATUS_PREARM_CHECK;
+    let mut health = sensors_present();
+    if !gps_fix {
+        health.remove(S::MAV_SYS_STATUS_SENSOR_GPS);
+    }
+    if prearm_ok {
+        health |= S::MAV_SYS_STATUS_PREARM_CHECK;
+    }
+    apm::MavMessage::SYS_STATUS(apm::SYS_STATUS_DATA {
+        onboard_control_sensors_present: present,
+        onboard_control_sensors_enabled: present,
+        onboard_control_sensors_health: health,
+        load: 200,
+        voltage_battery: (voltage_v * 1000.0).round().clamp(0.0, 65534.0) as u16,
+        current_battery: (current_a * 100.0).round().clamp(-1.0, 32767.0) as i16,
+        drop_rate_comm: 0,
+        errors_comm: 0,
+        errors_count1: 0,
+        errors_count2: 0,
+        errors_count3: 0,
+        errors_count4: 0,
+        battery_remaining: remaining_pct.round().clamp(0.0, 100.0) as i8,
+        onboard_control_sensors_present_extended: apm::MavSysStatusSensorExtended::empty(),
+        onboard_control_sensors_enabled_extended: apm::MavSysStatusSensorExtended::empty(),
+        onboard_control_sensors_health_extended: apm::MavSysStatusSensorExtended::empty(),
+    })
+    .into()
+}
+
+/// GPS_RAW_INT: a 3D fix with 10 satellites at the vehicle's position, or no fix (and no
+/// satellites) before the GPS is ready.
+pub fn gps_raw_int(
+    time_usec: u64,
+    home: (f64, f64, f64),
+    p: Vector3<f64>,
+    v: Vector3<f64>,
+    fix: bool,
+) -> Msg {
+    let (lat, lon) = ned_to_lat_lon(home.0, home.1, p.x, p.y);
+    let ground_speed = v.xy().norm();
+    let cog = if ground_speed > 0.1 {
+        (v.y.atan2(v.x).to_degrees().rem_euclid(360.0) * 100.0).round() as u16 % 36000
+    } else {
+        0
+    };
+    apm::MavMessage::GPS_RAW_INT(apm::GPS_RAW_INT_DATA {
+        time_usec,
+        lat: if fix { (lat * 1e7).round() as i32 } else { 0 },
+        lon: if fix { (lon * 1e7).round() as i32 } else { 0 },
+        alt: if fix {
+            ((home.2 - p.z) * 1000.0).round() as i32
+        } else {
+            0
+        },
+        eph: if fix { 121 } else { u16::MAX },
+        epv: if fix { 200 } else { u16::MAX },
+        vel: (ground_speed * 100.0).round().min(65534.0) as u16,
+        cog,
+        fix_type: if fix {
+            apm::GpsFixType::GPS_FIX_TYPE_3D_FIX
+        } else {
+            apm::GpsFixType::GPS_FIX_TYPE_NO_FIX
+        },
+        satellites_visible: if fix { 10 } else { 0 },
+        alt_ellipsoid: 0,
+        h_acc: if fix { 300 } else { 0 },
+        v_acc: if fix { 500 } else { 0 },
+        vel_acc: if fix { 100 } else { 0 },
+        hdg_acc: 0,
+        yaw: 0,
+    })
+    .into()
+}
+
+/// EKF_STATUS_REPORT (ArduPilot): attitude, velocity and vertical position from boot, a
+/// constant-position mode until the EKF uses GPS, then horizontal positions relative and
+/// absolute, also predicted (0x33f, the flags of a healthy ArduPilot).
+pub fn ekf_status_report(using_gps: bool) -> Msg {
+    use apm::EkfStatusFlags as F;
+    let mut flags =
+        F::EKF_ATTITUDE | F::EKF_VELOCITY_HORIZ | F::EKF_VELOCITY_VERT | F::EKF_POS_VERT_ABS;
+    if using_gps {
+        flags |= F::EKF_POS_HORIZ_REL
+            | F::EKF_POS_HORIZ_ABS
+            | F::EKF_PRED_POS_HORIZ_REL
+            | F::EKF_PRED_POS_HORIZ_ABS;
+    } else {
+        flags |= F::EKF_CONST_POS_MODE;
+    }
+    apm::MavMessage::EKF_STATUS_REPORT(apm::EKF_STATUS_REPORT_DATA {
+        velocity_variance: 0.02,
+        pos_horiz_variance: if using_gps { 0.01 } else { 0.0 },
+        pos_vert_variance: 0.01,
+        compass_variance: 0.01,
+        terrain_alt_variance: 0.0,
+        flags,
+        airspeed_variance: 0.0,
+    })
+    .into()
+}
+
+/// EXTENDED_SYS_STATE.
+pub fn extended_sys_state(vtol: apm::MavVtolState, landed: apm::MavLandedState) -> Msg {
+    apm::MavMessage::EXTENDED_SYS_STATE(apm::EXTENDED_SYS_STATE_DATA {
+        vtol_state: vtol,
+        landed_state: landed,
+    })
+    .into()
+}
+
+/// HOME_POSITION at the local origin (home), its local position `home_ned_m`.
+pub fn home_position(time_usec: u64, home: (f64, f64, f64), home_ned_m: Vector3<f64>) -> Msg {
+    let (lat, lon) = ned_to_lat_lon(home.0, home.1, home_ned_m.x, home_ned_m.y);
+    apm::MavMessage::HOME_POSITION(apm::HOME_POSITION_DATA {
+        latitude: (lat * 1e7).round() as i32,
+        longitude: (lon * 1e7).round() as i32,
+        altitude: ((home.2 - home_ned_m.z) * 1000.0).round() as i32,
+        x: home_ned_m.x as f32,
+        y: home_ned_m.y as f32,
+        z: home_ned_m.z as f32,
+        q: [1.0, 0.0, 0.0, 0.0],
+        approach_x: 0.0,
+        approach_y: 0.0,
+        approach_z: 0.0,
+        time_usec,
+    })
+    .into()
+}
+
+/// What an AUTOPILOT_VERSION says about one firmware.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct VersionInfo {
+    /// MAV_PROTOCOL_CAPABILITY bits.
+    pub capabilities: apm::MavProtocolCapability,
+    /// major << 24 | minor << 16 | patch << 8 | FIRMWARE_VERSION_TYPE.
+    pub flight_sw_version: u32,
+    /// Hardware unique id.
+    pub uid: u64,
+}
+
+/// AUTOPILOT_VERSION.
+pub fn autopilot_version(v: &VersionInfo) -> Msg {
+    let mut uid2 = [0u8; 18];
+    uid2[..8].copy_from_slice(&v.uid.to_le_bytes());
+    apm::MavMessage::AUTOPILOT_VERSION(apm::AUTOPILOT_VERSION_DATA {
+        capabilities: v.capabilities,
+        uid: v.uid,
+        flight_sw_version: v.flight_sw_version,
+        middleware_sw_version: v.flight_sw_version,
+        os_sw_version: 0,
+        board_version: 0,
+        vendor_id: 0,
+        product_id: 0,
+        // The first bytes of a git hash, as the firmwares put theirs here.
+        flight_custom_version: *b"radiovis",
+        middleware_custom_version: [0; 8],
+        os_custom_version: [0; 8],
+        uid2,
+    })
+    .into()
+}
+
+/// PARAM_VALUE.
+pub fn param_value(
+    name: &str,
+    value: f32,
+    param_type: apm::MavParamType,
+    count: usize,
+    index: u16,
+) -> Msg {
+    apm::MavMessage::PARAM_VALUE(apm::PARAM_VALUE_DATA {
+        param_value: value,
+        param_count: count.min(usize::from(u16::MAX)) as u16,
+        param_index: index,
+        param_id: name.into(),
+        param_type,
+    })
+    .into()
+}
+
+/// MISSION_COUNT of an empty mission (the SITL flies no missions).
+pub fn mission_count(to: Source, mission_type: apm::MavMissionType) -> Msg {
+    apm::MavMessage::MISSION_COUNT(apm::MISSION_COUNT_DATA {
+        count: 0,
+        target_system: to.system,
+        target_component: to.component,
+        mission_type,
+        opaque_id: 0,
+    })
+    .into()
+}
+
+/// MAVLink FTP opcode of a NAK.
+const FTP_NAK: u8 = 129;
+/// MAVLink FTP error: the file does not exist.
+const FTP_ERR_FILE_NOT_FOUND: u8 = 10;
+
+/// The NAK "file not found" for a MAVLink FTP request `request` (the SITL has no files; a
+/// client such as MAVProxy's parameter download then falls back to PARAM_REQUEST_LIST).
+pub fn ftp_nak(to: Source, request: &[u8; 251]) -> Msg {
+    let mut payload = [0u8; 251];
+    let seq = u16::from_le_bytes([request[0], request[1]]).wrapping_add(1);
+    payload[0..2].copy_from_slice(&seq.to_le_bytes());
+    payload[2] = request[2]; // session
+    payload[3] = FTP_NAK;
+    payload[4] = 1; // size: one error byte
+    payload[5] = request[3]; // req_opcode
+    payload[12] = FTP_ERR_FILE_NOT_FOUND;
+    apm::MavMessage::FILE_TRANSFER_PROTOCOL(apm::FILE_TRANSFER_PROTOCOL_DATA {
+        target_network: 0,
+        target_system: to.system,
+        target_component: to.component,
+        payload,
     })
     .into()
 }

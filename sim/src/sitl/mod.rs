@@ -3,13 +3,21 @@
 //! A software-in-the-loop simulator that the radiovis service (or pymavlink, MAVProxy) talks
 //! to as if it were a real vehicle (DESIGN §7, §8). It plays, on system 1:
 //! - the **autopilot** (component 1), ArduPilot Copter-like or PX4-like
-//!   ([`SitlAutopilot`]): HEARTBEAT with modes and arming, COMMAND_LONG/COMMAND_INT with
-//!   COMMAND_ACK on the link the command came in on (DO_SET_MODE, COMPONENT_ARM_DISARM,
-//!   NAV_TAKEOFF, NAV_RETURN_TO_LAUNCH, NAV_LAND, SET_MESSAGE_INTERVAL per link,
-//!   REQUEST_MESSAGE, DO_GIMBAL_MANAGER_CONFIGURE, DO_GIMBAL_MANAGER_PITCHYAW), SET_MODE,
+//!   ([`SitlAutopilot`], the rules in [`vehicle`]): it boots (ArduPilot switches to
+//!   STABILIZE as it finishes), refuses arming until its estimator uses GPS, spools up before
+//!   a take-off and, as ArduPilot does, stays on the ground when a setpoint replaces the
+//!   take-off target before lift-off; HEARTBEAT with modes, arming and system status,
+//!   COMMAND_LONG/COMMAND_INT with COMMAND_ACK on the link the command came in on
+//!   (DO_SET_MODE, COMPONENT_ARM_DISARM, NAV_TAKEOFF, NAV_RETURN_TO_LAUNCH, NAV_LAND,
+//!   SET_MESSAGE_INTERVAL per link, REQUEST_MESSAGE, REQUEST_AUTOPILOT_CAPABILITIES,
+//!   DO_GIMBAL_MANAGER_CONFIGURE, DO_GIMBAL_MANAGER_PITCHYAW), SET_MODE,
 //!   SET_POSITION_TARGET_LOCAL_NED followed by a point mass with speed and acceleration
-//!   limits, LOCAL_POSITION_NED, ATTITUDE, GLOBAL_POSITION_INT around home, BATTERY_STATUS,
-//!   and the gimbal manager (GIMBAL_MANAGER_SET_ATTITUDE, GIMBAL_MANAGER_INFORMATION/STATUS);
+//!   limits and a position lag, LOCAL_POSITION_NED, ATTITUDE, GLOBAL_POSITION_INT around
+//!   home, BATTERY_STATUS, SYS_STATUS, GPS_RAW_INT, EKF_STATUS_REPORT (ArduPilot),
+//!   EXTENDED_SYS_STATE, HOME_POSITION, AUTOPILOT_VERSION, its parameters ([`params`]) and
+//!   the gimbal manager (GIMBAL_MANAGER_SET_ATTITUDE, GIMBAL_MANAGER_INFORMATION/STATUS, and in
+//!   ArduPilot mode its own copy of the device attitude); it routes frames between its
+//!   autopilot and GCS links like ArduPilot ([`routing`]);
 //! - the **gimbal device** (component 154): HEARTBEAT type GIMBAL, rate-limited pitch/yaw,
 //!   GIMBAL_DEVICE_ATTITUDE_STATUS, GIMBAL_DEVICE_INFORMATION on request,
 //!   GIMBAL_DEVICE_SET_ATTITUDE;
@@ -50,6 +58,8 @@ pub mod config;
 mod engine;
 pub mod gimbal;
 pub mod messages;
+pub mod params;
+pub mod routing;
 pub mod truth;
 pub mod vehicle;
 
@@ -149,6 +159,11 @@ pub struct SitlReport {
     pub vehicle: Option<VehicleSummary>,
     /// Where the truth CSV was written.
     pub truth_path: Option<PathBuf>,
+    /// Frames forwarded between the autopilot link and the GCS link (ArduPilot's routing).
+    pub forwarded: u64,
+    /// External autopilot: how far the world (target and UAV start) was moved to the real
+    /// vehicle's position when it started, north/east metres.
+    pub world_offset_ne_m: Option<[f64; 2]>,
 }
 
 /// Local addresses of the SITL's sockets (for OS-chosen ports).
@@ -372,6 +387,8 @@ impl Sitl {
             send_errors,
             vehicle: result.vehicle,
             truth_path: cfg.truth_path.clone(),
+            forwarded: result.forwarded,
+            world_offset_ne_m: result.world_offset_ne_m,
         };
         info!(
             sim_time_s = report.sim_time_s,
@@ -379,6 +396,7 @@ impl Sitl {
             first_detection = ?report.first_detection_frame,
             frames_in = report.frames_in,
             frames_out = report.frames_out,
+            forwarded = report.forwarded,
             dropped = %report.drops,
             "SITL stopped"
         );
