@@ -96,8 +96,13 @@ impl Peer {
 
     /// Send `msg` as 1/`component` (the service is 1/191).
     async fn send(&mut self, component: u8, msg: Msg) {
+        self.send_as(1, component, msg).await;
+    }
+
+    /// Send `msg` as `system`/`component` (a GCS is 255/190).
+    async fn send_as(&mut self, system: u8, component: u8, msg: Msg) {
         let header = MavHeader {
-            system_id: 1,
+            system_id: u32::from(system),
             component_id: component,
             sequence: self.seq,
         };
@@ -179,7 +184,8 @@ fn pitch_of(q: &UnitQuaternion<f64>) -> f64 {
     (-(q * Vector3::x()).z).clamp(-1.0, 1.0).asin()
 }
 
-/// A SITL config sending to `ap` (autopilot link) and `sensors`, no GCS link.
+/// A SITL config sending to `ap` (autopilot link) and `sensors`, no GCS link; booted and
+/// ready to arm at once, frames from simulation time 0.
 fn config(ap: &Peer, sensors: Option<&Peer>, speedup: f64) -> SitlConfig {
     let mut cfg = SitlConfig {
         speedup,
@@ -188,6 +194,9 @@ fn config(ap: &Peer, sensors: Option<&Peer>, speedup: f64) -> SitlConfig {
     cfg.links.autopilot_link = ap.udpout();
     cfg.links.sensors_link = sensors.map(Peer::udpout).unwrap_or_default();
     cfg.links.gcs_link = String::new();
+    cfg.vehicle.arm_delay_s = Some(0.0);
+    cfg.vehicle.boot_mode_change_s = 0.0;
+    cfg.world.start_altitude_m = None;
     cfg
 }
 
@@ -325,27 +334,37 @@ async fn guided_takeoff_then_a_setpoint_is_followed_within_the_speed_limit() {
         .base_mode
         .contains(apm::MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED));
 
-    ap.send(191, position_target(30.0, 0.0, -10.0)).await;
+    let t0 = ap
+        .wait(T, "LOCAL_POSITION_NED", |_, m| {
+            local_position(m).map(|(ms, _, _)| ms)
+        })
+        .await;
+    ap.send(191, position_target(100.0, 0.0, -10.0)).await;
     let mut max_speed: f64 = 0.0;
     let mut last_ms = 0;
     let (t_end, p_end) = ap
-        .wait(Duration::from_secs(6), "arrival at N 30", |_, m| {
+        .wait(Duration::from_secs(8), "arrival at N 100", |_, m| {
             let (ms, p, v) = local_position(m)?;
             assert!(ms >= last_ms, "time_boot_ms runs forward");
             last_ms = ms;
             max_speed = max_speed.max(v.xy().norm());
-            (p.x > 29.9).then_some((ms, p))
+            (p.x > 99.9).then_some((ms, p))
         })
         .await;
-    assert!(max_speed <= 5.0 + 1e-3, "speed limit: {max_speed} m/s");
-    assert!(max_speed > 4.5, "reached cruise speed: {max_speed} m/s");
+    // ArduPilot's WPNAV_SPEED 1000 cm/s.
+    assert!(max_speed <= 10.0 + 1e-3, "speed limit: {max_speed} m/s");
+    assert!(max_speed > 9.5, "reached cruise speed: {max_speed} m/s");
     assert!(
         (p_end.z + 10.0).abs() < 0.1 && p_end.y.abs() < 0.1,
         "{p_end}"
     );
-    // 30 m at 5 m/s with 3 m/s^2 ramps takes at least 6 s of simulation time.
-    assert!(t_end > 6000, "arrived at {t_end} ms of sim time");
-    // GLOBAL_POSITION_INT around home: 30 m north is 2.7e-4 deg of latitude, 10 m up.
+    // 100 m at 10 m/s with 2.5 m/s^2 ramps, braking and the gain-0.77 approach: 13.6 s.
+    assert!(
+        t_end - t0 > 13_000,
+        "arrived after {} ms of sim time",
+        t_end - t0
+    );
+    // GLOBAL_POSITION_INT around home: 100 m north is 9e-4 deg of latitude, 10 m up.
     let cfg = SitlConfig::default();
     let (lat, rel_alt) = ap
         .wait(T, "GLOBAL_POSITION_INT", |_, m| match m {
@@ -355,7 +374,7 @@ async fn guided_takeoff_then_a_setpoint_is_followed_within_the_speed_limit() {
             _ => None,
         })
         .await;
-    assert!((lat - cfg.home.lat_deg - (30.0 / 6_378_137f64).to_degrees()).abs() < 2e-6);
+    assert!((lat - cfg.home.lat_deg - (100.0 / 6_378_137f64).to_degrees()).abs() < 2e-6);
     assert!((rel_alt - 10_000).abs() < 100, "{rel_alt} mm");
     let pct = ap
         .wait(T, "BATTERY_STATUS", |_, m| match m {
@@ -958,6 +977,9 @@ async fn end_to_end_with_the_service() {
     sitl_cfg.links.autopilot_link = format!("udpout:127.0.0.1:{ap_port}");
     sitl_cfg.links.sensors_link = format!("udpout:127.0.0.1:{sensors_port}");
     sitl_cfg.links.gcs_link = String::new();
+    // ArduPilot's boot (the mode switch at 2 s) and EKF wait (arming at 6 s), shortened.
+    sitl_cfg.vehicle.boot_mode_change_s = 2.0;
+    sitl_cfg.vehicle.arm_delay_s = Some(6.0);
 
     let (svc_stop, svc_rx) = oneshot::channel::<()>();
     let (service_status_tx, mut service_status_rx) =
@@ -972,8 +994,8 @@ async fn end_to_end_with_the_service() {
     ));
     let sitl = start(sitl_cfg);
 
-    // The service flies GUIDED, arms, takes off and engages.
-    timeout(Duration::from_secs(8), async {
+    // The service waits for the boot and the EKF, flies GUIDED, arms, takes off and engages.
+    timeout(Duration::from_secs(15), async {
         loop {
             if service_status_rx.borrow().phase == Phase::Engaged {
                 break;
@@ -1041,4 +1063,217 @@ async fn end_to_end_with_the_service() {
         moved > 0.5,
         "the vehicle moved under the service's setpoints: {last:?}"
     );
+}
+
+fn gcs_heartbeat() -> Msg {
+    apm::MavMessage::HEARTBEAT(apm::HEARTBEAT_DATA {
+        custom_mode: 0,
+        mavtype: apm::MavType::MAV_TYPE_GCS,
+        autopilot: apm::MavAutopilot::MAV_AUTOPILOT_INVALID,
+        base_mode: apm::MavModeFlag::empty(),
+        system_status: apm::MavState::MAV_STATE_ACTIVE,
+        mavlink_version: 3,
+    })
+    .into()
+}
+
+/// A SITL with a GCS link on an OS-chosen port; returns it running and the GCS's address.
+async fn with_gcs(mut cfg: SitlConfig) -> (Running, SocketAddr) {
+    cfg.links.gcs_link = "udpin:127.0.0.1:0".into();
+    let sitl = sitl::Sitl::bind(cfg).await.unwrap();
+    let gcs_addr = sitl.local_addrs().gcs.unwrap();
+    let (stop, rx) = oneshot::channel::<()>();
+    let task = tokio::spawn(sitl.run(async move {
+        let _ = rx.await;
+    }));
+    (Running { stop, task }, gcs_addr)
+}
+
+#[tokio::test]
+async fn a_gcs_gets_autopilot_version_parameters_and_gap_free_sequences_per_component() {
+    use apm::{MavCmd as C, MavResult as R};
+    let ap = Peer::bind().await;
+    let (sitl, gcs_addr) = with_gcs(config(&ap, None, 5.0)).await;
+    let mut gcs = Peer::to(gcs_addr).await;
+    gcs.send_as(255, 190, gcs_heartbeat()).await;
+    // Every sender's sequence numbers run without gaps on the shared link (a ground station
+    // counts loss per component).
+    let mut last: std::collections::HashMap<u8, u8> = Default::default();
+    let mut counted = 0;
+    let deadline = Instant::now() + Duration::from_secs(1);
+    while let Some((h, _)) = gcs.next(deadline).await {
+        if let Some(prev) = last.insert(h.component_id, h.sequence) {
+            assert_eq!(
+                h.sequence,
+                prev.wrapping_add(1),
+                "component {}",
+                h.component_id
+            );
+            counted += 1;
+        }
+    }
+    assert!(last.contains_key(&1) && last.contains_key(&154), "{last:?}");
+    assert!(counted > 50, "{counted}");
+    // MAVSDK's info: AUTOPILOT_VERSION on request.
+    let version = gcs.command(
+        1,
+        C::MAV_CMD_REQUEST_MESSAGE,
+        [148.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+    );
+    // (command() sends as 1/191: the ack comes back to it on this link.)
+    assert_eq!(version.await, R::MAV_RESULT_ACCEPTED);
+    let caps = gcs
+        .wait(T, "AUTOPILOT_VERSION", |h, m| match m {
+            Msg::Std(apm::MavMessage::AUTOPILOT_VERSION(d)) if h.component_id == 1 => {
+                Some(d.capabilities)
+            }
+            _ => None,
+        })
+        .await;
+    assert!(caps.contains(apm::MavProtocolCapability::MAV_PROTOCOL_CAPABILITY_MAVLINK2));
+    // A parameter by name, on this link: WPNAV_SPEED in cm/s.
+    let read = apm::MavMessage::PARAM_REQUEST_READ(apm::PARAM_REQUEST_READ_DATA {
+        param_index: -1,
+        target_system: 1,
+        target_component: 1,
+        param_id: "WPNAV_SPEED".into(),
+    });
+    gcs.send_as(255, 190, read.into()).await;
+    let value = gcs
+        .wait(T, "PARAM_VALUE", |_, m| match m {
+            Msg::Std(apm::MavMessage::PARAM_VALUE(d)) => Some(d.param_value),
+            _ => None,
+        })
+        .await;
+    assert_eq!(value, 1000.0);
+    let report = sitl.stop().await;
+    assert_eq!(report.drops.total(), 0, "{}", report.drops);
+}
+
+#[tokio::test]
+async fn the_companion_and_the_gcs_reach_each_other_through_the_autopilot() {
+    let mut ap = Peer::bind().await;
+    let (sitl, gcs_addr) = with_gcs(config(&ap, None, 2.0)).await;
+    let mut gcs = Peer::to(gcs_addr).await;
+    gcs.send_as(255, 190, gcs_heartbeat()).await;
+    ap.wait(T, "first heartbeat", |_, m| heartbeat(m).map(|_| ()))
+        .await;
+    // The service's HEARTBEAT and STATUSTEXT (1/191) reach the GCS.
+    let service_hb = encode(
+        &Command::Heartbeat { system_status: 4 },
+        Source {
+            system: 0,
+            component: 0,
+        },
+    );
+    ap.send(191, service_hb).await;
+    let text = encode(
+        &Command::StatusText {
+            severity: 6,
+            text: "radiovis: engaged".into(),
+        },
+        Source {
+            system: 0,
+            component: 0,
+        },
+    );
+    ap.send(191, text).await;
+    let got = gcs
+        .wait(T, "the service's STATUSTEXT", |h, m| match m {
+            Msg::Std(apm::MavMessage::STATUSTEXT(d)) if h.component_id == 191 => {
+                Some(d.text.to_str().unwrap_or("").to_string())
+            }
+            _ => None,
+        })
+        .await;
+    assert_eq!(got, "radiovis: engaged");
+    // A GCS command for the companion reaches it, not answered by the SITL.
+    let cmd = radiovis::mavlink::encode::command_long(
+        Source {
+            system: 1,
+            component: 191,
+        },
+        apm::MavCmd::MAV_CMD_DO_SET_MODE,
+        [1.0, 4.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+    );
+    gcs.send_as(255, 190, cmd).await;
+    ap.wait(T, "the GCS command for 1/191", |h, m| match m {
+        Msg::Std(apm::MavMessage::COMMAND_LONG(d)) if h.system_id == 255 => {
+            assert_eq!(d.target_component, 191);
+            Some(())
+        }
+        _ => None,
+    })
+    .await;
+    // radiovis messages do not cross the autopilot.
+    ap.send(
+        100,
+        radiovis::mavlink::dialect::Msg::Rv(rv::MavMessage::RADIOVIS_DETECTION(
+            rv::RADIOVIS_DETECTION_DATA {
+                time_usec: 1,
+                frame_seq: 0,
+                detected: 0,
+                u: f32::NAN,
+                v: f32::NAN,
+                confidence: 0.0,
+                class_id: 0,
+            },
+        )),
+    )
+    .await;
+    let deadline = Instant::now() + Duration::from_millis(300);
+    while let Some((_, m)) = gcs.next(deadline).await {
+        assert!(!matches!(m, Msg::Rv(_)), "{m:?}");
+    }
+    let report = sitl.stop().await;
+    assert!(report.forwarded >= 2, "{}", report.forwarded);
+}
+
+/// The documented failure: setpoints streamed to a landed ArduPilot in GUIDED; NAV_TAKEOFF is
+/// accepted, the next setpoint replaces it, the copter never leaves the ground and disarms.
+#[tokio::test]
+async fn setpoints_on_the_ground_leave_an_ardupilot_landed_and_it_disarms() {
+    use apm::{MavCmd as C, MavResult as R};
+    let mut ap = Peer::bind().await;
+    let sitl = start(config(&ap, None, 10.0));
+    ap.wait(T, "first heartbeat", |_, m| heartbeat(m).map(|_| ()))
+        .await;
+    let guided = [1.0, 4.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+    assert_eq!(
+        ap.command(1, C::MAV_CMD_DO_SET_MODE, guided).await,
+        R::MAV_RESULT_ACCEPTED
+    );
+    let arm = [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+    assert_eq!(
+        ap.command(1, C::MAV_CMD_COMPONENT_ARM_DISARM, arm).await,
+        R::MAV_RESULT_ACCEPTED
+    );
+    let takeoff = [0.0, 0.0, 0.0, f32::NAN, f32::NAN, f32::NAN, 10.0];
+    assert_eq!(
+        ap.command(1, C::MAV_CMD_NAV_TAKEOFF, takeoff).await,
+        R::MAV_RESULT_ACCEPTED
+    );
+    // 4 Hz of simulation time (every 25 ms at speed-up 10) for 15 s of simulation time.
+    let start_real = Instant::now();
+    let mut highest: f64 = 0.0;
+    let mut disarmed = false;
+    while start_real.elapsed() < Duration::from_millis(1500) {
+        ap.send(191, position_target(0.0, 0.0, -10.0)).await;
+        let deadline = Instant::now() + Duration::from_millis(25);
+        while let Some((h, m)) = ap.next(deadline).await {
+            if let Some((_, p, _)) = local_position(&m) {
+                highest = highest.max(-p.z);
+            }
+            if let Some(hb) = heartbeat(&m).filter(|_| h.component_id == 1) {
+                disarmed |= !hb
+                    .base_mode
+                    .contains(apm::MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED);
+            }
+        }
+    }
+    assert!(highest < 0.01, "it climbed to {highest} m");
+    assert!(disarmed, "disarmed on the ground (DISARM_DELAY)");
+    let report = sitl.stop().await;
+    let v = report.vehicle.unwrap();
+    assert!(v.landed && !v.armed, "{v:?}");
 }
