@@ -156,6 +156,7 @@ pub fn setup(
     sitl.vehicle.start_ne_m = world.uav_start_ne_m.into();
     sitl.vehicle.max_speed_mps = e2e.max_speed_mps;
     sitl.vehicle.max_accel_mps2 = e2e.max_accel_mps2;
+    sitl.vehicle.position_gain_per_s = e2e.position_gain_per_s;
     sitl.vehicle.climb_rate_mps = e2e.climb_rate_mps;
     sitl.gimbal.max_rate_rps = e2e.gimbal_rate_rps;
     sitl.world.target_start_ne_m = world.target_start_ne_m.into();

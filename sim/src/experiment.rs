@@ -57,6 +57,11 @@ pub struct E2eSection {
     pub max_speed_mps: f64,
     /// Vehicle acceleration limit, m/s^2 (> 0). Default 40.
     pub max_accel_mps2: f64,
+    /// Vehicle position-loop gain, 1/s (> 0; the SITL's `vehicle.position_gain_per_s`).
+    /// Default 2: a 20 m step settles within ~0.1 m of a 3 s frame, like a tuned ArduPilot
+    /// (its gain 0.5 x PSC_JERK_XY / WPNAV_ACCEL is 1.5 /s with PSC_JERK_XY 30 and WPNAV_ACCEL
+    /// 1000, `../shared/ardupilot-sitl.md`); the stock ArduPilot's 0.77 /s trails by 1.3 s.
+    pub position_gain_per_s: f64,
     /// Gimbal rate limit per axis, rad/s (> 0); the service is given the same. Default 2.
     pub gimbal_rate_rps: f64,
     /// Take-off climb rate, m/s (> 0). Default 5.
@@ -71,6 +76,7 @@ impl Default for E2eSection {
             frame_period_s: 3.0,
             max_speed_mps: 20.0,
             max_accel_mps2: 40.0,
+            position_gain_per_s: 2.0,
             gimbal_rate_rps: 2.0,
             climb_rate_mps: 5.0,
             physics_rate_hz: 50.0,
@@ -372,6 +378,7 @@ impl ExperimentConfig {
             ("e2e.frame_period_s", e.frame_period_s),
             ("e2e.max_speed_mps", e.max_speed_mps),
             ("e2e.max_accel_mps2", e.max_accel_mps2),
+            ("e2e.position_gain_per_s", e.position_gain_per_s),
             ("e2e.gimbal_rate_rps", e.gimbal_rate_rps),
             ("e2e.climb_rate_mps", e.climb_rate_mps),
         ] {
