@@ -1830,22 +1830,27 @@ async fn the_vehicles_speed_parameter_caps_the_per_frame_step() {
         ..SensorOptions::default()
     };
     let mut h = Harness::start(cfg, ap, sensors, RunOptions::default()).await;
-    h.wait_status(5.0, "speed limit read", |s| (s.speed_limit_mps - 2.5).abs() < 1e-9)
-        .await;
+    h.wait_status(5.0, "speed limit read", |s| {
+        (s.speed_limit_mps - 2.5).abs() < 1e-9
+    })
+    .await;
     h.wait_phase(5.0, Phase::Engaged).await;
     sleep(3.0).await;
     h.stop().await;
     let requests = h.ap.snapshot().param_requests;
-    assert_eq!(requests, vec!["WPNAV_SPEED".to_string()], "asked once, answered");
-    let steps: Vec<f64> = h
-        .ap
-        .rec
-        .setpoints_with_vehicle()
-        .iter()
-        .map(|(_, sp, vehicle)| {
-            (f64::from(sp[0]) - vehicle[0]).hypot(f64::from(sp[1]) - vehicle[1])
-        })
-        .collect();
+    assert_eq!(
+        requests,
+        vec!["WPNAV_SPEED".to_string()],
+        "asked once, answered"
+    );
+    let steps: Vec<f64> =
+        h.ap.rec
+            .setpoints_with_vehicle()
+            .iter()
+            .map(|(_, sp, vehicle)| {
+                (f64::from(sp[0]) - vehicle[0]).hypot(f64::from(sp[1]) - vehicle[1])
+            })
+            .collect();
     assert!(steps.len() >= 5, "{steps:?}");
     let max = steps.iter().cloned().fold(0.0, f64::max);
     // Capped: 2.5 m/s x 0.5 s = 1.25 m (uncapped it would be 5 m/s x 0.5 s = 2.5 m); the
@@ -1855,16 +1860,18 @@ async fn the_vehicles_speed_parameter_caps_the_per_frame_step() {
         max > 0.8 && max <= 2.5 * frame_period_s + 0.3,
         "a setpoint {max:.2} m from the vehicle with a 2.5 m/s limit"
     );
-    let intervals: Vec<f32> = h
-        .ap
-        .rec
-        .commands_of(CMD_SET_MESSAGE_INTERVAL)
-        .iter()
-        .map(|(_, d)| d.param1)
-        .collect();
+    let intervals: Vec<f32> =
+        h.ap.rec
+            .commands_of(CMD_SET_MESSAGE_INTERVAL)
+            .iter()
+            .map(|(_, d)| d.param1)
+            .collect();
     assert!(!intervals.contains(&285.0), "{intervals:?}");
     for id in [1.0, 245.0, 281.0] {
-        assert!(intervals.contains(&id), "no interval for {id}: {intervals:?}");
+        assert!(
+            intervals.contains(&id),
+            "no interval for {id}: {intervals:?}"
+        );
     }
     elapsed("speed parameter", t_test);
 }
@@ -1881,8 +1888,13 @@ async fn gimbal_control_taken_by_a_gcs_is_noticed_yielded_and_retaken_when_relea
         manager_status: true,
         ..ApOptions::ardupilot_flying()
     };
-    let mut h = Harness::start(base_config(), ap, SensorOptions::default(), RunOptions::default())
-        .await;
+    let mut h = Harness::start(
+        base_config(),
+        ap,
+        SensorOptions::default(),
+        RunOptions::default(),
+    )
+    .await;
     h.wait_status(6.0, "gimbal control ours", |s| {
         s.gimbal_control == GimbalControl::InControl
     })
@@ -1934,7 +1946,10 @@ async fn gimbal_control_taken_by_a_gcs_is_noticed_yielded_and_retaken_when_relea
         .iter()
         .filter(|(t, d)| *t > t_released && d.param1 == 1.0 && d.param2 == 191.0)
         .count();
-    assert!(retakes >= 1, "no DO_GIMBAL_MANAGER_CONFIGURE after the release");
+    assert!(
+        retakes >= 1,
+        "no DO_GIMBAL_MANAGER_CONFIGURE after the release"
+    );
     assert!(
         rec.gimbal_sets().iter().any(|(t, _)| *t > t_released),
         "gimbal commands resumed"

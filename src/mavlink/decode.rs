@@ -670,11 +670,26 @@ mod tests {
         assert_eq!(ok(sys(gps | prearm, gps)), Some(false));
         assert_eq!(ok(sys(gps, gps)), None, "not reported");
         for (wire, want) in [
-            (apm::MavLandedState::MAV_LANDED_STATE_ON_GROUND, LandedState::OnGround),
-            (apm::MavLandedState::MAV_LANDED_STATE_IN_AIR, LandedState::InAir),
-            (apm::MavLandedState::MAV_LANDED_STATE_TAKEOFF, LandedState::Takeoff),
-            (apm::MavLandedState::MAV_LANDED_STATE_LANDING, LandedState::Landing),
-            (apm::MavLandedState::MAV_LANDED_STATE_UNDEFINED, LandedState::Undefined),
+            (
+                apm::MavLandedState::MAV_LANDED_STATE_ON_GROUND,
+                LandedState::OnGround,
+            ),
+            (
+                apm::MavLandedState::MAV_LANDED_STATE_IN_AIR,
+                LandedState::InAir,
+            ),
+            (
+                apm::MavLandedState::MAV_LANDED_STATE_TAKEOFF,
+                LandedState::Takeoff,
+            ),
+            (
+                apm::MavLandedState::MAV_LANDED_STATE_LANDING,
+                LandedState::Landing,
+            ),
+            (
+                apm::MavLandedState::MAV_LANDED_STATE_UNDEFINED,
+                LandedState::Undefined,
+            ),
         ] {
             let got = std(apm::MavMessage::EXTENDED_SYS_STATE(
                 apm::EXTENDED_SYS_STATE_DATA {
@@ -702,7 +717,10 @@ mod tests {
         };
         let good = F::EKF_ATTITUDE | F::EKF_POS_HORIZ_ABS | F::EKF_PRED_POS_HORIZ_ABS;
         assert!(ekf(good));
-        assert!(!ekf(F::EKF_ATTITUDE | F::EKF_POS_HORIZ_ABS), "not predicted");
+        assert!(
+            !ekf(F::EKF_ATTITUDE | F::EKF_POS_HORIZ_ABS),
+            "not predicted"
+        );
         assert!(!ekf(good | F::EKF_GPS_GLITCHING));
         let param = |name: &str| {
             std(apm::MavMessage::PARAM_VALUE(apm::PARAM_VALUE_DATA {

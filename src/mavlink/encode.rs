@@ -179,15 +179,13 @@ pub fn encode(cmd: &Command, target: Source) -> Msg {
         })
         .into(),
         Command::Estimate(report) => estimate(report),
-        Command::ParamRequestRead { name } => {
-            M::PARAM_REQUEST_READ(apm::PARAM_REQUEST_READ_DATA {
-                param_index: -1,
-                target_system: target.system,
-                target_component: target.component,
-                param_id: padded::<16>(name).into(),
-            })
-            .into()
-        }
+        Command::ParamRequestRead { name } => M::PARAM_REQUEST_READ(apm::PARAM_REQUEST_READ_DATA {
+            param_index: -1,
+            target_system: target.system,
+            target_component: target.component,
+            param_id: padded::<16>(name).into(),
+        })
+        .into(),
         Command::TargetMarker {
             icao,
             lat_deg,

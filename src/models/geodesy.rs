@@ -8,8 +8,8 @@ pub const EARTH_RADIUS_M: f64 = 6_378_137.0;
 /// Latitude and longitude, degrees, of the point `n_m` north and `e_m` east of the origin.
 pub fn ned_to_lat_lon(origin_lat_deg: f64, origin_lon_deg: f64, n_m: f64, e_m: f64) -> (f64, f64) {
     let lat = origin_lat_deg + (n_m / EARTH_RADIUS_M).to_degrees();
-    let lon = origin_lon_deg
-        + (e_m / (EARTH_RADIUS_M * origin_lat_deg.to_radians().cos())).to_degrees();
+    let lon =
+        origin_lon_deg + (e_m / (EARTH_RADIUS_M * origin_lat_deg.to_radians().cos())).to_degrees();
     (lat, lon)
 }
 

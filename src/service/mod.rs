@@ -20,10 +20,10 @@ mod links;
 pub mod supervisor;
 pub mod tracker;
 
+use std::f64::consts::{PI, TAU};
 use std::future::Future;
 use std::path::PathBuf;
 use std::sync::Arc;
-use std::f64::consts::{PI, TAU};
 use std::time::Duration;
 
 use nalgebra::{UnitQuaternion, Vector2, Vector3};
@@ -469,11 +469,10 @@ impl Core {
             Event::CommandAck {
                 command, result, ..
             } if *command == command::DO_GIMBAL_MANAGER_CONFIGURE
-                && *result == result::ACCEPTED =>
+                && *result == result::ACCEPTED
+                && self.gimbal.state == GimbalControl::Requesting =>
             {
-                if self.gimbal.state == GimbalControl::Requesting {
-                    self.set_gimbal_control(GimbalControl::InControl);
-                }
+                self.set_gimbal_control(GimbalControl::InControl);
             }
             Event::GimbalManagerStatus { primary, .. } if from_autopilot => {
                 self.on_gimbal_manager_status(*primary);
@@ -491,8 +490,7 @@ impl Core {
                 // 0/0 is none). The two streams are not simultaneous: refine it only while the
                 // vehicle is nearly still, where their time offset does not matter.
                 let still = self.vehicle_speed_mps < ORIGIN_MAX_SPEED_MPS;
-                if let (Some(p), true) = (self.tracker.position(), still || self.origin.is_none())
-                {
+                if let (Some(p), true) = (self.tracker.position(), still || self.origin.is_none()) {
                     if *lat_deg != 0.0 || *lon_deg != 0.0 {
                         let (lat, lon) = geodesy::origin_of(*lat_deg, *lon_deg, p.x, p.y);
                         self.origin = Some((lat, lon, alt_amsl_m + p.z));
@@ -513,7 +511,10 @@ impl Core {
                 } else {
                     // Frame 0 of the search is the first one at the search altitude.
                     self.frames_before_search += 1;
-                    debug!(frame_seq, "camera frame before the search started: not fused");
+                    debug!(
+                        frame_seq,
+                        "camera frame before the search started: not fused"
+                    );
                 }
                 self.last_frame_us = Some(now);
                 if self.camera_warned {
@@ -546,7 +547,10 @@ impl Core {
         p.done = true;
         let vehicle_mps = f64::from(value) * p.scale;
         if !(vehicle_mps.is_finite() && vehicle_mps > 0.0) {
-            warn!(param = name, value, "autopilot speed limit unusable: keeping the configured one");
+            warn!(
+                param = name,
+                value, "autopilot speed limit unusable: keeping the configured one"
+            );
             return;
         }
         let name = p.name;
@@ -568,7 +572,9 @@ impl Core {
         if p.done || p.attempts >= SPEED_PARAM_ATTEMPTS {
             return;
         }
-        if p.last_sent_us.is_none_or(|t| now.saturating_sub(t) >= timeout) {
+        if p.last_sent_us
+            .is_none_or(|t| now.saturating_sub(t) >= timeout)
+        {
             p.last_sent_us = Some(now);
             p.attempts += 1;
             let name = p.name;
@@ -599,10 +605,7 @@ impl Core {
                 );
                 self.notice(
                     severity::WARNING,
-                    &format!(
-                        "radiovis: gimbal taken by {}/{}",
-                        who.system, who.component
-                    ),
+                    &format!("radiovis: gimbal taken by {}/{}", who.system, who.component),
                 );
             }
             GimbalControl::Requesting => {
@@ -626,11 +629,10 @@ impl Core {
     fn on_gimbal_manager_status(&mut self, primary: Source) {
         let tracking = self.supervisor.tracking();
         match self.gimbal.state {
-            _ if primary == self.own => {
-                if tracking {
-                    self.set_gimbal_control(GimbalControl::InControl);
-                }
+            _ if primary == self.own && tracking => {
+                self.set_gimbal_control(GimbalControl::InControl);
             }
+            _ if primary == self.own => {}
             // Nobody holds it (PX4 releases it to nobody after LAND): take it again.
             GimbalControl::InControl | GimbalControl::TakenBy(_) if primary.system == 0 => {
                 if tracking {
@@ -824,9 +826,13 @@ impl Core {
         // Ramp from the last command (or the gimbal's reported attitude) to the controller's
         // pan/tilt at the gimbal rate limit, per axis of the pitch/yaw gimbal: no jumps it
         // cannot follow (near nadir a small pan/tilt change can be a large yaw change).
-        let prev_yaw = self.gimbal_cmd.map_or(self.gimbal_yaw_rad, |(yaw, _, _)| yaw);
-        let (target_yaw, target_pitch) =
-            gimbal_yaw_pitch(&pan_tilt_axis_ned(out.pose.pan_rad, out.pose.tilt_rad), prev_yaw);
+        let prev_yaw = self
+            .gimbal_cmd
+            .map_or(self.gimbal_yaw_rad, |(yaw, _, _)| yaw);
+        let (target_yaw, target_pitch) = gimbal_yaw_pitch(
+            &pan_tilt_axis_ned(out.pose.pan_rad, out.pose.tilt_rad),
+            prev_yaw,
+        );
         let rate = self.cfg.mission.max_gimbal_rate_rps;
         let (from_yaw, from_pitch, dt_s) = match self.gimbal_cmd {
             Some((yaw, pitch, at)) => (yaw, pitch, (now.saturating_sub(at) as f64 * 1e-6).min(1.0)),

@@ -75,8 +75,8 @@ impl Phase {
     pub fn mav_state(self) -> u8 {
         match self {
             Phase::Engaged | Phase::Climbing => 4, // ACTIVE
-            Phase::LinkLost => 5, // CRITICAL
-            _ => 3,               // STANDBY
+            Phase::LinkLost => 5,                  // CRITICAL
+            _ => 3,                                // STANDBY
         }
     }
 }
@@ -421,11 +421,7 @@ impl Supervisor {
                 self.landed = Some(*landed);
             }
             Event::SysStatus { prearm_ok, .. } if from_autopilot => {
-                if prearm_ok.is_some() || self.prearm_ok.is_some() {
-                    // While armed ArduPilot reports the pre-arm bit healthy; keep the last
-                    // disarmed value otherwise meaningful.
-                    self.prearm_ok = *prearm_ok;
-                }
+                self.prearm_ok = *prearm_ok;
             }
             Event::EkfStatus {
                 horizontal_position_ok,

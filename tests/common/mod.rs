@@ -840,7 +840,8 @@ fn telemetry(s: &mut ApState, n: u64) -> Vec<(u8, Msg)> {
             Msg::Std(apm::MavMessage::EXTENDED_SYS_STATE(
                 apm::EXTENDED_SYS_STATE_DATA {
                     landed_state: if s.position_ned_m[2] < -0.5
-                        && s.target_ned_m.is_some_and(|t| t[2] < s.position_ned_m[2] - 0.1)
+                        && s.target_ned_m
+                            .is_some_and(|t| t[2] < s.position_ned_m[2] - 0.1)
                     {
                         apm::MavLandedState::MAV_LANDED_STATE_TAKEOFF
                     } else if s.position_ned_m[2] < -0.5 {
@@ -960,15 +961,13 @@ fn handle_incoming(s: &mut ApState, r: &Rec) -> Option<Msg> {
             let name = d.param_id.to_str().unwrap_or("").to_string();
             s.param_requests.push(name.clone());
             match (name.as_str(), s.wpnav_speed_cms) {
-                ("WPNAV_SPEED", Some(v)) => {
-                    Some(Msg::Std(M::PARAM_VALUE(apm::PARAM_VALUE_DATA {
-                        param_value: v,
-                        param_count: 1,
-                        param_index: 0,
-                        param_id: d.param_id,
-                        param_type: apm::MavParamType::MAV_PARAM_TYPE_REAL32,
-                    })))
-                }
+                ("WPNAV_SPEED", Some(v)) => Some(Msg::Std(M::PARAM_VALUE(apm::PARAM_VALUE_DATA {
+                    param_value: v,
+                    param_count: 1,
+                    param_index: 0,
+                    param_id: d.param_id,
+                    param_type: apm::MavParamType::MAV_PARAM_TYPE_REAL32,
+                }))),
                 _ => None,
             }
         }

@@ -139,7 +139,10 @@ fn ardupilot_auto_start_waits_for_readiness_then_guided_arm_takeoff_climb() {
     // Denied ("Need Position Estimate"): retried after the timeout.
     s.on_event(&ack(400, 4), t + 4, true);
     assert!(sent(&s.on_tick(t + S / 2)).is_empty());
-    assert_eq!(sent(&s.on_tick(t + 3 + S)), vec![Command::Arm { arm: true }]);
+    assert_eq!(
+        sent(&s.on_tick(t + 3 + S)),
+        vec![Command::Arm { arm: true }]
+    );
     let t = t + 3 + S;
     s.on_event(&ack(400, 0), t + 1, true);
     s.on_event(
@@ -332,7 +335,10 @@ fn px4_auto_start_takes_off_then_primes_setpoints_and_switches_to_offboard() {
     // ARM again.
     assert!(sent(&s.on_tick(5)).is_empty());
     assert_eq!(s.phase(), Phase::Starting);
-    assert_eq!(sent(&s.on_tick(5 + 2 * S)), vec![Command::Arm { arm: true }]);
+    assert_eq!(
+        sent(&s.on_tick(5 + 2 * S)),
+        vec![Command::Arm { arm: true }]
+    );
     s.on_event(&ack(400, 0), 2 * S + 6, true);
     s.on_event(&hb(AutopilotKind::Px4, loiter, true), 2 * S + 7, true);
     assert!(!s.holding(), "armed on the ground: still nothing");
