@@ -34,6 +34,9 @@ pub enum Verdict {
 /// Consecutive consistent far-future samples after which a sender's clock counts as reset.
 pub const RESTART_STRIKES: u32 = 3;
 
+/// MAV_TYPE_GCS.
+const MAV_TYPE_GCS: u8 = 6;
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 enum Stream {
     Detection,
@@ -84,6 +87,13 @@ impl InputGate {
         let src = event.source();
         let s = &self.sources;
         let allowed = match event {
+            // A ground station's HEARTBEAT, routed to us by the autopilot as ArduPilot does:
+            // ordinary traffic the service has no use for, not a stranger.
+            Event::Heartbeat { mav_type, .. }
+                if *mav_type == MAV_TYPE_GCS && src.system != s.autopilot.system =>
+            {
+                return Err(DropReason::Unused);
+            }
             Event::Heartbeat { .. } => {
                 src.system == s.autopilot.system || [s.gimbal, s.radio, s.camera].contains(&src)
             }
@@ -258,6 +268,22 @@ mod tests {
         };
         assert_eq!(g.check(&rebroadcast, 0), Err(DropReason::UnknownSource));
         assert_eq!(g.check(&det(CAM, 1, 1), 0), Ok(Verdict::Accept));
+        // A ground station's HEARTBEAT routed by the autopilot is unused traffic; any other
+        // system's HEARTBEAT is a stranger's.
+        let hb = |src: Source, mav_type: u8| Event::Heartbeat {
+            src,
+            autopilot: crate::mavlink::types::AutopilotKind::Other,
+            mav_type,
+            custom_mode: 0,
+            armed: false,
+            system_status: 4,
+        };
+        let gcs = Source {
+            system: 255,
+            component: 190,
+        };
+        assert_eq!(g.check(&hb(gcs, 6), 0), Err(DropReason::Unused));
+        assert_eq!(g.check(&hb(stranger, 2), 0), Err(DropReason::UnknownSource));
     }
 
     #[test]

@@ -64,7 +64,7 @@ impl Phase {
             Phase::Recheck => "link back, rechecking mode",
             Phase::Starting => "auto start",
             Phase::Standby => "standby",
-            Phase::AwaitingTakeoff => "armed on the ground, waiting for take-off",
+            Phase::AwaitingTakeoff => "armed on the ground, awaiting take-off",
             Phase::Climbing => "climbing to the search altitude",
             Phase::Engaged => "engaged",
             Phase::Exhausted => "energy exhausted",
@@ -126,6 +126,8 @@ enum StartStep {
     Prime,
     /// PX4: switch to OFFBOARD.
     Offboard,
+    /// PX4: OFFBOARD was accepted; wait for a HEARTBEAT that says so (no false "standby").
+    OffboardConfirm,
     Done,
 }
 
@@ -177,6 +179,7 @@ pub struct Supervisor {
     start: StartStep,
     prime_since_us: Option<u64>,
     arm_confirm_since_us: Option<u64>,
+    offboard_confirm_since_us: Option<u64>,
     yielded: bool,
     was_engaged: bool,
     energy_exhausted: bool,
@@ -208,6 +211,7 @@ impl Supervisor {
             start: StartStep::WaitReady,
             prime_since_us: None,
             arm_confirm_since_us: None,
+            offboard_confirm_since_us: None,
             yielded: false,
             was_engaged: false,
             energy_exhausted: false,
@@ -258,7 +262,10 @@ impl Supervisor {
             }
             Phase::Standby | Phase::Starting => {
                 let priming = self.phase == Phase::Standby
-                    || matches!(self.start, StartStep::Prime | StartStep::Offboard);
+                    || matches!(
+                        self.start,
+                        StartStep::Prime | StartStep::Offboard | StartStep::OffboardConfirm
+                    );
                 priming
                     && self.kind == Some(AutopilotKind::Px4)
                     && self.position_known
@@ -389,6 +396,10 @@ impl Supervisor {
                     self.arm_confirm_since_us = None;
                     self.start = StartStep::Takeoff;
                 }
+                if self.start == StartStep::OffboardConfirm && self.in_guided_mode() {
+                    self.offboard_confirm_since_us = None;
+                    self.start = StartStep::Done;
+                }
                 if self.link_lost {
                     self.heard_heartbeat_since_loss = true;
                 }
@@ -403,6 +414,7 @@ impl Supervisor {
                         | StartStep::Climb
                         | StartStep::Prime
                         | StartStep::Offboard
+                        | StartStep::OffboardConfirm
                 );
                 let left_start = starting && was_start_mode && !self.in_start_mode();
                 if (was_guided && !self.in_guided_mode() && self.was_engaged) || left_start {
@@ -458,7 +470,7 @@ impl Supervisor {
                 _ => StartStep::Takeoff,
             },
             (StartStep::Takeoff, command::NAV_TAKEOFF) => StartStep::Climb,
-            (StartStep::Offboard, command::DO_SET_MODE) => StartStep::Done,
+            (StartStep::Offboard, command::DO_SET_MODE) => StartStep::OffboardConfirm,
             (s, _) => s,
         };
     }
@@ -642,6 +654,17 @@ impl Supervisor {
                     custom_mode: guided,
                 };
                 self.issue(cmd, command::DO_SET_MODE, now_us, out);
+            }
+            StartStep::OffboardConfirm => {
+                let since = *self.offboard_confirm_since_us.get_or_insert(now_us);
+                if self.in_guided_mode() {
+                    self.offboard_confirm_since_us = None;
+                    self.start = StartStep::Done;
+                } else if now_us.saturating_sub(since) > self.cfg.command_timeout_us {
+                    self.offboard_confirm_since_us = None;
+                    self.start = StartStep::Offboard;
+                    self.drive_start(now_us, out);
+                }
             }
             StartStep::Done => {}
         }

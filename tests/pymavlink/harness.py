@@ -543,6 +543,12 @@ SERVICE_BASE = {
 }
 
 
+# The SITL as the rigs run it unless a test says otherwise: the firmware's boot and GPS fix,
+# but an EKF ready 4 s (simulation time) after boot instead of ArduPilot's 40 s, so that tests
+# about something else do not wait for it (test_operator.py keeps the 40 s).
+SITL_BASE = {"vehicle": {"arm_delay_s": 4.0}}
+
+
 class Rig:
     """One `radiovis` service and one `radiovis-sim sitl` wired as in the module docstring,
     configured from TOML files in `work_dir`. `start()` returns once the service has heard the
@@ -560,7 +566,7 @@ class Rig:
         self.seed = seed
         self.auto_start = auto_start
         self.service_config = merge(SERVICE_BASE, service)
-        self.sitl_config = dict(sitl or {})
+        self.sitl_config = merge(SITL_BASE, sitl)
         (self.service_autopilot_port, self.service_sensors_port,
          self.sitl_gcs_port) = free_udp_ports(3)
         self.ap_relay: Optional[Relay] = None

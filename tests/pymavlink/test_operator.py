@@ -16,13 +16,14 @@ import math
 import time
 
 from harness import (
-    AUTOPILOT, MAV_FRAME_LOCAL_NED, MAV_RESULT_ACCEPTED, ARDUPILOT_GUIDED, NOTICE_ENGAGED,
+    AUTOPILOT, MAV_FRAME_LOCAL_NED, MAV_RESULT_ACCEPTED, MAV_STATE_STANDBY, ARDUPILOT_GUIDED,
+    NOTICE_ENGAGED,
     SERVICE, Gcs, SitlOnly, armed, wait_until,
 )
 from test_search import write_world
 
 SPEEDUP = 20.0
-NOTICE_ON_GROUND = "radiovis: armed on the ground, waiting for take-off"
+NOTICE_ON_GROUND = "radiovis: armed on the ground, awaiting take-off"
 NOTICE_CLIMBING = "radiovis: climbing to the search altitude"
 POSITION_ONLY = 3576
 MAV_LANDED_STATE_ON_GROUND = 1
@@ -37,7 +38,9 @@ def test_setpoints_streamed_on_the_ground_leave_the_sitl_landed(bin_dir, tmp_pat
     sitl.start()
     gcs = Gcs(rv, sitl.gcs_port)
     try:
-        gcs.wait("autopilot HEARTBEAT", 10, kind="HEARTBEAT", src=AUTOPILOT)
+        # As an operator: after the boot (ArduPilot then sets STABILIZE from its mode switch).
+        gcs.wait("autopilot HEARTBEAT after the boot", 10, kind="HEARTBEAT", src=AUTOPILOT,
+                 where=lambda m: m.system_status == MAV_STATE_STANDBY)
         assert gcs.set_mode(ARDUPILOT_GUIDED) == MAV_RESULT_ACCEPTED
         wait_until(lambda: gcs.arm() == MAV_RESULT_ACCEPTED, 20, "arming accepted", poll=0.25)
         t_arm = time.monotonic()
@@ -92,10 +95,14 @@ def _check_flight(rig, frames, prediction, t0):
 
     setpoints = rig.setpoints(since=t0)
     assert setpoints, "no setpoints"
+    # On the ground: the autopilot's last landed state said so and the vehicle had not left
+    # the ground (the GCS sees EXTENDED_SYS_STATE less often than the service does, so a
+    # stale ON_GROUND alone is not proof).
     on_ground = [round(_altitude_at(rig.gcs, t), 2) for t, _ in setpoints
-                 if _landed_state_at(rig.gcs, t) == MAV_LANDED_STATE_ON_GROUND]
+                 if _landed_state_at(rig.gcs, t) == MAV_LANDED_STATE_ON_GROUND
+                 and _altitude_at(rig.gcs, t) < 0.2]
     assert not on_ground, \
-        f"setpoints streamed while the autopilot said ON_GROUND (altitudes {on_ground[:5]})"
+        f"setpoints streamed to a vehicle on the ground (altitudes {on_ground[:5]})"
     t_engaged, _ = rig.service_gcs.wait_notice(NOTICE_ENGAGED, 1, since=t0)
     assert _altitude_at(rig.gcs, t_engaged) >= 8.9, "engaged below the search altitude"
     return detected[0]
@@ -134,6 +141,8 @@ def _check_marker(rig):
 
 def test_auto_start_before_the_autopilot_finished_booting(sitl_rig, bin_dir, tmp_path):
     sitl, service, prediction = write_world(bin_dir, tmp_path / "world")
+    # ArduPilot's own EKF wait (40 s of simulation time), not the rigs' shortened one.
+    sitl.setdefault("vehicle", {})["arm_delay_s"] = 40.0
     t0 = time.monotonic()
     # The rig starts the service first, then the SITL (which boots: STABILIZE, then arming
     # refused until its EKF is ready).

@@ -35,6 +35,7 @@ from harness import (
 )
 
 ALTITUDE_M = 10.0  # the service's mission.altitude_m (default)
+MAV_STATE_BOOT = 1
 GEOFENCE_M = 500.0  # the service's mission.geofence_*_m (default +-500 m)
 POSITION_MASK = 3576  # SET_POSITION_TARGET_LOCAL_NED: position only (docs/mavlink.md §5)
 COMMANDING = ("SET_POSITION_TARGET_LOCAL_NED", "GIMBAL_MANAGER_SET_ATTITUDE")
@@ -71,8 +72,12 @@ def test_heartbeats_of_every_component(sitl_rig):
     _, ap = rig.gcs.wait("autopilot HEARTBEAT", 5, kind="HEARTBEAT", src=AUTOPILOT)
     assert (ap.type, ap.autopilot) == (MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_ARDUPILOTMEGA), ap
     assert ap.base_mode & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED and not armed(ap), ap
-    assert ap.custom_mode == 0 and ap.system_status == MAV_STATE_STANDBY, "STABILIZE at boot"
+    assert ap.system_status in (MAV_STATE_BOOT, MAV_STATE_STANDBY), ap
     assert ap.mavlink_version == 3
+    # As ArduPilot: BOOT first, then STABILIZE (its mode switch) in STANDBY.
+    _, ap = rig.gcs.wait_autopilot("STABILIZE in STANDBY after the boot", 5,
+                                   where=lambda m: m.system_status == MAV_STATE_STANDBY)
+    assert ap.custom_mode == 0, ap
 
     _, gimbal = rig.gcs.wait("gimbal HEARTBEAT", 5, kind="HEARTBEAT", src=GIMBAL)
     assert (gimbal.type, gimbal.autopilot) == (MAV_TYPE_GIMBAL, MAV_AUTOPILOT_INVALID), gimbal
@@ -168,9 +173,10 @@ def test_loiter_stops_setpoints_guided_resumes(sitl_rig):
 
 def test_px4_offboard_auto_start(sitl_rig):
     """The PX4-like vehicle (speedup 2: its >= 2 Hz pre-OFFBOARD setpoint rule runs in sim time)
-    with the service's --auto-start: the service primes a setpoint stream, switches to OFFBOARD
-    and arms; the vehicle reports OFFBOARD (main mode 6) armed, climbs to the search altitude
-    and stays in OFFBOARD, and estimates arrive."""
+    with the service's --auto-start: AUTO.LOITER, arm, NAV_TAKEOFF (MIS_TAKEOFF_ALT), then in
+    the air the service primes a setpoint stream and switches to OFFBOARD; the vehicle reports
+    OFFBOARD (main mode 6) armed, climbs to the search altitude and stays in OFFBOARD, and
+    estimates arrive."""
     rig = sitl_rig(**PX4_AUTO_START)
     # The first heartbeat the SITL sent the service (the relay saw it from the start).
     _, boot = rig.ap_relay.wait(UP, "PX4 heartbeat", 5, kind="HEARTBEAT", src=AUTOPILOT)
@@ -182,19 +188,23 @@ def test_px4_offboard_auto_start(sitl_rig):
 
     t_offboard, hb = rig.gcs.wait_autopilot("OFFBOARD armed heartbeat", 20, where=offboard)
     assert hb.base_mode & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, hb
-    # The service streamed setpoints before it asked for OFFBOARD.
-    set_mode = rig.ap_relay.wait(DOWN, "DO_SET_MODE from the service", 1, kind="COMMAND_LONG",
-                                 src=SERVICE, where=lambda m: m.command == MAV_CMD_DO_SET_MODE)
-    assert set_mode[1].param2 == PX4_MAIN_OFFBOARD, set_mode[1]
-    assert len(rig.setpoints(until=set_mode[0])) >= 2, "setpoint stream before OFFBOARD"
+    # AUTO.LOITER first, then OFFBOARD; the service streamed setpoints (in the air) before it
+    # asked for OFFBOARD, and none while the vehicle was on the ground.
+    modes = [(t, m) for t, m in rig.ap_relay.select(DOWN, kind="COMMAND_LONG", src=SERVICE)
+             if m.command == MAV_CMD_DO_SET_MODE]
+    assert [(m.param2, m.param3) for _, m in modes] == [(4, 3), (PX4_MAIN_OFFBOARD, 0)], modes
+    t_set_offboard = modes[-1][0]
+    primes = rig.setpoints(until=t_set_offboard)
+    assert len(primes) >= 2, "setpoint stream before OFFBOARD"
+    assert all(sp.z < -0.5 for _, sp in primes), "a setpoint to the vehicle on the ground"
 
-    rig.service_gcs.wait_notice(NOTICE_ENGAGED, 10)
+    t_engaged, _ = rig.service_gcs.wait_notice(NOTICE_ENGAGED, 10)
     t_air, _ = rig.gcs.wait_altitude(ALTITUDE_M - 1.0, 20)
     # Still in OFFBOARD: the setpoint stream kept PX4's offboard-loss failsafe away.
     _, hb = rig.gcs.wait_autopilot("heartbeat after the climb", 3, since=t_air,
                                    where=lambda m: True)
     assert offboard(hb), f"left OFFBOARD: custom_mode {hb.custom_mode:#x}"
-    for _, sp in rig.setpoints(since=t_offboard):
+    for _, sp in rig.setpoints(since=t_engaged):
         check_setpoint(sp)
     wait_until(lambda: len(rig.estimates(since=t_offboard)) >= 5, 5, "5 estimates")
     check_estimates(rig.estimates())
@@ -367,9 +377,11 @@ def test_bad_sensor_input_is_dropped_and_counted(sitl_rig, rv):
 
 
 def test_px4_auto_start_announces_only_auto_start_then_engaged(sitl_rig):
-    """With --auto-start on PX4 the service's phase notices are "auto start" then "engaged":
-    it never tells the operator it is in standby while it is arming the vehicle itself (the
-    ArduPilot auto start, checked above, does not)."""
+    """With --auto-start on PX4 the service's phase notices are "auto start", "climbing to the
+    search altitude" (OFFBOARD from PX4's take-off altitude) and "engaged": it never tells the
+    operator it is in standby while it is arming the vehicle itself (the ArduPilot auto start,
+    checked above, does not either)."""
     rig = sitl_rig(**PX4_AUTO_START)
-    rig.service_gcs.wait_notice(NOTICE_ENGAGED, 15)
-    assert rig.notices() == [NOTICE_AUTO_START, NOTICE_ENGAGED], rig.notices()
+    rig.service_gcs.wait_notice(NOTICE_ENGAGED, 20)
+    assert rig.notices() == [NOTICE_AUTO_START, "radiovis: climbing to the search altitude",
+                             NOTICE_ENGAGED], rig.notices()

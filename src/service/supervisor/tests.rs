@@ -366,7 +366,12 @@ fn px4_auto_start_takes_off_then_primes_setpoints_and_switches_to_offboard() {
             custom_mode: px4::OFFBOARD_MODE
         }]
     );
-    s.on_event(&ack(176, 0), 7 * S + 3, true);
+    let a = s.on_event(&ack(176, 0), 7 * S + 3, true);
+    assert!(
+        a.is_empty(),
+        "accepted, not yet reported: no phase change ({a:?})"
+    );
+    assert_eq!(s.phase(), Phase::Starting);
     s.on_event(
         &hb(AutopilotKind::Px4, px4::OFFBOARD_MODE, true),
         7 * S + 4,
@@ -454,4 +459,22 @@ fn reboot_and_energy() {
     r.autopilot_rebooted();
     r.on_tick(1);
     assert!(!r.tracking());
+}
+
+#[test]
+fn every_phase_notice_fits_in_one_statustext() {
+    for phase in [
+        Phase::WaitingForAutopilot,
+        Phase::LinkLost,
+        Phase::Recheck,
+        Phase::Starting,
+        Phase::Standby,
+        Phase::AwaitingTakeoff,
+        Phase::Climbing,
+        Phase::Engaged,
+        Phase::Exhausted,
+    ] {
+        let text = format!("radiovis: {}", phase.name());
+        assert!(text.len() <= 50, "{text:?} is cut at 50 bytes");
+    }
 }
