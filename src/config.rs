@@ -94,6 +94,18 @@ pub enum EnergyAction {
     Rtl,
 }
 
+/// What the vehicle is left doing when the service stops while it commands it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum StopAction {
+    /// Switch to the autopilot's hold mode (ArduPilot BRAKE, PX4 AUTO.LOITER), streaming hold
+    /// setpoints until it reports the mode (PX4 would otherwise fail over from OFFBOARD).
+    HoldMode,
+    /// Only a hold setpoint: ArduPilot keeps holding it in GUIDED; PX4 leaves OFFBOARD after
+    /// COM_OF_LOSS_T and applies its offboard-loss action (by default RTL).
+    Setpoint,
+}
+
 /// The autopilot.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -119,6 +131,12 @@ pub struct AutopilotSection {
     /// checks passed, EKF_STATUS_REPORT with an absolute position) before it tries to arm
     /// anyway, seconds (> 0). Default 300.
     pub ready_timeout_s: f64,
+    /// When the service stops (SIGTERM, Ctrl-C) while commanding: hold-mode or setpoint.
+    /// Default hold-mode.
+    pub on_stop: StopAction,
+    /// How long a stop waits for the autopilot to report the hold mode, seconds (> 0).
+    /// Default 3.
+    pub stop_timeout_s: f64,
 }
 
 /// The sensor and gimbal components.
@@ -322,6 +340,8 @@ impl Default for AutopilotSection {
             command_attempts: 10,
             on_energy_exhausted: EnergyAction::Hold,
             ready_timeout_s: 300.0,
+            on_stop: StopAction::HoldMode,
+            stop_timeout_s: 3.0,
         }
     }
 }
@@ -509,6 +529,13 @@ impl Config {
         need(
             a.command_attempts >= 1,
             "autopilot.command_attempts: must be >= 1".into(),
+        );
+        need(
+            pos(a.stop_timeout_s),
+            format!(
+                "autopilot.stop_timeout_s = {}: must be > 0",
+                a.stop_timeout_s
+            ),
         );
         need(
             pos(a.ready_timeout_s),

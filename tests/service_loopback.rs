@@ -1707,13 +1707,16 @@ async fn tlog_records_both_directions_and_reads_back() {
     elapsed("tlog", t_test);
 }
 
-/// Shutdown while engaged: a hold setpoint where the vehicle is, gimbal control released
+/// Shutdown while engaged: a hold setpoint where the vehicle is, ArduPilot switched to BRAKE
+/// (`on_stop = hold-mode`) and `run` waits until its HEARTBEAT says so, gimbal control released
 /// (DO_GIMBAL_MANAGER_CONFIGURE -3/-3), a STATUSTEXT; `run` returns promptly, nothing after.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn clean_shutdown_holds_and_releases_the_gimbal() {
     let t_test = Instant::now();
+    let mut cfg = base_config();
+    cfg.autopilot.on_stop = radiovis::config::StopAction::HoldMode;
     let mut h = Harness::start(
-        base_config(),
+        cfg,
         ApOptions::ardupilot_flying(),
         SensorOptions::default(),
         RunOptions::default(),
@@ -1742,7 +1745,16 @@ async fn clean_shutdown_holds_and_releases_the_gimbal() {
         took < 1.0,
         "run returned {took:.2} s after the shutdown signal"
     );
-    assert_eq!(fin.phase, Phase::Engaged);
+    assert!(fin.frames > 0);
+    assert_eq!(h.ap.snapshot().custom_mode, 17, "BRAKE");
+    let brake: Vec<f32> =
+        h.ap.rec
+            .commands_of(CMD_DO_SET_MODE)
+            .iter()
+            .filter(|(t, _)| *t >= t_stop)
+            .map(|(_, d)| d.param2)
+            .collect();
+    assert_eq!(brake, vec![17.0], "one DO_SET_MODE BRAKE on the stop");
     sleep(0.4).await;
 
     let rec = &h.ap.rec;
@@ -2014,4 +2026,53 @@ async fn gimbal_commands_ramp_at_the_rate_limit() {
          0.5 rad/s limit"
     );
     elapsed("gimbal ramp", t_test);
+}
+
+/// PX4, stopping while engaged in OFFBOARD: the service streams the hold setpoint (PX4 would
+/// fail over from OFFBOARD without it) and asks for AUTO.LOITER until the HEARTBEAT reports
+/// it; with `on_stop = setpoint` it sends one hold setpoint and no mode change.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn px4_stop_hands_over_to_hold_or_leaves_a_setpoint_as_configured() {
+    use radiovis::config::StopAction;
+    let t_test = Instant::now();
+    for action in [StopAction::HoldMode, StopAction::Setpoint] {
+        let mut cfg = base_config();
+        cfg.autopilot.on_stop = action;
+        let ap = ApOptions {
+            firmware: Firmware::Px4,
+            custom_mode: PX4_OFFBOARD,
+            ..ApOptions::ardupilot_flying()
+        };
+        let mut h = Harness::start(cfg, ap, SensorOptions::default(), RunOptions::default()).await;
+        h.wait_phase(5.0, Phase::Engaged).await;
+        sleep(0.5).await;
+        let (t_stop, _) = h.stop().await;
+        sleep(0.3).await; // the last frames are still on their way to the fake
+        let modes: Vec<(f32, f32, f32)> =
+            h.ap.rec
+                .commands_of(CMD_DO_SET_MODE)
+                .iter()
+                .filter(|(t, _)| *t >= t_stop)
+                .map(|(_, d)| (d.param1, d.param2, d.param3))
+                .collect();
+        let holds =
+            h.ap.rec
+                .setpoints()
+                .iter()
+                .filter(|(t, _)| *t >= t_stop)
+                .count();
+        match action {
+            StopAction::HoldMode => {
+                assert_eq!(modes, vec![(1.0, 4.0, 3.0)], "AUTO.LOITER");
+                assert_eq!(h.ap.snapshot().custom_mode, (4 << 16) | (3 << 24));
+                assert!(holds >= 1, "hold setpoints while switching");
+            }
+            StopAction::Setpoint => {
+                assert!(modes.is_empty(), "{modes:?}");
+                // The hold, and at most one stream setpoint already on its way.
+                assert!((1..=2).contains(&holds), "{holds} setpoints after the stop");
+            }
+        }
+    }
+    elapsed("px4 stop", t_test);
 }

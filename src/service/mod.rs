@@ -182,6 +182,24 @@ pub async fn run_with_status(
         }
     }
     info!("shutting down");
+    if core.begin_stop() {
+        // Hand the vehicle over to the autopilot's hold mode before going: stream the hold
+        // setpoint and wait (bounded) until the autopilot reports the mode.
+        let deadline = Instant::now() + Duration::from_secs_f64(core.cfg.autopilot.stop_timeout_s);
+        while !core.stop_done() {
+            tokio::select! {
+                _ = tokio::time::sleep_until(deadline) => {
+                    core.stop_timed_out();
+                    break;
+                }
+                inbound = in_rx.recv() => match inbound {
+                    Some(inb) => core.on_inbound(inb),
+                    None => break,
+                },
+                _ = tick.tick() => core.on_tick(),
+            }
+        }
+    }
     core.on_shutdown();
     let final_status = core.publish();
     drop(core);
@@ -310,6 +328,15 @@ struct Core {
     next_marker_us: u64,
     vehicle_speed_mps: f64,
     search_started_us: Option<u64>,
+    stopping: Option<Stopping>,
+}
+
+/// A stop in progress: the hold setpoint streamed until the autopilot reports `mode`.
+struct Stopping {
+    hold_ned_m: Vector3<f64>,
+    mode: Option<u32>,
+    last_request_us: u64,
+    done: bool,
 }
 
 impl Core {
@@ -392,6 +419,7 @@ impl Core {
             next_marker_us: 0,
             vehicle_speed_mps: 0.0,
             search_started_us: None,
+            stopping: None,
         })
     }
 
@@ -526,6 +554,41 @@ impl Core {
         }
         let actions = self.supervisor.on_event(&event, now, from_autopilot);
         self.apply(actions);
+        if let Some(stop) = &mut self.stopping {
+            match &event {
+                Event::Heartbeat { custom_mode, .. }
+                    if from_autopilot && stop.mode == Some(*custom_mode) =>
+                {
+                    stop.done = true;
+                    info!(custom_mode, "the autopilot holds in its hold mode");
+                }
+                // Accepted: ArduPilot and PX4 acknowledge DO_SET_MODE once the mode is in force.
+                Event::CommandAck {
+                    command, result, ..
+                } if from_autopilot
+                    && stop.mode.is_some()
+                    && *command == command::DO_SET_MODE
+                    && *result == result::ACCEPTED =>
+                {
+                    stop.done = true;
+                    info!("the autopilot accepted its hold mode");
+                }
+                Event::CommandAck {
+                    command, result, ..
+                } if from_autopilot
+                    && stop.mode.is_some()
+                    && *command == command::DO_SET_MODE
+                    && *result != result::IN_PROGRESS =>
+                {
+                    stop.done = true;
+                    warn!(
+                        result,
+                        "the autopilot refused its hold mode: leaving a hold setpoint"
+                    );
+                }
+                _ => {}
+            }
+        }
         if from_autopilot && !self.intervals_requested && self.supervisor.autopilot().is_some() {
             self.request_intervals();
         }
@@ -806,6 +869,9 @@ impl Core {
     }
 
     fn send_setpoint(&mut self, now: u64) {
+        if self.stopping.is_some() {
+            return; // the stop streams its own hold setpoint
+        }
         if let Some(p) = self.setpoint_ned() {
             // The stream's next periodic setpoint is one period after this one.
             self.next_setpoint_us = now + (1e6 / self.cfg.mission.setpoint_rate_hz) as u64;
@@ -817,7 +883,7 @@ impl Core {
     }
 
     fn send_gimbal(&mut self, now: u64) {
-        if self.gimbal.state != GimbalControl::InControl {
+        if self.gimbal.state != GimbalControl::InControl || self.stopping.is_some() {
             return;
         }
         let Some(out) = self.tracker.last() else {
@@ -867,6 +933,9 @@ impl Core {
 
     fn on_tick(&mut self) {
         let now = self.now_us();
+        if self.stopping.is_some() {
+            return self.on_stop_tick(now);
+        }
         let actions = self.supervisor.on_tick(now);
         self.apply(actions);
         // HEARTBEAT at 1 Hz on every link.
@@ -1021,9 +1090,100 @@ impl Core {
         self.out.send(LinkRole::Autopilot, self.own, msg);
     }
 
+    /// Start a stop: when the service commands the vehicle (searching or climbing in the guided
+    /// mode), send a hold setpoint where it is and, with `on_stop = hold-mode`, ask for the
+    /// autopilot's hold mode. Returns whether the caller should wait for it ([`Self::stop_done`]).
+    fn begin_stop(&mut self) -> bool {
+        let commanding = self.supervisor.tracking() || self.supervisor.climbing();
+        let Some(p) = self.tracker.position().filter(|_| commanding) else {
+            return false;
+        };
+        let m = &self.cfg.mission;
+        let hold = Vector3::new(
+            p.x.clamp(m.geofence_north_m[0], m.geofence_north_m[1]),
+            p.y.clamp(m.geofence_east_m[0], m.geofence_east_m[1]),
+            p.z.min(0.0),
+        );
+        let now = self.now_us();
+        self.command_autopilot(Command::PositionTarget {
+            time_ms: (now / 1000) as u32,
+            position_ned_m: hold,
+        });
+        let mode = match self.cfg.autopilot.on_stop {
+            crate::config::StopAction::HoldMode => self.supervisor.hold_mode(),
+            crate::config::StopAction::Setpoint => None,
+        };
+        self.stopping = Some(Stopping {
+            hold_ned_m: hold,
+            mode,
+            last_request_us: now,
+            done: mode.is_none(),
+        });
+        if let (Some(mode), Some(kind)) = (mode, self.supervisor.autopilot()) {
+            info!(
+                custom_mode = mode,
+                "stopping: switching the vehicle to its hold mode"
+            );
+            self.notice(severity::NOTICE, "radiovis: stopping, vehicle to hold mode");
+            self.command_autopilot(Command::SetMode {
+                autopilot: kind,
+                custom_mode: mode,
+            });
+        }
+        true
+    }
+
+    /// Whether the stop has nothing more to wait for.
+    fn stop_done(&self) -> bool {
+        self.stopping.as_ref().is_none_or(|s| s.done)
+    }
+
+    fn stop_timed_out(&mut self) {
+        warn!(
+            timeout_s = self.cfg.autopilot.stop_timeout_s,
+            "the autopilot did not report its hold mode in time: leaving a hold setpoint"
+        );
+    }
+
+    /// A tick while stopping: HEARTBEAT, the hold setpoint stream and the mode request.
+    fn on_stop_tick(&mut self, now: u64) {
+        if self.last_heartbeat_us.is_none_or(|t| now - t >= 1_000_000) {
+            self.last_heartbeat_us = Some(now);
+            let hb = Command::Heartbeat {
+                system_status: self.supervisor.phase().mav_state(),
+            };
+            self.out.send_all(self.own, &hb);
+        }
+        let sp_period = (1e6 / self.cfg.mission.setpoint_rate_hz) as u64;
+        let retry_us = (self.cfg.autopilot.command_timeout_s * 1e6) as u64;
+        let Some(stop) = &mut self.stopping else {
+            return;
+        };
+        let hold = stop.hold_ned_m;
+        let resend = match stop.mode {
+            Some(mode) if !stop.done && now.saturating_sub(stop.last_request_us) >= retry_us => {
+                stop.last_request_us = now;
+                Some(mode)
+            }
+            _ => None,
+        };
+        if due(&mut self.next_setpoint_us, now, sp_period) {
+            self.command_autopilot(Command::PositionTarget {
+                time_ms: (now / 1000) as u32,
+                position_ned_m: hold,
+            });
+        }
+        if let (Some(mode), Some(kind)) = (resend, self.supervisor.autopilot()) {
+            self.command_autopilot(Command::SetMode {
+                autopilot: kind,
+                custom_mode: mode,
+            });
+        }
+    }
+
     fn on_shutdown(&mut self) {
         let now = self.now_us();
-        if self.supervisor.tracking() {
+        if self.supervisor.tracking() && self.stopping.is_none() {
             // Hold where the vehicle is.
             if let Some(p) = self.tracker.position() {
                 self.hold_ned_m = Some(p);

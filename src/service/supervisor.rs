@@ -229,6 +229,21 @@ impl Supervisor {
         self.kind
     }
 
+    /// The custom mode of the last HEARTBEAT.
+    pub fn custom_mode(&self) -> u32 {
+        self.custom_mode
+    }
+
+    /// The autopilot's hold mode for a stop: ArduPilot BRAKE (it holds without pilot input;
+    /// LOITER would follow a GCS's minimum throttle down), PX4 AUTO.LOITER (Hold).
+    pub fn hold_mode(&self) -> Option<u32> {
+        match self.kind? {
+            AutopilotKind::ArduPilot => Some(ardupilot::BRAKE),
+            AutopilotKind::Px4 => Some(px4::mode(px4::AUTO, px4::SUB_LOITER)),
+            AutopilotKind::Other => None,
+        }
+    }
+
     /// Whether the vehicle is armed (as last reported).
     pub fn armed(&self) -> bool {
         self.armed

@@ -1252,6 +1252,8 @@ pub fn base_config() -> Config {
     cfg.sensors.frame_period_s = 0.1;
     cfg.filter.particles = 500;
     cfg.service.status_period_s = 1000.0;
+    // A stop leaves a hold setpoint only; the stop tests ask for the hold mode themselves.
+    cfg.autopilot.on_stop = radiovis::config::StopAction::Setpoint;
     cfg
 }
 
