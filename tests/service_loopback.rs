@@ -2076,3 +2076,48 @@ async fn px4_stop_hands_over_to_hold_or_leaves_a_setpoint_as_configured() {
     }
     elapsed("px4 stop", t_test);
 }
+
+/// Re-engaging after the pilot flew the vehicle elsewhere (LOITER, 40 m away, back to GUIDED):
+/// the first setpoint is where the vehicle is now, not the controller's pose from before.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn re_engaging_starts_from_the_vehicles_pose_not_a_stale_one() {
+    let t_test = Instant::now();
+    let sensors = SensorOptions {
+        period_s: 0.5,
+        ..SensorOptions::default()
+    };
+    let mut cfg = base_config();
+    cfg.sensors.frame_period_s = 0.5;
+    cfg.sensors.camera_timeout_s = 5.0;
+    let mut h = Harness::start(cfg, ApOptions::ardupilot_flying(), sensors, RunOptions::default())
+        .await;
+    h.wait_phase(5.0, Phase::Engaged).await;
+    sleep(1.2).await;
+    h.ap.set_mode(AP_LOITER);
+    h.wait_phase(1.5, Phase::Standby).await;
+    h.ap.with(|s| {
+        s.position_ned_m = [40.0, -30.0, -10.0];
+        s.target_ned_m = None;
+    });
+    sleep(0.3).await;
+    let t_back = Instant::now();
+    h.ap.set_mode(AP_GUIDED);
+    h.wait_phase(1.5, Phase::Engaged).await;
+    sleep(0.2).await;
+    h.stop().await;
+    let first = h
+        .ap
+        .rec
+        .setpoints()
+        .into_iter()
+        .find(|(t, _)| *t > t_back)
+        .map(|(_, d)| d)
+        .expect("a setpoint after the re-engage");
+    let d = (f64::from(first.x) - 40.0).hypot(f64::from(first.y) + 30.0);
+    assert!(
+        d < 3.0,
+        "first setpoint after the re-engage {:?} is {d:.1} m from the vehicle",
+        [first.x, first.y]
+    );
+    elapsed("re-engage pose", t_test);
+}

@@ -329,6 +329,8 @@ struct Core {
     vehicle_speed_mps: f64,
     search_started_us: Option<u64>,
     stopping: Option<Stopping>,
+    /// Filter steps (camera and RF-only) run when the service last engaged.
+    steps_at_engage: u64,
 }
 
 /// A stop in progress: the hold setpoint streamed until the autopilot reports `mode`.
@@ -420,6 +422,7 @@ impl Core {
             vehicle_speed_mps: 0.0,
             search_started_us: None,
             stopping: None,
+            steps_at_engage: 0,
         })
     }
 
@@ -851,9 +854,13 @@ impl Core {
             )
         };
         if self.supervisor.tracking() {
+            // Until the first frame of this engagement the controller's last pose is stale
+            // (from before a landing, a pilot's flight): hold where the vehicle is.
+            let fresh = self.frames + self.rf_only_steps > self.steps_at_engage;
             let c = self
                 .tracker
                 .last()
+                .filter(|_| fresh)
                 .map(|o| o.pose.c_ne_m)
                 .or_else(|| self.tracker.position().map(|p| p.xy()))?;
             Some(fence(c, -m.altitude_m))
@@ -1055,6 +1062,7 @@ impl Core {
                     };
                     self.notice(sev, &format!("radiovis: {}", to.name()));
                     if to == Phase::Engaged {
+                        self.steps_at_engage = self.frames + self.rf_only_steps;
                         // Take gimbal control on every engage (PX4 keeps it after LAND).
                         self.gimbal.state = GimbalControl::Requesting;
                         self.gimbal.attempts = 0;

@@ -46,6 +46,7 @@ MAV_AUTOPILOT_INVALID = 8
 MAV_AUTOPILOT_PX4 = 12
 MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
 MAV_MODE_FLAG_SAFETY_ARMED = 128
+MAV_STATE_BOOT = 1
 MAV_STATE_STANDBY = 3
 MAV_STATE_ACTIVE = 4
 MAV_STATE_CRITICAL = 5
@@ -656,6 +657,10 @@ class Rig:
         engaged and the vehicle is within 1 m of the altitude. Returns the time of the mode
         change."""
         t0 = time.monotonic()
+        # As an operator: after the boot (ArduPilot then sets STABILIZE from its mode switch,
+        # overwriting an earlier GUIDED).
+        self.gcs.wait_autopilot("the autopilot booted", timeout,
+                                where=lambda m: m.system_status != MAV_STATE_BOOT)
         assert self.gcs.set_mode(ARDUPILOT_GUIDED) == MAV_RESULT_ACCEPTED, "GUIDED"
         # As an operator: retry ARM while ArduPilot refuses it ("Need Position Estimate").
         wait_until(lambda: self.gcs.arm() == MAV_RESULT_ACCEPTED, timeout, "arming accepted",
