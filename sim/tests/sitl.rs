@@ -615,19 +615,103 @@ async fn px4_offboard_needs_a_setpoint_stream() {
         }
     }
     assert!(climbed, "climbed to 5 m in OFFBOARD");
-    // Stop streaming: after COM_OF_LOSS_T (1 s) it holds in AUTO.LOITER.
-    let hold = (3u32 << 24) | (4 << 16);
-    ap.wait(T, "AUTO.LOITER after the setpoints stop", |h, m| {
+    // Stop streaming: after COM_OF_LOSS_T (1 s) PX4 without RC returns (AUTO.RTL) and climbs
+    // towards RTL_RETURN_ALT (30 m), as measured on PX4 SIH.
+    let rtl = (5u32 << 24) | (4 << 16);
+    ap.wait(T, "AUTO.RTL after the setpoints stop", |h, m| {
         heartbeat(m)
-            .filter(|hb| h.component_id == 1 && hb.custom_mode == hold)
+            .filter(|hb| h.component_id == 1 && hb.custom_mode == rtl)
             .map(|_| ())
+    })
+    .await;
+    ap.wait(T, "the RTL climb above 6 m", |_, m| {
+        local_position(m).filter(|(_, p, _)| p.z < -6.0).map(|_| ())
     })
     .await;
     let report = sitl.stop().await;
     let v = report.vehicle.unwrap();
+    assert!(v.armed && !v.landed, "{v:?}");
+}
+
+#[tokio::test]
+async fn px4_hold_before_the_stream_stops_keeps_holding() {
+    use apm::{MavCmd as C, MavResult as R};
+    let mut ap = Peer::bind().await;
+    let mut cfg = config(&ap, None, 2.0);
+    cfg.autopilot = SitlAutopilot::Px4;
+    let sitl = start(cfg);
+    ap.wait(T, "PX4 heartbeat", |h, m| {
+        heartbeat(m).filter(|_| h.component_id == 1).map(|_| ())
+    })
+    .await;
+    for _ in 0..12 {
+        ap.send(191, position_target(0.0, 0.0, -5.0)).await;
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let offboard = [1.0, 6.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+    assert_eq!(
+        ap.command(1, C::MAV_CMD_DO_SET_MODE, offboard).await,
+        R::MAV_RESULT_ACCEPTED
+    );
+    let arm = [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+    assert_eq!(
+        ap.command(1, C::MAV_CMD_COMPONENT_ARM_DISARM, arm).await,
+        R::MAV_RESULT_ACCEPTED
+    );
+    let deadline = Instant::now() + Duration::from_secs(5);
+    let mut climbed = false;
+    while Instant::now() < deadline && !climbed {
+        ap.send(191, position_target(0.0, 0.0, -5.0)).await;
+        let until = Instant::now() + Duration::from_millis(50);
+        while let Some((_, m)) = ap.next(until).await {
+            if let Some((_, p, _)) = local_position(&m) {
+                climbed |= p.z < -4.8;
+            }
+        }
+    }
+    assert!(climbed, "climbed to 5 m in OFFBOARD");
+    // The companion hands over to Hold, then stops: AUTO.LOITER stays, no RTL.
+    let loiter = [1.0, 4.0, 3.0, 0.0, 0.0, 0.0, 0.0];
+    assert_eq!(
+        ap.command(1, C::MAV_CMD_DO_SET_MODE, loiter).await,
+        R::MAV_RESULT_ACCEPTED
+    );
+    tokio::time::sleep(Duration::from_millis(1500)).await; // 3 s of simulation time
+    let report = sitl.stop().await;
+    let v = report.vehicle.unwrap();
+    assert_eq!(v.custom_mode, (3u32 << 24) | (4 << 16), "AUTO.LOITER");
     assert!(
-        v.armed && !v.landed && (v.position_ned_m[2] + 5.0).abs() < 0.2,
+        v.armed && !v.landed && (v.position_ned_m[2] + 5.0).abs() < 0.3,
         "{v:?}"
+    );
+}
+
+#[tokio::test]
+async fn external_mode_without_a_vehicle_pose_stops_with_the_cause() {
+    let ap = Peer::bind().await; // a PX4 `-m gimbal` instance: it never sends its pose
+    let sensors = Peer::bind().await;
+    let mut cfg = config(&ap, Some(&sensors), 10.0);
+    cfg.autopilot = SitlAutopilot::External;
+    cfg.external_pose_timeout_s = 2.0;
+    let started = Instant::now();
+    let (_stop, rx) = oneshot::channel::<()>();
+    let result = timeout(
+        T,
+        sitl::run(cfg, async move {
+            let _ = rx.await;
+        }),
+    )
+    .await
+    .expect("the episode stops by itself");
+    let err = result.expect_err("no pose is an error").to_string();
+    assert!(err.contains("LOCAL_POSITION_NED"), "{err}");
+    assert!(err.contains("onboard"), "{err}");
+    assert!(err.contains("-m gimbal"), "{err}");
+    // 2 s of simulation time at speed-up 10.
+    assert!(
+        started.elapsed() < Duration::from_secs(3),
+        "{:?}",
+        started.elapsed()
     );
 }
 

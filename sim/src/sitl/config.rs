@@ -89,6 +89,10 @@ pub struct SitlConfig {
     pub battery: BatterySection,
     /// PX4-like failsafe parameters.
     pub px4: Px4Section,
+    /// `autopilot = "external"`: no LOCAL_POSITION_NED from the real autopilot within this
+    /// much simulation time after the start stops the episode with an error (the run fails
+    /// rather than computing truth at the origin), seconds (> 0). Default 5.
+    pub external_pose_timeout_s: f64,
 }
 
 /// MAVLink endpoints: `udpin:HOST:PORT`, `udpout:HOST:PORT`, `tcpout:HOST:PORT`,
@@ -303,13 +307,38 @@ pub enum LinkLossAction {
     Disarm,
 }
 
+/// What a PX4-like vehicle does when the OFFBOARD setpoint stream stops (COM_OF_LOSS_T).
+///
+/// PX4's own rule is COM_OBL_RC_ACT (default 0: Position mode); without RC, Position mode
+/// cannot run and the RC-loss action NAV_RCL_ACT (default 2: Return) takes over, which is what
+/// a PX4 SIH companion link measures (`../shared/px4-sitl.md`: RTL, climbing to 30 m, about
+/// 1 s after the stream stops).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum OffboardLossAction {
+    /// AUTO.RTL: climb to `px4.rtl_altitude_m`, fly home, land, disarm.
+    Rtl,
+    /// AUTO.LOITER: hold where it is.
+    Hold,
+    /// AUTO.LAND: land where it is, disarm.
+    Land,
+}
+
 /// PX4-like parameters (also the setpoint-stream rule for OFFBOARD).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Px4Section {
-    /// COM_OF_LOSS_T: OFFBOARD without a setpoint for this long switches to AUTO.LOITER,
-    /// seconds (> 0). Default 1.
+    /// COM_OF_LOSS_T: armed in OFFBOARD without a setpoint for this long applies
+    /// `offboard_loss_action`, seconds (> 0). Default 1.
     pub offboard_loss_timeout_s: f64,
+    /// What OFFBOARD does when the setpoints stop: rtl | hold | land. Default rtl (what PX4
+    /// SIH does without RC: COM_OBL_RC_ACT Position, then the RC-loss RTL). A companion that
+    /// wants a hold switches to AUTO.LOITER itself (DO_SET_MODE 1, 4, 3) before it stops.
+    pub offboard_loss_action: OffboardLossAction,
+    /// RTL_RETURN_ALT: PX4's RTL climbs to at least this altitude above home before it
+    /// returns, metres (>= 0); used instead of `vehicle.rtl_altitude_m` (ArduPilot's RTL_ALT)
+    /// when `autopilot = "px4"`. Default 30 (measured on PX4 SIH).
+    pub rtl_altitude_m: f64,
     /// OFFBOARD is accepted only if SET_POSITION_TARGET_LOCAL_NED arrived at this rate during
     /// the last second, Hz (> 0). Default 2.
     pub offboard_min_rate_hz: f64,
@@ -348,6 +377,7 @@ impl Default for SitlConfig {
             },
             battery: BatterySection::default(),
             px4: Px4Section::default(),
+            external_pose_timeout_s: 5.0,
         }
     }
 }
@@ -478,6 +508,8 @@ impl Default for Px4Section {
             link_loss_timeout_s: 10.0,
             link_loss_action: LinkLossAction::None,
             takeoff_altitude_m: 2.5,
+            offboard_loss_action: OffboardLossAction::Rtl,
+            rtl_altitude_m: 30.0,
         }
     }
 }
@@ -781,6 +813,17 @@ impl SitlConfig {
         ] {
             need(pos(val), format!("{name} = {val}: must be > 0"));
         }
+        need(
+            nonneg(x.rtl_altitude_m),
+            format!("px4.rtl_altitude_m = {}: must be >= 0", x.rtl_altitude_m),
+        );
+        need(
+            pos(self.external_pose_timeout_s),
+            format!(
+                "external_pose_timeout_s = {}: must be > 0",
+                self.external_pose_timeout_s
+            ),
+        );
 
         if p.is_empty() {
             Ok(())

@@ -66,6 +66,10 @@ const AUTOPILOT_STREAMS: [(u32, u64); 12] = [
 const GIMBAL_STATUS_DEFAULT_US: u64 = 100_000;
 
 const HEARTBEAT_US: u64 = 1_000_000;
+/// PX4: the navigator neutralises the gimbal this long after AUTO.LAND or AUTO.RTL is entered
+/// (`Navigator::neutralize_gimbal_if_control_activated`, 250 ms "to allow flight tasks to
+/// release gimbal control").
+const PX4_GIMBAL_NEUTRAL_DELAY_US: u64 = 250_000;
 /// External mode: re-request the autopilot's pose streams when silent for this long.
 const EXTERNAL_POSE_STALE_US: u64 = 2_000_000;
 const FORCE_ARM_MAGIC: f32 = 21196.0;
@@ -152,6 +156,18 @@ pub struct Engine {
     gimbal: Gimbal,
     primary: Option<Source>,
     secondary: Option<Source>,
+    /// PX4: primary control has been configured (by anyone, the autopilot included); from then
+    /// on "nobody" (0/0) refuses every gimbal command, as PX4's manager does. Before it, and
+    /// always in ArduPilot mode, nobody in control lets anyone command.
+    control_configured: bool,
+    /// Landing activations of the vehicle already seen.
+    landings_seen: u32,
+    /// PX4: when the navigator's gimbal neutral (acquire, neutral, release) is due.
+    gimbal_neutral_due_us: Option<u64>,
+    /// External autopilot: no LOCAL_POSITION_NED by this simulation time fails the episode.
+    pose_timeout_us: u64,
+    /// Why the episode stopped with an error.
+    failure: Option<String>,
     truth: Truth,
     /// The next camera frame's time; `None` until the world starts (`world.start_altitude_m`).
     next_frame_us: Option<u64>,
@@ -328,6 +344,11 @@ impl Engine {
             gimbal,
             primary: None,
             secondary: None,
+            control_configured: false,
+            landings_seen: 0,
+            gimbal_neutral_due_us: None,
+            pose_timeout_us: (cfg.external_pose_timeout_s * 1e6).round() as u64,
+            failure: None,
             truth: Truth::new(cfg),
             next_frame_us: None,
             start_altitude_m: cfg.world.start_altitude_m,
@@ -357,9 +378,69 @@ impl Engine {
         self.t_us
     }
 
-    /// `max_sim_s` was reached.
+    /// `max_sim_s` was reached (or another stop condition, or a [`Engine::failure`]).
     pub fn finished(&self) -> bool {
         self.finished
+    }
+
+    /// The episode stopped with an error (external mode without a vehicle pose).
+    pub fn failure(&self) -> Option<&str> {
+        self.failure.as_deref()
+    }
+
+    fn px4(&self) -> bool {
+        self.vehicle
+            .as_ref()
+            .is_some_and(|v| v.firmware() == Firmware::Px4)
+    }
+
+    /// Whether `sender` may command the gimbal through the manager: the primary controller;
+    /// with nobody in control, anyone until (PX4) control was first configured.
+    fn may_command_gimbal(&self, sender: Source) -> bool {
+        match self.primary {
+            Some(c) => c == sender,
+            None => !(self.control_configured && self.px4()),
+        }
+    }
+
+    /// PX4's navigator on AUTO.LAND / AUTO.RTL (`Land::on_activation`, `RTL::on_activation`
+    /// start the timer; `neutralize_gimbal_if_control_activated` fires 250 ms later): it takes
+    /// primary control (DO_GIMBAL_MANAGER_CONFIGURE 1/1), sends the gimbal to neutral (pitch 0,
+    /// yaw 0 relative to the vehicle) and releases control (-3), leaving nobody (0/0) in
+    /// control: a companion must configure again before its commands are followed. Both
+    /// GIMBAL_MANAGER_STATUS states go out at once (the autopilot's, then nobody's).
+    fn px4_landing_gimbal(&mut self) {
+        let t = self.t_us;
+        let Some(n) = self.vehicle.as_ref().map(Vehicle::landing_activations) else {
+            return;
+        };
+        if n != self.landings_seen {
+            self.landings_seen = n;
+            self.gimbal_neutral_due_us
+                .get_or_insert(t + PX4_GIMBAL_NEUTRAL_DELAY_US);
+        }
+        if self.gimbal_neutral_due_us.is_none_or(|due| t < due) {
+            return;
+        }
+        self.gimbal_neutral_due_us = None;
+        self.control_configured = true;
+        self.primary = Some(Source {
+            system: self.sys,
+            component: self.ap_comp,
+        });
+        self.push_manager_status();
+        self.gimbal.command(0.0, YawTarget::Vehicle(0.0));
+        self.primary = None;
+        self.push_manager_status();
+        info!("PX4 landing: gimbal to neutral, primary control released to nobody");
+    }
+
+    fn push_manager_status(&mut self) {
+        if let Some(msg) = self.message(self.ap_comp, ID_GIMBAL_MANAGER_STATUS) {
+            for port in [Port::Autopilot, Port::Gcs] {
+                self.push(port, self.ap_comp, msg.clone());
+            }
+        }
     }
 
     /// Ground truth of the camera frames so far.
@@ -469,6 +550,9 @@ impl Engine {
                 self.consumed_mah += self.battery_current_a * dt_us as f64 * 1e-6 / 3.6;
             }
         }
+        if self.px4() {
+            self.px4_landing_gimbal();
+        }
         let (_, yaw) = self.vehicle_pose();
         self.gimbal.step(dt_us as f64 * 1e-6, yaw);
     }
@@ -555,6 +639,27 @@ impl Engine {
             {
                 self.finished = true;
             }
+        }
+        // External autopilot: no pose at all within `external_pose_timeout_s` stops the episode
+        // (truth at the origin would be meaningless).
+        if self.vehicle.is_none()
+            && self.ext.last_position_us.is_none()
+            && self.failure.is_none()
+            && t >= self.pose_timeout_us
+        {
+            let msg = format!(
+                "no vehicle pose (LOCAL_POSITION_NED) from the autopilot {}/{} within {:.1} s of \
+                 simulation time: PX4's `-m gimbal` MAVLink instance ignores position/attitude \
+                 stream requests: run the sim on an `onboard` instance (`mavlink start -u <port> \
+                 -o <port> -m onboard`); with ArduPilot, check that the link's SERIALn_PROTOCOL is \
+                 2 (MAVLink2) and that the SITL's autopilot_link reaches it",
+                self.sys,
+                self.ap_comp,
+                t as f64 * 1e-6
+            );
+            warn!("{msg}");
+            self.failure = Some(msg);
+            self.finished = true;
         }
         // External autopilot: ask for its pose streams until they flow.
         if self.vehicle.is_none() {
@@ -1189,6 +1294,7 @@ impl Engine {
                 } else {
                     self.primary = configure(self.primary, p[0], p[1], sender);
                     self.secondary = configure(self.secondary, p[2], p[3], sender);
+                    self.control_configured = true;
                     info!(primary = ?self.primary, secondary = ?self.secondary, "gimbal manager control");
                     self.ack(port, from, cmd, R::MAV_RESULT_ACCEPTED, sender);
                     if let Some(msg) = self.message(self.ap_comp, ID_GIMBAL_MANAGER_STATUS) {
@@ -1198,7 +1304,7 @@ impl Engine {
                 }
             }
             (Handler::Autopilot, C::MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW) => {
-                if self.primary.is_some_and(|c| c != sender) {
+                if !self.may_command_gimbal(sender) {
                     self.count_drop(DROP_NOT_IN_CONTROL, "GIMBAL_MANAGER_PITCHYAW", port);
                     R::MAV_RESULT_DENIED
                 } else if !(finite(0) && finite(1)) {
@@ -1424,7 +1530,7 @@ impl Engine {
             self.count_drop(DROP_NOT_FOR_US, name, port);
             return;
         }
-        if self.primary.is_some_and(|c| c != sender) {
+        if !self.may_command_gimbal(sender) {
             self.count_drop(DROP_NOT_IN_CONTROL, name, port);
             return;
         }
@@ -1462,6 +1568,7 @@ impl Engine {
             }
         });
         EngineResult {
+            failure: self.failure,
             forwarded: self.forwarded,
             world_offset_ne_m: self.world_offset_ne_m.map(|o| [o.x, o.y]),
             rows: self.rows,
@@ -1477,6 +1584,8 @@ impl Engine {
 
 /// What [`Engine::finish`] returns.
 pub struct EngineResult {
+    /// Why the episode stopped with an error.
+    pub failure: Option<String>,
     /// Frames forwarded between the autopilot and GCS links.
     pub forwarded: u64,
     /// External autopilot: how far the world was moved (north, east metres).
@@ -1985,6 +2094,133 @@ mod tests {
             });
             assert!(!statuses.is_empty() && statuses.iter().all(|s| *s == (154, 0)));
         }
+    }
+
+    fn acks(out: &[(u8, Msg)]) -> Vec<apm::MavResult> {
+        find(out, |m| match m {
+            Msg::Std(apm::MavMessage::COMMAND_ACK(d)) => Some(d.result),
+            _ => None,
+        })
+        .into_iter()
+        .map(|(_, r)| r)
+        .collect()
+    }
+
+    fn manager_primaries(out: &[(u8, Msg)]) -> Vec<(u8, u8)> {
+        find(out, |m| match m {
+            Msg::Std(apm::MavMessage::GIMBAL_MANAGER_STATUS(d)) => {
+                Some((d.primary_control_sysid, d.primary_control_compid))
+            }
+            _ => None,
+        })
+        .into_iter()
+        .map(|(_, p)| p)
+        .collect()
+    }
+
+    #[test]
+    fn px4_land_takes_the_gimbal_to_neutral_and_releases_it_to_nobody() {
+        use apm::{MavCmd as C, MavResult as R};
+        let mut e = engine(SitlAutopilot::Px4);
+        e.advance(0);
+        let take_control = [-2.0, -2.0, -1.0, -1.0, 0.0, 0.0, 0.0];
+        let configure = command_long(AP, C::MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE, take_control);
+        let pitch = command_long(
+            AP,
+            C::MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW,
+            [-57.0, 20.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        );
+        e.on_received(Port::Autopilot, rx(COMPANION, &configure));
+        e.on_received(Port::Autopilot, rx(COMPANION, &pitch));
+        e.advance(3_000_000);
+        assert!((e.gimbal.pitch_rad() + 57f64.to_radians()).abs() < 1e-6);
+        e.outbox.clear();
+        let land = command_long(AP, C::MAV_CMD_NAV_LAND, [0.0; 7]);
+        e.on_received(Port::Autopilot, rx(COMPANION, &land));
+        e.advance(3_200_000);
+        assert_eq!(
+            e.primary,
+            Some(COMPANION),
+            "not yet: 250 ms after AUTO.LAND"
+        );
+        e.advance(3_300_000);
+        let out = take(&mut e, Port::Autopilot);
+        // The navigator acquires (1/1), sets neutral, releases (-3): nobody.
+        let primaries = manager_primaries(&out);
+        let at = primaries.iter().position(|p| *p == (1, 1)).expect("1/1");
+        assert_eq!(primaries[at + 1], (0, 0), "{primaries:?}");
+        assert_eq!(e.primary, None);
+        e.advance(5_000_000);
+        assert!(e.gimbal.pitch_rad().abs() < 1e-9, "ahead");
+        assert!(e.gimbal.yaw_rel_rad().abs() < 1e-9);
+        // Nobody in control: the companion's commands are refused until it configures again.
+        e.outbox.clear();
+        e.on_received(Port::Autopilot, rx(COMPANION, &pitch));
+        assert_eq!(
+            acks(&take(&mut e, Port::Autopilot)),
+            vec![R::MAV_RESULT_DENIED]
+        );
+        assert!(e.drops.get(DROP_NOT_IN_CONTROL) >= 1);
+        e.on_received(Port::Autopilot, rx(COMPANION, &configure));
+        e.on_received(Port::Autopilot, rx(COMPANION, &pitch));
+        assert_eq!(
+            acks(&take(&mut e, Port::Autopilot)),
+            vec![R::MAV_RESULT_ACCEPTED, R::MAV_RESULT_ACCEPTED]
+        );
+        e.advance(7_000_000);
+        assert!((e.gimbal.pitch_rad() + 57f64.to_radians()).abs() < 1e-6);
+    }
+
+    #[test]
+    fn ardupilot_land_leaves_the_gimbal_alone() {
+        use apm::MavCmd as C;
+        let mut e = engine(SitlAutopilot::Ardupilot);
+        e.advance(0);
+        let pitch = command_long(
+            AP,
+            C::MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW,
+            [-57.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        );
+        e.on_received(Port::Autopilot, rx(COMPANION, &pitch));
+        let land = command_long(AP, C::MAV_CMD_NAV_LAND, [0.0; 7]);
+        e.on_received(Port::Autopilot, rx(COMPANION, &land));
+        e.advance(3_000_000);
+        assert!((e.gimbal.pitch_rad() + 57f64.to_radians()).abs() < 1e-6);
+    }
+
+    #[test]
+    fn external_mode_without_a_pose_fails_after_the_timeout() {
+        let cfg = SitlConfig {
+            autopilot: SitlAutopilot::External,
+            ..SitlConfig::default()
+        };
+        let mut e = Engine::new(&cfg, [true, true, false], None);
+        e.advance(4_980_000);
+        assert!(e.failure().is_none() && !e.finished());
+        e.advance(5_020_000);
+        let why = e.failure().expect("failed at 5 s");
+        assert!(
+            why.contains("`-m gimbal`") && why.contains("`onboard`"),
+            "{why}"
+        );
+        assert!(e.finished() && e.rows().is_empty());
+        // With a pose in time there is no failure.
+        let mut e = Engine::new(&cfg, [true, true, false], None);
+        e.advance(1_000_000);
+        let pos = Msg::Std(apm::MavMessage::LOCAL_POSITION_NED(
+            apm::LOCAL_POSITION_NED_DATA {
+                time_boot_ms: 1000,
+                x: 0.0,
+                y: 0.0,
+                z: -1.0,
+                vx: 0.0,
+                vy: 0.0,
+                vz: 0.0,
+            },
+        ));
+        e.on_received(Port::Autopilot, rx(AP, &pos));
+        e.advance(20_000_000);
+        assert!(e.failure().is_none() && !e.finished());
     }
 
     #[test]

@@ -76,7 +76,7 @@ use tokio::time::MissedTickBehavior;
 use tracing::{debug, info, warn};
 
 pub use clock::SimClock;
-pub use config::{LinkLossAction, SitlAutopilot, SitlConfig, SitlConfigError};
+pub use config::{LinkLossAction, OffboardLossAction, SitlAutopilot, SitlConfig, SitlConfigError};
 pub use engine::{Port, DROP_NOT_FOR_US, DROP_NOT_IN_CONTROL, DROP_UNSUPPORTED};
 pub use truth::TruthRow;
 
@@ -271,6 +271,10 @@ impl Sitl {
 
     /// Run until `shutdown` completes, `max_sim_s` of simulation time has passed, `max_frames`
     /// camera frames were sent, or (with `stop_on_detection`) the target was detected.
+    ///
+    /// With `autopilot = "external"`, no LOCAL_POSITION_NED within `external_pose_timeout_s`
+    /// of simulation time is an error naming the likely cause (PX4's gimbal-mode MAVLink
+    /// instance, which ignores pose stream requests).
     pub async fn run(self, shutdown: impl Future<Output = ()>) -> anyhow::Result<SitlReport> {
         let Sitl {
             cfg,
@@ -357,6 +361,9 @@ impl Sitl {
                     }
                 }
             }
+            if engine.failure().is_some() {
+                break;
+            }
             if engine.finished() {
                 info!(
                     sim_time_s = engine.sim_time_us() as f64 * 1e-6,
@@ -366,6 +373,7 @@ impl Sitl {
             }
         }
         let result = engine.finish();
+        let failure = result.failure;
         if let Some(csv) = result.csv {
             csv.finish().with_context(|| {
                 format!(
@@ -400,6 +408,9 @@ impl Sitl {
             dropped = %report.drops,
             "SITL stopped"
         );
+        if let Some(why) = failure {
+            anyhow::bail!("SITL episode stopped: {why}");
+        }
         Ok(report)
     }
 }

@@ -285,7 +285,7 @@ impl ParamTable {
                     driving(
                         "RTL_RETURN_ALT",
                         Real32,
-                        v.rtl_altitude_m,
+                        x.rtl_altitude_m,
                         S::RtlAltitude,
                         1.0,
                     ),

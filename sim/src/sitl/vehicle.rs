@@ -20,8 +20,15 @@
 //!   ("Arming denied: Resolve system health failures first") for `arm_delay_s`. OFFBOARD is
 //!   denied unless setpoints arrived at `offboard_min_rate_hz` during the last second; in
 //!   OFFBOARD the vehicle follows them (spooling up and lifting off when they are above it);
-//!   without a setpoint for `offboard_loss_timeout_s` it switches to AUTO.LOITER; on data-link
-//!   loss it applies `link_loss_action`.
+//!   armed without a setpoint for `offboard_loss_timeout_s` it applies
+//!   `offboard_loss_action` (default RTL, climbing to `px4.rtl_altitude_m`, as PX4 SIH does
+//!   without RC); AUTO.LOITER (DO_SET_MODE 1, 4, 3) is accepted at any time. On data-link
+//!   loss it applies `link_loss_action`. Every disarm restores the last armable mode the user
+//!   chose ([`Vehicle::mode_after_disarm`], PX4 `UserModeIntention::onDisarm`): after a LAND
+//!   from OFFBOARD the disarmed vehicle reports OFFBOARD again while setpoints stream.
+//!   Entering AUTO.LAND or AUTO.RTL counts a landing activation
+//!   ([`Vehicle::landing_activations`]): the engine then neutralises the gimbal as PX4's
+//!   navigator does.
 //! - Both: armed on the ground with the motors at idle for `disarm_delay_s` disarms.
 //!
 //! The position loop asks for `gain x distance` (within the speed limit and the braking
@@ -32,7 +39,7 @@ use std::collections::VecDeque;
 use nalgebra::{Vector2, Vector3};
 use radiovis::mavlink::apm::{MavLandedState, MavResult, MavState, MavVtolState};
 
-use super::config::{LinkLossAction, SitlConfig};
+use super::config::{LinkLossAction, OffboardLossAction, SitlConfig};
 
 const G_MPS2: f64 = 9.81;
 /// Position error below which a target counts as reached, metres.
@@ -168,6 +175,8 @@ pub struct VehicleParams {
     pub link_loss_us: u64,
     /// PX4 data-link loss action.
     pub link_loss_action: LinkLossAction,
+    /// PX4 action when the OFFBOARD setpoints stop.
+    pub offboard_loss_action: OffboardLossAction,
     /// PX4 default takeoff altitude, metres.
     pub takeoff_altitude_m: f64,
     /// Battery: full to empty while armed, s.
@@ -198,7 +207,10 @@ impl VehicleParams {
             climb_rate_mps: v.climb_rate_mps,
             descent_rate_mps: v.descent_rate_mps,
             land_speed_mps: v.land_speed_mps,
-            rtl_altitude_m: v.rtl_altitude_m,
+            rtl_altitude_m: match firmware {
+                Firmware::ArduPilot => v.rtl_altitude_m,
+                Firmware::Px4 => cfg.px4.rtl_altitude_m,
+            },
             max_yaw_rate_rps: v.max_yaw_rate_rps,
             takeoff_spool_us: us(v.takeoff_spool_s),
             boot_us: match firmware {
@@ -213,6 +225,7 @@ impl VehicleParams {
             offboard_min_count: cfg.px4.offboard_min_rate_hz.ceil().max(1.0) as usize,
             link_loss_us: us(cfg.px4.link_loss_timeout_s),
             link_loss_action: cfg.px4.link_loss_action,
+            offboard_loss_action: cfg.px4.offboard_loss_action,
             takeoff_altitude_m: cfg.px4.takeoff_altitude_m,
             armed_endurance_s: cfg.battery.armed_endurance_s,
             idle_endurance_s: cfg.battery.idle_endurance_s,
@@ -285,6 +298,13 @@ pub struct Vehicle {
     last_setpoint_us: Option<u64>,
     last_peer_heartbeat_us: Option<u64>,
     link_lost: bool,
+    /// PX4 `_nav_state_after_disarming`: the last mode the user chose that allows arming and
+    /// is not a take-off (custom mode, behaviour).
+    mode_after_disarm: Option<(u32, Behaviour)>,
+    /// PX4: disarmed with OFFBOARD restored as the user's intention: OFFBOARD while the
+    /// setpoints stream, AUTO.LOITER while they do not.
+    offboard_intended: bool,
+    landing_activations: u32,
     armed_s: f64,
     idle_s: f64,
     texts: Vec<(u8, String)>,
@@ -342,6 +362,9 @@ impl Vehicle {
             last_setpoint_us: None,
             last_peer_heartbeat_us: None,
             link_lost: false,
+            mode_after_disarm: None,
+            offboard_intended: false,
+            landing_activations: 0,
             armed_s: 0.0,
             idle_s: 0.0,
             texts: Vec::new(),
@@ -419,6 +442,20 @@ impl Vehicle {
     /// What the current mode does.
     pub fn behaviour(&self) -> Behaviour {
         self.behaviour
+    }
+
+    /// PX4: how many times AUTO.LAND or AUTO.RTL was entered (from another behaviour). PX4's
+    /// `Land::on_activation` and `RTL::on_activation` start the navigator's gimbal-neutral
+    /// timer; the engine watches this count.
+    pub fn landing_activations(&self) -> u32 {
+        self.landing_activations
+    }
+
+    /// PX4: the mode (custom mode) a disarm restores, if the user chose one
+    /// (`UserModeIntention::change` keeps it unless the mode prevents arming, as LAND and RTL
+    /// do, or is a take-off).
+    pub fn mode_after_disarm(&self) -> Option<u32> {
+        self.mode_after_disarm.map(|(m, _)| m)
     }
 
     /// The pre-arm checks pass (the estimator uses GPS and the autopilot has booted): arming
@@ -542,6 +579,10 @@ impl Vehicle {
             return;
         }
         self.behaviour = behaviour;
+        if self.p.firmware == Firmware::Px4 && matches!(behaviour, Behaviour::Land | Behaviour::Rtl)
+        {
+            self.landing_activations += 1;
+        }
         self.hold_ned_m = self.position_ned_m;
         self.takeoff_alt_m = None;
         match behaviour {
@@ -651,6 +692,17 @@ impl Vehicle {
         if behaviour == Behaviour::Takeoff {
             self.takeoff_alt_m = Some(self.p.takeoff_altitude_m);
         }
+        if self.p.firmware == Firmware::Px4 {
+            // The user's choice replaces a restored intention; it is what a disarm restores
+            // unless it prevents arming or is a take-off.
+            self.offboard_intended = false;
+            if !matches!(
+                behaviour,
+                Behaviour::Takeoff | Behaviour::Land | Behaviour::Rtl
+            ) {
+                self.mode_after_disarm = Some((custom, behaviour));
+            }
+        }
         Outcome::accepted()
     }
 
@@ -689,6 +741,7 @@ impl Vehicle {
             return self.refused();
         }
         self.armed = true;
+        self.offboard_intended = false;
         self.on_ground_since_us = now_us;
         self.say(severity::INFO, "Arming motors");
         Outcome::accepted()
@@ -700,6 +753,31 @@ impl Vehicle {
         self.spool_until_us = None;
         let text = format!("{why}: disarming");
         self.say(severity::NOTICE, text);
+        // PX4 `UserModeIntention::onDisarm`: the user's last armable mode comes back; OFFBOARD
+        // only while its setpoints stream (`restore_intention`).
+        if self.p.firmware == Firmware::Px4 {
+            match self.mode_after_disarm {
+                Some((_, Behaviour::Guided)) => self.offboard_intended = true,
+                Some((custom, behaviour)) => self.enter(custom, behaviour),
+                None => {}
+            }
+        }
+    }
+
+    /// PX4, disarmed with OFFBOARD as the restored intention: OFFBOARD while setpoints arrive
+    /// at the OFFBOARD rate, else the fallback AUTO.LOITER (PX4 falls back from a mode that
+    /// cannot run and returns to it when it can).
+    fn restore_intention(&mut self, now_us: u64) {
+        if !self.offboard_intended || self.armed {
+            return;
+        }
+        let ok = self.setpoint_stream_ok(now_us);
+        if ok && self.behaviour != Behaviour::Guided {
+            self.enter(px4::mode(px4::OFFBOARD, 0), Behaviour::Guided);
+        } else if !ok && self.behaviour != Behaviour::Hold {
+            let m = self.hold_mode();
+            self.enter(m, Behaviour::Hold);
+        }
     }
 
     /// MAV_CMD_NAV_TAKEOFF with param7.
@@ -850,6 +928,9 @@ impl Vehicle {
         }
         self.boot(now_us);
         self.failsafes(now_us);
+        if self.p.firmware == Firmware::Px4 {
+            self.restore_intention(now_us);
+        }
 
         if !self.armed {
             self.accel_ned_mps2 = Vector3::zeros();
@@ -1089,19 +1170,37 @@ impl Vehicle {
         if self.p.firmware != Firmware::Px4 {
             return;
         }
-        // COM_OF_LOSS_T: OFFBOARD without setpoints -> AUTO.LOITER (hold).
+        // COM_OF_LOSS_T: armed in OFFBOARD without setpoints -> `offboard_loss_action`.
         if self.behaviour == Behaviour::Guided
             && self
                 .last_setpoint_us
                 .is_none_or(|t| now_us.saturating_sub(t) > self.p.offboard_loss_us)
             && self.armed
         {
-            let m = self.hold_mode();
-            self.enter(m, Behaviour::Hold);
-            self.say(
-                severity::WARNING,
-                "Failsafe: no offboard setpoints, holding",
-            );
+            match self.p.offboard_loss_action {
+                OffboardLossAction::Rtl => {
+                    self.return_to_launch();
+                    self.say(
+                        severity::WARNING,
+                        "Failsafe activated: no offboard setpoints, returning",
+                    );
+                }
+                OffboardLossAction::Hold => {
+                    let m = self.hold_mode();
+                    self.enter(m, Behaviour::Hold);
+                    self.say(
+                        severity::WARNING,
+                        "Failsafe activated: no offboard setpoints, holding",
+                    );
+                }
+                OffboardLossAction::Land => {
+                    self.land();
+                    self.say(
+                        severity::WARNING,
+                        "Failsafe activated: no offboard setpoints, landing",
+                    );
+                }
+            }
         }
         // Data-link loss.
         if self.armed
@@ -1505,9 +1604,165 @@ mod tests {
         );
     }
 
+    /// A PX4 armed in OFFBOARD at `z` (streaming at 5 Hz from t).
+    fn px4_offboard_at(v: &mut Vehicle, t: &mut u64, z: f64) {
+        for _ in 0..5 {
+            v.setpoint(&pos_sp(0.0, 0.0, z), *t);
+            run(v, t, 0.2);
+        }
+        assert_eq!(
+            v.set_mode(1, 6, 0, *t).result,
+            MavResult::MAV_RESULT_ACCEPTED
+        );
+        assert_eq!(
+            v.arm(true, false, *t).result,
+            MavResult::MAV_RESULT_ACCEPTED
+        );
+        for _ in 0..100 {
+            v.setpoint(&pos_sp(0.0, 0.0, z), *t);
+            run(v, t, 0.2);
+        }
+        assert_relative_eq!(v.position_ned_m().z, z, epsilon = 0.05);
+        assert_eq!(v.custom_mode(), px4::mode(px4::OFFBOARD, 0));
+    }
+
+    #[test]
+    fn px4_offboard_loss_returns_home_at_the_rtl_altitude() {
+        let mut v = quick(Firmware::Px4);
+        let mut t = 0;
+        px4_offboard_at(&mut v, &mut t, -10.0);
+        run(&mut v, &mut t, 0.7);
+        assert_eq!(
+            v.custom_mode(),
+            px4::mode(px4::OFFBOARD, 0),
+            "within COM_OF_LOSS_T"
+        );
+        run(&mut v, &mut t, 0.3);
+        assert_eq!(v.custom_mode(), px4::mode(px4::AUTO, px4::SUB_RTL));
+        assert!(v
+            .take_texts()
+            .iter()
+            .any(|(_, s)| s.contains("no offboard setpoints, returning")));
+        assert_eq!(v.landing_activations(), 1);
+        let mut top: f64 = 0.0;
+        for _ in 0..(15 * 50) {
+            t += DT;
+            v.step(DT, t);
+            top = top.max(-v.position_ned_m().z);
+        }
+        // RTL_RETURN_ALT 30 m (px4.rtl_altitude_m), not ArduPilot's 15 m.
+        assert!((29.85..=30.2).contains(&top), "climbed to {top} m");
+        run(&mut v, &mut t, 120.0);
+        assert!(v.landed() && !v.armed());
+    }
+
+    #[test]
+    fn px4_offboard_loss_action_land_and_hold_any_time() {
+        let mut cfg = SitlConfig::default();
+        cfg.vehicle.arm_delay_s = Some(0.0);
+        cfg.px4.offboard_loss_action = OffboardLossAction::Land;
+        let mut v = Vehicle::new(VehicleParams::from_config(&cfg, Firmware::Px4));
+        let mut t = 0;
+        px4_offboard_at(&mut v, &mut t, -5.0);
+        run(&mut v, &mut t, 1.2);
+        assert_eq!(v.custom_mode(), px4::mode(px4::AUTO, px4::SUB_LAND));
+        // AUTO.LOITER is accepted at any time: here during the landing.
+        assert_eq!(
+            v.set_mode(1, 4, 3, t).result,
+            MavResult::MAV_RESULT_ACCEPTED
+        );
+        assert_eq!(v.behaviour(), Behaviour::Hold);
+        let held = v.position_ned_m();
+        run(&mut v, &mut t, 3.0);
+        assert_relative_eq!(v.position_ned_m(), held, epsilon = 0.1);
+    }
+
+    /// PX4 `UserModeIntention::onDisarm`: LAND from OFFBOARD, touch-down, disarm; the user's
+    /// last armable mode (OFFBOARD) comes back while setpoints stream, AUTO.LOITER while not;
+    /// arming then lifts off to a setpoint above.
+    #[test]
+    fn px4_after_landing_a_streamed_vehicle_falls_back_to_offboard_disarmed() {
+        let mut v = quick(Firmware::Px4);
+        let mut t = 0;
+        px4_offboard_at(&mut v, &mut t, -10.0);
+        assert_eq!(v.mode_after_disarm(), Some(px4::mode(px4::OFFBOARD, 0)));
+        assert_eq!(v.land().result, MavResult::MAV_RESULT_ACCEPTED);
+        assert_eq!(
+            v.mode_after_disarm(),
+            Some(px4::mode(px4::OFFBOARD, 0)),
+            "LAND kept out"
+        );
+        let mut seen_land_disarmed = false;
+        for _ in 0..(60 * 4) {
+            v.setpoint(&pos_sp(0.0, 0.0, -10.0), t); // the companion's stale 10 m hold
+            run(&mut v, &mut t, 0.25);
+            if v.landed() && !v.armed() {
+                break;
+            }
+            seen_land_disarmed |= v.custom_mode() == px4::mode(px4::AUTO, px4::SUB_LAND);
+        }
+        assert!(seen_land_disarmed && v.landed() && !v.armed());
+        v.setpoint(&pos_sp(0.0, 0.0, -10.0), t);
+        run(&mut v, &mut t, 0.1);
+        assert_eq!(
+            v.custom_mode(),
+            px4::mode(px4::OFFBOARD, 0),
+            "OFFBOARD, disarmed"
+        );
+        assert!(v.position_ned_m().z.abs() < 1e-9);
+        // No setpoints: the fallback AUTO.LOITER; they resume: OFFBOARD again.
+        run(&mut v, &mut t, 1.5);
+        assert_eq!(v.custom_mode(), px4::mode(px4::AUTO, px4::SUB_LOITER));
+        for _ in 0..5 {
+            v.setpoint(&pos_sp(0.0, 0.0, -10.0), t);
+            run(&mut v, &mut t, 0.25);
+        }
+        assert_eq!(v.custom_mode(), px4::mode(px4::OFFBOARD, 0));
+        assert!(!v.armed());
+        // Whoever arms now gets the climb.
+        assert_eq!(v.arm(true, false, t).result, MavResult::MAV_RESULT_ACCEPTED);
+        for _ in 0..12 {
+            v.setpoint(&pos_sp(0.0, 0.0, -10.0), t);
+            run(&mut v, &mut t, 0.25);
+        }
+        assert!(!v.landed() && v.position_ned_m().z < -1.0);
+    }
+
+    #[test]
+    fn px4_disarm_does_not_restore_takeoff_land_or_rtl() {
+        let mut v = quick(Firmware::Px4);
+        let mut t = 0;
+        assert_eq!(v.mode_after_disarm(), None);
+        v.set_mode(1, 4, 3, t);
+        assert_eq!(v.mode_after_disarm(), Some(px4::mode(4, 3)));
+        v.set_mode(1, 4, 2, t); // AUTO.TAKEOFF
+        v.set_mode(1, 4, 6, t); // AUTO.LAND
+        v.set_mode(1, 4, 5, t); // AUTO.RTL
+        assert_eq!(v.mode_after_disarm(), Some(px4::mode(4, 3)));
+        assert_eq!(v.landing_activations(), 2);
+        v.set_mode(1, 4, 3, t);
+        v.arm(true, false, t);
+        assert_eq!(
+            v.takeoff(f64::NAN, t).result,
+            MavResult::MAV_RESULT_ACCEPTED
+        );
+        run(&mut v, &mut t, 8.0);
+        v.land();
+        run(&mut v, &mut t, 30.0);
+        assert!(v.landed() && !v.armed());
+        assert_eq!(v.custom_mode(), px4::mode(4, 3), "AUTO.LOITER restored");
+        // ArduPilot counts no landing activations and keeps LAND.
+        let mut a = quick(Firmware::ArduPilot);
+        a.land();
+        assert_eq!(a.landing_activations(), 0);
+    }
+
     #[test]
     fn px4_offboard_needs_a_stream_and_falls_back_to_hold() {
-        let mut v = quick(Firmware::Px4);
+        let mut cfg = SitlConfig::default();
+        cfg.vehicle.arm_delay_s = Some(0.0);
+        cfg.px4.offboard_loss_action = OffboardLossAction::Hold;
+        let mut v = Vehicle::new(VehicleParams::from_config(&cfg, Firmware::Px4));
         let mut t = 0;
         let offboard = |v: &mut Vehicle, t| v.set_mode(1, 6, 0, t).result;
         assert_eq!(offboard(&mut v, t), MavResult::MAV_RESULT_DENIED);
