@@ -100,13 +100,9 @@ pub fn attitude(time_boot_ms: u32, rpy: Vector3<f64>, yaw_rate: f64) -> Msg {
     .into()
 }
 
-/// Flat-earth latitude/longitude of a local NED offset from home, degrees.
-pub fn ned_to_lat_lon(home_lat_deg: f64, home_lon_deg: f64, n_m: f64, e_m: f64) -> (f64, f64) {
-    const R_EARTH_M: f64 = 6_378_137.0;
-    let lat = home_lat_deg + (n_m / R_EARTH_M).to_degrees();
-    let lon = home_lon_deg + (e_m / (R_EARTH_M * home_lat_deg.to_radians().cos())).to_degrees();
-    (lat, lon)
-}
+/// Flat-earth latitude/longitude of a local NED offset from home, degrees (the model the
+/// service uses for its map marker).
+pub use radiovis::models::geodesy::ned_to_lat_lon;
 
 /// GLOBAL_POSITION_INT around home.
 pub fn global_position(
