@@ -247,7 +247,14 @@ struct GimbalHandshake {
     state: GimbalControl,
     last_sent_us: Option<u64>,
     attempts: u32,
+    /// Control was released to nobody while engaged: take it again at this time.
+    retake_at_us: Option<u64>,
 }
+
+/// After gimbal control is released to nobody, wait this long (longer than the autopilot's
+/// 1 Hz HEARTBEAT, which may bring the mode change that explains the release) before taking
+/// it again, us.
+const GIMBAL_RETAKE_GRACE_US: u64 = 1_500_000;
 
 /// The autopilot's horizontal speed limit parameter for the per-frame step.
 struct SpeedParam {
@@ -408,6 +415,7 @@ impl Core {
                 state: GimbalControl::Idle,
                 last_sent_us: None,
                 attempts: 0,
+                retake_at_us: None,
             },
             gimbal_pitch_limits_rad: None,
             gimbal_yaw_rad: 0.0,
@@ -658,7 +666,6 @@ impl Core {
         if self.gimbal.state == state {
             return;
         }
-        let before = self.gimbal.state;
         self.gimbal.state = state;
         match state {
             GimbalControl::InControl => info!("gimbal control: ours"),
@@ -677,10 +684,6 @@ impl Core {
             GimbalControl::Requesting => {
                 self.gimbal.attempts = 0;
                 self.gimbal.last_sent_us = None;
-                if matches!(before, GimbalControl::InControl | GimbalControl::TakenBy(_)) {
-                    warn!("gimbal control released by its holder: taking it again");
-                    self.notice(severity::NOTICE, "radiovis: retaking gimbal control");
-                }
             }
             GimbalControl::Failed => {
                 warn!("gimbal manager did not give us control (DO_GIMBAL_MANAGER_CONFIGURE)");
@@ -699,13 +702,19 @@ impl Core {
                 self.set_gimbal_control(GimbalControl::InControl);
             }
             _ if primary == self.own => {}
-            // Nobody holds it (PX4 releases it to nobody after LAND): take it again.
+            // The autopilot itself took it (PX4 on LAND/RTL points it ahead) and let go: its
+            // mode is not ours any more; control is taken again on the next engage.
+            GimbalControl::TakenBy(holder) if primary.system == 0 && holder == self.autopilot => {
+                self.gimbal.retake_at_us = None;
+                self.set_gimbal_control(GimbalControl::Idle);
+            }
+            // Nobody holds it (a GCS released it, or PX4 let go after LAND before its HEARTBEAT
+            // told us about the mode): take it again after a grace period longer than the
+            // HEARTBEAT period, if still engaged then.
             GimbalControl::InControl | GimbalControl::TakenBy(_) if primary.system == 0 => {
-                if tracking {
-                    self.set_gimbal_control(GimbalControl::Requesting);
-                } else {
-                    self.set_gimbal_control(GimbalControl::Idle);
-                }
+                let now = self.now_us();
+                self.gimbal.retake_at_us = tracking.then_some(now + GIMBAL_RETAKE_GRACE_US);
+                self.set_gimbal_control(GimbalControl::Idle);
             }
             // Someone else took it from us: yield (a GCS operator's choice wins).
             GimbalControl::InControl if primary.system != 0 => {
@@ -1030,6 +1039,14 @@ impl Core {
     }
 
     fn drive_gimbal_control(&mut self, now: u64) {
+        if self.gimbal.retake_at_us.is_some_and(|t| now >= t) {
+            self.gimbal.retake_at_us = None;
+            if self.gimbal.state == GimbalControl::Idle {
+                warn!("gimbal control released to nobody while engaged: taking it again");
+                self.notice(severity::NOTICE, "radiovis: retaking gimbal control");
+                self.set_gimbal_control(GimbalControl::Requesting);
+            }
+        }
         if self.gimbal.state != GimbalControl::Requesting {
             return;
         }
@@ -1065,6 +1082,7 @@ impl Core {
                         self.steps_at_engage = self.frames + self.rf_only_steps;
                         // Take gimbal control on every engage (PX4 keeps it after LAND).
                         self.gimbal.state = GimbalControl::Requesting;
+                        self.gimbal.retake_at_us = None;
                         self.gimbal.attempts = 0;
                         self.gimbal.last_sent_us = None;
                         self.gimbal_cmd = None;

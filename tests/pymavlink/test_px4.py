@@ -7,10 +7,11 @@
   so PX4's offboard-loss failsafe does not fire: the vehicle stays armed in Hold at the search
   altitude instead of flying home.
 """
+import math
 import time
 
 from harness import (
-    AUTOPILOT, MAV_CMD_COMPONENT_ARM_DISARM, MAV_CMD_DO_SET_MODE, MAV_CMD_NAV_TAKEOFF,
+    AUTOPILOT, GIMBAL, MAV_CMD_COMPONENT_ARM_DISARM, MAV_CMD_DO_SET_MODE, MAV_CMD_NAV_TAKEOFF,
     MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, MAV_RESULT_ACCEPTED, NOTICE_ENGAGED, UP, armed,
     px4_main_mode, wait_until,
 )
@@ -19,6 +20,7 @@ SPEEDUP = 2.0  # PX4's >= 2 Hz pre-OFFBOARD setpoint rule runs in simulation tim
 PX4_AUTO = 4
 PX4_SUB_LOITER = 3
 PX4_SUB_TAKEOFF = 2
+PX4_SUB_LAND = 6
 PX4_POSCTL = 3
 MAV_LANDED_STATE_ON_GROUND = 1
 
@@ -89,3 +91,41 @@ def test_px4_stop_hands_the_vehicle_over_to_hold(sitl_rig):
     altitude = _altitude_at(rig.gcs, time.monotonic())
     assert 8.5 < altitude < 11.5, f"{altitude:.1f} m after the stop (RTL climbs to 30 m)"
     print(f"PX4 in Hold {t_hold - t_stop:.2f} s after SIGTERM, at {altitude:.1f} m")
+
+
+def _pitch_deg(q):
+    w, x, y, z = q
+    ax_down = 2 * (x * z - w * y)  # the optical axis' down component, from q * x
+    return -math.degrees(math.asin(max(-1.0, min(1.0, ax_down))))
+
+
+def test_px4_gimbal_is_taken_back_after_land_and_re_engage(sitl_rig):
+    """PX4 takes gimbal control on LAND (pointing it ahead) and releases it to nobody; when the
+    operator switches back to OFFBOARD in the air the service engages again, takes control
+    (GIMBAL_MANAGER_STATUS names it) and points the camera down again."""
+    rig = sitl_rig(autopilot="px4", speedup=SPEEDUP, auto_start=True,
+                   service={"mission": {"setpoint_rate_hz": 10.0}})
+    gcs = rig.gcs
+    rig.wait_engaged_airborne(altitude_m=9.0, timeout=40)
+
+    def primary(who):
+        return lambda m: (m.primary_control_sysid, m.primary_control_compid) == who
+
+    gcs.wait("the service in control of the gimbal", 5, kind="GIMBAL_MANAGER_STATUS",
+             src=AUTOPILOT, where=primary((1, 191)))
+    t_land = time.monotonic()
+    assert gcs.command(MAV_CMD_DO_SET_MODE, MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, PX4_AUTO,
+                       PX4_SUB_LAND) == MAV_RESULT_ACCEPTED
+    gcs.wait("PX4 releasing the gimbal to nobody", 5, kind="GIMBAL_MANAGER_STATUS",
+             src=AUTOPILOT, since=t_land, where=primary((0, 0)))
+    gcs.wait("the gimbal pointed ahead", 5, kind="GIMBAL_DEVICE_ATTITUDE_STATUS", src=GIMBAL,
+             since=t_land, where=lambda m: abs(_pitch_deg(m.q)) < 5.0)
+    assert _altitude_at(gcs, time.monotonic()) > 3.0, "landed already: too slow a test"
+    t_back = time.monotonic()
+    assert gcs.command(MAV_CMD_DO_SET_MODE, MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0) \
+        == MAV_RESULT_ACCEPTED, "OFFBOARD again (the service streams a hold in the air)"
+    rig.service_gcs.wait_notice(NOTICE_ENGAGED, 10, since=t_back)
+    gcs.wait("the service in control of the gimbal again", 5, kind="GIMBAL_MANAGER_STATUS",
+             src=AUTOPILOT, since=t_back, where=primary((1, 191)))
+    gcs.wait("the camera pointed down again", 8, kind="GIMBAL_DEVICE_ATTITUDE_STATUS",
+             src=GIMBAL, since=t_back, where=lambda m: _pitch_deg(m.q) < -30.0)
