@@ -2089,8 +2089,13 @@ async fn re_engaging_starts_from_the_vehicles_pose_not_a_stale_one() {
     let mut cfg = base_config();
     cfg.sensors.frame_period_s = 0.5;
     cfg.sensors.camera_timeout_s = 5.0;
-    let mut h = Harness::start(cfg, ApOptions::ardupilot_flying(), sensors, RunOptions::default())
-        .await;
+    let mut h = Harness::start(
+        cfg,
+        ApOptions::ardupilot_flying(),
+        sensors,
+        RunOptions::default(),
+    )
+    .await;
     h.wait_phase(5.0, Phase::Engaged).await;
     sleep(1.2).await;
     h.ap.set_mode(AP_LOITER);
@@ -2105,14 +2110,13 @@ async fn re_engaging_starts_from_the_vehicles_pose_not_a_stale_one() {
     h.wait_phase(1.5, Phase::Engaged).await;
     sleep(0.2).await;
     h.stop().await;
-    let first = h
-        .ap
-        .rec
-        .setpoints()
-        .into_iter()
-        .find(|(t, _)| *t > t_back)
-        .map(|(_, d)| d)
-        .expect("a setpoint after the re-engage");
+    let first =
+        h.ap.rec
+            .setpoints()
+            .into_iter()
+            .find(|(t, _)| *t > t_back)
+            .map(|(_, d)| d)
+            .expect("a setpoint after the re-engage");
     let d = (f64::from(first.x) - 40.0).hypot(f64::from(first.y) + 30.0);
     assert!(
         d < 3.0,

@@ -104,7 +104,9 @@ def _check_flight(rig, frames, prediction, t0):
     assert not on_ground, \
         f"setpoints streamed to a vehicle on the ground (altitudes {on_ground[:5]})"
     t_engaged, _ = rig.service_gcs.wait_notice(NOTICE_ENGAGED, 1, since=t0)
-    assert _altitude_at(rig.gcs, t_engaged) >= 8.9, "engaged below the search altitude"
+    # The service engages at >= 9 m (its 1 m tolerance) by its own, faster position stream;
+    # the GCS's view may be a tenth of a second older.
+    assert _altitude_at(rig.gcs, t_engaged) >= 8.5, "engaged below the search altitude"
     return detected[0]
 
 
