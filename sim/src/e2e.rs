@@ -1,5 +1,5 @@
 //! End-to-end episodes: one Monte Carlo world flown by the real radiovis service against the
-//! SITL over loopback UDP, both in this process (DESIGN §8).
+//! SITL over loopback UDP, both in this process (`docs/sitl.md`).
 //!
 //! [`setup`] turns a world of an experiment (UAV start, target start and path, prior mean,
 //! focal length, calibrated radio model, noise and detection draws) into a [`SitlConfig`] that

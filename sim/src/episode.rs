@@ -1,4 +1,4 @@
-//! One Monte Carlo episode (DESIGN §6): the frame loop that couples the truth, the sensors,
+//! One Monte Carlo episode (`docs/experiments.md`): the frame loop that couples the truth, the sensors,
 //! the particle filter and the controller for one strategy in one world.
 
 use crate::experiment::{EpisodeEnd, EstimateKind, ExperimentConfig, Scenario, Strategy};

@@ -1,5 +1,5 @@
 //! Monte Carlo experiment configuration (TOML): the world, the truth and filter models, the
-//! controller, and the rows to run as scenarios x strategies (DESIGN §6).
+//! controller, and the rows to run as scenarios x strategies (`docs/experiments.md`).
 
 use std::fmt;
 use std::path::Path;

@@ -1,5 +1,5 @@
 //! Monte Carlo runner: determinism, pairing, configuration errors, and the reproduction of the
-//! authors' Table I (DESIGN §6).
+//! authors' Table I (`docs/experiments.md`).
 
 use std::path::PathBuf;
 

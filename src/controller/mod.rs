@@ -1,4 +1,4 @@
-//! Pure gradient controller on the camera pose `s = (c_x, c_y, alpha, beta)` (DESIGN §5; the
+//! Pure gradient controller on the camera pose `s = (c_x, c_y, alpha, beta)` (`docs/models.md`; the
 //! paper's eq. control_input, gradient_based_controller, residual_energy).
 //!
 //! The cost is `J = 1/2 |g(s) - p_hat|^2` with `g` the ground point of the optical axis. Each

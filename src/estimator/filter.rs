@@ -1,4 +1,4 @@
-//! SIR particle filter in the log domain (DESIGN §4).
+//! SIR particle filter in the log domain (`docs/models.md`).
 
 use nalgebra::{Matrix2, Vector2};
 use rand::Rng;

@@ -1,4 +1,4 @@
-//! Pure particle-filter estimator of the target's planar position (DESIGN §4; the paper's
+//! Pure particle-filter estimator of the target's planar position (`docs/models.md`; the paper's
 //! eq. posterior_PF, PF, likelihood_RF, likelihood_V, bimodal_likelihood_radioVisual).
 //!
 //! Seams: a [`Likelihood`] per modality ([`RfLikelihood`], [`VisualLikelihood`]); several are

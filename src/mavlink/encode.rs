@@ -3,7 +3,7 @@
 //!
 //! `target` is the addressee (`target_system`/`target_component` fields): the autopilot for
 //! setpoints, commands and gimbal-manager messages; ignored by broadcast messages (HEARTBEAT,
-//! STATUSTEXT, NAMED_VALUE_FLOAT, RADIOVIS_ESTIMATE). Values follow DESIGN §7 and common.xml.
+//! STATUSTEXT, NAMED_VALUE_FLOAT, RADIOVIS_ESTIMATE). Values follow `docs/mavlink.md` and common.xml.
 
 use nalgebra::UnitQuaternion;
 use num_traits::FromPrimitive;
@@ -68,7 +68,7 @@ pub fn encode(cmd: &Command, target: Source) -> Msg {
             // YAW_LOCK: the quaternion's yaw is relative to north (earth frame).
             flags: apm::GimbalManagerFlags::GIMBAL_MANAGER_FLAGS_YAW_LOCK,
             q: quaternion_wxyz(q),
-            // NaN = ignore; zeros would make ArduPilot ignore the angle (DESIGN §7).
+            // NaN = ignore; zeros would make ArduPilot ignore the angle (`docs/mavlink.md`, known traps).
             angular_velocity_x: f32::NAN,
             angular_velocity_y: f32::NAN,
             angular_velocity_z: f32::NAN,

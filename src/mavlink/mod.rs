@@ -1,4 +1,4 @@
-//! The MAVLink edge of the service (DESIGN §7): dialect, pure decode/encode, links, tlog.
+//! The MAVLink edge of the service (`docs/mavlink.md`): dialect, pure decode/encode, links, tlog.
 //!
 //! - [`consts`]: flight modes, severities, command and result numbers shared by the service,
 //!   the SITL and the tests.

@@ -1,4 +1,4 @@
-//! Pinhole camera on a pan-tilt gimbal (DESIGN §3, the paper's eq. obs_c).
+//! Pinhole camera on a pan-tilt gimbal (`docs/models.md`, the paper's eq. obs_c).
 //!
 //! Camera frame: x = image u (right), y = image v (down), z = optical axis. At nadir
 //! (pan = tilt = 0) the optical axis is NED down, u points east and v points south. Pan `alpha`

@@ -1,4 +1,4 @@
-//! Pure world and sensor models of DESIGN §3: frames, camera geometry, RF path loss, detection
+//! Pure world and sensor models (`docs/models.md`): frames, camera geometry, RF path loss, detection
 //! probability, motion and energy.
 //!
 //! Frames: local NED (x north, y east, z down), metres; the ground is the plane z = 0 and the UAV

@@ -287,7 +287,7 @@ impl Engine {
                 next_us: 0,
             };
             // The device streams its attitude by itself: the mount is healthy only with it at
-            // >= 1 Hz (DESIGN §7).
+            // >= 1 Hz (`docs/deployment.md`).
             st.streams.insert(
                 (gimbal_comp, ID_GIMBAL_DEVICE_ATTITUDE_STATUS),
                 stream(GIMBAL_STATUS_DEFAULT_US),

@@ -1,7 +1,7 @@
 //! # SITL: the vehicle, gimbal, target, radio and camera over MAVLink/UDP
 //!
 //! A software-in-the-loop simulator that the radiovis service (or pymavlink, MAVProxy) talks
-//! to as if it were a real vehicle (DESIGN §7, §8). It plays, on system 1:
+//! to as if it were a real vehicle (`docs/sitl.md`, `docs/deployment.md`). It plays, on system 1:
 //! - the **autopilot** (component 1), ArduPilot Copter-like or PX4-like
 //!   ([`SitlAutopilot`], the rules in [`vehicle`]): it boots (ArduPilot switches to
 //!   STABILIZE as it finishes), refuses arming until its estimator uses GPS, spools up before
