@@ -47,18 +47,24 @@ pub fn pan_tilt_to_gimbal_q(
     tilt_rad: f64,
     prev_yaw_rad: f64,
 ) -> (UnitQuaternion<f64>, f64) {
-    let axis = pan_tilt_axis_ned(pan_rad, tilt_rad);
-    let horizontal = axis.x.hypot(axis.y);
-    let yaw_rad = if horizontal < NADIR_EPS && axis.z > 0.0 {
-        prev_yaw_rad
-    } else {
-        axis.y.atan2(axis.x)
-    };
-    let pitch_rad = -axis.z.clamp(-1.0, 1.0).asin();
+    let (yaw_rad, pitch_rad) = axis_yaw_pitch(&pan_tilt_axis_ned(pan_rad, tilt_rad), prev_yaw_rad);
     (
         UnitQuaternion::from_euler_angles(0.0, pitch_rad, yaw_rad),
         yaw_rad,
     )
+}
+
+/// Yaw (from north) and pitch (nadir = -pi/2) of a roll-free pitch/yaw gimbal whose x axis is
+/// the unit optical axis `axis_ned`, radians: pitch `= -asin(axis_down)`, yaw
+/// `= atan2(axis_east, axis_north)`, or `prev_yaw_rad` within [`NADIR_EPS`] of nadir.
+pub fn axis_yaw_pitch(axis_ned: &Vector3<f64>, prev_yaw_rad: f64) -> (f64, f64) {
+    let horizontal = axis_ned.x.hypot(axis_ned.y);
+    let yaw_rad = if horizontal < NADIR_EPS && axis_ned.z > 0.0 {
+        prev_yaw_rad
+    } else {
+        axis_ned.y.atan2(axis_ned.x)
+    };
+    (yaw_rad, -axis_ned.z.clamp(-1.0, 1.0).asin())
 }
 
 /// Pan/tilt (radians) whose optical axis is the x axis of the earth-frame gimbal attitude

@@ -34,7 +34,7 @@ use tracing::{debug, info, warn};
 use crate::config::Config;
 use crate::mavlink::consts::{command, result, severity};
 use crate::mavlink::encode::encode;
-use crate::mavlink::gimbal::{pan_tilt_axis_ned, NADIR_EPS};
+use crate::mavlink::gimbal::{axis_yaw_pitch, pan_tilt_axis_ned};
 use crate::mavlink::types::{AutopilotKind, Command, EstimateReport, Event, Source};
 use crate::models::geodesy;
 use counters::{CounterSnapshot, Counters};
@@ -205,18 +205,6 @@ pub async fn run_with_status(
     drop(core);
     links.finish().await;
     Ok(final_status)
-}
-
-/// Yaw (from north) and pitch (nadir = -pi/2) of a pitch/yaw gimbal whose x axis is the unit
-/// optical axis `axis_ned`; at nadir the yaw is undefined and `prev_yaw_rad` is kept.
-fn gimbal_yaw_pitch(axis_ned: &Vector3<f64>, prev_yaw_rad: f64) -> (f64, f64) {
-    let horizontal = axis_ned.x.hypot(axis_ned.y);
-    let yaw = if horizontal < NADIR_EPS {
-        prev_yaw_rad
-    } else {
-        axis_ned.y.atan2(axis_ned.x)
-    };
-    (yaw, -axis_ned.z.clamp(-1.0, 1.0).asin())
 }
 
 /// Whether a periodic deadline `next` has come at `now`; advances it by `period` (or to one
@@ -853,15 +841,19 @@ impl Core {
         );
     }
 
+    /// `ne_m` clamped to the geofence, at `down_m`.
+    fn fenced(&self, ne_m: Vector2<f64>, down_m: f64) -> Vector3<f64> {
+        let m = &self.cfg.mission;
+        Vector3::new(
+            ne_m.x.clamp(m.geofence_north_m[0], m.geofence_north_m[1]),
+            ne_m.y.clamp(m.geofence_east_m[0], m.geofence_east_m[1]),
+            down_m,
+        )
+    }
+
     fn setpoint_ned(&self) -> Option<Vector3<f64>> {
         let m = &self.cfg.mission;
-        let fence = |p: Vector2<f64>, down_m: f64| {
-            Vector3::new(
-                p.x.clamp(m.geofence_north_m[0], m.geofence_north_m[1]),
-                p.y.clamp(m.geofence_east_m[0], m.geofence_east_m[1]),
-                down_m,
-            )
-        };
+        let fence = |p: Vector2<f64>, down_m: f64| self.fenced(p, down_m);
         if self.supervisor.tracking() {
             // Until the first frame of this engagement the controller's last pose is stale
             // (from before a landing, a pilot's flight): hold where the vehicle is.
@@ -911,7 +903,7 @@ impl Core {
         let prev_yaw = self
             .gimbal_cmd
             .map_or(self.gimbal_yaw_rad, |(yaw, _, _)| yaw);
-        let (target_yaw, target_pitch) = gimbal_yaw_pitch(
+        let (target_yaw, target_pitch) = axis_yaw_pitch(
             &pan_tilt_axis_ned(out.pose.pan_rad, out.pose.tilt_rad),
             prev_yaw,
         );
@@ -920,7 +912,7 @@ impl Core {
             Some((yaw, pitch, at)) => (yaw, pitch, (now.saturating_sub(at) as f64 * 1e-6).min(1.0)),
             None => match self.tracker.gimbal_attitude() {
                 Some(q) => {
-                    let (yaw, pitch) = gimbal_yaw_pitch(&(q * Vector3::x()), prev_yaw);
+                    let (yaw, pitch) = axis_yaw_pitch(&(q * Vector3::x()), prev_yaw);
                     (yaw, pitch, 1.0 / self.cfg.mission.gimbal_rate_hz)
                 }
                 None => (target_yaw, target_pitch, 0.0),
@@ -955,13 +947,7 @@ impl Core {
         let actions = self.supervisor.on_tick(now);
         self.apply(actions);
         // HEARTBEAT at 1 Hz on every link.
-        if self.last_heartbeat_us.is_none_or(|t| now - t >= 1_000_000) {
-            self.last_heartbeat_us = Some(now);
-            let hb = Command::Heartbeat {
-                system_status: self.supervisor.phase().mav_state(),
-            };
-            self.out.send_all(self.own, &hb);
-        }
+        self.heartbeat_if_due(now);
         self.drive_speed_param(now);
         let tracking = self.supervisor.tracking();
         let holding = self.supervisor.holding();
@@ -1124,12 +1110,7 @@ impl Core {
         let Some(p) = self.tracker.position().filter(|_| commanding) else {
             return false;
         };
-        let m = &self.cfg.mission;
-        let hold = Vector3::new(
-            p.x.clamp(m.geofence_north_m[0], m.geofence_north_m[1]),
-            p.y.clamp(m.geofence_east_m[0], m.geofence_east_m[1]),
-            p.z.min(0.0),
-        );
+        let hold = self.fenced(p.xy(), p.z.min(0.0));
         let now = self.now_us();
         self.command_autopilot(Command::PositionTarget {
             time_ms: (now / 1000) as u32,
@@ -1171,8 +1152,8 @@ impl Core {
         );
     }
 
-    /// A tick while stopping: HEARTBEAT, the hold setpoint stream and the mode request.
-    fn on_stop_tick(&mut self, now: u64) {
+    /// HEARTBEAT at 1 Hz on every link.
+    fn heartbeat_if_due(&mut self, now: u64) {
         if self.last_heartbeat_us.is_none_or(|t| now - t >= 1_000_000) {
             self.last_heartbeat_us = Some(now);
             let hb = Command::Heartbeat {
@@ -1180,6 +1161,11 @@ impl Core {
             };
             self.out.send_all(self.own, &hb);
         }
+    }
+
+    /// A tick while stopping: HEARTBEAT, the hold setpoint stream and the mode request.
+    fn on_stop_tick(&mut self, now: u64) {
+        self.heartbeat_if_due(now);
         let sp_period = (1e6 / self.cfg.mission.setpoint_rate_hz) as u64;
         let retry_us = (self.cfg.autopilot.command_timeout_s * 1e6) as u64;
         let Some(stop) = &mut self.stopping else {
@@ -1207,24 +1193,8 @@ impl Core {
         }
     }
 
+    /// The end of a stop ([`Self::begin_stop`] sent the hold): release the gimbal, say so.
     fn on_shutdown(&mut self) {
-        let now = self.now_us();
-        if self.supervisor.tracking() && self.stopping.is_none() {
-            // Hold where the vehicle is.
-            if let Some(p) = self.tracker.position() {
-                self.hold_ned_m = Some(p);
-                let m = &self.cfg.mission;
-                let hold = Vector3::new(
-                    p.x.clamp(m.geofence_north_m[0], m.geofence_north_m[1]),
-                    p.y.clamp(m.geofence_east_m[0], m.geofence_east_m[1]),
-                    -m.altitude_m,
-                );
-                self.command_autopilot(Command::PositionTarget {
-                    time_ms: (now / 1000) as u32,
-                    position_ned_m: hold,
-                });
-            }
-        }
         if matches!(
             self.gimbal.state,
             GimbalControl::InControl | GimbalControl::Requesting
