@@ -216,6 +216,16 @@ pub fn axis_ground_point_formula(pose: &Pose, altitude_m: f64) -> Vector2<f64> {
     pose.c_ne_m + altitude_m * Vector2::new(b.tan(), -a.tan() / b.cos())
 }
 
+/// The pan/tilt whose optical axis from planar position `c_ne_m` at altitude `h` meets the
+/// ground at `g_ne_m`: the inverse of [`axis_ground_point`],
+/// `tan(beta) = (g_n - c_n) / h`, `tan(alpha) = (c_e - g_e) cos(beta) / h`. Radians; any
+/// ground point has one (the angles approach +-pi/2 as it recedes to the horizon).
+pub fn aim_at(c_ne_m: &Vector2<f64>, g_ne_m: &Vector2<f64>, altitude_m: f64) -> (f64, f64) {
+    let tilt = ((g_ne_m.x - c_ne_m.x) / altitude_m).atan();
+    let pan = ((c_ne_m.y - g_ne_m.y) * tilt.cos() / altitude_m).atan();
+    (pan, tilt)
+}
+
 /// Partial derivatives `(dg/dalpha, dg/dbeta)` of [`axis_ground_point`] (`dg/dc` is the
 /// identity): `dg/dalpha = h [0, -sec^2(alpha) / cos(beta)]`,
 /// `dg/dbeta = h [sec^2(beta), -tan(alpha) tan(beta) / cos(beta)]`. Metres per radian.
@@ -381,6 +391,27 @@ mod tests {
                 assert_relative_eq!(px, Vector2::new(150.0, 150.0), epsilon = 1e-6);
             }
         }
+    }
+
+    #[test]
+    fn aim_at_inverts_the_axis_ground_point() {
+        let c = Vector2::new(3.0, -4.0);
+        for g in [
+            Vector2::new(3.0, -4.0),
+            Vector2::new(20.0, 5.0),
+            Vector2::new(-35.0, -60.0),
+            Vector2::new(0.5, 80.0),
+        ] {
+            let (pan, tilt) = aim_at(&c, &g, 10.0);
+            let pose = Pose {
+                c_ne_m: c,
+                pan_rad: pan,
+                tilt_rad: tilt,
+            };
+            assert_relative_eq!(axis_ground_point(&pose, 10.0).unwrap(), g, epsilon = 1e-9);
+        }
+        // Straight below: nadir.
+        assert_eq!(aim_at(&c, &c, 10.0), (0.0, 0.0));
     }
 
     #[test]

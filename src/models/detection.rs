@@ -1,6 +1,9 @@
 //! Probability of visual detection (the paper's eq. POD and Upsilon).
 
+use nalgebra::Vector2;
 use serde::{Deserialize, Serialize};
+
+use super::CameraView;
 
 /// `Upsilon(d) = (1 + exp(-gamma eps)) / (1 + exp(gamma (d / f - eps)))`, where `d / f` is the
 /// resolution at which the target is seen (distance over focal length, both in metres).
@@ -24,6 +27,18 @@ impl DetectionModel {
         let num = 1.0 + (-self.gamma * self.eps).exp();
         let den = 1.0 + (self.gamma * (d_m / focal_m - self.eps)).exp();
         (num / den).min(1.0)
+    }
+
+    /// Probability of detecting a target at ground point `p_ne_m` through `view` (eq. POD):
+    /// `Upsilon(d)` if the point is in the field of view ([`CameraView::sees_ground`]), 0
+    /// otherwise.
+    #[inline]
+    pub fn probability_in_view(&self, view: &CameraView, p_ne_m: &Vector2<f64>) -> f64 {
+        if view.sees_ground(p_ne_m) {
+            self.probability(view.distance_to_ground_m(p_ne_m), view.camera().focal_m)
+        } else {
+            0.0
+        }
     }
 }
 

@@ -14,8 +14,8 @@ pub mod motion;
 pub mod radio;
 
 pub use camera::{
-    axis_ground_point, axis_ground_point_formula, axis_ground_point_jacobian, Camera, CameraView,
-    Pose,
+    aim_at, axis_ground_point, axis_ground_point_formula, axis_ground_point_jacobian, Camera,
+    CameraView, Pose,
 };
 pub use detection::DetectionModel;
 pub use energy::EnergyBudget;
