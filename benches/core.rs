@@ -1,5 +1,5 @@
-//! Benchmarks of the pure core: one particle-filter step as the paper's loop runs it, and one
-//! controller frame.
+//! Benchmarks of the pure core: one particle-filter step as the paper's loop runs it, one
+//! controller frame, and one search-planner step.
 //!
 //! Run with short times on a shared machine, e.g.
 //! `cargo bench --bench core -- --warm-up-time 1 --measurement-time 3`.
@@ -11,13 +11,16 @@ use std::time::{Duration, Instant};
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use nalgebra::{Matrix2, Vector2};
-use radiovis::controller::{ConstraintMode, Controller, ControllerConfig, Gradient};
+use radiovis::controller::{
+    ConstraintMode, Controller, ControllerConfig, ControllerKind, Gradient,
+};
 use radiovis::estimator::{
     FilterConfig, ParticleFilter, RfLikelihood, VisualLikelihood, VisualMode, VisualObservation,
 };
 use radiovis::models::{
     axis_ground_point, Camera, CameraView, DetectionModel, Gaussian2, PathLoss, Pose,
 };
+use radiovis::planner::{Belief, Planner, SearchConfig, Situation};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -207,6 +210,8 @@ fn bench_filter(c: &mut Criterion) {
 /// margins 1.5 / 1.2.
 fn controller_config(constraints: ConstraintMode) -> ControllerConfig {
     ControllerConfig {
+        kind: ControllerKind::Gradient,
+        search: SearchConfig::default(),
         gradient: Gradient::Normalized,
         gain_position: 0.1,
         gain_gimbal: 5e-4,
@@ -244,5 +249,48 @@ fn bench_controller(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, bench_filter, bench_controller);
+/// One planning step of the search planner with its default candidates and `H = 3`, at
+/// N = 300 particles: a belief spread like the prior early in a search (`N(g, 30^2 I)`), one
+/// concentrated after RSSI fixes (`N(g, 5^2 I)`), and the same while tracking (each particle
+/// spread into its four process-noise sigma points).
+fn bench_planner(c: &mut Criterion) {
+    let mut group = c.benchmark_group("planner/step");
+    let g = scene().footprint_centre;
+    let mut cfg = controller_config(ConstraintMode::Projection);
+    cfg.kind = ControllerKind::Search;
+    let process = Gaussian2::new(Vector2::zeros(), Matrix2::new(10.0, 1.0, 1.0, 10.0)).unwrap();
+    for (name, sigma, tracking) in [
+        ("spread-30m", 30.0, false),
+        ("concentrated-5m", 5.0, false),
+        ("tracking-5m", 5.0, true),
+    ] {
+        let mut rng = ChaCha8Rng::seed_from_u64(0x5eed);
+        let prior = Gaussian2::isotropic(g + Vector2::new(25.0, 10.0), sigma).unwrap();
+        let (north, east): (Vec<f64>, Vec<f64>) = (0..300)
+            .map(|_| {
+                let p = prior.sample(&mut rng);
+                (p.x, p.y)
+            })
+            .unzip();
+        let weights = vec![1.0 / 300.0; 300];
+        let mut planner = Planner::new(&cfg, &camera(), DETECTION, ALTITUDE_M, &process).unwrap();
+        let situation = Situation {
+            pose: pose(),
+            belief: Belief {
+                north: &north,
+                east: &east,
+                weights: &weights,
+            },
+            residual_energy_m: f64::INFINITY,
+            frames_left: Some(90),
+            tracking,
+        };
+        group.bench_function(name, |b| {
+            b.iter(|| black_box(planner.plan(black_box(&situation), &mut rng)))
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench_filter, bench_controller, bench_planner);
 criterion_main!(benches);

@@ -7,9 +7,10 @@ use std::path::{Path, PathBuf};
 use nalgebra::Vector2;
 use serde::{Deserialize, Serialize};
 
-use crate::controller::{ConstraintMode, ControllerConfig, Gradient};
+use crate::controller::{ConstraintMode, ControllerConfig, ControllerKind, Gradient};
 use crate::estimator::VisualMode;
 use crate::models::{Camera, DetectionModel, Gaussian2, PathLoss};
+use crate::planner::SearchConfig;
 
 /// The whole service configuration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -253,6 +254,10 @@ pub struct FilterSection {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ControllerSection {
+    /// `search` (the search planner) or `gradient` (the paper's controller). Default search.
+    pub kind: ControllerKind,
+    /// The search planner's parameters.
+    pub search: SearchConfig,
     /// normalized or raw. Default normalized.
     pub gradient: Gradient,
     /// `G_c`. Default 0.1.
@@ -407,6 +412,8 @@ impl Default for FilterSection {
 impl Default for ControllerSection {
     fn default() -> Self {
         Self {
+            kind: ControllerKind::Search,
+            search: SearchConfig::default(),
             gradient: Gradient::Normalized,
             gain_position: 0.1,
             gain_gimbal: 5e-4,
@@ -669,6 +676,9 @@ impl Config {
                 format!("{name} = {v}: must be >= 0"),
             );
         }
+        if let Err(e) = k.search.check() {
+            need(false, format!("controller.{e}"));
+        }
         need(
             k.tau_max <= 100_000,
             format!("controller.tau_max = {}: must be <= 100000", k.tau_max),
@@ -692,6 +702,8 @@ impl Config {
     pub fn controller_config(&self) -> ControllerConfig {
         let k = &self.controller;
         ControllerConfig {
+            kind: k.kind,
+            search: k.search,
             gradient: k.gradient,
             gain_position: k.gain_position,
             gain_gimbal: k.gain_gimbal,
@@ -777,6 +789,15 @@ mod tests {
             assert!(all.contains(path), "{path} missing from\n{all}");
         }
         assert_eq!(err.problems.len(), 6, "{all}");
+    }
+
+    #[test]
+    fn the_documented_defaults_are_the_defaults() {
+        let path = concat!(env!("CARGO_MANIFEST_DIR"), "/config/default.toml");
+        let text = std::fs::read_to_string(path).unwrap();
+        let cfg = Config::from_toml(&text, "config/default.toml").unwrap();
+        assert_eq!(cfg.controller, Config::default().controller);
+        assert_eq!(cfg.controller.kind, ControllerKind::Search);
     }
 
     #[test]

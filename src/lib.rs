@@ -13,12 +13,16 @@
 //!   likelihoods, systematic resampling, MAP/mean/covariance/`N_eff`, degeneracy recovery.
 //! - [`controller`] (pure): the gradient controller on `(c_x, c_y, pan, tilt)` with pan/tilt
 //!   and diagonal limits, speed limits and an exact per-frame energy constraint.
+//! - [`planner`] (pure): the search planner, which chooses the pose of largest detection
+//!   probability over the whole belief (receding horizon, the same limits), and [`planner::Steering`],
+//!   which runs whichever of the two `[controller] kind` selects.
 //!
 //! ## Data flow
 //! ```text
 //! RSSI samples ─┐
-//!               ├─> likelihoods ─> ParticleFilter::step ─> Estimate ─> Controller::step ─> Pose
-//! camera frame ─┘        ^ (CameraView at exposure)                      (setpoints)
+//!               ├─> likelihoods ─> ParticleFilter::step ─> belief ─> Steering::step ─> Pose
+//! camera frame ─┘        ^ (CameraView at exposure)       (particles,    (planner or     (setpoints)
+//!                                                          estimate)      gradient)
 //! ```
 //! The pure modules take time as frame indices and randomness as `&mut impl Rng`; they are
 //! shared by the service, the simulator (`radiovis-sim`) and the Monte Carlo runner, so each
@@ -29,4 +33,5 @@ pub mod controller;
 pub mod estimator;
 pub mod mavlink;
 pub mod models;
+pub mod planner;
 pub mod service;

@@ -47,10 +47,28 @@ pub enum ConstraintMode {
     Paper,
 }
 
+/// Which controller steers the camera pose.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ControllerKind {
+    /// The paper's gradient controller: the optical axis chases the estimate.
+    #[default]
+    Gradient,
+    /// The search planner ([`crate::planner`]): the pose of largest detection probability
+    /// over the whole belief, within the same limits.
+    Search,
+}
+
 /// Controller parameters.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ControllerConfig {
+    /// Which controller runs (default `gradient`).
+    #[serde(default)]
+    pub kind: ControllerKind,
+    /// The search planner's parameters (used by `kind = "search"`).
+    #[serde(default)]
+    pub search: crate::planner::SearchConfig,
     /// Gradient kind.
     #[serde(default)]
     pub gradient: Gradient,

@@ -1,5 +1,6 @@
 use super::*;
 use crate::models::axis_ground_point;
+use crate::planner::SearchConfig;
 use approx::assert_relative_eq;
 use proptest::prelude::*;
 use rand::SeedableRng;
@@ -18,6 +19,8 @@ fn camera(focal_m: f64) -> Camera {
 
 fn config(gain_position: f64, gain_gimbal: f64) -> ControllerConfig {
     ControllerConfig {
+        kind: ControllerKind::Gradient,
+        search: SearchConfig::default(),
         gradient: Gradient::Normalized,
         gain_position,
         gain_gimbal,

@@ -10,13 +10,13 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 use crate::config::{Config, EstimateChoice};
-use crate::controller::Controller;
 use crate::estimator::{
     Estimate, FilterConfig, FilterError, ParticleFilter, RfLikelihood, VisualLikelihood,
     VisualMode, VisualObservation,
 };
 use crate::mavlink::gimbal::gimbal_q_to_pan_tilt;
 use crate::models::{Camera, CameraView, DetectionModel, EnergyBudget, PathLoss, Pose};
+use crate::planner::{Belief, Situation, Steering};
 
 /// Time-stamped samples, oldest first, trimmed to a horizon.
 #[derive(Debug, Clone)]
@@ -119,7 +119,9 @@ pub struct Tracker {
     estimate_choice: EstimateChoice,
     altitude_m: f64,
     filter: ParticleFilter,
-    controller: Controller,
+    steering: Steering,
+    /// Frames stepped (the planner's budget pacing counts them).
+    frames: u32,
     rng: ChaCha8Rng,
     positions: History<Vector3<f64>>,
     gimbal: History<UnitQuaternion<f64>>,
@@ -149,9 +151,14 @@ impl Tracker {
             process,
             &mut rng,
         )?;
-        let controller =
-            Controller::new(cfg.controller_config(), &cfg.camera, cfg.mission.altitude_m)
-                .expect("validated controller configuration");
+        let steering = Steering::new(
+            &cfg.controller_config(),
+            &cfg.camera,
+            cfg.detection,
+            cfg.mission.altitude_m,
+            &process,
+        )
+        .expect("validated controller configuration");
         let horizon_us = (cfg.sensors.history_s * 1e6) as u64;
         Ok(Self {
             camera: cfg.camera,
@@ -162,7 +169,8 @@ impl Tracker {
             estimate_choice: cfg.filter.estimate,
             altitude_m: cfg.mission.altitude_m,
             filter,
-            controller,
+            steering,
+            frames: 0,
             rng,
             positions: History::new(horizon_us),
             gimbal: History::new(horizon_us),
@@ -201,7 +209,7 @@ impl Tracker {
     /// poses the vehicle can reach within a frame. Returns the speed now in force.
     pub fn set_vehicle_speed_mps(&mut self, vehicle_mps: f64) -> f64 {
         let speed = self.max_speed_mps.min(vehicle_mps);
-        self.controller
+        self.steering
             .set_max_step_m(Some(speed * self.frame_period_s));
         speed
     }
@@ -360,15 +368,29 @@ impl Tracker {
                 .commanded
                 .map_or((0.0, 0.0), |p| (p.pan_rad, p.tilt_rad)),
         };
-        let (pan, tilt) = self.controller.limits().project(pan, tilt);
+        let (pan, tilt) = self.steering.limits().project(pan, tilt);
         let pose = Pose {
             c_ne_m: now_c.xy(),
             pan_rad: pan,
             tilt_rad: tilt,
         };
-        let out = self
-            .controller
-            .step(&pose, &followed, self.energy.residual_m(), &mut self.rng);
+        self.frames = self.frames.saturating_add(1);
+        let (north, east) = self.filter.particles();
+        let situation = Situation {
+            pose,
+            belief: Belief {
+                north,
+                east,
+                weights: self.filter.weights(),
+            },
+            residual_energy_m: self.energy.residual_m(),
+            frames_left: self
+                .steering
+                .energy_frames()
+                .map(|f| f.saturating_sub(self.frames)),
+            tracking: self.first_detection_seq.is_some(),
+        };
+        let out = self.steering.step(&situation, &followed, &mut self.rng);
         self.commanded = Some(out.pose);
         let result = StepOutput {
             estimate,
