@@ -230,6 +230,11 @@ pub fn setup(
         EstimateKind::Mean => EstimateChoice::Mean,
     };
     let c = &exp.controller;
+    service.controller.kind = c.kind;
+    service.controller.search = c.search;
+    // The Monte Carlo's planner knows the frames left of its T_W; the service counts them
+    // against `energy_frames`.
+    service.controller.search.energy_frames = exp.frames;
     service.controller.gradient = c.gradient;
     service.controller.gain_position = if strategy.move_platform {
         c.gain_position
@@ -490,8 +495,15 @@ fn score(
         .budget
         .map_or_else(EnergyBudget::unlimited, EnergyBudget::new);
     energy.spend(status.energy_used_m);
+    let t_d = first_detection.filter(|&t| t < s.frames);
+    let after: Vec<&TruthRow> = truth
+        .iter()
+        .filter(|r| t_d.is_some_and(|t| r.frame_seq > t))
+        .collect();
     let result = EpisodeResult {
-        t_d: first_detection.filter(|&t| t < s.frames),
+        t_d,
+        frames_after_detection: after.len() as u32,
+        detections_after_detection: after.iter().filter(|r| r.detected).count() as u32,
         out_of_energy: energy.is_limited() && energy.is_exhausted(),
         energy_used_m: status.energy_used_m,
         residual_energy_m: energy.residual_m(),

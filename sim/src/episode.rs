@@ -4,11 +4,12 @@
 use crate::experiment::{EpisodeEnd, EstimateKind, ExperimentConfig, Scenario, Strategy};
 use crate::world::{estimator_rngs, World};
 use nalgebra::{Vector2, Vector3};
-use radiovis::controller::{ControlOutput, Controller};
+use radiovis::controller::ControlOutput;
 use radiovis::estimator::{
     Estimate, ParticleFilter, RfLikelihood, VisualLikelihood, VisualObservation,
 };
 use radiovis::models::{Camera, CameraView, EnergyBudget, Gaussian2, PathLoss, Pose};
+use radiovis::planner::{Belief, Situation, Steering};
 
 /// What one episode produced.
 #[derive(Debug, Clone, PartialEq)]
@@ -29,6 +30,10 @@ pub struct EpisodeResult {
     pub focal_m: f64,
     /// Filter re-initialisations (total weight underflow).
     pub reinitialisations: u64,
+    /// Frames run after the first detection.
+    pub frames_after_detection: u32,
+    /// Of those, the frames in which the target was detected again.
+    pub detections_after_detection: u32,
 }
 
 impl EpisodeResult {
@@ -106,7 +111,8 @@ pub fn run_episode_replica(
     if !strategy.move_gimbal {
         ctl_cfg.gain_gimbal = 0.0;
     }
-    let controller = Controller::new(ctl_cfg, &camera, h).expect("validated controller");
+    let mut steering =
+        Steering::new(&ctl_cfg, &camera, cfg.detection, h, &process).expect("validated controller");
     let mut pose = Pose::nadir(world.uav_start_ne_m);
     let mut energy = scenario
         .energy_m
@@ -120,6 +126,8 @@ pub fn run_episode_replica(
         error_m: Vec::with_capacity(cfg.frames as usize),
         focal_m: world.focal_m,
         reinitialisations: 0,
+        frames_after_detection: 0,
+        detections_after_detection: 0,
     };
     let mut rssi = Vec::with_capacity(strategy.receivers);
 
@@ -172,7 +180,10 @@ pub fn run_episode_replica(
             EstimateKind::Mean => estimate.mean_ne_m,
         };
         result.error_m.push((fed - target).norm());
-        if detected.is_some() && result.t_d.is_none() {
+        if result.t_d.is_some() {
+            result.frames_after_detection += 1;
+            result.detections_after_detection += u32::from(detected.is_some());
+        } else if detected.is_some() {
             result.t_d = Some(t);
         }
         observe(
@@ -191,7 +202,21 @@ pub fn run_episode_replica(
             pose: next,
             displacement_m,
             ..
-        } = controller.step(&pose, &fed, energy.residual_m(), &mut control_rng);
+        } = {
+            let (north, east) = filter.particles();
+            let situation = Situation {
+                pose,
+                belief: Belief {
+                    north,
+                    east,
+                    weights: filter.weights(),
+                },
+                residual_energy_m: energy.residual_m(),
+                frames_left: Some(cfg.frames - t - 1),
+                tracking: result.t_d.is_some(),
+            };
+            steering.step(&situation, &fed, &mut control_rng)
+        };
         energy.spend(displacement_m);
         pose = next;
         if energy.is_limited() && energy.is_exhausted() {

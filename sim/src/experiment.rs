@@ -494,6 +494,9 @@ impl ExperimentConfig {
             k.gain_gimbal >= 0.0,
             "controller.gain_gimbal: must be >= 0".into(),
         );
+        if let Err(e) = k.search.check() {
+            need(false, format!("controller.{e}"));
+        }
         need(
             !self.scenarios.is_empty(),
             "scenario: at least one [[scenario]] is needed".into(),

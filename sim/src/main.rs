@@ -162,6 +162,22 @@ enum Command {
         #[arg(long)]
         seed: Option<u64>,
     },
+    /// Plot the detection-time ECDFs of one row from several `mc` runs on one figure, e.g. the
+    /// four controllers of docs/experiments.md.
+    Compare {
+        /// `LABEL=DIR`: a label and an `mc` output directory (its summary.json); repeat.
+        #[arg(long = "run", value_name = "LABEL=DIR", required = true)]
+        runs: Vec<String>,
+        /// Scenario name.
+        #[arg(long, default_value = "no-energy-limit")]
+        scenario: String,
+        /// Strategy label.
+        #[arg(long, default_value = "RF+V")]
+        strategy: String,
+        /// Output SVG file.
+        #[arg(long)]
+        out: PathBuf,
+    },
 }
 
 fn main() -> anyhow::Result<()> {
@@ -359,6 +375,32 @@ fn main() -> anyhow::Result<()> {
             speedup,
             out,
         } => write_world(&config, seed, test, replicas, speedup, &out),
+        Command::Compare {
+            runs,
+            scenario,
+            strategy,
+            out,
+        } => {
+            let mut series = Vec::new();
+            for run in &runs {
+                let (label, dir) = run
+                    .split_once('=')
+                    .ok_or_else(|| anyhow::anyhow!("--run {run}: expected LABEL=DIR"))?;
+                let path = PathBuf::from(dir).join("summary.json");
+                let text = std::fs::read_to_string(&path)
+                    .map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))?;
+                series.push(radiovis_sim::report::ecdf_series(
+                    label, &text, &scenario, &strategy,
+                )?);
+            }
+            radiovis_sim::report::compare_ecdf(
+                &out,
+                &format!("Detection time, {scenario}, {strategy}"),
+                &series,
+            )?;
+            println!("wrote {}", out.display());
+            Ok(())
+        }
         Command::Trace {
             config,
             test,

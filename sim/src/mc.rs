@@ -113,6 +113,9 @@ pub struct RowSummary {
     /// Localisation RMSE over the frames after the first detection (continue episodes with
     /// at least one detection), metres.
     pub rmse_after_detection_m: Option<f64>,
+    /// Of the frames after the first detection (continue episodes), the fraction in which
+    /// the target was detected again, over all tests.
+    pub detected_after_detection: Option<f64>,
     /// Filter re-initialisations summed over tests.
     pub reinitialisations: u64,
     pub t_d: Vec<Option<u32>>,
@@ -230,6 +233,20 @@ impl RowResult {
                 .copied(),
             rmse_by_frame_m,
             rmse_after_detection_m,
+            detected_after_detection: {
+                let frames: u64 = self
+                    .episodes
+                    .iter()
+                    .map(|e| e.frames_after_detection as u64)
+                    .sum();
+                let hits: u64 = self
+                    .episodes
+                    .iter()
+                    .map(|e| e.detections_after_detection as u64)
+                    .sum();
+                (scenario.episode == EpisodeEnd::Continue && frames > 0)
+                    .then(|| hits as f64 / frames as f64)
+            },
             reinitialisations: self.episodes.iter().map(|e| e.reinitialisations).sum(),
             t_d,
         }

@@ -94,14 +94,14 @@ fn write(dir: &Path, name: &str, text: &str, written: &mut Vec<String>) -> anyho
 /// One line per test and row.
 pub fn tests_csv(run: &McRun) -> String {
     let mut s = String::from(
-        "scenario,strategy,test,detected,t_d,out_of_energy,energy_used_m,residual_energy_m,rmse_m,frames,focal_m\n",
+        "scenario,strategy,test,detected,t_d,out_of_energy,energy_used_m,residual_energy_m,rmse_m,frames,focal_m,frames_after_detection,detections_after_detection\n",
     );
     for r in &run.rows {
         let scenario = &run.config.scenarios[r.row.scenario].name;
         for (test, e) in r.episodes.iter().enumerate() {
             let _ = writeln!(
                 s,
-                "{scenario},{},{test},{},{},{},{:.6},{},{:.6},{},{:.6}",
+                "{scenario},{},{test},{},{},{},{:.6},{},{:.6},{},{:.6},{},{}",
                 r.row.label,
                 e.t_d.is_some() as u8,
                 e.t_d.map_or(String::new(), |t| t.to_string()),
@@ -115,6 +115,8 @@ pub fn tests_csv(run: &McRun) -> String {
                 e.rmse_m(),
                 e.frames,
                 e.focal_m,
+                e.frames_after_detection,
+                e.detections_after_detection,
             );
         }
     }
@@ -134,6 +136,49 @@ const COLOURS: [RGBColor; 8] = [
 
 /// Step ECDF of each series over `n` tests (a series may hold fewer values: the rest never
 /// happened, so the curve tops out below 1).
+/// One run's detection times for [`compare_ecdf`]: `(label, t_D of the detected tests, tests)`
+/// from the text of a `summary.json`.
+pub fn ecdf_series(
+    label: &str,
+    summary_json: &str,
+    scenario: &str,
+    strategy: &str,
+) -> anyhow::Result<(String, Vec<f64>, usize)> {
+    let v: serde_json::Value = serde_json::from_str(summary_json)?;
+    let row = v["rows"]
+        .as_array()
+        .into_iter()
+        .flatten()
+        .find(|r| r["scenario"] == scenario && r["strategy"] == strategy)
+        .ok_or_else(|| anyhow::anyhow!("{label}: no row {scenario} / {strategy}"))?;
+    let t_d = row["t_d"]
+        .as_array()
+        .ok_or_else(|| anyhow::anyhow!("{label}: the row has no t_d list"))?;
+    let times = t_d.iter().filter_map(|t| t.as_f64()).collect();
+    Ok((label.to_string(), times, t_d.len()))
+}
+
+/// Detection-time ECDFs of several runs on one figure (each over its own test count).
+pub fn compare_ecdf(
+    path: &Path,
+    title: &str,
+    series: &[(String, Vec<f64>, usize)],
+) -> anyhow::Result<()> {
+    let frames = series
+        .iter()
+        .flat_map(|s| s.1.iter().copied())
+        .fold(1.0f64, f64::max)
+        .max(100.0);
+    let n = series.iter().map(|s| s.2).max().unwrap_or(1);
+    anyhow::ensure!(
+        series.iter().all(|s| s.2 == n),
+        "every run needs the same number of tests"
+    );
+    let plain: Vec<(String, Vec<f64>)> =
+        series.iter().map(|s| (s.0.clone(), s.1.clone())).collect();
+    ecdf_plot(path, title, "t_D (frames)", &plain, n, (0.0, frames))
+}
+
 fn ecdf_plot(
     path: &Path,
     title: &str,

@@ -1,6 +1,6 @@
 //! End to end: the service and the SITL over loopback UDP in Monte Carlo worlds.
 //!
-//! - `sitl-batch` on the clean profile's RF+V row, 60 worlds: its success rate does not differ
+//! - `sitl-batch` on the search planner's RF+V row (`search.toml`), 60 worlds: its success rate does not differ
 //!   from the Monte Carlo's on the same worlds beyond chance (two-proportion test, p > 0.05),
 //!   and nothing but unused messages is dropped on either side.
 //! - The demo's world: detected within the frames the Monte Carlo predicts for it, then
@@ -59,7 +59,7 @@ fn unexpected_drops(ep: &E2eEpisode) -> Vec<String> {
 #[test]
 fn sitl_batch_success_matches_the_monte_carlo_on_the_same_worlds() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let exp = batch::single_row(&experiment("clean.toml"), None, "RF+V", 60).unwrap();
+    let exp = batch::single_row(&experiment("search.toml"), None, "RF+V", 60).unwrap();
     let runtime = tokio::runtime::Runtime::new().unwrap();
     let mut problems = Vec::new();
     let run = runtime

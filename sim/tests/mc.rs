@@ -172,3 +172,82 @@ fn clean_and_pixel_profiles_load_and_run() {
         .iter()
         .any(|s| s.episode == radiovis_sim::experiment::EpisodeEnd::Continue));
 }
+
+/// `cfg` with only the `RF+V` row of each scenario.
+fn rf_v_only(mut cfg: ExperimentConfig) -> ExperimentConfig {
+    for s in &mut cfg.scenarios {
+        s.strategies.retain(|label| label == "RF+V");
+    }
+    cfg
+}
+
+/// The search planner's targets at 2000 paired tests, seed 1 (`docs/experiments.md`, "The
+/// search planner"): with the diagonal rule (`search.toml`) RF+V detects in at least 90 % of
+/// searches without an energy limit, with a median `t_D` of at most 10 frames, and in at least
+/// 65 % with `E_tot = 300`; without it (`search-free.toml`) in at least 95 % and 83 %.
+#[test]
+fn search_planner_meets_its_targets() {
+    for (name, no_limit, energy_300) in [
+        ("search.toml", 0.90, 0.65),
+        ("search-free.toml", 0.95, 0.83),
+    ] {
+        let mut cfg = rf_v_only(config(name));
+        cfg.tests = 2000;
+        let summary = mc::run(&cfg, || {}).summary(name);
+        let row = |scenario: &str| {
+            summary
+                .rows
+                .iter()
+                .find(|r| r.scenario == scenario)
+                .unwrap_or_else(|| panic!("{name}: no {scenario} row"))
+        };
+        let free = row("no-energy-limit");
+        let budget = row("energy-300");
+        eprintln!(
+            "{name}: no limit {:.3} (median t_D {:?}), energy-300 {:.3}",
+            free.success_rate, free.median_t_d, budget.success_rate
+        );
+        assert!(
+            free.success_rate >= no_limit,
+            "{name}: {:.3}",
+            free.success_rate
+        );
+        assert!(
+            budget.success_rate >= energy_300,
+            "{name}: {:.3}",
+            budget.success_rate
+        );
+        if name == "search.toml" {
+            assert!(
+                free.median_t_d.is_some_and(|t| t <= 10.0),
+                "{:?}",
+                free.median_t_d
+            );
+        }
+    }
+}
+
+/// Every row of `search.toml` does at least as well as the same row of `clean.toml`, less the
+/// clean row's Wilson half-width (300 paired tests).
+#[test]
+fn search_rows_are_no_worse_than_the_gradient_controller() {
+    let run = |name: &str| {
+        let mut cfg = config(name);
+        cfg.tests = 300;
+        mc::run(&cfg, || {}).summary(name)
+    };
+    let (search, clean) = (run("search.toml"), run("clean.toml"));
+    assert_eq!(search.rows.len(), clean.rows.len());
+    for (s, c) in search.rows.iter().zip(&clean.rows) {
+        assert_eq!((&s.scenario, &s.strategy), (&c.scenario, &c.strategy));
+        let half = 0.5 * (c.wilson95[1] - c.wilson95[0]);
+        assert!(
+            s.success_rate >= c.success_rate - half,
+            "{} {}: search {:.3} vs clean {:.3} +- {half:.3}",
+            s.scenario,
+            s.strategy,
+            s.success_rate,
+            c.success_rate
+        );
+    }
+}
