@@ -20,7 +20,7 @@ use radiovis::estimator::{
 use radiovis::models::{
     axis_ground_point, Camera, CameraView, DetectionModel, Gaussian2, PathLoss, Pose,
 };
-use radiovis::planner::{Belief, Planner, SearchConfig, Situation};
+use radiovis::planner::{Belief, Planner, ProcessNoise, SearchConfig, Situation};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -251,8 +251,8 @@ fn bench_controller(c: &mut Criterion) {
 
 /// One planning step of the search planner with its default candidates and `H = 3`, at
 /// N = 300 particles: a belief spread like the prior early in a search (`N(g, 30^2 I)`), one
-/// concentrated after RSSI fixes (`N(g, 5^2 I)`), and the same while tracking (each particle
-/// spread into its four process-noise sigma points).
+/// concentrated after RSSI fixes (`N(g, 5^2 I)`), and the same while tracking (`H = 1`, with
+/// `process_noise = "tracking"`: each particle spread into its four sigma points).
 fn bench_planner(c: &mut Criterion) {
     let mut group = c.benchmark_group("planner/step");
     let g = scene().footprint_centre;
@@ -273,6 +273,10 @@ fn bench_planner(c: &mut Criterion) {
             })
             .unzip();
         let weights = vec![1.0 / 300.0; 300];
+        let mut cfg = cfg;
+        if tracking {
+            cfg.search.process_noise = ProcessNoise::Tracking;
+        }
         let mut planner = Planner::new(&cfg, &camera(), DETECTION, ALTITUDE_M, &process).unwrap();
         let situation = Situation {
             pose: pose(),

@@ -42,11 +42,11 @@ use crate::models::{aim_at, Camera, CameraView, DetectionModel, Gaussian2, Pose}
 #[serde(rename_all = "kebab-case")]
 pub enum ProcessNoise {
     /// Never: particles move by the process mean only.
+    #[default]
     Never,
     /// While tracking (after the first detection): each particle becomes the four sigma
     /// points `p +- sqrt(2) L e_j` of one prediction (`L L^T = Sigma_w`), a quarter of its
     /// weight each, so the plan keeps the predicted belief, not only its centre, in view.
-    #[default]
     Tracking,
     /// While searching too (four times the evaluation cost).
     Always,
@@ -83,8 +83,8 @@ pub struct SearchConfig {
     /// Energy reserve, metres (>= 0): above it moves are free; at or below it the energy
     /// price applies. Default 0 (moves are free while any energy is left: see `docs/models.md`).
     pub energy_reserve_m: f64,
-    /// When the plan accounts for the process noise of the next prediction. Default
-    /// `tracking`.
+    /// When the plan accounts for the process noise of the next prediction. Default `never`
+    /// (measured: no gain for four times the cost; `docs/models.md`).
     pub process_noise: ProcessNoise,
     /// Frames the budget must last when the caller does not know how many remain (the
     /// service). Default 100.
@@ -104,7 +104,7 @@ impl Default for SearchConfig {
             energy_price: 1.0,
             lookahead_weight: 0.05,
             energy_reserve_m: 0.0,
-            process_noise: ProcessNoise::Tracking,
+            process_noise: ProcessNoise::Never,
             energy_frames: 100,
         }
     }

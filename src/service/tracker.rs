@@ -408,3 +408,39 @@ impl Tracker {
         self.altitude_m
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::controller::ControllerKind;
+
+    #[test]
+    fn both_controllers_steer_within_the_step_and_gimbal_limits() {
+        for kind in [ControllerKind::Search, ControllerKind::Gradient] {
+            let mut cfg = Config::default();
+            cfg.controller.kind = kind;
+            let mut tracker = Tracker::new(&cfg).unwrap();
+            tracker.on_position(0, Vector3::new(3.0, -4.0, -10.0), true);
+            let step = cfg.mission.max_speed_mps * cfg.sensors.frame_period_s;
+            for frame in 0..5u32 {
+                let out = tracker
+                    .step(1_000 * u64::from(frame + 1), true, None, Some(frame))
+                    .unwrap();
+                let moved = (out.pose.c_ne_m - Vector2::new(3.0, -4.0)).norm();
+                assert!(moved <= step + 1e-9, "{kind:?}: {moved} m > {step} m");
+                assert!(
+                    tracker
+                        .steering
+                        .limits()
+                        .feasible(out.pose.pan_rad, out.pose.tilt_rad),
+                    "{kind:?}: {:?}",
+                    out.pose
+                );
+            }
+            assert_eq!(
+                matches!(tracker.steering, Steering::Search(_)),
+                kind == ControllerKind::Search
+            );
+        }
+    }
+}
