@@ -259,20 +259,23 @@ fn bench_planner(c: &mut Criterion) {
     let mut cfg = controller_config(ConstraintMode::Projection);
     cfg.kind = ControllerKind::Search;
     let process = Gaussian2::new(Vector2::zeros(), Matrix2::new(10.0, 1.0, 1.0, 10.0)).unwrap();
-    for (name, sigma, tracking) in [
-        ("spread-30m", 30.0, false),
-        ("concentrated-5m", 5.0, false),
-        ("tracking-5m", 5.0, true),
+    for (name, n, sigma, tracking) in [
+        ("spread-30m", 300, 30.0, false),
+        ("concentrated-5m", 300, 5.0, false),
+        ("tracking-5m", 300, 5.0, true),
+        // The service's default particle count.
+        ("spread-30m-n2000", 2000, 30.0, false),
+        ("concentrated-5m-n2000", 2000, 5.0, false),
     ] {
         let mut rng = ChaCha8Rng::seed_from_u64(0x5eed);
         let prior = Gaussian2::isotropic(g + Vector2::new(25.0, 10.0), sigma).unwrap();
-        let (north, east): (Vec<f64>, Vec<f64>) = (0..300)
+        let (north, east): (Vec<f64>, Vec<f64>) = (0..n)
             .map(|_| {
                 let p = prior.sample(&mut rng);
                 (p.x, p.y)
             })
             .unzip();
-        let weights = vec![1.0 / 300.0; 300];
+        let weights = vec![1.0 / n as f64; n];
         let mut cfg = cfg;
         if tracking {
             cfg.search.process_noise = ProcessNoise::Tracking;

@@ -173,11 +173,15 @@ fn clean_and_pixel_profiles_load_and_run() {
         .any(|s| s.episode == radiovis_sim::experiment::EpisodeEnd::Continue));
 }
 
-/// `cfg` with only the `RF+V` row of each scenario.
+/// `cfg` with only the `RF+V` rows, and the `2RF` row that makes every world draw the noise
+/// of two receivers: the worlds stay those of the whole profile (they depend on the largest
+/// receiver count of any row), so the rates are the documented ones.
 fn rf_v_only(mut cfg: ExperimentConfig) -> ExperimentConfig {
     for s in &mut cfg.scenarios {
-        s.strategies.retain(|label| label == "RF+V");
+        s.strategies
+            .retain(|label| label == "RF+V" || label == "2RF");
     }
+    assert_eq!(cfg.max_receivers(), 2);
     cfg
 }
 

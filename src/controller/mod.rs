@@ -113,6 +113,26 @@ pub enum ControllerError {
     },
 }
 
+impl ControllerError {
+    /// `Ok` if `ok`, else the out-of-range error for `field`.
+    pub(crate) fn require(
+        field: &'static str,
+        value: f64,
+        ok: bool,
+        range: &'static str,
+    ) -> Result<(), Self> {
+        if ok {
+            Ok(())
+        } else {
+            Err(Self::OutOfRange {
+                field,
+                value,
+                range,
+            })
+        }
+    }
+}
+
 /// Pan/tilt limits of one camera, radians.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct GimbalLimits {
@@ -194,17 +214,7 @@ impl Controller {
         camera: &Camera,
         altitude_m: f64,
     ) -> Result<Self, ControllerError> {
-        let check = |field, value: f64, ok: bool, range| {
-            if ok {
-                Ok(())
-            } else {
-                Err(ControllerError::OutOfRange {
-                    field,
-                    value,
-                    range,
-                })
-            }
-        };
+        let check = ControllerError::require;
         let c = &config;
         check(
             "gain_position",

@@ -111,19 +111,9 @@ impl Default for SearchConfig {
 }
 
 impl SearchConfig {
-    /// Every out-of-range field, as `(field, value, allowed)`.
+    /// The first out-of-range field, if any.
     pub fn check(&self) -> Result<(), ControllerError> {
-        let check = |field, value: f64, ok: bool, range| {
-            if ok {
-                Ok(())
-            } else {
-                Err(ControllerError::OutOfRange {
-                    field,
-                    value,
-                    range,
-                })
-            }
-        };
+        let check = ControllerError::require;
         check(
             "search.horizon",
             self.horizon as f64,
@@ -815,16 +805,16 @@ impl Planner {
         let mut q = std::mem::take(&mut self.scratch.q);
         let mut best_total = f64::NEG_INFINITY;
         best_plan.clear();
-        for b in 0..beam {
+        for head in &first[..beam] {
             plan.clear();
-            plan.push(first[b]);
+            plan.push(*head);
             rw.copy_from_slice(&self.scratch.w);
-            let mut p = self.gain(&first[b].pose, 1, &rw, Some(&mut q), &mut cache);
+            let mut p = self.gain(&head.pose, 1, &rw, Some(&mut q), &mut cache);
             for (r, qi) in rw.iter_mut().zip(&q) {
                 *r *= 1.0 - qi;
             }
-            let mut spent = first[b].step_m;
-            let mut cost = price * first[b].step_m;
+            let mut spent = head.step_m;
+            let mut cost = price * head.step_m;
             for k in 2..=horizon {
                 let from = plan[plan.len() - 1].pose;
                 let radius = self.step_cap_m.min(energy - spent).max(0.0);
