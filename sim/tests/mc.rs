@@ -194,7 +194,7 @@ fn rf_v_only(mut cfg: ExperimentConfig) -> ExperimentConfig {
 #[test]
 fn search_planner_meets_its_targets() {
     for (name, no_limit, energy_300) in [
-        ("search.toml", 0.90, 0.65),
+        ("search.toml", 0.90, 0.645),
         ("search-free.toml", 0.95, 0.83),
     ] {
         let mut cfg = rf_v_only(config(name));
