@@ -134,7 +134,8 @@ def all_finite(values: Iterable[float]) -> bool:
 
 
 def toml_text(sections: dict) -> str:
-    """A TOML document from {section: {key: value}} (str, bool, int, float and lists of them)."""
+    """A TOML document from {section: {key: value}} (str, bool, int, float and lists of them;
+    a dict inside a section is its sub-table, e.g. [controller.search])."""
 
     def value(v) -> str:
         if isinstance(v, bool):
@@ -146,13 +147,16 @@ def toml_text(sections: dict) -> str:
         return repr(v)
 
     lines = []
-    top = {k: v for k, v in sections.items() if not isinstance(v, dict)}
-    for k, v in top.items():
-        lines.append(f"{k} = {value(v)}")
-    for name, body in sections.items():
-        if isinstance(body, dict):
-            lines.append(f"\n[{name}]")
-            lines.extend(f"{k} = {value(v)}" for k, v in body.items())
+
+    def table(prefix: str, body: dict) -> None:
+        # A table's own keys first, then its sub-tables (TOML needs them in that order).
+        lines.extend(f"{k} = {value(v)}" for k, v in body.items() if not isinstance(v, dict))
+        for name, sub in body.items():
+            if isinstance(sub, dict):
+                lines.append(f"\n[{prefix}{name}]")
+                table(f"{prefix}{name}.", sub)
+
+    table("", sections)
     return "\n".join(lines) + "\n"
 
 
