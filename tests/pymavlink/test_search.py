@@ -18,7 +18,10 @@ from harness import SERVICE, wait_until
 from conftest import REPO
 
 SPEEDUP = 20.0  # 100 frames of 3 s: 15 s of wall-clock time
-TRACKING_BOUND_M = 20.0  # median error over the last 50 frames (the Monte Carlo's: ~12 m)
+# Median error over the last 50 frames. With the search planner (demo.toml extends search.toml)
+# the Monte Carlo's 100 replicas of this world give 7.6 / 19.5 / 105 m (min / median / max,
+# sim/tests/e2e.rs prints them): the binary likelihood localises only to the footprint.
+TRACKING_BOUND_M = 30.0
 
 
 def write_world(bin_dir, out_dir):
