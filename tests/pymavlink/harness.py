@@ -563,6 +563,8 @@ class Rig:
                  speedup: float = 4.0, seed: int = 1, auto_start: bool = False,
                  service: Optional[dict] = None, sitl: Optional[dict] = None):
         self.rv = rv
+        # SITL drops a test expects, per reason, up to a count (see `sitl_rejections`).
+        self.tolerated: dict = {}
         self.bin_dir = Path(bin_dir)
         self.dir = Path(work_dir)
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -715,6 +717,9 @@ class Rig:
         pairs = m[1].split() if m and m[1] != "none" else []
         drops = {r: int(n) for r, _, n in (p.partition("=") for p in pairs)}
         drops.pop("unused", None)
+        for reason, allowed in self.tolerated.items():
+            if drops.get(reason, 0) <= allowed:
+                drops.pop(reason, None)
         return drops
 
     def panics(self) -> list:

@@ -105,6 +105,10 @@ def test_px4_gimbal_is_taken_back_after_land_and_re_engage(sitl_rig):
     (GIMBAL_MANAGER_STATUS names it) and points the camera down again."""
     rig = sitl_rig(autopilot="px4", speedup=SPEEDUP, auto_start=True,
                    service={"mission": {"setpoint_rate_hz": 10.0}})
+    # PX4 takes the gimbal the moment LAND starts. A gimbal command the service sent before
+    # the GIMBAL_MANAGER_STATUS saying so reached it arrives after the switch and is refused
+    # (the search planner moves the gimbal every frame, so one is often in flight).
+    rig.tolerated["not_in_control"] = 3
     gcs = rig.gcs
     rig.wait_engaged_airborne(altitude_m=9.0, timeout=40)
 
