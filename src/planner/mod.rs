@@ -748,22 +748,40 @@ impl Planner {
         s.rest.resize(n, 0.0);
     }
 
+    /// The horizon, the residual energy and frame 1's step radius of `situation`, with the
+    /// particles in reach gathered and the aims drawn (the start of [`Planner::plan`] and of
+    /// [`Planner::candidates`]).
+    fn prepare<R: Rng + ?Sized>(
+        &mut self,
+        situation: &Situation<'_>,
+        rng: &mut R,
+    ) -> (u32, f64, f64) {
+        let horizon = if situation.tracking {
+            self.config.tracking_horizon
+        } else {
+            self.config.horizon
+        };
+        let energy = situation.residual_energy_m.max(0.0);
+        let radius1 = self.step_cap_m.min(energy);
+        let travel = horizon as f64 * radius1;
+        let reach = travel + self.reach_m + horizon as f64 * self.drift_ne_m.norm();
+        self.gather(
+            &situation.belief,
+            &situation.pose.c_ne_m,
+            reach,
+            situation.tracking,
+            rng,
+        );
+        (horizon, energy, radius1)
+    }
+
     /// One planning step: the pose for the next frame.
     pub fn plan<R: Rng + ?Sized>(&mut self, situation: &Situation<'_>, rng: &mut R) -> PlanOutput {
         let cfg = self.config;
         let start = situation.pose;
         let belief = &situation.belief;
-        let horizon = if situation.tracking {
-            cfg.tracking_horizon
-        } else {
-            cfg.horizon
-        };
-        let energy = situation.residual_energy_m.max(0.0);
+        let (horizon, energy, radius1) = self.prepare(situation, rng);
         let price = self.energy_price(energy, situation.frames_left);
-        let radius1 = self.step_cap_m.min(energy);
-        let travel = radius1 + (horizon - 1) as f64 * self.step_cap_m.min(energy);
-        let gather_r = travel + self.reach_m + horizon as f64 * self.drift_ne_m.norm();
-        self.gather(belief, &start.c_ne_m, gather_r, situation.tracking, rng);
         let mut evaluations = 0u32;
 
         // Frame 1: score every candidate.
@@ -965,22 +983,7 @@ impl Planner {
         situation: &Situation<'_>,
         rng: &mut R,
     ) -> Vec<Pose> {
-        let horizon = if situation.tracking {
-            self.config.tracking_horizon
-        } else {
-            self.config.horizon
-        };
-        let energy = situation.residual_energy_m.max(0.0);
-        let radius1 = self.step_cap_m.min(energy);
-        let travel = radius1 + (horizon - 1) as f64 * self.step_cap_m.min(energy);
-        let gather_r = travel + self.reach_m + horizon as f64 * self.drift_ne_m.norm();
-        self.gather(
-            &situation.belief,
-            &situation.pose.c_ne_m,
-            gather_r,
-            situation.tracking,
-            rng,
-        );
+        let (_, _, radius1) = self.prepare(situation, rng);
         self.fill_candidates(&situation.pose, radius1, 1, true);
         self.scratch.first.iter().map(|c| c.pose).collect()
     }
