@@ -402,7 +402,7 @@ impl Default for FilterSection {
             prior_cov_m2: [[1e4, 0.0], [0.0, 1e4]],
             process_mean_m: [0.0, 0.0],
             process_cov_m2: [[10.0, 1.0], [1.0, 10.0]],
-            visual_likelihood: VisualLikelihoodChoice::Binary,
+            visual_likelihood: VisualLikelihoodChoice::Pixel,
             pixel_sigma_px: 3.0,
             estimate: EstimateChoice::Map,
         }

@@ -172,9 +172,10 @@ fn demo_world_is_detected_within_the_predicted_frames_and_tracked() {
         "detected at frame {t_d}, later than any of the Monte Carlo's 100 replicas ({latest:?})"
     );
     // Tracked: over the last 50 frames the followed estimate stays as close to the target as
-    // the Monte Carlo keeps it in this world: the median error is no worse than the 90th
-    // percentile of the replicas' medians (the planner keeps the target in view; with the
-    // binary likelihood its estimate is only as good as the footprint, docs/experiments.md).
+    // the Monte Carlo keeps it in this world. The pixel likelihood (demo.toml extends
+    // search.toml) holds the replicas' median errors within 0.4-0.7 m; the end-to-end median
+    // may exceed the worst of them by at most 1 m (a frame's timing, the target moving 1.4 m
+    // per frame). With the binary likelihood they were 7.6-105 m (docs/experiments.md).
     let tail_median = |errors: &[f64]| {
         let mut tail = errors[errors.len() - 50..].to_vec();
         tail.sort_by(f64::total_cmp);
@@ -201,9 +202,9 @@ fn demo_world_is_detected_within_the_predicted_frames_and_tracked() {
         mc_tails[0], mc_tails[50], mc_tails[99]
     );
     assert!(
-        e2e_tail <= mc_tails[89],
-        "tracking error {e2e_tail:.1} m, Monte Carlo replicas' 90th percentile {:.1} m",
-        mc_tails[89]
+        e2e_tail <= mc_tails[99] + 1.0,
+        "tracking error {e2e_tail:.1} m, Monte Carlo replicas' worst {:.1} m",
+        mc_tails[99]
     );
     // Progress was reported while the episode ran, with beliefs and errors.
     assert!(progress.len() >= 8, "{} progress reports", progress.len());

@@ -257,3 +257,63 @@ fn search_rows_are_no_worse_than_the_gradient_controller() {
         );
     }
 }
+
+/// Tracking in continue episodes (RF+V, no energy limit, 400 paired tests, seed 1;
+/// `docs/experiments.md`, "Tracking"): with the pixel likelihood that `search.toml` selects,
+/// the planner sees the target again in at least 80 % of the frames after its first detection
+/// (90.3 % at 2000 tests; asked: 70 %), and its RMSE after detection is below the gradient
+/// controller's in `clean-continue.toml` with either likelihood.
+#[test]
+fn search_planner_keeps_the_target_in_view_after_detection() {
+    let run = |name: &str| {
+        let mut cfg = config(name);
+        cfg.tests = 400;
+        mc::run(&cfg, || {}).summary(name)
+    };
+    let (search, clean) = (run("search-continue.toml"), run("clean-continue.toml"));
+    let row = |s: &radiovis_sim::mc::Summary, scenario: &str| {
+        let r = s
+            .rows
+            .iter()
+            .find(|r| r.scenario == scenario)
+            .unwrap_or_else(|| panic!("{}: no {scenario} row", s.config))
+            .clone();
+        (
+            r.detected_after_detection.expect("continue row"),
+            r.rmse_after_detection_m.expect("continue row"),
+        )
+    };
+    let (seen, rmse) = row(&search, "continue");
+    let (seen_binary, _) = row(&search, "continue-binary");
+    let (clean_seen, clean_rmse) = row(&clean, "continue");
+    let (clean_pixel_seen, clean_pixel_rmse) = row(&clean, "continue-pixel");
+    eprintln!(
+        "search: seen {seen:.3}, RMSE {rmse:.1} m (binary: seen {seen_binary:.3}); clean: seen \
+         {clean_seen:.3} / {clean_pixel_seen:.3}, RMSE {clean_rmse:.1} / {clean_pixel_rmse:.1} m"
+    );
+    assert!(seen >= 0.80, "seen after detection {seen:.3}");
+    assert!(seen > clean_pixel_seen && seen > seen_binary);
+    assert!(
+        rmse < clean_rmse && rmse < clean_pixel_rmse,
+        "RMSE {rmse:.1} m"
+    );
+}
+
+/// Before the first detection only misses are fused, and the binary and pixel likelihoods
+/// treat a miss the same: stop episodes end identically with either.
+#[test]
+fn the_visual_likelihood_does_not_change_stop_episodes() {
+    let mut cfg = rf_v_only(config("search.toml"));
+    cfg.tests = 120;
+    let t_d = |cfg: &ExperimentConfig| -> Vec<Vec<Option<u32>>> {
+        mc::run(cfg, || {})
+            .summary("search.toml")
+            .rows
+            .into_iter()
+            .map(|r| r.t_d)
+            .collect()
+    };
+    let pixel = t_d(&cfg);
+    cfg.filter.visual_likelihood = radiovis_sim::experiment::VisualLikelihoodKind::Binary;
+    assert_eq!(pixel, t_d(&cfg));
+}

@@ -18,10 +18,12 @@ from harness import SERVICE, wait_until
 from conftest import REPO
 
 SPEEDUP = 20.0  # 100 frames of 3 s: 15 s of wall-clock time
-# Median error over the last 50 frames. With the search planner (demo.toml extends search.toml)
-# the Monte Carlo's 100 replicas of this world give 7.6 / 19.5 / 105 m (min / median / max,
-# sim/tests/e2e.rs prints them): the binary likelihood localises only to the footprint.
-TRACKING_BOUND_M = 30.0
+# Median error over the last 50 frames. With the search planner and the pixel likelihood
+# (demo.toml extends search.toml) the Monte Carlo's 100 replicas of this world give
+# 0.4 / 0.6 / 0.7 m (min / median / max, sim/tests/e2e.rs prints them). The bound leaves room
+# for pairing an estimate with the truth of a neighbouring frame (the target moves 1.4 m per
+# frame); with the binary likelihood, which localises only to the footprint, it was 30 m.
+TRACKING_BOUND_M = 3.0
 
 
 def write_world(bin_dir, out_dir):
