@@ -256,11 +256,26 @@ pub enum DropReason {
     FutureTimestamp,
     /// A message the service does not use.
     Unused,
+    /// A known sender's message on a link whose role does not carry it (autopilot telemetry on
+    /// the sensors link, RSSI on the GCS link, ...).
+    WrongLink,
+    /// A value no real vehicle or sensor produces: a position outside the geofence plus its
+    /// margin, a speed or a jump faster than the vehicle flies, an attitude outside its range.
+    Implausible,
+    /// RSSI of a beacon other than the configured target's.
+    OtherBeacon,
+    /// The core's input queue was full: the event could not be taken.
+    CoreBusy,
+    /// From a network peer other than the one the link accepts (`udpin`: the first accepted
+    /// peer, until the link times out; `udpout`: its target address).
+    UnknownPeer,
+    /// Over a link's per-datagram or per-peer rate limit.
+    RateLimited,
 }
 
 impl DropReason {
     /// Every reason, for status lines.
-    pub const ALL: [DropReason; 9] = [
+    pub const ALL: [DropReason; 15] = [
         DropReason::Malformed,
         DropReason::Unsigned,
         DropReason::NotFinite,
@@ -270,6 +285,12 @@ impl DropReason {
         DropReason::Reordered,
         DropReason::FutureTimestamp,
         DropReason::Unused,
+        DropReason::WrongLink,
+        DropReason::Implausible,
+        DropReason::OtherBeacon,
+        DropReason::CoreBusy,
+        DropReason::UnknownPeer,
+        DropReason::RateLimited,
     ];
 
     /// Short name for logs and status lines.
@@ -284,6 +305,12 @@ impl DropReason {
             DropReason::Reordered => "reordered",
             DropReason::FutureTimestamp => "future_timestamp",
             DropReason::Unused => "unused",
+            DropReason::WrongLink => "wrong_link",
+            DropReason::Implausible => "implausible",
+            DropReason::OtherBeacon => "other_beacon",
+            DropReason::CoreBusy => "core_busy",
+            DropReason::UnknownPeer => "unknown_peer",
+            DropReason::RateLimited => "rate_limited",
         }
     }
 }

@@ -20,7 +20,7 @@ use crate::mavlink::{decode, MavHeader, Msg, Tlog};
 
 /// Which link an event came in on, or a frame goes out on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(crate) enum LinkRole {
+pub enum LinkRole {
     /// The autopilot's link.
     Autopilot,
     /// The radio and camera link (the autopilot link when not configured).

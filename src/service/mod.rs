@@ -39,7 +39,8 @@ use crate::mavlink::types::{AutopilotKind, Command, EstimateReport, Event, Sourc
 use crate::models::geodesy;
 use counters::{CounterSnapshot, Counters};
 use gate::{InputGate, Sources, Verdict};
-use links::{LinkRole, Outbound};
+pub use links::LinkRole;
+use links::Outbound;
 use supervisor::{Action, Phase, Supervisor, SupervisorConfig};
 use tracker::{ClockMap, Tracker};
 
