@@ -156,7 +156,12 @@ pub struct SensorsSection {
     /// when frames stop. Default 0.5.
     pub frame_period_s: f64,
     /// Camera failsafe: no frame for this long -> RF-only steps, seconds (> 0). Default 2.
+    /// An RF-only step runs only when new RSSI arrived since the last step.
     pub camera_timeout_s: f64,
+    /// Sensor failsafe: neither a camera frame nor an RSSI sample for this long -> hold
+    /// position (no controller steps on a belief without new data), tell the GCS, resume when
+    /// data returns; seconds (> 0). Default 10.
+    pub data_timeout_s: f64,
     /// A sensor timestamp more than this far ahead of the sender's clock is dropped, seconds
     /// (> 0). Default 5.
     pub max_future_s: f64,
@@ -190,6 +195,13 @@ pub struct MissionSection {
     pub max_speed_mps: f64,
     /// Largest gimbal rate commanded, rad/s (> 0). Default 1.
     pub max_gimbal_rate_rps: f64,
+    /// Reported positions further outside the geofence than this are implausible and dropped,
+    /// metres (>= 0). Default 50.
+    pub fence_margin_m: f64,
+    /// The fastest the vehicle can really fly, m/s (>= max_speed_mps): reported velocities
+    /// above it, and position jumps that would need more, are implausible and dropped (a jump
+    /// reported consistently for 3 samples is believed: an EKF reset). Default 40.
+    pub plausible_speed_mps: f64,
 }
 
 /// The filter's calibrated radio model.
@@ -204,6 +216,9 @@ pub struct RadioSection {
     pub d0_m: f64,
     /// `sigma_hat`, dB (> 0). Default 3.5.
     pub sigma_db: f64,
+    /// The target's beacon (RADIOVIS_RSSI `beacon_id`): RSSI of other beacons is counted
+    /// (`other_beacon`) and ignored. Absent: the first beacon heard is the target's.
+    pub beacon_id: Option<u32>,
 }
 
 /// Which visual likelihood to fuse.
@@ -360,6 +375,7 @@ impl Default for SensorsSection {
             gimbal_component_id: 154,
             frame_period_s: 0.5,
             camera_timeout_s: 2.0,
+            data_timeout_s: 10.0,
             max_future_s: 5.0,
             history_s: 3.0,
         }
@@ -378,6 +394,8 @@ impl Default for MissionSection {
             gimbal_rate_hz: 10.0,
             max_speed_mps: 5.0,
             max_gimbal_rate_rps: 1.0,
+            fence_margin_m: 50.0,
+            plausible_speed_mps: 40.0,
         }
     }
 }
@@ -389,6 +407,7 @@ impl Default for RadioSection {
             exponent: 2.0,
             d0_m: 1.0,
             sigma_db: 3.5,
+            beacon_id: None,
         }
     }
 }
@@ -557,9 +576,11 @@ impl Config {
             ("sensors.camera_timeout_s", s.camera_timeout_s),
             ("sensors.max_future_s", s.max_future_s),
             ("sensors.history_s", s.history_s),
+            ("sensors.data_timeout_s", s.data_timeout_s),
         ] {
             need(pos(v), format!("{name} = {v}: must be > 0"));
         }
+
         let m = &self.mission;
         need(
             pos(m.altitude_m),
@@ -605,6 +626,20 @@ impl Config {
         need(
             pos(m.max_speed_mps),
             format!("mission.max_speed_mps = {}: must be > 0", m.max_speed_mps),
+        );
+        need(
+            m.fence_margin_m.is_finite() && m.fence_margin_m >= 0.0,
+            format!(
+                "mission.fence_margin_m = {}: must be >= 0",
+                m.fence_margin_m
+            ),
+        );
+        need(
+            m.plausible_speed_mps.is_finite() && m.plausible_speed_mps >= m.max_speed_mps,
+            format!(
+                "mission.plausible_speed_mps = {}: must be >= mission.max_speed_mps ({})",
+                m.plausible_speed_mps, m.max_speed_mps
+            ),
         );
         need(
             pos(m.max_gimbal_rate_rps),

@@ -863,11 +863,17 @@ async fn autopilot_reboot_resets_vehicle_state() {
         notice.is_some_and(|d| d < 0.5),
         "reboot noticed after {notice:?} s"
     );
-    for r in [
-        DropReason::Reordered,
-        DropReason::FutureTimestamp,
-        DropReason::Duplicate,
-    ] {
+    // A reboot is believed after RESTART_STRIKES consecutive samples of the new clock: the
+    // ones before (at most that many per autopilot stream: position, attitude, global
+    // position) are dropped as reordered, and nothing after.
+    let strikes = u64::from(radiovis::service::gate::RESTART_STRIKES);
+    let reordered =
+        fin.counters.dropped(DropReason::Reordered) - before.dropped(DropReason::Reordered);
+    assert!(
+        reordered <= 3 * strikes,
+        "{reordered} post-reboot samples dropped as reordered"
+    );
+    for r in [DropReason::FutureTimestamp, DropReason::Duplicate] {
         assert_eq!(
             fin.counters.dropped(r),
             before.dropped(r),
@@ -935,9 +941,12 @@ async fn power_cycle_gimbal_clock_reset_is_accepted() {
     sleep(1.0).await;
     let after = h.status().counters.dropped(DropReason::Reordered);
     h.stop().await;
+    // The new clocks are believed after RESTART_STRIKES samples each (gimbal and the
+    // autopilot's position, attitude and global position streams); no more are dropped.
+    let strikes = u64::from(radiovis::service::gate::RESTART_STRIKES);
     assert!(
-        after - before <= 1,
-        "{} gimbal attitudes dropped as reordered in the second after a power cycle (the gimbal \
+        after - before <= 4 * strikes,
+        "{} samples dropped as reordered in the second after a power cycle (the gimbal \
          device's clock restarted with the autopilot's); the service keeps projecting with the \
          pre-reboot attitude",
         after - before
@@ -2124,4 +2133,73 @@ async fn re_engaging_starts_from_the_vehicles_pose_not_a_stale_one() {
         [first.x, first.y]
     );
     elapsed("re-engage pose", t_test);
+}
+
+/// Sensor failsafe: with neither camera frames nor RSSI for `data_timeout_s` the service stops
+/// stepping (no RF-only steps without new RF data), holds the vehicle where it is, tells the
+/// GCS, and resumes when data returns.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sensor_silence_holds_position_and_resumes_when_data_returns() {
+    let t_test = Instant::now();
+    let mut cfg = base_config();
+    cfg.sensors.data_timeout_s = 1.0;
+    let mut h = Harness::start(
+        cfg,
+        ApOptions::ardupilot_flying(),
+        SensorOptions::default(),
+        RunOptions::default(),
+    )
+    .await;
+    h.wait_status(5.0, "engaged with frames", |s| {
+        s.phase == Phase::Engaged && s.frames >= 3
+    })
+    .await;
+    let t0 = Instant::now();
+    h.sensors.set_detections(false);
+    h.sensors.set_rssi(false);
+    let silent = h.status();
+    let held = h.wait_status(3.0, "sensor hold", |s| s.sensor_hold).await;
+    let t_hold = Instant::now();
+    sleep(1.0).await;
+    let still = h.status();
+    let t_resume = Instant::now();
+    h.sensors.set_detections(true);
+    h.sensors.set_rssi(true);
+    h.wait_status(2.0, "resumed", |s| {
+        !s.sensor_hold && s.frames > still.frames
+    })
+    .await;
+    h.stop().await;
+
+    let onset = secs(t0, t_hold);
+    assert!(
+        (0.9..2.5).contains(&onset),
+        "hold began {onset:.2} s after the sensors went silent"
+    );
+    // At most the RSSI already in flight when the sensors went silent is stepped on.
+    assert!(
+        held.rf_only_steps <= silent.rf_only_steps + 1,
+        "{} RF-only steps without new RSSI",
+        held.rf_only_steps - silent.rf_only_steps
+    );
+    assert_eq!(
+        (still.frames, still.rf_only_steps),
+        (held.frames, held.rf_only_steps),
+        "no steps while holding"
+    );
+    let during: Vec<(f32, f32)> =
+        h.ap.rec
+            .setpoints()
+            .iter()
+            .filter(|(t, _)| *t > t_hold && *t < t_resume)
+            .map(|(_, d)| (d.x, d.y))
+            .collect();
+    assert!(during.len() >= 2, "setpoints kept streaming while holding");
+    assert!(
+        during.windows(2).all(|w| w[0] == w[1]),
+        "the hold setpoint moved: {during:?}"
+    );
+    assert!(h.ap.rec.text_after("no sensor data", t0).is_some());
+    assert!(h.ap.rec.text_after("sensor data back", t_hold).is_some());
+    elapsed("sensor failsafe", t_test);
 }

@@ -1,8 +1,25 @@
-//! Input gate: which sender may say what, and whether a timestamp is new, duplicated,
-//! reordered or from the far future. Pure: time comes in as microseconds of the service clock.
+//! Input gate: which sender may say what on which link, whether a value is physically
+//! plausible, and whether a timestamp is new, duplicated, reordered or from the far future.
+//! Pure: time comes in as microseconds of the service clock.
+//!
+//! The rules (docs/architecture.md, "Trust model"):
+//! - each kind of message is accepted from one configured source only, and only on the link
+//!   whose role carries it (autopilot telemetry on the autopilot link; RSSI and detections on
+//!   the sensors link, which is the autopilot link when no sensors link is configured);
+//! - positions outside the geofence plus a margin, speeds above a physical maximum, position
+//!   jumps larger than the vehicle could fly since the last sample, and attitudes outside
+//!   their range are dropped as implausible;
+//! - RSSI is accepted for one beacon (the configured `beacon_id`, or the first one heard);
+//! - a clock restart (stamps going back by more than a second, or jumping ahead) and a
+//!   position reset (a jump the vehicle cannot fly) are believed only after
+//!   [`RESTART_STRIKES`] consecutive, mutually consistent samples: no single packet can
+//!   restart a stream or move the vehicle's position.
 
 use std::collections::HashMap;
 
+use nalgebra::Vector3;
+
+use super::links::LinkRole;
 use crate::mavlink::types::{DropReason, Event, Source};
 
 /// Who is allowed to send which kind of input.
@@ -18,20 +35,80 @@ pub struct Sources {
     pub camera: Source,
 }
 
+/// Physical limits on what the vehicle reports.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Plausibility {
+    /// Geofence, north then east, `[min, max]` metres in the local NED frame.
+    pub fence_north_m: [f64; 2],
+    /// See `fence_north_m`.
+    pub fence_east_m: [f64; 2],
+    /// Positions up to this far outside the geofence are still plausible, metres.
+    pub fence_margin_m: f64,
+    /// The fastest the vehicle can fly, m/s: faster reported velocities, and jumps between
+    /// positions that would need more, are implausible.
+    pub max_speed_mps: f64,
+    /// Largest height above or depth below the local origin, metres.
+    pub max_height_m: f64,
+    /// A jump between two position samples may exceed `max_speed_mps x dt` by this much
+    /// (sensor noise, transport jitter), metres.
+    pub jump_margin_m: f64,
+}
+
+impl Plausibility {
+    /// Whether a local position and velocity can be real.
+    fn position_ok(&self, p: &Vector3<f64>, v: &Vector3<f64>) -> bool {
+        let m = self.fence_margin_m;
+        let within = |x: f64, [lo, hi]: [f64; 2]| x >= lo - m && x <= hi + m;
+        within(p.x, self.fence_north_m)
+            && within(p.y, self.fence_east_m)
+            && p.z.abs() <= self.max_height_m
+            && v.norm() <= self.max_speed_mps
+    }
+
+    /// Whether the vehicle can fly from `from` to `to` in `dt_us`.
+    fn reachable(&self, from: &Vector3<f64>, to: &Vector3<f64>, dt_us: u64) -> bool {
+        (to - from).norm() <= self.max_speed_mps * dt_us as f64 * 1e-6 + self.jump_margin_m
+    }
+}
+
+/// Everything the gate is configured with.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GateConfig {
+    /// The accepted sources.
+    pub sources: Sources,
+    /// A separate sensors link exists (otherwise RSSI and detections come on the autopilot
+    /// link).
+    pub sensors_link: bool,
+    /// Timestamps more than this far ahead of the sender's clock, as extrapolated from its last
+    /// accepted sample, are dropped, us.
+    pub max_future_us: u64,
+    /// Physical limits.
+    pub plausibility: Plausibility,
+    /// The target's beacon; `None`: the first beacon heard.
+    pub beacon_id: Option<u32>,
+}
+
 /// What the gate decided for an accepted event.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Verdict {
     /// Use it.
     Accept,
-    /// Use it, and the autopilot rebooted (its boot clock went back by more than a second):
-    /// reset what is known about the vehicle.
+    /// Use it, and the autopilot rebooted (its boot clock went back by more than a second, or
+    /// jumped ahead, for [`RESTART_STRIKES`] samples): reset what is known about the vehicle.
     AutopilotRebooted,
     /// Use it, and this sensor's clock restarted (went back by more than a second, or jumped
-    /// ahead and stayed there for [`RESTART_STRIKES`] samples): re-anchor its clock.
+    /// ahead, for [`RESTART_STRIKES`] samples): re-anchor its clock.
     SourceRestarted(Source),
+    /// Use it, and the vehicle's position was reset (a jump it cannot fly, reported
+    /// consistently for [`RESTART_STRIKES`] samples, as after an EKF reset): do not count the
+    /// jump as flown.
+    PositionReset,
+    /// Use it: the first RSSI of this beacon, which from now on is the only one fused.
+    BeaconLocked(u32),
 }
 
-/// Consecutive consistent far-future samples after which a sender's clock counts as reset.
+/// Consecutive consistent samples after which a sender's clock counts as restarted (backwards
+/// or forwards), or a vehicle's position as reset.
 pub const RESTART_STRIKES: u32 = 3;
 
 /// MAV_TYPE_GCS.
@@ -47,46 +124,91 @@ enum Stream {
     Global,
 }
 
+/// A run of samples that disagree with the accepted stream but agree with each other.
+#[derive(Debug, Clone, Copy, Default)]
+struct Strikes {
+    count: u32,
+    last_remote_us: u64,
+    last_position: Option<Vector3<f64>>,
+}
+
+impl Strikes {
+    /// Count a sample at `remote_us` (at `position`, for positions); returns the strikes so
+    /// far. A sample that is not later than the run's last one, or (for positions) not
+    /// reachable from it, starts a new run.
+    fn strike(
+        &mut self,
+        remote_us: u64,
+        position: Option<Vector3<f64>>,
+        limits: &Plausibility,
+    ) -> u32 {
+        let consistent = self.count > 0
+            && remote_us > self.last_remote_us
+            && match (self.last_position, position) {
+                (Some(a), Some(b)) => limits.reachable(&a, &b, remote_us - self.last_remote_us),
+                _ => true,
+            };
+        self.count = if consistent { self.count + 1 } else { 1 };
+        self.last_remote_us = remote_us;
+        self.last_position = position;
+        self.count
+    }
+}
+
 #[derive(Debug, Clone, Copy)]
 struct Last {
     remote_us: u64,
     local_us: u64,
     seq: Option<u32>,
-    /// Consecutive far-future samples, each later than the one before.
-    future_strikes: u32,
-    future_last_us: u64,
+    position: Option<Vector3<f64>>,
+    /// Samples more than a second behind the stream (a restart?).
+    behind: Strikes,
+    /// Samples far ahead of the stream's clock (a clock set forward?).
+    ahead: Strikes,
+    /// Positions the vehicle cannot have flown to (a position reset?).
+    jumped: Strikes,
 }
 
 /// Stateful checks on incoming events.
 #[derive(Debug, Clone)]
 pub struct InputGate {
-    sources: Sources,
-    max_future_us: u64,
+    cfg: GateConfig,
+    beacon: Option<u32>,
     last: HashMap<(Source, Stream), Last>,
 }
 
 impl InputGate {
-    /// A gate for `sources` that drops timestamps more than `max_future_us` ahead of the
-    /// sender's clock as extrapolated from its last accepted sample.
-    pub fn new(sources: Sources, max_future_us: u64) -> Self {
+    /// A gate configured by `cfg`.
+    pub fn new(cfg: GateConfig) -> Self {
         Self {
-            sources,
-            max_future_us,
+            beacon: cfg.beacon_id,
+            cfg,
             last: HashMap::new(),
         }
     }
 
     /// Forget the autopilot's clock (after a reboot or a lost link).
     pub fn reset_autopilot(&mut self) {
-        let ap = self.sources.autopilot;
+        let ap = self.cfg.sources.autopilot;
         self.last.retain(|(s, _), _| *s != ap);
     }
 
-    /// Decide on `event` arriving at service time `now_us`.
-    pub fn check(&mut self, event: &Event, now_us: u64) -> Result<Verdict, DropReason> {
+    /// The beacon whose RSSI is fused (configured, or the first heard).
+    pub fn beacon(&self) -> Option<u32> {
+        self.beacon
+    }
+
+    /// Whether `event`'s kind and source may come in on a link of `role`.
+    fn sender_allowed(&self, role: LinkRole, event: &Event) -> Result<(), DropReason> {
         let src = event.source();
-        let s = &self.sources;
-        let allowed = match event {
+        let s = &self.cfg.sources;
+        let sensors_role = if self.cfg.sensors_link {
+            LinkRole::Sensors
+        } else {
+            LinkRole::Autopilot
+        };
+        // (source accepted, link accepted)
+        let (source_ok, link_ok) = match event {
             // A ground station's HEARTBEAT, routed to us by the autopilot as ArduPilot does:
             // ordinary traffic the service has no use for, not a stranger.
             Event::Heartbeat { mav_type, .. }
@@ -94,9 +216,17 @@ impl InputGate {
             {
                 return Err(DropReason::Unused);
             }
-            Event::Heartbeat { .. } => {
-                src.system == s.autopilot.system || [s.gimbal, s.radio, s.camera].contains(&src)
+            Event::Heartbeat { .. } if src.system == s.autopilot.system => {
+                // The autopilot's own HEARTBEAT only on its link; a sensor component that
+                // shares the autopilot's system id may send its own on the sensors link.
+                let sensor = [s.gimbal, s.radio, s.camera].contains(&src);
+                let link = role == LinkRole::Autopilot || (sensor && role == sensors_role);
+                (true, link)
             }
+            Event::Heartbeat { .. } => (
+                [s.gimbal, s.radio, s.camera].contains(&src),
+                role != LinkRole::Gcs,
+            ),
             Event::LocalPosition { .. }
             | Event::GlobalPosition { .. }
             | Event::Attitude { .. }
@@ -107,14 +237,33 @@ impl InputGate {
             | Event::ParamValue { .. }
             | Event::GimbalManagerStatus { .. }
             | Event::Battery { .. }
-            | Event::GimbalLimits { .. } => src == s.autopilot,
-            Event::GimbalAttitude { .. } => src == s.gimbal,
-            Event::Rssi { .. } => src == s.radio,
-            Event::Detection { .. } => src == s.camera,
+            | Event::GimbalLimits { .. } => (src == s.autopilot, role == LinkRole::Autopilot),
+            // The gimbal device reports on the autopilot's bus (routed by it) or beside the
+            // sensors.
+            Event::GimbalAttitude { .. } => (src == s.gimbal, role != LinkRole::Gcs),
+            Event::Rssi { .. } => (src == s.radio, role == sensors_role),
+            Event::Detection { .. } => (src == s.camera, role == sensors_role),
         };
-        if !allowed {
-            return Err(DropReason::UnknownSource);
+        if !source_ok {
+            Err(DropReason::UnknownSource)
+        } else if !link_ok {
+            Err(DropReason::WrongLink)
+        } else {
+            Ok(())
         }
+    }
+
+    /// Decide on `event` arriving on a link of `role` at service time `now_us`.
+    pub fn check(
+        &mut self,
+        role: LinkRole,
+        event: &Event,
+        now_us: u64,
+    ) -> Result<Verdict, DropReason> {
+        self.sender_allowed(role, event)?;
+        let limits = self.cfg.plausibility;
+        let src = event.source();
+        let mut position = None;
         let (stream, remote_us, seq) = match event {
             Event::Detection {
                 time_usec,
@@ -124,15 +273,37 @@ impl InputGate {
             Event::Rssi {
                 time_usec,
                 receiver_id,
+                beacon_id,
                 ..
-            } => (Stream::Rssi(*receiver_id), *time_usec, None),
+            } => {
+                if self.beacon.is_some_and(|b| b != *beacon_id) {
+                    return Err(DropReason::OtherBeacon);
+                }
+                (Stream::Rssi(*receiver_id), *time_usec, None)
+            }
             Event::GimbalAttitude { time_boot_ms, .. } => {
                 (Stream::Gimbal, *time_boot_ms as u64 * 1000, None)
             }
-            Event::LocalPosition { time_boot_ms, .. } => {
+            Event::LocalPosition {
+                time_boot_ms,
+                position_ned_m,
+                velocity_ned_mps,
+                ..
+            } => {
+                if !limits.position_ok(position_ned_m, velocity_ned_mps) {
+                    return Err(DropReason::Implausible);
+                }
+                position = Some(*position_ned_m);
                 (Stream::Position, *time_boot_ms as u64 * 1000, None)
             }
-            Event::Attitude { time_boot_ms, .. } => {
+            Event::Attitude {
+                time_boot_ms,
+                rpy_rad,
+                ..
+            } => {
+                if !attitude_ok(rpy_rad) {
+                    return Err(DropReason::Implausible);
+                }
                 (Stream::Attitude, *time_boot_ms as u64 * 1000, None)
             }
             Event::GlobalPosition { time_boot_ms, .. } => {
@@ -150,8 +321,12 @@ impl InputGate {
         let key = (src, stream);
         let mut verdict = Verdict::Accept;
         if let Some(last) = self.last.get_mut(&key) {
-            // A clock more than a second behind is a restart (its sequence numbers restart too).
             if remote_us + 1_000_000 < last.remote_us {
+                // More than a second behind: a restart, once several samples agree (its
+                // sequence numbers restart too). Until then the old stream stands.
+                if last.behind.strike(remote_us, position, &limits) < RESTART_STRIKES {
+                    return Err(DropReason::Reordered);
+                }
                 verdict = restarted;
             } else if remote_us == last.remote_us || (seq.is_some() && seq == last.seq) {
                 return Err(DropReason::Duplicate);
@@ -160,27 +335,27 @@ impl InputGate {
             } else {
                 let remote_step = remote_us - last.remote_us;
                 let local_step = now_us.saturating_sub(last.local_us);
-                if remote_step > local_step + self.max_future_us {
-                    // A lone far-future stamp is dropped; a run of them that keeps advancing
-                    // is a clock that was reset forward (e.g. synced): re-anchor on it.
-                    let consistent = last.future_strikes == 0 || remote_us > last.future_last_us;
-                    last.future_strikes = if consistent {
-                        last.future_strikes + 1
-                    } else {
-                        1
-                    };
-                    last.future_last_us = remote_us;
-                    if last.future_strikes < RESTART_STRIKES {
+                if remote_step > local_step + self.cfg.max_future_us {
+                    // A far-future stamp is dropped; a run of them that keeps advancing is a
+                    // clock that was set forward (e.g. synced): re-anchor on it.
+                    if last.ahead.strike(remote_us, position, &limits) < RESTART_STRIKES {
                         return Err(DropReason::FutureTimestamp);
                     }
                     verdict = restarted;
+                } else if let (Some(from), Some(to)) = (last.position, position) {
+                    if !limits.reachable(&from, &to, remote_step) {
+                        if last.jumped.strike(remote_us, position, &limits) < RESTART_STRIKES {
+                            return Err(DropReason::Implausible);
+                        }
+                        verdict = Verdict::PositionReset;
+                    }
                 }
             }
         }
         match verdict {
             Verdict::AutopilotRebooted => self.reset_autopilot(),
             Verdict::SourceRestarted(s) => self.last.retain(|(k, _), _| *k != s),
-            Verdict::Accept => {}
+            _ => {}
         }
         self.last.insert(
             key,
@@ -188,18 +363,35 @@ impl InputGate {
                 remote_us,
                 local_us: now_us,
                 seq,
-                future_strikes: 0,
-                future_last_us: 0,
+                position,
+                behind: Strikes::default(),
+                ahead: Strikes::default(),
+                jumped: Strikes::default(),
             },
         );
+        if let (Event::Rssi { beacon_id, .. }, None) = (event, self.beacon) {
+            self.beacon = Some(*beacon_id);
+            if verdict == Verdict::Accept {
+                verdict = Verdict::BeaconLocked(*beacon_id);
+            }
+        }
         Ok(verdict)
     }
+}
+
+/// ATTITUDE angles: roll and yaw in [-pi, pi], pitch in [-pi/2, pi/2] (with a little slack for
+/// rounding).
+fn attitude_ok(rpy: &Vector3<f64>) -> bool {
+    use std::f64::consts::{FRAC_PI_2, PI};
+    const SLACK: f64 = 1e-3;
+    rpy.x.abs() <= PI + SLACK && rpy.y.abs() <= FRAC_PI_2 + SLACK && rpy.z.abs() <= PI + SLACK
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
     use nalgebra::Vector3;
+    use LinkRole::{Autopilot as AP_LINK, Gcs as GCS_LINK, Sensors as SENSORS_LINK};
 
     const AP: Source = Source {
         system: 1,
@@ -209,23 +401,38 @@ mod tests {
         system: 1,
         component: 100,
     };
+    const RADIO: Source = Source {
+        system: 1,
+        component: 25,
+    };
 
-    fn gate() -> InputGate {
-        InputGate::new(
-            Sources {
+    fn config() -> GateConfig {
+        GateConfig {
+            sources: Sources {
                 autopilot: AP,
                 gimbal: Source {
                     system: 1,
                     component: 154,
                 },
-                radio: Source {
-                    system: 1,
-                    component: 25,
-                },
+                radio: RADIO,
                 camera: CAM,
             },
-            5_000_000,
-        )
+            sensors_link: true,
+            max_future_us: 5_000_000,
+            plausibility: Plausibility {
+                fence_north_m: [-500.0, 500.0],
+                fence_east_m: [-500.0, 500.0],
+                fence_margin_m: 50.0,
+                max_speed_mps: 30.0,
+                max_height_m: 1000.0,
+                jump_margin_m: 5.0,
+            },
+            beacon_id: None,
+        }
+    }
+
+    fn gate() -> InputGate {
+        InputGate::new(config())
     }
 
     fn det(src: Source, t: u64, seq: u32) -> Event {
@@ -239,13 +446,28 @@ mod tests {
         }
     }
 
-    fn pos(t_ms: u32) -> Event {
+    fn rssi(t: u64, beacon_id: u32) -> Event {
+        Event::Rssi {
+            src: RADIO,
+            time_usec: t,
+            rssi_dbm: -60.0,
+            noise_dbm: None,
+            beacon_id,
+            receiver_id: 0,
+        }
+    }
+
+    fn pos_at(t_ms: u32, n: f64, e: f64) -> Event {
         Event::LocalPosition {
             src: AP,
             time_boot_ms: t_ms,
-            position_ned_m: Vector3::zeros(),
+            position_ned_m: Vector3::new(n, e, -10.0),
             velocity_ned_mps: Vector3::zeros(),
         }
+    }
+
+    fn pos(t_ms: u32) -> Event {
+        pos_at(t_ms, 0.0, 0.0)
     }
 
     #[test]
@@ -256,7 +478,7 @@ mod tests {
             component: 100,
         };
         assert_eq!(
-            g.check(&det(stranger, 1, 1), 0),
+            g.check(SENSORS_LINK, &det(stranger, 1, 1), 0),
             Err(DropReason::UnknownSource)
         );
         // The autopilot re-broadcasts gimbal attitude from 1/1: not the gimbal device.
@@ -266,8 +488,14 @@ mod tests {
             q: nalgebra::UnitQuaternion::identity(),
             earth_frame: true,
         };
-        assert_eq!(g.check(&rebroadcast, 0), Err(DropReason::UnknownSource));
-        assert_eq!(g.check(&det(CAM, 1, 1), 0), Ok(Verdict::Accept));
+        assert_eq!(
+            g.check(AP_LINK, &rebroadcast, 0),
+            Err(DropReason::UnknownSource)
+        );
+        assert_eq!(
+            g.check(SENSORS_LINK, &det(CAM, 1, 1), 0),
+            Ok(Verdict::Accept)
+        );
         // A ground station's HEARTBEAT routed by the autopilot is unused traffic; any other
         // system's HEARTBEAT is a stranger's.
         let hb = |src: Source, mav_type: u8| Event::Heartbeat {
@@ -282,74 +510,272 @@ mod tests {
             system: 255,
             component: 190,
         };
-        assert_eq!(g.check(&hb(gcs, 6), 0), Err(DropReason::Unused));
-        assert_eq!(g.check(&hb(stranger, 2), 0), Err(DropReason::UnknownSource));
+        assert_eq!(g.check(AP_LINK, &hb(gcs, 6), 0), Err(DropReason::Unused));
+        assert_eq!(
+            g.check(AP_LINK, &hb(stranger, 2), 0),
+            Err(DropReason::UnknownSource)
+        );
+    }
+
+    #[test]
+    fn each_link_carries_only_its_own_messages() {
+        let mut g = gate();
+        // Autopilot telemetry from the right ids, on the sensors or GCS link: dropped.
+        assert_eq!(
+            g.check(SENSORS_LINK, &pos(1_000), 0),
+            Err(DropReason::WrongLink)
+        );
+        assert_eq!(
+            g.check(GCS_LINK, &pos(1_000), 0),
+            Err(DropReason::WrongLink)
+        );
+        assert_eq!(g.check(AP_LINK, &pos(1_000), 0), Ok(Verdict::Accept));
+        // Sensor data on the autopilot or GCS link, while a sensors link exists: dropped.
+        assert_eq!(
+            g.check(AP_LINK, &det(CAM, 1, 1), 0),
+            Err(DropReason::WrongLink)
+        );
+        assert_eq!(
+            g.check(GCS_LINK, &rssi(1, 7), 0),
+            Err(DropReason::WrongLink)
+        );
+        let ack = Event::CommandAck {
+            src: AP,
+            command: 400,
+            result: 0,
+        };
+        assert_eq!(g.check(SENSORS_LINK, &ack, 0), Err(DropReason::WrongLink));
+        // Without a sensors link, the sensors share the autopilot's.
+        let mut shared = InputGate::new(GateConfig {
+            sensors_link: false,
+            ..config()
+        });
+        assert_eq!(
+            shared.check(AP_LINK, &det(CAM, 1, 1), 0),
+            Ok(Verdict::Accept)
+        );
+        assert_eq!(
+            shared.check(GCS_LINK, &det(CAM, 2, 2), 0),
+            Err(DropReason::WrongLink)
+        );
+    }
+
+    #[test]
+    fn implausible_positions_speeds_jumps_and_attitudes_are_dropped() {
+        let mut g = gate();
+        let far = pos_at(1_000, 551.0, 0.0); // the fence is 500 m, its margin 50 m
+        assert_eq!(g.check(AP_LINK, &far, 0), Err(DropReason::Implausible));
+        let huge = pos_at(1_000, 1e20, 0.0);
+        assert_eq!(g.check(AP_LINK, &huge, 0), Err(DropReason::Implausible));
+        let fast = Event::LocalPosition {
+            src: AP,
+            time_boot_ms: 1_000,
+            position_ned_m: Vector3::zeros(),
+            velocity_ned_mps: Vector3::new(0.0, 31.0, 0.0),
+        };
+        assert_eq!(g.check(AP_LINK, &fast, 0), Err(DropReason::Implausible));
+        assert_eq!(
+            g.check(AP_LINK, &pos_at(1_000, 0.0, 0.0), 0),
+            Ok(Verdict::Accept)
+        );
+        // 100 ms later: 30 m/s x 0.1 s + 5 m = 8 m is reachable, 9 m is not.
+        assert_eq!(
+            g.check(AP_LINK, &pos_at(1_100, 9.0, 0.0), 100_000),
+            Err(DropReason::Implausible)
+        );
+        assert_eq!(
+            g.check(AP_LINK, &pos_at(1_100, 7.9, 0.0), 100_000),
+            Ok(Verdict::Accept)
+        );
+        let att = |rpy: Vector3<f64>| Event::Attitude {
+            src: AP,
+            time_boot_ms: 2_000,
+            rpy_rad: rpy,
+        };
+        assert_eq!(
+            g.check(AP_LINK, &att(Vector3::new(0.0, 2.0, 0.0)), 0),
+            Err(DropReason::Implausible)
+        );
+        assert_eq!(
+            g.check(AP_LINK, &att(Vector3::new(0.0, 0.0, 4.0)), 0),
+            Err(DropReason::Implausible)
+        );
+        assert_eq!(
+            g.check(AP_LINK, &att(Vector3::new(0.1, -0.2, 3.1)), 0),
+            Ok(Verdict::Accept)
+        );
+    }
+
+    #[test]
+    fn a_position_reset_needs_several_consistent_samples() {
+        let mut g = gate();
+        assert_eq!(
+            g.check(AP_LINK, &pos_at(1_000, 0.0, 0.0), 0),
+            Ok(Verdict::Accept)
+        );
+        // One spoofed sample 300 m away: dropped, and the real stream goes on.
+        assert_eq!(
+            g.check(AP_LINK, &pos_at(1_050, 300.0, 0.0), 50_000),
+            Err(DropReason::Implausible)
+        );
+        assert_eq!(
+            g.check(AP_LINK, &pos_at(1_100, 0.5, 0.0), 100_000),
+            Ok(Verdict::Accept)
+        );
+        // Interleaved with the real stream, spoofed samples never add up.
+        for k in 0..10u32 {
+            let t = 1_150 + 100 * k;
+            assert_eq!(
+                g.check(AP_LINK, &pos_at(t, 300.0, 0.0), t as u64 * 1000 - 1_000_000),
+                Err(DropReason::Implausible)
+            );
+            assert_eq!(
+                g.check(
+                    AP_LINK,
+                    &pos_at(t + 50, 0.5, 0.0),
+                    t as u64 * 1000 - 950_000
+                ),
+                Ok(Verdict::Accept)
+            );
+        }
+        // A real reset (the EKF jumps 300 m and stays): believed at the third sample.
+        let t0 = 3_000u32;
+        let at = |k: u32| ((t0 + 50 * k) as u64) * 1000 - 1_000_000;
+        assert_eq!(
+            g.check(AP_LINK, &pos_at(t0, 300.0, 0.0), at(0)),
+            Err(DropReason::Implausible)
+        );
+        assert_eq!(
+            g.check(AP_LINK, &pos_at(t0 + 50, 300.1, 0.0), at(1)),
+            Err(DropReason::Implausible)
+        );
+        assert_eq!(
+            g.check(AP_LINK, &pos_at(t0 + 100, 300.2, 0.0), at(2)),
+            Ok(Verdict::PositionReset)
+        );
+        assert_eq!(
+            g.check(AP_LINK, &pos_at(t0 + 150, 300.3, 0.0), at(3)),
+            Ok(Verdict::Accept)
+        );
+    }
+
+    #[test]
+    fn only_one_beacon_is_fused() {
+        let mut g = gate();
+        assert_eq!(
+            g.check(SENSORS_LINK, &rssi(1_000, 7), 0),
+            Ok(Verdict::BeaconLocked(7))
+        );
+        assert_eq!(
+            g.check(SENSORS_LINK, &rssi(2_000, 8), 1_000),
+            Err(DropReason::OtherBeacon)
+        );
+        assert_eq!(
+            g.check(SENSORS_LINK, &rssi(3_000, 7), 2_000),
+            Ok(Verdict::Accept)
+        );
+        // A configured beacon is the only one, from the first sample on.
+        let mut g = InputGate::new(GateConfig {
+            beacon_id: Some(8),
+            ..config()
+        });
+        assert_eq!(
+            g.check(SENSORS_LINK, &rssi(1_000, 7), 0),
+            Err(DropReason::OtherBeacon)
+        );
+        assert_eq!(
+            g.check(SENSORS_LINK, &rssi(2_000, 8), 0),
+            Ok(Verdict::Accept)
+        );
+        assert_eq!(g.beacon(), Some(8));
     }
 
     #[test]
     fn duplicates_reorders_and_far_future_are_dropped() {
         let mut g = gate();
-        assert_eq!(g.check(&det(CAM, 1_000_000, 1), 0), Ok(Verdict::Accept));
+        let mut check = |e: &Event, now: u64| g.check(SENSORS_LINK, e, now);
+        assert_eq!(check(&det(CAM, 1_000_000, 1), 0), Ok(Verdict::Accept));
         assert_eq!(
-            g.check(&det(CAM, 1_000_000, 2), 10),
+            check(&det(CAM, 1_000_000, 2), 10),
             Err(DropReason::Duplicate)
         );
         assert_eq!(
-            g.check(&det(CAM, 1_100_000, 1), 10),
+            check(&det(CAM, 1_100_000, 1), 10),
             Err(DropReason::Duplicate)
         );
-        assert_eq!(
-            g.check(&det(CAM, 900_000, 0), 10),
-            Err(DropReason::Reordered)
-        );
+        assert_eq!(check(&det(CAM, 900_000, 0), 10), Err(DropReason::Reordered));
         // 1 s of our time later the camera claims 100 s passed: far future.
         assert_eq!(
-            g.check(&det(CAM, 101_000_000, 9), 1_000_000),
+            check(&det(CAM, 101_000_000, 9), 1_000_000),
             Err(DropReason::FutureTimestamp)
         );
         // A plausible next frame is still accepted after the drops.
-        assert_eq!(
-            g.check(&det(CAM, 1_500_000, 2), 500_000),
-            Ok(Verdict::Accept)
-        );
+        assert_eq!(check(&det(CAM, 1_500_000, 2), 500_000), Ok(Verdict::Accept));
     }
 
     #[test]
-    fn a_sensor_clock_that_restarts_is_reanchored() {
+    fn a_sensor_clock_that_restarts_is_reanchored_only_on_evidence() {
         let mut g = gate();
-        assert_eq!(g.check(&det(CAM, 90_000_000, 1), 0), Ok(Verdict::Accept));
-        // Back by more than a second: the camera restarted.
+        let mut check = |e: &Event, now: u64| g.check(SENSORS_LINK, e, now);
+        assert_eq!(check(&det(CAM, 90_000_000, 1), 0), Ok(Verdict::Accept));
+        // Back by more than a second, once: a stale or forged frame, dropped.
+        assert_eq!(check(&det(CAM, 10_000, 1), 100), Err(DropReason::Reordered));
+        // The old stream goes on and wipes out the evidence.
         assert_eq!(
-            g.check(&det(CAM, 10_000, 1), 100),
+            check(&det(CAM, 90_100_000, 2), 100_000),
+            Ok(Verdict::Accept)
+        );
+        assert_eq!(
+            check(&det(CAM, 20_000, 2), 100_100),
+            Err(DropReason::Reordered)
+        );
+        assert_eq!(
+            check(&det(CAM, 90_200_000, 3), 200_000),
+            Ok(Verdict::Accept)
+        );
+        // The camera really restarted: three advancing frames, and it is re-anchored.
+        assert_eq!(
+            check(&det(CAM, 10_000, 0), 300_000),
+            Err(DropReason::Reordered)
+        );
+        assert_eq!(
+            check(&det(CAM, 110_000, 1), 400_000),
+            Err(DropReason::Reordered)
+        );
+        assert_eq!(
+            check(&det(CAM, 210_000, 2), 500_000),
             Ok(Verdict::SourceRestarted(CAM))
         );
-        assert_eq!(g.check(&det(CAM, 110_000, 2), 100_100), Ok(Verdict::Accept));
+        assert_eq!(check(&det(CAM, 310_000, 3), 600_000), Ok(Verdict::Accept));
         // Forward by an hour, consistently: dropped twice, then re-anchored.
         let hour = 3_600_000_000;
         assert_eq!(
-            g.check(&det(CAM, hour, 3), 200_000),
+            check(&det(CAM, hour, 4), 700_000),
             Err(DropReason::FutureTimestamp)
         );
         assert_eq!(
-            g.check(&det(CAM, hour + 100_000, 4), 300_000),
+            check(&det(CAM, hour + 100_000, 5), 800_000),
             Err(DropReason::FutureTimestamp)
         );
         assert_eq!(
-            g.check(&det(CAM, hour + 200_000, 5), 400_000),
+            check(&det(CAM, hour + 200_000, 6), 900_000),
             Ok(Verdict::SourceRestarted(CAM))
         );
         assert_eq!(
-            g.check(&det(CAM, hour + 300_000, 6), 500_000),
+            check(&det(CAM, hour + 300_000, 7), 1_000_000),
             Ok(Verdict::Accept)
         );
     }
 
     #[test]
-    fn autopilot_clock_going_back_is_a_reboot() {
+    fn autopilot_clock_going_back_is_a_reboot_after_three_samples() {
         let mut g = gate();
-        assert_eq!(g.check(&pos(60_000), 0), Ok(Verdict::Accept));
-        assert_eq!(g.check(&pos(59_900), 1), Err(DropReason::Reordered));
-        assert_eq!(g.check(&pos(1_000), 2), Ok(Verdict::AutopilotRebooted));
-        assert_eq!(g.check(&pos(1_100), 100_000), Ok(Verdict::Accept));
+        let mut check = |e: &Event, now: u64| g.check(AP_LINK, e, now);
+        assert_eq!(check(&pos(60_000), 0), Ok(Verdict::Accept));
+        assert_eq!(check(&pos(59_900), 1), Err(DropReason::Reordered));
+        assert_eq!(check(&pos(1_000), 2), Err(DropReason::Reordered));
+        assert_eq!(check(&pos(1_050), 50_000), Err(DropReason::Reordered));
+        assert_eq!(check(&pos(1_100), 100_000), Ok(Verdict::AutopilotRebooted));
+        assert_eq!(check(&pos(1_150), 150_000), Ok(Verdict::Accept));
     }
 }

@@ -20,6 +20,7 @@ mod links;
 pub mod supervisor;
 pub mod tracker;
 
+use std::collections::HashMap;
 use std::f64::consts::{PI, TAU};
 use std::future::Future;
 use std::path::PathBuf;
@@ -38,7 +39,7 @@ use crate::mavlink::gimbal::{axis_yaw_pitch, pan_tilt_axis_ned};
 use crate::mavlink::types::{AutopilotKind, Command, EstimateReport, Event, Source};
 use crate::models::geodesy;
 use counters::{CounterSnapshot, Counters};
-use gate::{InputGate, Sources, Verdict};
+use gate::{GateConfig, InputGate, Plausibility, Sources, Verdict};
 pub use links::LinkRole;
 use links::Outbound;
 use supervisor::{Action, Phase, Supervisor, SupervisorConfig};
@@ -87,6 +88,9 @@ pub struct Status {
     /// The horizontal speed the per-frame step is limited by, m/s (configuration, capped by the
     /// autopilot's own limit once read).
     pub speed_limit_mps: f64,
+    /// Sensor failsafe: neither camera frames nor RSSI for `sensors.data_timeout_s`; the
+    /// vehicle holds position until data returns.
+    pub sensor_hold: bool,
     /// Counters.
     pub counters: CounterSnapshot,
 }
@@ -128,6 +132,7 @@ impl Status {
             gimbal_control: GimbalControl::Idle,
             frames_before_search: 0,
             speed_limit_mps: 0.0,
+            sensor_hold: false,
             counters: CounterSnapshot::default(),
         }
     }
@@ -278,6 +283,10 @@ const SPEED_PARAM_ATTEMPTS: u32 = 5;
 const MARKER_PERIOD_US: u64 = 1_000_000;
 /// The local origin is refined from GLOBAL_POSITION_INT only below this horizontal speed, m/s.
 const ORIGIN_MAX_SPEED_MPS: f64 = 1.0;
+/// Reported positions more than this above or below the local origin are implausible, metres.
+const MAX_HEIGHT_M: f64 = 10_000.0;
+/// Position noise and transport jitter allowed on top of the plausible speed, metres.
+const JUMP_MARGIN_M: f64 = 5.0;
 /// ICAO address of the marker (in the range of no real aircraft: 0xRV...).
 const MARKER_ICAO: u32 = 0x00_52_56_01;
 
@@ -293,10 +302,17 @@ struct Core {
     own: Source,
     autopilot: Source,
     camera: Source,
+    radio: Source,
     gimbal_src: Source,
     camera_clock: ClockMap,
     gimbal_clock: ClockMap,
+    /// One clock map per radio receiver (`receiver_id`).
+    radio_clocks: HashMap<u8, ClockMap>,
     last_frame_us: Option<u64>,
+    /// Arrival of the last RSSI sample accepted, service time.
+    last_rssi_us: Option<u64>,
+    /// Sensor failsafe: neither frames nor RSSI for `data_timeout_s`; holding here.
+    data_hold_ned_m: Option<Vector3<f64>>,
     next_rf_only_us: u64,
     camera_warned: bool,
     frames: u64,
@@ -363,7 +379,20 @@ impl Core {
         Ok(Self {
             cfg: cfg.clone(),
             start: Instant::now(),
-            gate: InputGate::new(sources, (s.max_future_s * 1e6) as u64),
+            gate: InputGate::new(GateConfig {
+                sources,
+                sensors_link: cfg.links.sensors.is_some(),
+                max_future_us: (s.max_future_s * 1e6) as u64,
+                plausibility: Plausibility {
+                    fence_north_m: cfg.mission.geofence_north_m,
+                    fence_east_m: cfg.mission.geofence_east_m,
+                    fence_margin_m: cfg.mission.fence_margin_m,
+                    max_speed_mps: cfg.mission.plausible_speed_mps,
+                    max_height_m: MAX_HEIGHT_M,
+                    jump_margin_m: JUMP_MARGIN_M,
+                },
+                beacon_id: cfg.radio.beacon_id,
+            }),
             supervisor: Supervisor::new(SupervisorConfig {
                 kind: a.kind,
                 auto_start: a.auto_start,
@@ -385,10 +414,14 @@ impl Core {
             },
             autopilot,
             camera: sources.camera,
+            radio: sources.radio,
             gimbal_src: sources.gimbal,
             camera_clock: ClockMap::default(),
             gimbal_clock: ClockMap::default(),
+            radio_clocks: HashMap::new(),
             last_frame_us: None,
+            last_rssi_us: None,
+            data_hold_ned_m: None,
             next_rf_only_us: 0,
             camera_warned: false,
             frames: 0,
@@ -430,7 +463,7 @@ impl Core {
     fn on_inbound(&mut self, inbound: Inbound) {
         let now = self.now_us();
         let event = inbound.event;
-        let verdict = match self.gate.check(&event, now) {
+        let verdict = match self.gate.check(inbound.role, &event, now) {
             Ok(v) => v,
             Err(reason) => {
                 self.counters.drop(reason);
@@ -447,6 +480,20 @@ impl Core {
                 self.gimbal_clock.reset();
                 self.tracker.reset_gimbal();
             }
+            if src == self.radio {
+                self.radio_clocks.clear();
+            }
+        }
+        match verdict {
+            Verdict::PositionReset => {
+                warn!("the vehicle's position jumped and stayed (EKF reset?): the jump is not counted as flown");
+                self.tracker.position_reset();
+            }
+            Verdict::BeaconLocked(id) => info!(
+                beacon_id = id,
+                "first RSSI: this beacon is the target's (set radio.beacon_id to choose)"
+            ),
+            _ => {}
         }
         if verdict == Verdict::AutopilotRebooted {
             warn!(
@@ -525,7 +572,21 @@ impl Core {
                     }
                 }
             }
-            Event::Rssi { rssi_dbm, .. } => self.tracker.on_rssi(now, *rssi_dbm),
+            Event::Rssi {
+                time_usec,
+                rssi_dbm,
+                receiver_id,
+                ..
+            } => {
+                // Measured at `time_usec` of the radio's clock: the receiver was where the
+                // vehicle was then, not when the sample arrived.
+                let clock = self.radio_clocks.entry(*receiver_id).or_default();
+                clock.observe(*time_usec, now);
+                let measured = clock.to_local(*time_usec);
+                self.tracker.on_rssi(measured, *rssi_dbm);
+                self.last_rssi_us = Some(now);
+                self.sensor_data_back();
+            }
             Event::Detection {
                 time_usec,
                 frame_seq,
@@ -545,6 +606,7 @@ impl Core {
                     );
                 }
                 self.last_frame_us = Some(now);
+                self.sensor_data_back();
                 if self.camera_warned {
                     self.camera_warned = false;
                     self.notice(severity::NOTICE, "radiovis: camera frames back");
@@ -596,6 +658,15 @@ impl Core {
             if let Some(kind) = self.supervisor.autopilot() {
                 self.speed_param = SpeedParam::for_autopilot(kind);
             }
+        }
+    }
+
+    /// A camera frame or RSSI sample arrived: leave the sensor failsafe's hold.
+    fn sensor_data_back(&mut self) {
+        if self.data_hold_ned_m.take().is_some() {
+            info!("sensor data back: resuming the search");
+            self.notice(severity::NOTICE, "radiovis: sensor data back, resuming");
+            self.publish();
         }
     }
 
@@ -855,7 +926,10 @@ impl Core {
     fn setpoint_ned(&self) -> Option<Vector3<f64>> {
         let m = &self.cfg.mission;
         let fence = |p: Vector2<f64>, down_m: f64| self.fenced(p, down_m);
-        if self.supervisor.tracking() {
+        if let (true, Some(hold)) = (self.supervisor.tracking(), self.data_hold_ned_m) {
+            // Sensor failsafe: no new data to steer by.
+            Some(fence(hold.xy(), -m.altitude_m))
+        } else if self.supervisor.tracking() {
             // Until the first frame of this engagement the controller's last pose is stale
             // (from before a landing, a pilot's flight): hold where the vehicle is.
             let fresh = self.frames + self.rf_only_steps > self.steps_at_engage;
@@ -892,7 +966,10 @@ impl Core {
     }
 
     fn send_gimbal(&mut self, now: u64) {
-        if self.gimbal.state != GimbalControl::InControl || self.stopping.is_some() {
+        if self.gimbal.state != GimbalControl::InControl
+            || self.stopping.is_some()
+            || self.data_hold_ned_m.is_some()
+        {
             return;
         }
         let Some(out) = self.tracker.last() else {
@@ -1001,8 +1078,27 @@ impl Core {
                 );
                 self.notice(severity::WARNING, "radiovis: camera silent, RF-only");
             }
-            if due(&mut self.next_rf_only_us, now, frame_period) {
+            // Only on new RF data: a step on the same belief would steer by nothing new.
+            if self.tracker.rssi_pending() > 0 && due(&mut self.next_rf_only_us, now, frame_period)
+            {
                 self.frame(now, false, None, None);
+            }
+        }
+        // Sensor failsafe: neither frames nor RSSI for data_timeout_s -> hold.
+        let data_timeout = (self.cfg.sensors.data_timeout_s * 1e6) as u64;
+        let last_data = silent_since.max(self.last_rssi_us.unwrap_or(0));
+        if self.supervisor.search_started()
+            && self.data_hold_ned_m.is_none()
+            && now.saturating_sub(last_data) > data_timeout
+        {
+            if let Some(p) = self.tracker.position() {
+                self.data_hold_ned_m = Some(p);
+                warn!(
+                    timeout_s = self.cfg.sensors.data_timeout_s,
+                    "no camera frame and no RSSI: holding position until sensor data returns"
+                );
+                self.notice(severity::WARNING, "radiovis: no sensor data, holding");
+                self.publish();
             }
         }
         let status_period = (self.cfg.service.status_period_s * 1e6) as u64;
@@ -1241,6 +1337,7 @@ impl Core {
             gimbal_control: self.gimbal.state,
             frames_before_search: self.frames_before_search,
             speed_limit_mps: self.speed_limit_mps,
+            sensor_hold: self.data_hold_ned_m.is_some(),
             counters: self.counters.snapshot(),
         };
         self.status.send_replace(s.clone());

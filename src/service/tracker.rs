@@ -244,6 +244,17 @@ impl Tracker {
         }
     }
 
+    /// RSSI samples waiting to be fused with the next step.
+    pub fn rssi_pending(&self) -> usize {
+        self.rssi.len()
+    }
+
+    /// The vehicle's position was reset (a consistent jump, as after an EKF reset): the next
+    /// position starts a new flown segment, and the jump is not counted against the energy.
+    pub fn position_reset(&mut self) {
+        self.last_flown_ne_m = None;
+    }
+
     /// Forget the vehicle's state (autopilot reboot), including the last commanded pose.
     pub fn reset_vehicle(&mut self) {
         self.positions.clear();
