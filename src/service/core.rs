@@ -1,0 +1,1240 @@
+//! The service's core: the input gate, the autopilot [`Supervisor`], the [`Tracker`] (filter +
+//! controller per camera frame), the setpoint and gimbal streams, the gimbal-manager handshake,
+//! failsafes and reports. A pure state machine: the caller supplies the time with every event
+//! and tick ([`Core::on_event`], [`Core::on_tick`]) and sends the [`Outbox`] it returns, so every
+//! rule can be tested without sockets or a clock.
+
+use std::collections::HashMap;
+use std::f64::consts::{PI, TAU};
+use std::sync::Arc;
+
+use nalgebra::{UnitQuaternion, Vector2, Vector3};
+use tracing::{debug, info, warn};
+
+use super::counters::Counters;
+use super::gate::{GateConfig, InputGate, Plausibility, Sources, Verdict};
+use super::links::LinkRole;
+use super::supervisor::{Action, Phase, Supervisor, SupervisorConfig};
+use super::tracker::{ClockMap, Tracker};
+use super::{GimbalControl, Status, STATUS_PARTICLES};
+use crate::config::Config;
+use crate::estimator::FilterError;
+use crate::mavlink::consts::{command, result, severity};
+use crate::mavlink::gimbal::{axis_yaw_pitch, pan_tilt_axis_ned};
+use crate::mavlink::types::{AutopilotKind, Command, EstimateReport, Event, Source};
+use crate::models::geodesy;
+
+/// Whether a periodic deadline `next` has come at `now`; advances it by `period` (or to one
+/// period after `now` when more than a period behind), so ticks' jitter does not slow the rate.
+fn due(next: &mut u64, now: u64, period: u64) -> bool {
+    if now < *next {
+        return false;
+    }
+    *next = if now - *next >= period {
+        now + period
+    } else {
+        *next + period
+    };
+    true
+}
+
+/// An event from a link task.
+#[derive(Debug, Clone)]
+pub struct Inbound {
+    /// Which link it came in on.
+    pub role: LinkRole,
+    /// The event.
+    pub event: Event,
+}
+
+/// A command for one link, addressed to `target` (system 0: broadcast).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Outgoing {
+    /// The link it goes out on.
+    pub role: LinkRole,
+    /// The addressee, for the command's target fields.
+    pub target: Source,
+    /// What to send.
+    pub command: Command,
+}
+
+/// What the core wants sent, in order.
+pub type Outbox = Vec<Outgoing>;
+
+const BROADCAST: Source = Source {
+    system: 0,
+    component: 0,
+};
+
+/// The gimbal-manager handshake: who controls the gimbal and our attempts to take it.
+struct GimbalHandshake {
+    state: GimbalControl,
+    last_sent_us: Option<u64>,
+    attempts: u32,
+    /// Control was released to nobody while engaged: take it again at this time.
+    retake_at_us: Option<u64>,
+}
+
+/// After gimbal control is released to nobody, wait this long (longer than the autopilot's
+/// 1 Hz HEARTBEAT, which may bring the mode change that explains the release) before taking
+/// it again, us.
+const GIMBAL_RETAKE_GRACE_US: u64 = 1_500_000;
+
+/// The autopilot's horizontal speed limit parameter for the per-frame step.
+struct SpeedParam {
+    name: &'static str,
+    /// Parameter value -> m/s.
+    scale: f64,
+    attempts: u32,
+    last_sent_us: Option<u64>,
+    done: bool,
+}
+
+impl SpeedParam {
+    fn for_autopilot(kind: AutopilotKind) -> Option<Self> {
+        let (name, scale) = match kind {
+            AutopilotKind::ArduPilot => ("WPNAV_SPEED", 0.01), // cm/s
+            AutopilotKind::Px4 => ("MPC_XY_VEL_MAX", 1.0),     // m/s
+            AutopilotKind::Other => return None,
+        };
+        Some(Self {
+            name,
+            scale,
+            attempts: 0,
+            last_sent_us: None,
+            done: false,
+        })
+    }
+}
+
+/// PARAM_REQUEST_READ attempts for the speed limit.
+const SPEED_PARAM_ATTEMPTS: u32 = 5;
+/// ADSB_VEHICLE marker of the estimate on the GCS link: period, us.
+const MARKER_PERIOD_US: u64 = 1_000_000;
+/// The local origin is refined from GLOBAL_POSITION_INT only below this horizontal speed, m/s.
+const ORIGIN_MAX_SPEED_MPS: f64 = 1.0;
+/// Reported positions more than this above or below the local origin are implausible, metres.
+const MAX_HEIGHT_M: f64 = 10_000.0;
+/// Position noise and transport jitter allowed on top of the plausible speed, metres.
+const JUMP_MARGIN_M: f64 = 5.0;
+/// ICAO address of the marker (in the range of no real aircraft: 0xRV...).
+const MARKER_ICAO: u32 = 0x00_52_56_01;
+
+/// The service's core: a pure state machine. It reads no clock and does no IO: the caller
+/// supplies the time with every event and tick, and sends what it leaves in its outbox.
+pub struct Core {
+    cfg: Config,
+    /// Service time of the event or tick being handled, us.
+    now_us: u64,
+    outbox: Outbox,
+    status_dirty: bool,
+    gate: InputGate,
+    supervisor: Supervisor,
+    tracker: Tracker,
+    counters: Counters,
+    own: Source,
+    autopilot: Source,
+    camera: Source,
+    radio: Source,
+    gimbal_src: Source,
+    camera_clock: ClockMap,
+    gimbal_clock: ClockMap,
+    /// One clock map per radio receiver (`receiver_id`).
+    radio_clocks: HashMap<u8, ClockMap>,
+    last_frame_us: Option<u64>,
+    /// Arrival of the last RSSI sample accepted, service time.
+    last_rssi_us: Option<u64>,
+    /// Sensor failsafe: neither frames nor RSSI for `data_timeout_s`; holding here.
+    data_hold_ned_m: Option<Vector3<f64>>,
+    next_rf_only_us: u64,
+    camera_warned: bool,
+    frames: u64,
+    rf_only_steps: u64,
+    last_frame_seq: Option<u32>,
+    rssi_fused: u64,
+    last_heartbeat_us: Option<u64>,
+    next_setpoint_us: u64,
+    next_gimbal_us: u64,
+    last_status_us: u64,
+    intervals_requested: bool,
+    gimbal: GimbalHandshake,
+    gimbal_pitch_limits_rad: Option<(f64, f64)>,
+    gimbal_yaw_rad: f64,
+    /// Last gimbal command: yaw (earth frame), pitch (radians) and when, us; commands ramp
+    /// from it at the gimbal rate limit.
+    gimbal_cmd: Option<(f64, f64, u64)>,
+    hold_ned_m: Option<Vector3<f64>>,
+    climb_ne_m: Option<Vector2<f64>>,
+    speed_param: Option<SpeedParam>,
+    speed_limit_mps: f64,
+    frames_before_search: u64,
+    /// The local frame's origin: latitude, longitude (degrees), altitude AMSL (metres).
+    origin: Option<(f64, f64, f64)>,
+    next_marker_us: u64,
+    vehicle_speed_mps: f64,
+    search_started_us: Option<u64>,
+    stopping: Option<Stopping>,
+    /// Filter steps (camera and RF-only) run when the service last engaged.
+    steps_at_engage: u64,
+}
+
+/// A stop in progress: the hold setpoint streamed until the autopilot reports `mode`.
+struct Stopping {
+    hold_ned_m: Vector3<f64>,
+    mode: Option<u32>,
+    last_request_us: u64,
+    done: bool,
+}
+
+impl Core {
+    /// A core configured by `cfg` (validated), counting drops in `counters`.
+    pub fn new(cfg: &Config, counters: Counters) -> Result<Self, FilterError> {
+        let s = &cfg.sensors;
+        let src = |component| Source {
+            system: s.system_id,
+            component,
+        };
+        let autopilot = Source {
+            system: cfg.autopilot.system_id,
+            component: cfg.autopilot.component_id,
+        };
+        let sources = Sources {
+            autopilot,
+            gimbal: src(s.gimbal_component_id),
+            radio: src(s.radio_component_id),
+            camera: src(s.camera_component_id),
+        };
+        let a = &cfg.autopilot;
+        Ok(Self {
+            cfg: cfg.clone(),
+            now_us: 0,
+            outbox: Vec::new(),
+            status_dirty: true,
+            gate: InputGate::new(GateConfig {
+                sources,
+                sensors_link: cfg.links.sensors.is_some(),
+                max_future_us: (s.max_future_s * 1e6) as u64,
+                plausibility: Plausibility {
+                    fence_north_m: cfg.mission.geofence_north_m,
+                    fence_east_m: cfg.mission.geofence_east_m,
+                    fence_margin_m: cfg.mission.fence_margin_m,
+                    max_speed_mps: cfg.mission.plausible_speed_mps,
+                    max_height_m: MAX_HEIGHT_M,
+                    jump_margin_m: JUMP_MARGIN_M,
+                },
+                beacon_id: cfg.radio.beacon_id,
+            }),
+            supervisor: Supervisor::new(SupervisorConfig {
+                kind: a.kind,
+                auto_start: a.auto_start,
+                link_timeout_us: (a.link_timeout_s * 1e6) as u64,
+                command_timeout_us: (a.command_timeout_s * 1e6) as u64,
+                command_attempts: a.command_attempts,
+                altitude_m: cfg.mission.altitude_m,
+                altitude_tolerance_m: cfg.mission.altitude_tolerance_m,
+                ready_timeout_us: (a.ready_timeout_s * 1e6) as u64,
+                on_energy_exhausted: a.on_energy_exhausted,
+            }),
+            tracker: Tracker::new(cfg)?,
+            counters,
+            own: Source {
+                system: cfg.service.system_id,
+                component: cfg.service.component_id,
+            },
+            autopilot,
+            camera: sources.camera,
+            radio: sources.radio,
+            gimbal_src: sources.gimbal,
+            camera_clock: ClockMap::default(),
+            gimbal_clock: ClockMap::default(),
+            radio_clocks: HashMap::new(),
+            last_frame_us: None,
+            last_rssi_us: None,
+            data_hold_ned_m: None,
+            next_rf_only_us: 0,
+            camera_warned: false,
+            frames: 0,
+            rf_only_steps: 0,
+            last_frame_seq: None,
+            rssi_fused: 0,
+            last_heartbeat_us: None,
+            next_setpoint_us: 0,
+            next_gimbal_us: 0,
+            last_status_us: 0,
+            intervals_requested: false,
+            gimbal: GimbalHandshake {
+                state: GimbalControl::Idle,
+                last_sent_us: None,
+                attempts: 0,
+                retake_at_us: None,
+            },
+            gimbal_pitch_limits_rad: None,
+            gimbal_yaw_rad: 0.0,
+            gimbal_cmd: None,
+            hold_ned_m: None,
+            climb_ne_m: None,
+            speed_param: None,
+            speed_limit_mps: cfg.mission.max_speed_mps,
+            frames_before_search: 0,
+            origin: None,
+            next_marker_us: 0,
+            vehicle_speed_mps: 0.0,
+            search_started_us: None,
+            stopping: None,
+            steps_at_engage: 0,
+        })
+    }
+
+    fn now_us(&self) -> u64 {
+        self.now_us
+    }
+
+    /// Advance the core's time to `now_us` (never backwards).
+    fn set_now(&mut self, now_us: u64) {
+        self.now_us = self.now_us.max(now_us);
+    }
+
+    /// Take what the core wants sent since the last call.
+    pub fn drain(&mut self) -> Outbox {
+        std::mem::take(&mut self.outbox)
+    }
+
+    /// Whether the status changed since the last call (then publish [`Core::status`]).
+    pub fn take_status_changed(&mut self) -> bool {
+        std::mem::take(&mut self.status_dirty)
+    }
+
+    /// An event from a link at service time `now_us`; returns what to send.
+    pub fn on_event(&mut self, now_us: u64, inbound: Inbound) -> Outbox {
+        self.set_now(now_us);
+        self.on_inbound(inbound);
+        self.drain()
+    }
+
+    /// The periodic tick (every 20 ms) at service time `now_us`; returns what to send.
+    pub fn on_tick(&mut self, now_us: u64) -> Outbox {
+        self.set_now(now_us);
+        self.tick();
+        self.drain()
+    }
+
+    fn on_inbound(&mut self, inbound: Inbound) {
+        let now = self.now_us();
+        let event = inbound.event;
+        let verdict = match self.gate.check(inbound.role, &event, now) {
+            Ok(v) => v,
+            Err(reason) => {
+                self.counters.drop(reason);
+                debug!(?reason, source = ?event.source(), link = ?inbound.role, "dropped input");
+                return;
+            }
+        };
+        if let Verdict::SourceRestarted(src) = verdict {
+            warn!(?src, "sensor clock restarted: re-anchoring it");
+            if src == self.camera {
+                self.camera_clock.reset();
+            }
+            if src == self.gimbal_src {
+                self.gimbal_clock.reset();
+                self.tracker.reset_gimbal();
+            }
+            if src == self.radio {
+                self.radio_clocks.clear();
+            }
+        }
+        match verdict {
+            Verdict::PositionReset => {
+                warn!("the vehicle's position jumped and stayed (EKF reset?): the jump is not counted as flown");
+                self.tracker.position_reset();
+            }
+            Verdict::BeaconLocked(id) => info!(
+                beacon_id = id,
+                "first RSSI: this beacon is the target's (set radio.beacon_id to choose)"
+            ),
+            _ => {}
+        }
+        if verdict == Verdict::AutopilotRebooted {
+            warn!(
+                "autopilot clock restarted (boot time went back, or jumped ahead and stayed): \
+                 resetting vehicle state"
+            );
+            self.supervisor.autopilot_rebooted();
+            self.tracker.reset_vehicle();
+            self.intervals_requested = false;
+            self.speed_param = None;
+            self.origin = None;
+            self.gimbal.state = GimbalControl::Idle;
+            self.notice(severity::WARNING, "radiovis: autopilot reboot, state reset");
+        }
+        let from_autopilot = event.source() == self.autopilot;
+        match &event {
+            Event::LocalPosition {
+                position_ned_m,
+                velocity_ned_mps,
+                ..
+            } => {
+                self.vehicle_speed_mps = velocity_ned_mps.xy().norm();
+                let engaged = self.supervisor.tracking();
+                self.tracker.on_position(now, *position_ned_m, engaged);
+                if let Some(budget) = self.cfg.mission.energy_budget_m {
+                    if self.tracker.energy().used_m() >= budget - 1e-6 {
+                        self.supervisor.energy_exhausted();
+                    }
+                }
+            }
+            Event::Attitude { rpy_rad, .. } => self.tracker.on_vehicle_yaw(rpy_rad.z),
+            Event::GimbalAttitude {
+                time_boot_ms,
+                q,
+                earth_frame,
+                ..
+            } => {
+                let t = *time_boot_ms as u64 * 1000;
+                self.gimbal_clock.observe(t, now);
+                self.tracker
+                    .on_gimbal(self.gimbal_clock.to_local(t), *q, *earth_frame);
+            }
+            Event::GimbalLimits {
+                pitch_min_rad,
+                pitch_max_rad,
+                ..
+            } => self.gimbal_pitch_limits_rad = Some((*pitch_min_rad, *pitch_max_rad)),
+            Event::CommandAck {
+                command, result, ..
+            } if *command == command::DO_GIMBAL_MANAGER_CONFIGURE
+                && *result == result::ACCEPTED
+                && self.gimbal.state == GimbalControl::Requesting =>
+            {
+                self.set_gimbal_control(GimbalControl::InControl);
+            }
+            Event::GimbalManagerStatus { primary, .. } if from_autopilot => {
+                self.on_gimbal_manager_status(*primary);
+            }
+            Event::ParamValue { name, value, .. } if from_autopilot => {
+                self.on_param(name, *value);
+            }
+            Event::GlobalPosition {
+                lat_deg,
+                lon_deg,
+                alt_amsl_m,
+                ..
+            } if from_autopilot => {
+                // The local origin from a global fix and the latest local position (a fix at
+                // 0/0 is none). The two streams are not simultaneous: refine it only while the
+                // vehicle is nearly still, where their time offset does not matter.
+                let still = self.vehicle_speed_mps < ORIGIN_MAX_SPEED_MPS;
+                if let (Some(p), true) = (self.tracker.position(), still || self.origin.is_none()) {
+                    if *lat_deg != 0.0 || *lon_deg != 0.0 {
+                        let (lat, lon) = geodesy::origin_of(*lat_deg, *lon_deg, p.x, p.y);
+                        self.origin = Some((lat, lon, alt_amsl_m + p.z));
+                    }
+                }
+            }
+            Event::Rssi {
+                time_usec,
+                rssi_dbm,
+                receiver_id,
+                ..
+            } => {
+                // Measured at `time_usec` of the radio's clock: the receiver was where the
+                // vehicle was then, not when the sample arrived.
+                let clock = self.radio_clocks.entry(*receiver_id).or_default();
+                clock.observe(*time_usec, now);
+                let measured = clock.to_local(*time_usec);
+                self.tracker.on_rssi(measured, *rssi_dbm);
+                self.last_rssi_us = Some(now);
+                self.sensor_data_back();
+            }
+            Event::Detection {
+                time_usec,
+                frame_seq,
+                detection,
+                ..
+            } => {
+                self.camera_clock.observe(*time_usec, now);
+                let exposure = self.camera_clock.to_local(*time_usec);
+                if self.supervisor.search_started() {
+                    self.frame(exposure, true, *detection, Some(*frame_seq));
+                } else {
+                    // Frame 0 of the search is the first one at the search altitude.
+                    self.frames_before_search += 1;
+                    debug!(
+                        frame_seq,
+                        "camera frame before the search started: not fused"
+                    );
+                }
+                self.last_frame_us = Some(now);
+                self.sensor_data_back();
+                if self.camera_warned {
+                    self.camera_warned = false;
+                    self.notice(severity::NOTICE, "radiovis: camera frames back");
+                }
+            }
+            _ => {}
+        }
+        let actions = self.supervisor.on_event(&event, now, from_autopilot);
+        self.apply(actions);
+        if let Some(stop) = &mut self.stopping {
+            match &event {
+                Event::Heartbeat { custom_mode, .. }
+                    if from_autopilot && stop.mode == Some(*custom_mode) =>
+                {
+                    stop.done = true;
+                    info!(custom_mode, "the autopilot holds in its hold mode");
+                }
+                // Accepted: ArduPilot and PX4 acknowledge DO_SET_MODE once the mode is in force.
+                Event::CommandAck {
+                    command, result, ..
+                } if from_autopilot
+                    && stop.mode.is_some()
+                    && *command == command::DO_SET_MODE
+                    && *result == result::ACCEPTED =>
+                {
+                    stop.done = true;
+                    info!("the autopilot accepted its hold mode");
+                }
+                Event::CommandAck {
+                    command, result, ..
+                } if from_autopilot
+                    && stop.mode.is_some()
+                    && *command == command::DO_SET_MODE
+                    && *result != result::IN_PROGRESS =>
+                {
+                    stop.done = true;
+                    warn!(
+                        result,
+                        "the autopilot refused its hold mode: leaving a hold setpoint"
+                    );
+                }
+                _ => {}
+            }
+        }
+        if from_autopilot && !self.intervals_requested && self.supervisor.autopilot().is_some() {
+            self.request_intervals();
+        }
+        if self.speed_param.is_none() {
+            if let Some(kind) = self.supervisor.autopilot() {
+                self.speed_param = SpeedParam::for_autopilot(kind);
+            }
+        }
+    }
+
+    /// A camera frame or RSSI sample arrived: leave the sensor failsafe's hold.
+    fn sensor_data_back(&mut self) {
+        if self.data_hold_ned_m.take().is_some() {
+            info!("sensor data back: resuming the search");
+            self.notice(severity::NOTICE, "radiovis: sensor data back, resuming");
+            self.publish();
+        }
+    }
+
+    /// PARAM_VALUE: the vehicle's speed limit caps the per-frame step.
+    fn on_param(&mut self, name: &str, value: f32) {
+        let Some(p) = &mut self.speed_param else {
+            return;
+        };
+        if p.name != name {
+            return;
+        }
+        p.done = true;
+        let vehicle_mps = f64::from(value) * p.scale;
+        if !(vehicle_mps.is_finite() && vehicle_mps > 0.0) {
+            warn!(
+                param = name,
+                value, "autopilot speed limit unusable: keeping the configured one"
+            );
+            return;
+        }
+        let name = p.name;
+        self.speed_limit_mps = self.tracker.set_vehicle_speed_mps(vehicle_mps);
+        info!(
+            param = name,
+            vehicle_mps,
+            limit_mps = self.speed_limit_mps,
+            step_m = self.speed_limit_mps * self.cfg.sensors.frame_period_s,
+            "per-frame step limited by the vehicle's speed"
+        );
+    }
+
+    fn drive_speed_param(&mut self, now: u64) {
+        let timeout = (self.cfg.autopilot.command_timeout_s * 1e6) as u64;
+        let Some(p) = &mut self.speed_param else {
+            return;
+        };
+        if p.done || p.attempts >= SPEED_PARAM_ATTEMPTS {
+            return;
+        }
+        if p.last_sent_us
+            .is_none_or(|t| now.saturating_sub(t) >= timeout)
+        {
+            p.last_sent_us = Some(now);
+            p.attempts += 1;
+            let name = p.name;
+            if p.attempts == SPEED_PARAM_ATTEMPTS {
+                info!(
+                    param = name,
+                    "no answer for the autopilot's speed limit: using mission.max_speed_mps"
+                );
+            }
+            self.command_autopilot(Command::ParamRequestRead { name });
+        }
+    }
+
+    fn set_gimbal_control(&mut self, state: GimbalControl) {
+        if self.gimbal.state == state {
+            return;
+        }
+        self.gimbal.state = state;
+        match state {
+            GimbalControl::InControl => info!("gimbal control: ours"),
+            GimbalControl::TakenBy(who) => {
+                warn!(
+                    system = who.system,
+                    component = who.component,
+                    "gimbal control taken by another component: no gimbal commands until it \
+                     lets go"
+                );
+                self.notice(
+                    severity::WARNING,
+                    &format!("radiovis: gimbal taken by {}/{}", who.system, who.component),
+                );
+            }
+            GimbalControl::Requesting => {
+                self.gimbal.attempts = 0;
+                self.gimbal.last_sent_us = None;
+            }
+            GimbalControl::Failed => {
+                warn!("gimbal manager did not give us control (DO_GIMBAL_MANAGER_CONFIGURE)");
+                self.notice(severity::WARNING, "radiovis: no gimbal control");
+            }
+            GimbalControl::Idle => {}
+        }
+        self.publish();
+    }
+
+    /// GIMBAL_MANAGER_STATUS: who holds primary control now.
+    fn on_gimbal_manager_status(&mut self, primary: Source) {
+        let tracking = self.supervisor.tracking();
+        match self.gimbal.state {
+            _ if primary == self.own && tracking => {
+                self.set_gimbal_control(GimbalControl::InControl);
+            }
+            _ if primary == self.own => {}
+            // The autopilot itself took it (PX4 on LAND/RTL points it ahead) and let go: its
+            // mode is not ours any more; control is taken again on the next engage.
+            GimbalControl::TakenBy(holder) if primary.system == 0 && holder == self.autopilot => {
+                self.gimbal.retake_at_us = None;
+                self.set_gimbal_control(GimbalControl::Idle);
+            }
+            // Nobody holds it (a GCS released it, or PX4 let go after LAND before its HEARTBEAT
+            // told us about the mode): take it again after a grace period longer than the
+            // HEARTBEAT period, if still engaged then.
+            GimbalControl::InControl | GimbalControl::TakenBy(_) if primary.system == 0 => {
+                let now = self.now_us();
+                self.gimbal.retake_at_us = tracking.then_some(now + GIMBAL_RETAKE_GRACE_US);
+                self.set_gimbal_control(GimbalControl::Idle);
+            }
+            // Someone else took it from us: yield (a GCS operator's choice wins).
+            GimbalControl::InControl if primary.system != 0 => {
+                self.set_gimbal_control(GimbalControl::TakenBy(primary));
+            }
+            GimbalControl::TakenBy(holder) if primary.system != 0 && primary != holder => {
+                self.set_gimbal_control(GimbalControl::TakenBy(primary));
+            }
+            // While requesting, a status naming someone else predates our request.
+            _ => {}
+        }
+    }
+
+    fn request_intervals(&mut self) {
+        self.intervals_requested = true;
+        // LOCAL_POSITION_NED and ATTITUDE at 20 Hz, GLOBAL_POSITION_INT 5 Hz,
+        // EXTENDED_SYS_STATE 2 Hz, SYS_STATUS, BATTERY_STATUS, GIMBAL_MANAGER_INFORMATION and
+        // GIMBAL_MANAGER_STATUS 1 Hz, and ArduPilot's EKF_STATUS_REPORT 1 Hz. Not the autopilot's
+        // copy of GIMBAL_DEVICE_ATTITUDE_STATUS: the service takes the device's own (routed to
+        // it by the autopilot) and drops copies from other components.
+        let mut streams = vec![
+            (32, 50_000),
+            (30, 50_000),
+            (33, 200_000),
+            (245, 500_000),
+            (1, 1_000_000),
+            (147, 1_000_000),
+            (280, 1_000_000),
+            (281, 1_000_000),
+        ];
+        if self.supervisor.autopilot() == Some(AutopilotKind::ArduPilot) {
+            streams.push((193, 1_000_000));
+        }
+        for (id, us) in streams {
+            self.command_autopilot(Command::SetMessageInterval {
+                message_id: id,
+                interval_us: us,
+            });
+        }
+    }
+
+    /// One filter + controller step; sends the results at once.
+    fn frame(
+        &mut self,
+        exposure_us: u64,
+        camera_frame: bool,
+        detection: Option<(f64, f64)>,
+        frame_seq: Option<u32>,
+    ) {
+        let first_before = self.tracker.first_detection_seq();
+        let Some(out) = self
+            .tracker
+            .step(exposure_us, camera_frame, detection, frame_seq)
+        else {
+            debug!("frame before any vehicle position: skipped");
+            return;
+        };
+        self.rssi_fused += out.rssi_fused as u64;
+        if camera_frame {
+            self.frames += 1;
+            self.last_frame_seq = frame_seq.or(self.last_frame_seq);
+        } else {
+            self.rf_only_steps += 1;
+        }
+        if out.reinitialised {
+            warn!("filter re-initialised from the prior (every weight vanished)");
+        }
+        if first_before.is_none() && self.tracker.first_detection_seq().is_some() {
+            let m = out.estimate.map_ne_m;
+            info!(frame_seq = ?frame_seq, "first detection");
+            self.notice(
+                severity::NOTICE,
+                &format!("radiovis: target detected at N{:.1} E{:.1}", m.x, m.y),
+            );
+        }
+        let now = self.now_us();
+        if self.supervisor.tracking() {
+            self.send_setpoint(now);
+            self.send_gimbal(now);
+        }
+        let e = out.estimate;
+        let report = EstimateReport {
+            time_usec: exposure_us,
+            mean_ne_m: [e.mean_ne_m.x as f32, e.mean_ne_m.y as f32],
+            map_ne_m: [e.map_ne_m.x as f32, e.map_ne_m.y as f32],
+            cov_m2: [
+                e.cov_m2[(0, 0)] as f32,
+                e.cov_m2[(0, 1)] as f32,
+                e.cov_m2[(1, 1)] as f32,
+            ],
+            n_eff: e.n_eff as f32,
+            energy_used_m: self.tracker.energy().used_m() as f32,
+            particles: self.tracker.filter().len() as u32,
+            first_detection_seq: self.tracker.first_detection_seq().unwrap_or(u32::MAX),
+            detected: self.tracker.first_detection_seq().is_some(),
+        };
+        self.send_status(Command::Estimate(report));
+        self.send_marker(now, e.map_ne_m);
+        let t = (now / 1000) as u32;
+        for (name, value) in [
+            ("rv_map_n", e.map_ne_m.x),
+            ("rv_map_e", e.map_ne_m.y),
+            ("rv_n_eff", e.n_eff),
+        ] {
+            self.send_gcs(Command::NamedValue {
+                time_ms: t,
+                name,
+                value: value as f32,
+            });
+        }
+        self.publish();
+    }
+
+    /// The MAP estimate as an ADSB_VEHICLE marker for the GCS map, at most once a second.
+    fn send_marker(&mut self, now: u64, map_ne_m: Vector2<f64>) {
+        let Some((lat0, lon0, alt0)) = self.origin else {
+            return;
+        };
+        if !self.cfg.service.gcs_target_marker || now < self.next_marker_us {
+            return;
+        }
+        self.next_marker_us = now + MARKER_PERIOD_US;
+        let (lat_deg, lon_deg) = geodesy::ned_to_lat_lon(lat0, lon0, map_ne_m.x, map_ne_m.y);
+        self.send_gcs(Command::TargetMarker {
+            icao: MARKER_ICAO,
+            lat_deg,
+            lon_deg,
+            alt_amsl_m: alt0,
+            callsign: "RVTARGET",
+        });
+    }
+
+    /// `ne_m` clamped to the geofence, at `down_m`.
+    fn fenced(&self, ne_m: Vector2<f64>, down_m: f64) -> Vector3<f64> {
+        let m = &self.cfg.mission;
+        Vector3::new(
+            ne_m.x.clamp(m.geofence_north_m[0], m.geofence_north_m[1]),
+            ne_m.y.clamp(m.geofence_east_m[0], m.geofence_east_m[1]),
+            down_m,
+        )
+    }
+
+    fn setpoint_ned(&self) -> Option<Vector3<f64>> {
+        let m = &self.cfg.mission;
+        let fence = |p: Vector2<f64>, down_m: f64| self.fenced(p, down_m);
+        if let (true, Some(hold)) = (self.supervisor.tracking(), self.data_hold_ned_m) {
+            // Sensor failsafe: no new data to steer by.
+            Some(fence(hold.xy(), -m.altitude_m))
+        } else if self.supervisor.tracking() {
+            // Until the first frame of this engagement the controller's last pose is stale
+            // (from before a landing, a pilot's flight): hold where the vehicle is.
+            let fresh = self.frames + self.rf_only_steps > self.steps_at_engage;
+            let c = self
+                .tracker
+                .last()
+                .filter(|_| fresh)
+                .map(|o| o.pose.c_ne_m)
+                .or_else(|| self.tracker.position().map(|p| p.xy()))?;
+            Some(fence(c, -m.altitude_m))
+        } else if self.supervisor.climbing() {
+            // Straight up from where the climb began.
+            self.climb_ne_m.map(|c| fence(c, -m.altitude_m))
+        } else if self.supervisor.phase() == Phase::Exhausted {
+            self.hold_ned_m.map(|h| fence(h.xy(), -m.altitude_m))
+        } else {
+            // PX4's readiness stream: where the vehicle is, at its own altitude.
+            self.hold_ned_m.map(|h| fence(h.xy(), h.z))
+        }
+    }
+
+    fn send_setpoint(&mut self, now: u64) {
+        if self.stopping.is_some() {
+            return; // the stop streams its own hold setpoint
+        }
+        if let Some(p) = self.setpoint_ned() {
+            // The stream's next periodic setpoint is one period after this one.
+            self.next_setpoint_us = now + (1e6 / self.cfg.mission.setpoint_rate_hz) as u64;
+            self.command_autopilot(Command::PositionTarget {
+                time_ms: (now / 1000) as u32,
+                position_ned_m: p,
+            });
+        }
+    }
+
+    fn send_gimbal(&mut self, now: u64) {
+        if self.gimbal.state != GimbalControl::InControl
+            || self.stopping.is_some()
+            || self.data_hold_ned_m.is_some()
+        {
+            return;
+        }
+        let Some(out) = self.tracker.last() else {
+            return;
+        };
+        // Ramp from the last command (or the gimbal's reported attitude) to the controller's
+        // pan/tilt at the gimbal rate limit, per axis of the pitch/yaw gimbal: no jumps it
+        // cannot follow (near nadir a small pan/tilt change can be a large yaw change).
+        let prev_yaw = self
+            .gimbal_cmd
+            .map_or(self.gimbal_yaw_rad, |(yaw, _, _)| yaw);
+        let (target_yaw, target_pitch) = axis_yaw_pitch(
+            &pan_tilt_axis_ned(out.pose.pan_rad, out.pose.tilt_rad),
+            prev_yaw,
+        );
+        let rate = self.cfg.mission.max_gimbal_rate_rps;
+        let (from_yaw, from_pitch, dt_s) = match self.gimbal_cmd {
+            Some((yaw, pitch, at)) => (yaw, pitch, (now.saturating_sub(at) as f64 * 1e-6).min(1.0)),
+            None => match self.tracker.gimbal_attitude() {
+                Some(q) => {
+                    let (yaw, pitch) = axis_yaw_pitch(&(q * Vector3::x()), prev_yaw);
+                    (yaw, pitch, 1.0 / self.cfg.mission.gimbal_rate_hz)
+                }
+                None => (target_yaw, target_pitch, 0.0),
+            },
+        };
+        let max_step = rate * dt_s;
+        let d_yaw = (target_yaw - from_yaw + PI).rem_euclid(TAU) - PI;
+        let yaw = from_yaw + d_yaw.clamp(-max_step, max_step);
+        let pitch = from_pitch + (target_pitch - from_pitch).clamp(-max_step, max_step);
+        self.gimbal_cmd = Some((yaw, pitch, now));
+        self.gimbal_yaw_rad = yaw;
+        let q = UnitQuaternion::from_euler_angles(0.0, pitch, yaw);
+        let q = match self.gimbal_pitch_limits_rad {
+            Some((lo, hi)) => {
+                let (roll, pitch, yaw) = q.euler_angles();
+                UnitQuaternion::from_euler_angles(roll, pitch.clamp(lo, hi), yaw)
+            }
+            None => q,
+        };
+        self.next_gimbal_us = now + (1e6 / self.cfg.mission.gimbal_rate_hz) as u64;
+        self.command_autopilot(Command::GimbalAttitude {
+            q,
+            gimbal_device_id: 0,
+        });
+    }
+
+    fn tick(&mut self) {
+        let now = self.now_us();
+        if self.stopping.is_some() {
+            return self.on_stop_tick(now);
+        }
+        let actions = self.supervisor.on_tick(now);
+        self.apply(actions);
+        // HEARTBEAT at 1 Hz on every link.
+        self.heartbeat_if_due(now);
+        self.drive_speed_param(now);
+        let tracking = self.supervisor.tracking();
+        let holding = self.supervisor.holding();
+        let climbing = self.supervisor.climbing();
+        if !climbing {
+            self.climb_ne_m = None;
+        } else if self.climb_ne_m.is_none() {
+            self.climb_ne_m = self.tracker.position().map(|p| p.xy());
+        }
+        // An exhausted budget holds where it ran out; PX4's readiness stream holds wherever
+        // the vehicle is now (so switching to OFFBOARD later does not fly back).
+        if holding && (self.hold_ned_m.is_none() || self.supervisor.phase() != Phase::Exhausted) {
+            self.hold_ned_m = self.tracker.position();
+        }
+        if !holding {
+            self.hold_ned_m = None;
+        }
+        let sp_period = (1e6 / self.cfg.mission.setpoint_rate_hz) as u64;
+        if (tracking || holding || climbing) && due(&mut self.next_setpoint_us, now, sp_period) {
+            self.send_setpoint(now);
+        }
+        if tracking {
+            self.drive_gimbal_control(now);
+            let g_period = (1e6 / self.cfg.mission.gimbal_rate_hz) as u64;
+            if due(&mut self.next_gimbal_us, now, g_period) {
+                self.send_gimbal(now);
+            }
+        }
+        // Camera failsafe: RF-only filter steps at the frame period.
+        let timeout = (self.cfg.sensors.camera_timeout_s * 1e6) as u64;
+        let frame_period = (self.cfg.sensors.frame_period_s * 1e6) as u64;
+        if self.supervisor.search_started() && self.search_started_us.is_none() {
+            self.search_started_us = Some(now);
+        }
+        // Silent since the last frame, or since the search started if none came yet (frames
+        // from before the search, e.g. on the ground, do not count).
+        let silent_since = match (self.last_frame_us, self.search_started_us) {
+            (Some(f), Some(s)) => f.max(s),
+            (f, s) => f.or(s).unwrap_or(now),
+        };
+        if self.supervisor.search_started()
+            && self.tracker.has_position()
+            && now.saturating_sub(silent_since) > timeout
+        {
+            if !self.camera_warned {
+                self.camera_warned = true;
+                warn!(
+                    "no camera frames for {:.1} s: RF-only filter steps",
+                    self.cfg.sensors.camera_timeout_s
+                );
+                self.notice(severity::WARNING, "radiovis: camera silent, RF-only");
+            }
+            // Only on new RF data: a step on the same belief would steer by nothing new.
+            if self.tracker.rssi_pending() > 0 && due(&mut self.next_rf_only_us, now, frame_period)
+            {
+                self.frame(now, false, None, None);
+            }
+        }
+        // Sensor failsafe: neither frames nor RSSI for data_timeout_s -> hold.
+        let data_timeout = (self.cfg.sensors.data_timeout_s * 1e6) as u64;
+        let last_data = silent_since.max(self.last_rssi_us.unwrap_or(0));
+        if self.supervisor.search_started()
+            && self.data_hold_ned_m.is_none()
+            && now.saturating_sub(last_data) > data_timeout
+        {
+            if let Some(p) = self.tracker.position() {
+                self.data_hold_ned_m = Some(p);
+                warn!(
+                    timeout_s = self.cfg.sensors.data_timeout_s,
+                    "no camera frame and no RSSI: holding position until sensor data returns"
+                );
+                self.notice(severity::WARNING, "radiovis: no sensor data, holding");
+                self.publish();
+            }
+        }
+        let status_period = (self.cfg.service.status_period_s * 1e6) as u64;
+        if now.saturating_sub(self.last_status_us) >= status_period {
+            self.last_status_us = now;
+            let c = self.counters.snapshot();
+            let est = self.tracker.last().map(|o| o.estimate.map_ne_m);
+            info!(
+                phase = self.supervisor.phase().name(),
+                frames = self.frames,
+                rf_only = self.rf_only_steps,
+                map = ?est.map(|m| [m.x, m.y]),
+                energy_used_m = self.tracker.energy().used_m(),
+                frames_in = c.frames_in,
+                frames_out = c.frames_out,
+                dropped = %c.drops_line(),
+                "status"
+            );
+            self.publish();
+        }
+    }
+
+    fn drive_gimbal_control(&mut self, now: u64) {
+        if self.gimbal.retake_at_us.is_some_and(|t| now >= t) {
+            self.gimbal.retake_at_us = None;
+            if self.gimbal.state == GimbalControl::Idle {
+                warn!("gimbal control released to nobody while engaged: taking it again");
+                self.notice(severity::NOTICE, "radiovis: retaking gimbal control");
+                self.set_gimbal_control(GimbalControl::Requesting);
+            }
+        }
+        if self.gimbal.state != GimbalControl::Requesting {
+            return;
+        }
+        let timeout = (self.cfg.autopilot.command_timeout_s * 1e6) as u64;
+        if self.gimbal.last_sent_us.is_none_or(|t| now - t >= timeout) {
+            if self.gimbal.attempts >= self.cfg.autopilot.command_attempts {
+                self.set_gimbal_control(GimbalControl::Failed);
+                return;
+            }
+            self.gimbal.last_sent_us = Some(now);
+            self.gimbal.attempts += 1;
+            self.gimbal_cmd = None;
+            self.command_autopilot(Command::GimbalConfigure {
+                take: true,
+                own: self.own,
+                gimbal_device_id: 0,
+            });
+        }
+    }
+
+    fn apply(&mut self, actions: Vec<Action>) {
+        for a in actions {
+            match a {
+                Action::Send(cmd) => self.command_autopilot(cmd),
+                Action::PhaseChanged { from, to } => {
+                    info!(from = from.name(), to = to.name(), "phase");
+                    let sev = match to {
+                        Phase::LinkLost | Phase::Exhausted => severity::WARNING,
+                        _ => severity::INFO,
+                    };
+                    self.notice(sev, &format!("radiovis: {}", to.name()));
+                    if to == Phase::Engaged {
+                        self.steps_at_engage = self.frames + self.rf_only_steps;
+                        // Take gimbal control on every engage (PX4 keeps it after LAND).
+                        self.gimbal.state = GimbalControl::Requesting;
+                        self.gimbal.retake_at_us = None;
+                        self.gimbal.attempts = 0;
+                        self.gimbal.last_sent_us = None;
+                        self.gimbal_cmd = None;
+                        let now = self.now_us();
+                        self.send_setpoint(now);
+                    }
+                    self.publish();
+                }
+                Action::CommandFailed { command, result } => {
+                    warn!(command, ?result, "command failed after every attempt");
+                    self.notice(
+                        severity::WARNING,
+                        &format!("radiovis: command {command} failed"),
+                    );
+                }
+            }
+        }
+    }
+
+    fn notice(&mut self, severity: u8, text: &str) {
+        let cmd = Command::StatusText {
+            severity,
+            text: text.to_string(),
+        };
+        self.command_autopilot(cmd.clone());
+        self.send_gcs(cmd);
+    }
+
+    fn push(&mut self, role: LinkRole, target: Source, command: Command) {
+        self.outbox.push(Outgoing {
+            role,
+            target,
+            command,
+        });
+    }
+
+    fn command_autopilot(&mut self, cmd: Command) {
+        self.push(LinkRole::Autopilot, self.autopilot, cmd);
+    }
+
+    /// `cmd` for the GCS link, if there is one.
+    fn send_gcs(&mut self, cmd: Command) {
+        if self.cfg.links.gcs.is_some() {
+            self.push(LinkRole::Gcs, BROADCAST, cmd);
+        }
+    }
+
+    /// A status message (RADIOVIS_ESTIMATE) for the sensors and GCS links. The autopilot link
+    /// gets it only when it is the sensors' link too: ArduPilot drops ids it does not know.
+    fn send_status(&mut self, cmd: Command) {
+        let role = if self.cfg.links.sensors.is_some() {
+            LinkRole::Sensors
+        } else {
+            LinkRole::Autopilot
+        };
+        self.push(role, BROADCAST, cmd.clone());
+        self.send_gcs(cmd);
+    }
+
+    /// `cmd` on every link (HEARTBEAT).
+    fn send_all(&mut self, cmd: Command) {
+        self.push(LinkRole::Autopilot, BROADCAST, cmd.clone());
+        if self.cfg.links.sensors.is_some() {
+            self.push(LinkRole::Sensors, BROADCAST, cmd.clone());
+        }
+        self.send_gcs(cmd);
+    }
+
+    /// Start a stop: when the service commands the vehicle (searching or climbing in the guided
+    /// mode), send a hold setpoint where it is and, with `on_stop = hold-mode`, ask for the
+    /// autopilot's hold mode. Returns whether the caller should wait for it ([`Self::stop_done`]).
+    pub fn begin_stop(&mut self, now_us: u64) -> bool {
+        self.set_now(now_us);
+        let commanding = self.supervisor.tracking() || self.supervisor.climbing();
+        let Some(p) = self.tracker.position().filter(|_| commanding) else {
+            return false;
+        };
+        let hold = self.fenced(p.xy(), p.z.min(0.0));
+        let now = self.now_us();
+        self.command_autopilot(Command::PositionTarget {
+            time_ms: (now / 1000) as u32,
+            position_ned_m: hold,
+        });
+        let mode = match self.cfg.autopilot.on_stop {
+            crate::config::StopAction::HoldMode => self.supervisor.hold_mode(),
+            crate::config::StopAction::Setpoint => None,
+        };
+        self.stopping = Some(Stopping {
+            hold_ned_m: hold,
+            mode,
+            last_request_us: now,
+            done: mode.is_none(),
+        });
+        if let (Some(mode), Some(kind)) = (mode, self.supervisor.autopilot()) {
+            info!(
+                custom_mode = mode,
+                "stopping: switching the vehicle to its hold mode"
+            );
+            self.notice(severity::NOTICE, "radiovis: stopping, vehicle to hold mode");
+            self.command_autopilot(Command::SetMode {
+                autopilot: kind,
+                custom_mode: mode,
+            });
+        }
+        true
+    }
+
+    /// Whether the stop has nothing more to wait for.
+    pub fn stop_done(&self) -> bool {
+        self.stopping.as_ref().is_none_or(|s| s.done)
+    }
+
+    pub fn stop_timed_out(&mut self) {
+        warn!(
+            timeout_s = self.cfg.autopilot.stop_timeout_s,
+            "the autopilot did not report its hold mode in time: leaving a hold setpoint"
+        );
+    }
+
+    /// HEARTBEAT at 1 Hz on every link.
+    fn heartbeat_if_due(&mut self, now: u64) {
+        if self.last_heartbeat_us.is_none_or(|t| now - t >= 1_000_000) {
+            self.last_heartbeat_us = Some(now);
+            let hb = Command::Heartbeat {
+                system_status: self.supervisor.phase().mav_state(),
+            };
+            self.send_all(hb);
+        }
+    }
+
+    /// A tick while stopping: HEARTBEAT, the hold setpoint stream and the mode request.
+    fn on_stop_tick(&mut self, now: u64) {
+        self.heartbeat_if_due(now);
+        let sp_period = (1e6 / self.cfg.mission.setpoint_rate_hz) as u64;
+        let retry_us = (self.cfg.autopilot.command_timeout_s * 1e6) as u64;
+        let Some(stop) = &mut self.stopping else {
+            return;
+        };
+        let hold = stop.hold_ned_m;
+        let resend = match stop.mode {
+            Some(mode) if !stop.done && now.saturating_sub(stop.last_request_us) >= retry_us => {
+                stop.last_request_us = now;
+                Some(mode)
+            }
+            _ => None,
+        };
+        if due(&mut self.next_setpoint_us, now, sp_period) {
+            self.command_autopilot(Command::PositionTarget {
+                time_ms: (now / 1000) as u32,
+                position_ned_m: hold,
+            });
+        }
+        if let (Some(mode), Some(kind)) = (resend, self.supervisor.autopilot()) {
+            self.command_autopilot(Command::SetMode {
+                autopilot: kind,
+                custom_mode: mode,
+            });
+        }
+    }
+
+    /// The end of a stop ([`Self::begin_stop`] sent the hold): release the gimbal, say so.
+    pub fn on_shutdown(&mut self, now_us: u64) {
+        self.set_now(now_us);
+        if matches!(
+            self.gimbal.state,
+            GimbalControl::InControl | GimbalControl::Requesting
+        ) {
+            self.command_autopilot(Command::GimbalConfigure {
+                take: false,
+                own: self.own,
+                gimbal_device_id: 0,
+            });
+        }
+        self.notice(severity::NOTICE, "radiovis: shutting down, holding");
+    }
+
+    fn particle_sample(&self) -> Arc<[[f64; 2]]> {
+        let (north, east) = self.tracker.filter().particles();
+        let stride = north.len().div_ceil(STATUS_PARTICLES).max(1);
+        north
+            .iter()
+            .zip(east)
+            .step_by(stride)
+            .map(|(&n, &e)| [n, e])
+            .collect()
+    }
+
+    /// Mark the status as changed.
+    fn publish(&mut self) {
+        self.status_dirty = true;
+    }
+
+    /// The latest state of the service.
+    pub fn status(&self) -> Status {
+        let last = self.tracker.last();
+        let s = Status {
+            phase: self.supervisor.phase(),
+            frames: self.frames,
+            rf_only_steps: self.rf_only_steps,
+            map_ne_m: last.map(|o| [o.estimate.map_ne_m.x, o.estimate.map_ne_m.y]),
+            mean_ne_m: last.map(|o| [o.estimate.mean_ne_m.x, o.estimate.mean_ne_m.y]),
+            cov_m2: last.map(|o| {
+                let c = &o.estimate.cov_m2;
+                [c[(0, 0)], c[(0, 1)], c[(1, 1)]]
+            }),
+            last_frame_seq: self.last_frame_seq,
+            first_detection_seq: self.tracker.first_detection_seq(),
+            energy_used_m: self.tracker.energy().used_m(),
+            reinitialisations: self.tracker.filter().stats().reinitialisations,
+            rssi_fused: self.rssi_fused,
+            particles_ne_m: self.particle_sample(),
+            gimbal_control: self.gimbal.state,
+            frames_before_search: self.frames_before_search,
+            speed_limit_mps: self.speed_limit_mps,
+            sensor_hold: self.data_hold_ned_m.is_some(),
+            counters: self.counters.snapshot(),
+        };
+        s
+    }
+}
