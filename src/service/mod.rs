@@ -30,11 +30,11 @@ use tokio::sync::{mpsc, watch};
 use tokio::time::Instant;
 use tracing::info;
 
+pub use self::core::{Core, Inbound, Outbox, Outgoing};
 use crate::config::Config;
 use crate::mavlink::encode::encode;
 use crate::mavlink::types::Source;
 use counters::{CounterSnapshot, Counters};
-pub use self::core::{Core, Inbound, Outbox, Outgoing};
 pub use links::LinkRole;
 use links::Outbound;
 use supervisor::Phase;
@@ -156,6 +156,13 @@ pub async fn run_with_status(
     shutdown: impl Future<Output = ()>,
     status: watch::Sender<Status>,
 ) -> anyhow::Result<Status> {
+    if cfg.signing.key_file.is_none() {
+        tracing::warn!(
+            "MAVLink signing is off (no signing.key_file): any sender that can reach the links \
+             and knows the autopilot's and sensors' ids is accepted; config/default.toml says \
+             how to create a key and set signing.require_signed"
+        );
+    }
     let counters = Counters::default();
     let (in_tx, mut in_rx) = mpsc::channel(1024);
     let links = links::start(&cfg, &opts, counters.clone(), in_tx).await?;
@@ -249,4 +256,3 @@ impl CoreIo<'_> {
         }
     }
 }
-
