@@ -15,7 +15,7 @@ use super::counters::Counters;
 use super::gate::{GateConfig, InputGate, Plausibility, Sources, Verdict};
 use super::links::LinkRole;
 use super::supervisor::{Action, Phase, Supervisor, SupervisorConfig};
-use super::tracker::{ClockMap, Tracker};
+use super::tracker::{ClockMap, FrameInput, Tracker};
 use super::{GimbalControl, Status, STATUS_PARTICLES};
 use crate::config::Config;
 use crate::estimator::FilterError;
@@ -60,6 +60,37 @@ pub struct Outgoing {
 
 /// What the core wants sent, in order.
 pub type Outbox = Vec<Outgoing>;
+
+/// The configuration's durations and rates, converted once to service-time microseconds.
+#[derive(Debug, Clone, Copy)]
+struct Periods {
+    setpoint_us: u64,
+    gimbal_us: u64,
+    frame_us: u64,
+    camera_timeout_us: u64,
+    data_timeout_us: u64,
+    command_timeout_us: u64,
+    status_us: u64,
+}
+
+/// Seconds to microseconds (the configuration is validated: finite and positive).
+fn us(seconds: f64) -> u64 {
+    (seconds * 1e6) as u64
+}
+
+impl Periods {
+    fn new(cfg: &Config) -> Self {
+        Self {
+            setpoint_us: us(1.0 / cfg.mission.setpoint_rate_hz),
+            gimbal_us: us(1.0 / cfg.mission.gimbal_rate_hz),
+            frame_us: us(cfg.sensors.frame_period_s),
+            camera_timeout_us: us(cfg.sensors.camera_timeout_s),
+            data_timeout_us: us(cfg.sensors.data_timeout_s),
+            command_timeout_us: us(cfg.autopilot.command_timeout_s),
+            status_us: us(cfg.service.status_period_s),
+        }
+    }
+}
 
 const BROADCAST: Source = Source {
     system: 0,
@@ -124,6 +155,7 @@ const MARKER_ICAO: u32 = 0x00_52_56_01;
 /// supplies the time with every event and tick, and sends what it leaves in its outbox.
 pub struct Core {
     cfg: Config,
+    periods: Periods,
     /// Service time of the event or tick being handled, us.
     now_us: u64,
     outbox: Outbox,
@@ -207,13 +239,14 @@ impl Core {
         let a = &cfg.autopilot;
         Ok(Self {
             cfg: cfg.clone(),
+            periods: Periods::new(cfg),
             now_us: 0,
             outbox: Vec::new(),
             status_dirty: true,
             gate: InputGate::new(GateConfig {
                 sources,
                 sensors_link: cfg.links.sensors.is_some(),
-                max_future_us: (s.max_future_s * 1e6) as u64,
+                max_future_us: us(s.max_future_s),
                 plausibility: Plausibility {
                     fence_north_m: cfg.mission.geofence_north_m,
                     fence_east_m: cfg.mission.geofence_east_m,
@@ -227,12 +260,12 @@ impl Core {
             supervisor: Supervisor::new(SupervisorConfig {
                 kind: a.kind,
                 auto_start: a.auto_start,
-                link_timeout_us: (a.link_timeout_s * 1e6) as u64,
-                command_timeout_us: (a.command_timeout_s * 1e6) as u64,
+                link_timeout_us: us(a.link_timeout_s),
+                command_timeout_us: us(a.command_timeout_s),
                 command_attempts: a.command_attempts,
                 altitude_m: cfg.mission.altitude_m,
                 altitude_tolerance_m: cfg.mission.altitude_tolerance_m,
-                ready_timeout_us: (a.ready_timeout_s * 1e6) as u64,
+                ready_timeout_us: us(a.ready_timeout_s),
                 on_energy_exhausted: a.on_energy_exhausted,
             }),
             tracker: Tracker::new(cfg)?,
@@ -454,7 +487,11 @@ impl Core {
                 self.camera_clock.observe(*time_usec, now);
                 let exposure = self.camera_clock.to_local(*time_usec);
                 if self.supervisor.search_started() {
-                    self.frame(exposure, true, *detection, Some(*frame_seq));
+                    self.frame(FrameInput::Camera {
+                        exposure_us: exposure,
+                        seq: *frame_seq,
+                        hit: *detection,
+                    });
                 } else {
                     // Frame 0 of the search is the first one at the search altitude.
                     self.frames_before_search += 1;
@@ -557,7 +594,7 @@ impl Core {
     }
 
     fn drive_speed_param(&mut self, now: u64) {
-        let timeout = (self.cfg.autopilot.command_timeout_s * 1e6) as u64;
+        let timeout = self.periods.command_timeout_us;
         let Some(p) = &mut self.speed_param else {
             return;
         };
@@ -675,18 +712,11 @@ impl Core {
     }
 
     /// One filter + controller step; sends the results at once.
-    fn frame(
-        &mut self,
-        exposure_us: u64,
-        camera_frame: bool,
-        detection: Option<(f64, f64)>,
-        frame_seq: Option<u32>,
-    ) {
+    fn frame(&mut self, input: FrameInput) {
         let first_before = self.tracker.first_detection_seq();
-        let Some(out) = self
-            .tracker
-            .step(exposure_us, camera_frame, detection, frame_seq)
-        else {
+        let (exposure_us, frame_seq) = (input.time_us(), input.seq());
+        let camera_frame = matches!(input, FrameInput::Camera { .. });
+        let Some(out) = self.tracker.step(input) else {
             debug!("frame before any vehicle position: skipped");
             return;
         };
@@ -809,7 +839,7 @@ impl Core {
         }
         if let Some(p) = self.setpoint_ned() {
             // The stream's next periodic setpoint is one period after this one.
-            self.next_setpoint_us = now + (1e6 / self.cfg.mission.setpoint_rate_hz) as u64;
+            self.next_setpoint_us = now + self.periods.setpoint_us;
             self.command_autopilot(Command::PositionTarget {
                 time_ms: (now / 1000) as u32,
                 position_ned_m: p,
@@ -862,7 +892,7 @@ impl Core {
             }
             None => q,
         };
-        self.next_gimbal_us = now + (1e6 / self.cfg.mission.gimbal_rate_hz) as u64;
+        self.next_gimbal_us = now + self.periods.gimbal_us;
         self.command_autopilot(Command::GimbalAttitude {
             q,
             gimbal_device_id: 0,
@@ -895,20 +925,20 @@ impl Core {
         if !holding {
             self.hold_ned_m = None;
         }
-        let sp_period = (1e6 / self.cfg.mission.setpoint_rate_hz) as u64;
+        let sp_period = self.periods.setpoint_us;
         if (tracking || holding || climbing) && due(&mut self.next_setpoint_us, now, sp_period) {
             self.send_setpoint(now);
         }
         if tracking {
             self.drive_gimbal_control(now);
-            let g_period = (1e6 / self.cfg.mission.gimbal_rate_hz) as u64;
+            let g_period = self.periods.gimbal_us;
             if due(&mut self.next_gimbal_us, now, g_period) {
                 self.send_gimbal(now);
             }
         }
         // Camera failsafe: RF-only filter steps at the frame period.
-        let timeout = (self.cfg.sensors.camera_timeout_s * 1e6) as u64;
-        let frame_period = (self.cfg.sensors.frame_period_s * 1e6) as u64;
+        let timeout = self.periods.camera_timeout_us;
+        let frame_period = self.periods.frame_us;
         if self.supervisor.search_started() && self.search_started_us.is_none() {
             self.search_started_us = Some(now);
         }
@@ -933,11 +963,11 @@ impl Core {
             // Only on new RF data: a step on the same belief would steer by nothing new.
             if self.tracker.rssi_pending() > 0 && due(&mut self.next_rf_only_us, now, frame_period)
             {
-                self.frame(now, false, None, None);
+                self.frame(FrameInput::RfOnly { at_us: now });
             }
         }
         // Sensor failsafe: neither frames nor RSSI for data_timeout_s -> hold.
-        let data_timeout = (self.cfg.sensors.data_timeout_s * 1e6) as u64;
+        let data_timeout = self.periods.data_timeout_us;
         let last_data = silent_since.max(self.last_rssi_us.unwrap_or(0));
         if self.supervisor.search_started()
             && self.data_hold_ned_m.is_none()
@@ -953,7 +983,7 @@ impl Core {
                 self.publish();
             }
         }
-        let status_period = (self.cfg.service.status_period_s * 1e6) as u64;
+        let status_period = self.periods.status_us;
         if now.saturating_sub(self.last_status_us) >= status_period {
             self.last_status_us = now;
             let c = self.counters.snapshot();
@@ -985,7 +1015,7 @@ impl Core {
         if self.gimbal.state != GimbalControl::Requesting {
             return;
         }
-        let timeout = (self.cfg.autopilot.command_timeout_s * 1e6) as u64;
+        let timeout = self.periods.command_timeout_us;
         if self.gimbal.last_sent_us.is_none_or(|t| now - t >= timeout) {
             if self.gimbal.attempts >= self.cfg.autopilot.command_attempts {
                 self.set_gimbal_control(GimbalControl::Failed);
@@ -1151,8 +1181,8 @@ impl Core {
     /// A tick while stopping: HEARTBEAT, the hold setpoint stream and the mode request.
     fn on_stop_tick(&mut self, now: u64) {
         self.heartbeat_if_due(now);
-        let sp_period = (1e6 / self.cfg.mission.setpoint_rate_hz) as u64;
-        let retry_us = (self.cfg.autopilot.command_timeout_s * 1e6) as u64;
+        let sp_period = self.periods.setpoint_us;
+        let retry_us = self.periods.command_timeout_us;
         let Some(stop) = &mut self.stopping else {
             return;
         };

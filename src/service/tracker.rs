@@ -93,6 +93,44 @@ struct RssiSample {
     receiver_ned_m: Vector3<f64>,
 }
 
+/// What one filter + controller step fuses.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum FrameInput {
+    /// A camera frame exposed at service time `exposure_us`; `hit` is the detection's
+    /// normalised image position `(u, v)` in [0, 1]^2, or `None` for a miss.
+    Camera {
+        /// Exposure time, service time us.
+        exposure_us: u64,
+        /// The camera's frame sequence number.
+        seq: u32,
+        /// The detection, if any.
+        hit: Option<(f64, f64)>,
+    },
+    /// No camera frame (camera failsafe): fuse only the RSSI that arrived, at `at_us`.
+    RfOnly {
+        /// Service time of the step, us.
+        at_us: u64,
+    },
+}
+
+impl FrameInput {
+    /// Service time the step is projected at.
+    pub fn time_us(&self) -> u64 {
+        match *self {
+            FrameInput::Camera { exposure_us, .. } => exposure_us,
+            FrameInput::RfOnly { at_us } => at_us,
+        }
+    }
+
+    /// The camera frame's sequence number.
+    pub fn seq(&self) -> Option<u32> {
+        match *self {
+            FrameInput::Camera { seq, .. } => Some(seq),
+            FrameInput::RfOnly { .. } => None,
+        }
+    }
+}
+
 /// The outcome of one filter + controller step.
 #[derive(Debug, Clone, Copy)]
 pub struct StepOutput {
@@ -316,16 +354,15 @@ impl Tracker {
         })
     }
 
-    /// One frame: `detection` is `Some((u, v))` (normalised) for a hit, `None` for a miss;
-    /// `exposure_us` is service time. `camera_frame = false` runs an RF-only step (camera
-    /// silent). Returns `None` if no vehicle position is known yet.
-    pub fn step(
-        &mut self,
-        exposure_us: u64,
-        camera_frame: bool,
-        detection: Option<(f64, f64)>,
-        frame_seq: Option<u32>,
-    ) -> Option<StepOutput> {
+    /// One step: a camera frame with its detection or miss, or an RF-only step. Returns `None`
+    /// if no vehicle position is known yet.
+    pub fn step(&mut self, input: FrameInput) -> Option<StepOutput> {
+        let exposure_us = input.time_us();
+        let frame_seq = input.seq();
+        let (camera_frame, detection) = match input {
+            FrameInput::Camera { hit, .. } => (true, hit),
+            FrameInput::RfOnly { .. } => (false, None),
+        };
         let view = self.view_at(exposure_us)?;
         if tracing::enabled!(tracing::Level::TRACE) {
             let c = view.position_ned_m();
@@ -435,7 +472,11 @@ mod tests {
             let step = cfg.mission.max_speed_mps * cfg.sensors.frame_period_s;
             for frame in 0..5u32 {
                 let out = tracker
-                    .step(1_000 * u64::from(frame + 1), true, None, Some(frame))
+                    .step(FrameInput::Camera {
+                        exposure_us: 1_000 * u64::from(frame + 1),
+                        seq: frame,
+                        hit: None,
+                    })
                     .unwrap();
                 let moved = (out.pose.c_ne_m - Vector2::new(3.0, -4.0)).norm();
                 assert!(moved <= step + 1e-9, "{kind:?}: {moved} m > {step} m");
