@@ -1645,6 +1645,7 @@ async fn tlog_records_both_directions_and_reads_back() {
     let path = dir.0.join("flight.tlog");
     let opts = RunOptions {
         tlog: Some(path.clone()),
+        ..RunOptions::default()
     };
     let mut h = Harness::start(
         base_config(),

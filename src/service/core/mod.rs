@@ -24,6 +24,15 @@ use crate::mavlink::gimbal::{axis_yaw_pitch, pan_tilt_axis_ned};
 use crate::mavlink::types::{AutopilotKind, Command, EstimateReport, Event, Source};
 use crate::models::geodesy;
 
+mod gimbal;
+mod report;
+mod stop;
+mod streams;
+
+use gimbal::GimbalHandshake;
+use stop::Stopping;
+use streams::SpeedParam;
+
 /// Whether a periodic deadline `next` has come at `now`; advances it by `period` (or to one
 /// period after `now` when more than a period behind), so ticks' jitter does not slow the rate.
 fn due(next: &mut u64, now: u64, period: u64) -> bool {
@@ -97,59 +106,12 @@ const BROADCAST: Source = Source {
     component: 0,
 };
 
-/// The gimbal-manager handshake: who controls the gimbal and our attempts to take it.
-struct GimbalHandshake {
-    state: GimbalControl,
-    last_sent_us: Option<u64>,
-    attempts: u32,
-    /// Control was released to nobody while engaged: take it again at this time.
-    retake_at_us: Option<u64>,
-}
-
-/// After gimbal control is released to nobody, wait this long (longer than the autopilot's
-/// 1 Hz HEARTBEAT, which may bring the mode change that explains the release) before taking
-/// it again, us.
-const GIMBAL_RETAKE_GRACE_US: u64 = 1_500_000;
-
-/// The autopilot's horizontal speed limit parameter for the per-frame step.
-struct SpeedParam {
-    name: &'static str,
-    /// Parameter value -> m/s.
-    scale: f64,
-    attempts: u32,
-    last_sent_us: Option<u64>,
-    done: bool,
-}
-
-impl SpeedParam {
-    fn for_autopilot(kind: AutopilotKind) -> Option<Self> {
-        let (name, scale) = match kind {
-            AutopilotKind::ArduPilot => ("WPNAV_SPEED", 0.01), // cm/s
-            AutopilotKind::Px4 => ("MPC_XY_VEL_MAX", 1.0),     // m/s
-            AutopilotKind::Other => return None,
-        };
-        Some(Self {
-            name,
-            scale,
-            attempts: 0,
-            last_sent_us: None,
-            done: false,
-        })
-    }
-}
-
-/// PARAM_REQUEST_READ attempts for the speed limit.
-const SPEED_PARAM_ATTEMPTS: u32 = 5;
-/// ADSB_VEHICLE marker of the estimate on the GCS link: period, us.
-const MARKER_PERIOD_US: u64 = 1_000_000;
 /// The local origin is refined from GLOBAL_POSITION_INT only below this horizontal speed, m/s.
 const ORIGIN_MAX_SPEED_MPS: f64 = 1.0;
 /// Reported positions more than this above or below the local origin are implausible, metres.
 const MAX_HEIGHT_M: f64 = 10_000.0;
 /// Position noise and transport jitter allowed on top of the plausible speed, metres.
 const JUMP_MARGIN_M: f64 = 5.0;
-/// ICAO address of the marker (in the range of no real aircraft: 0xRV...).
-const MARKER_ICAO: u32 = 0x00_52_56_01;
 
 /// The service's core: a pure state machine. It reads no clock and does no IO: the caller
 /// supplies the time with every event and tick, and sends what it leaves in its outbox.
@@ -208,14 +170,6 @@ pub struct Core {
     stopping: Option<Stopping>,
     /// Filter steps (camera and RF-only) run when the service last engaged.
     steps_at_engage: u64,
-}
-
-/// A stop in progress: the hold setpoint streamed until the autopilot reports `mode`.
-struct Stopping {
-    hold_ned_m: Vector3<f64>,
-    mode: Option<u32>,
-    last_request_us: u64,
-    done: bool,
 }
 
 impl Core {
@@ -565,152 +519,6 @@ impl Core {
         }
     }
 
-    /// PARAM_VALUE: the vehicle's speed limit caps the per-frame step.
-    fn on_param(&mut self, name: &str, value: f32) {
-        let Some(p) = &mut self.speed_param else {
-            return;
-        };
-        if p.name != name {
-            return;
-        }
-        p.done = true;
-        let vehicle_mps = f64::from(value) * p.scale;
-        if !(vehicle_mps.is_finite() && vehicle_mps > 0.0) {
-            warn!(
-                param = name,
-                value, "autopilot speed limit unusable: keeping the configured one"
-            );
-            return;
-        }
-        let name = p.name;
-        self.speed_limit_mps = self.tracker.set_vehicle_speed_mps(vehicle_mps);
-        info!(
-            param = name,
-            vehicle_mps,
-            limit_mps = self.speed_limit_mps,
-            step_m = self.speed_limit_mps * self.cfg.sensors.frame_period_s,
-            "per-frame step limited by the vehicle's speed"
-        );
-    }
-
-    fn drive_speed_param(&mut self, now: u64) {
-        let timeout = self.periods.command_timeout_us;
-        let Some(p) = &mut self.speed_param else {
-            return;
-        };
-        if p.done || p.attempts >= SPEED_PARAM_ATTEMPTS {
-            return;
-        }
-        if p.last_sent_us
-            .is_none_or(|t| now.saturating_sub(t) >= timeout)
-        {
-            p.last_sent_us = Some(now);
-            p.attempts += 1;
-            let name = p.name;
-            if p.attempts == SPEED_PARAM_ATTEMPTS {
-                info!(
-                    param = name,
-                    "no answer for the autopilot's speed limit: using mission.max_speed_mps"
-                );
-            }
-            self.command_autopilot(Command::ParamRequestRead { name });
-        }
-    }
-
-    fn set_gimbal_control(&mut self, state: GimbalControl) {
-        if self.gimbal.state == state {
-            return;
-        }
-        self.gimbal.state = state;
-        match state {
-            GimbalControl::InControl => info!("gimbal control: ours"),
-            GimbalControl::TakenBy(who) => {
-                warn!(
-                    system = who.system,
-                    component = who.component,
-                    "gimbal control taken by another component: no gimbal commands until it \
-                     lets go"
-                );
-                self.notice(
-                    severity::WARNING,
-                    &format!("radiovis: gimbal taken by {}/{}", who.system, who.component),
-                );
-            }
-            GimbalControl::Requesting => {
-                self.gimbal.attempts = 0;
-                self.gimbal.last_sent_us = None;
-            }
-            GimbalControl::Failed => {
-                warn!("gimbal manager did not give us control (DO_GIMBAL_MANAGER_CONFIGURE)");
-                self.notice(severity::WARNING, "radiovis: no gimbal control");
-            }
-            GimbalControl::Idle => {}
-        }
-        self.publish();
-    }
-
-    /// GIMBAL_MANAGER_STATUS: who holds primary control now.
-    fn on_gimbal_manager_status(&mut self, primary: Source) {
-        let tracking = self.supervisor.tracking();
-        match self.gimbal.state {
-            _ if primary == self.own && tracking => {
-                self.set_gimbal_control(GimbalControl::InControl);
-            }
-            _ if primary == self.own => {}
-            // The autopilot itself took it (PX4 on LAND/RTL points it ahead) and let go: its
-            // mode is not ours any more; control is taken again on the next engage.
-            GimbalControl::TakenBy(holder) if primary.system == 0 && holder == self.autopilot => {
-                self.gimbal.retake_at_us = None;
-                self.set_gimbal_control(GimbalControl::Idle);
-            }
-            // Nobody holds it (a GCS released it, or PX4 let go after LAND before its HEARTBEAT
-            // told us about the mode): take it again after a grace period longer than the
-            // HEARTBEAT period, if still engaged then.
-            GimbalControl::InControl | GimbalControl::TakenBy(_) if primary.system == 0 => {
-                let now = self.now_us();
-                self.gimbal.retake_at_us = tracking.then_some(now + GIMBAL_RETAKE_GRACE_US);
-                self.set_gimbal_control(GimbalControl::Idle);
-            }
-            // Someone else took it from us: yield (a GCS operator's choice wins).
-            GimbalControl::InControl if primary.system != 0 => {
-                self.set_gimbal_control(GimbalControl::TakenBy(primary));
-            }
-            GimbalControl::TakenBy(holder) if primary.system != 0 && primary != holder => {
-                self.set_gimbal_control(GimbalControl::TakenBy(primary));
-            }
-            // While requesting, a status naming someone else predates our request.
-            _ => {}
-        }
-    }
-
-    fn request_intervals(&mut self) {
-        self.intervals_requested = true;
-        // LOCAL_POSITION_NED and ATTITUDE at 20 Hz, GLOBAL_POSITION_INT 5 Hz,
-        // EXTENDED_SYS_STATE 2 Hz, SYS_STATUS, BATTERY_STATUS, GIMBAL_MANAGER_INFORMATION and
-        // GIMBAL_MANAGER_STATUS 1 Hz, and ArduPilot's EKF_STATUS_REPORT 1 Hz. Not the autopilot's
-        // copy of GIMBAL_DEVICE_ATTITUDE_STATUS: the service takes the device's own (routed to
-        // it by the autopilot) and drops copies from other components.
-        let mut streams = vec![
-            (32, 50_000),
-            (30, 50_000),
-            (33, 200_000),
-            (245, 500_000),
-            (1, 1_000_000),
-            (147, 1_000_000),
-            (280, 1_000_000),
-            (281, 1_000_000),
-        ];
-        if self.supervisor.autopilot() == Some(AutopilotKind::ArduPilot) {
-            streams.push((193, 1_000_000));
-        }
-        for (id, us) in streams {
-            self.command_autopilot(Command::SetMessageInterval {
-                message_id: id,
-                interval_us: us,
-            });
-        }
-    }
-
     /// One filter + controller step; sends the results at once.
     fn frame(&mut self, input: FrameInput) {
         let first_before = self.tracker.first_detection_seq();
@@ -774,129 +582,6 @@ impl Core {
             });
         }
         self.publish();
-    }
-
-    /// The MAP estimate as an ADSB_VEHICLE marker for the GCS map, at most once a second.
-    fn send_marker(&mut self, now: u64, map_ne_m: Vector2<f64>) {
-        let Some((lat0, lon0, alt0)) = self.origin else {
-            return;
-        };
-        if !self.cfg.service.gcs_target_marker || now < self.next_marker_us {
-            return;
-        }
-        self.next_marker_us = now + MARKER_PERIOD_US;
-        let (lat_deg, lon_deg) = geodesy::ned_to_lat_lon(lat0, lon0, map_ne_m.x, map_ne_m.y);
-        self.send_gcs(Command::TargetMarker {
-            icao: MARKER_ICAO,
-            lat_deg,
-            lon_deg,
-            alt_amsl_m: alt0,
-            callsign: "RVTARGET",
-        });
-    }
-
-    /// `ne_m` clamped to the geofence, at `down_m`.
-    fn fenced(&self, ne_m: Vector2<f64>, down_m: f64) -> Vector3<f64> {
-        let m = &self.cfg.mission;
-        Vector3::new(
-            ne_m.x.clamp(m.geofence_north_m[0], m.geofence_north_m[1]),
-            ne_m.y.clamp(m.geofence_east_m[0], m.geofence_east_m[1]),
-            down_m,
-        )
-    }
-
-    fn setpoint_ned(&self) -> Option<Vector3<f64>> {
-        let m = &self.cfg.mission;
-        let fence = |p: Vector2<f64>, down_m: f64| self.fenced(p, down_m);
-        if let (true, Some(hold)) = (self.supervisor.tracking(), self.data_hold_ned_m) {
-            // Sensor failsafe: no new data to steer by.
-            Some(fence(hold.xy(), -m.altitude_m))
-        } else if self.supervisor.tracking() {
-            // Until the first frame of this engagement the controller's last pose is stale
-            // (from before a landing, a pilot's flight): hold where the vehicle is.
-            let fresh = self.frames + self.rf_only_steps > self.steps_at_engage;
-            let c = self
-                .tracker
-                .last()
-                .filter(|_| fresh)
-                .map(|o| o.pose.c_ne_m)
-                .or_else(|| self.tracker.position().map(|p| p.xy()))?;
-            Some(fence(c, -m.altitude_m))
-        } else if self.supervisor.climbing() {
-            // Straight up from where the climb began.
-            self.climb_ne_m.map(|c| fence(c, -m.altitude_m))
-        } else if self.supervisor.phase() == Phase::Exhausted {
-            self.hold_ned_m.map(|h| fence(h.xy(), -m.altitude_m))
-        } else {
-            // PX4's readiness stream: where the vehicle is, at its own altitude.
-            self.hold_ned_m.map(|h| fence(h.xy(), h.z))
-        }
-    }
-
-    fn send_setpoint(&mut self, now: u64) {
-        if self.stopping.is_some() {
-            return; // the stop streams its own hold setpoint
-        }
-        if let Some(p) = self.setpoint_ned() {
-            // The stream's next periodic setpoint is one period after this one.
-            self.next_setpoint_us = now + self.periods.setpoint_us;
-            self.command_autopilot(Command::PositionTarget {
-                time_ms: (now / 1000) as u32,
-                position_ned_m: p,
-            });
-        }
-    }
-
-    fn send_gimbal(&mut self, now: u64) {
-        if self.gimbal.state != GimbalControl::InControl
-            || self.stopping.is_some()
-            || self.data_hold_ned_m.is_some()
-        {
-            return;
-        }
-        let Some(out) = self.tracker.last() else {
-            return;
-        };
-        // Ramp from the last command (or the gimbal's reported attitude) to the controller's
-        // pan/tilt at the gimbal rate limit, per axis of the pitch/yaw gimbal: no jumps it
-        // cannot follow (near nadir a small pan/tilt change can be a large yaw change).
-        let prev_yaw = self
-            .gimbal_cmd
-            .map_or(self.gimbal_yaw_rad, |(yaw, _, _)| yaw);
-        let (target_yaw, target_pitch) = axis_yaw_pitch(
-            &pan_tilt_axis_ned(out.pose.pan_rad, out.pose.tilt_rad),
-            prev_yaw,
-        );
-        let rate = self.cfg.mission.max_gimbal_rate_rps;
-        let (from_yaw, from_pitch, dt_s) = match self.gimbal_cmd {
-            Some((yaw, pitch, at)) => (yaw, pitch, (now.saturating_sub(at) as f64 * 1e-6).min(1.0)),
-            None => match self.tracker.gimbal_attitude() {
-                Some(q) => {
-                    let (yaw, pitch) = axis_yaw_pitch(&(q * Vector3::x()), prev_yaw);
-                    (yaw, pitch, 1.0 / self.cfg.mission.gimbal_rate_hz)
-                }
-                None => (target_yaw, target_pitch, 0.0),
-            },
-        };
-        let max_step = rate * dt_s;
-        let d_yaw = (target_yaw - from_yaw + PI).rem_euclid(TAU) - PI;
-        let yaw = from_yaw + d_yaw.clamp(-max_step, max_step);
-        let pitch = from_pitch + (target_pitch - from_pitch).clamp(-max_step, max_step);
-        self.gimbal_cmd = Some((yaw, pitch, now));
-        self.gimbal_yaw_rad = yaw;
-        let q = UnitQuaternion::from_euler_angles(0.0, pitch, yaw);
-        let q = match self.gimbal_pitch_limits_rad {
-            Some((lo, hi)) => {
-                let (roll, pitch, yaw) = q.euler_angles();
-                UnitQuaternion::from_euler_angles(roll, pitch.clamp(lo, hi), yaw)
-            }
-            None => q,
-        };
-        self.next_gimbal_us = now + self.periods.gimbal_us;
-        self.command_autopilot(Command::GimbalAttitude {
-            q,
-            gimbal_device_id: 0,
-        });
     }
 
     fn tick(&mut self) {
@@ -1003,35 +688,6 @@ impl Core {
         }
     }
 
-    fn drive_gimbal_control(&mut self, now: u64) {
-        if self.gimbal.retake_at_us.is_some_and(|t| now >= t) {
-            self.gimbal.retake_at_us = None;
-            if self.gimbal.state == GimbalControl::Idle {
-                warn!("gimbal control released to nobody while engaged: taking it again");
-                self.notice(severity::NOTICE, "radiovis: retaking gimbal control");
-                self.set_gimbal_control(GimbalControl::Requesting);
-            }
-        }
-        if self.gimbal.state != GimbalControl::Requesting {
-            return;
-        }
-        let timeout = self.periods.command_timeout_us;
-        if self.gimbal.last_sent_us.is_none_or(|t| now - t >= timeout) {
-            if self.gimbal.attempts >= self.cfg.autopilot.command_attempts {
-                self.set_gimbal_control(GimbalControl::Failed);
-                return;
-            }
-            self.gimbal.last_sent_us = Some(now);
-            self.gimbal.attempts += 1;
-            self.gimbal_cmd = None;
-            self.command_autopilot(Command::GimbalConfigure {
-                take: true,
-                own: self.own,
-                gimbal_device_id: 0,
-            });
-        }
-    }
-
     fn apply(&mut self, actions: Vec<Action>) {
         for a in actions {
             match a {
@@ -1065,15 +721,6 @@ impl Core {
                 }
             }
         }
-    }
-
-    fn notice(&mut self, severity: u8, text: &str) {
-        let cmd = Command::StatusText {
-            severity,
-            text: text.to_string(),
-        };
-        self.command_autopilot(cmd.clone());
-        self.send_gcs(cmd);
     }
 
     fn push(&mut self, role: LinkRole, target: Source, command: Command) {
@@ -1114,157 +761,5 @@ impl Core {
             self.push(LinkRole::Sensors, BROADCAST, cmd.clone());
         }
         self.send_gcs(cmd);
-    }
-
-    /// Start a stop: when the service commands the vehicle (searching or climbing in the guided
-    /// mode), send a hold setpoint where it is and, with `on_stop = hold-mode`, ask for the
-    /// autopilot's hold mode. Returns whether the caller should wait for it ([`Self::stop_done`]).
-    pub fn begin_stop(&mut self, now_us: u64) -> bool {
-        self.set_now(now_us);
-        let commanding = self.supervisor.tracking() || self.supervisor.climbing();
-        let Some(p) = self.tracker.position().filter(|_| commanding) else {
-            return false;
-        };
-        let hold = self.fenced(p.xy(), p.z.min(0.0));
-        let now = self.now_us();
-        self.command_autopilot(Command::PositionTarget {
-            time_ms: (now / 1000) as u32,
-            position_ned_m: hold,
-        });
-        let mode = match self.cfg.autopilot.on_stop {
-            crate::config::StopAction::HoldMode => self.supervisor.hold_mode(),
-            crate::config::StopAction::Setpoint => None,
-        };
-        self.stopping = Some(Stopping {
-            hold_ned_m: hold,
-            mode,
-            last_request_us: now,
-            done: mode.is_none(),
-        });
-        if let (Some(mode), Some(kind)) = (mode, self.supervisor.autopilot()) {
-            info!(
-                custom_mode = mode,
-                "stopping: switching the vehicle to its hold mode"
-            );
-            self.notice(severity::NOTICE, "radiovis: stopping, vehicle to hold mode");
-            self.command_autopilot(Command::SetMode {
-                autopilot: kind,
-                custom_mode: mode,
-            });
-        }
-        true
-    }
-
-    /// Whether the stop has nothing more to wait for.
-    pub fn stop_done(&self) -> bool {
-        self.stopping.as_ref().is_none_or(|s| s.done)
-    }
-
-    pub fn stop_timed_out(&mut self) {
-        warn!(
-            timeout_s = self.cfg.autopilot.stop_timeout_s,
-            "the autopilot did not report its hold mode in time: leaving a hold setpoint"
-        );
-    }
-
-    /// HEARTBEAT at 1 Hz on every link.
-    fn heartbeat_if_due(&mut self, now: u64) {
-        if self.last_heartbeat_us.is_none_or(|t| now - t >= 1_000_000) {
-            self.last_heartbeat_us = Some(now);
-            let hb = Command::Heartbeat {
-                system_status: self.supervisor.phase().mav_state(),
-            };
-            self.send_all(hb);
-        }
-    }
-
-    /// A tick while stopping: HEARTBEAT, the hold setpoint stream and the mode request.
-    fn on_stop_tick(&mut self, now: u64) {
-        self.heartbeat_if_due(now);
-        let sp_period = self.periods.setpoint_us;
-        let retry_us = self.periods.command_timeout_us;
-        let Some(stop) = &mut self.stopping else {
-            return;
-        };
-        let hold = stop.hold_ned_m;
-        let resend = match stop.mode {
-            Some(mode) if !stop.done && now.saturating_sub(stop.last_request_us) >= retry_us => {
-                stop.last_request_us = now;
-                Some(mode)
-            }
-            _ => None,
-        };
-        if due(&mut self.next_setpoint_us, now, sp_period) {
-            self.command_autopilot(Command::PositionTarget {
-                time_ms: (now / 1000) as u32,
-                position_ned_m: hold,
-            });
-        }
-        if let (Some(mode), Some(kind)) = (resend, self.supervisor.autopilot()) {
-            self.command_autopilot(Command::SetMode {
-                autopilot: kind,
-                custom_mode: mode,
-            });
-        }
-    }
-
-    /// The end of a stop ([`Self::begin_stop`] sent the hold): release the gimbal, say so.
-    pub fn on_shutdown(&mut self, now_us: u64) {
-        self.set_now(now_us);
-        if matches!(
-            self.gimbal.state,
-            GimbalControl::InControl | GimbalControl::Requesting
-        ) {
-            self.command_autopilot(Command::GimbalConfigure {
-                take: false,
-                own: self.own,
-                gimbal_device_id: 0,
-            });
-        }
-        self.notice(severity::NOTICE, "radiovis: shutting down, holding");
-    }
-
-    fn particle_sample(&self) -> Arc<[[f64; 2]]> {
-        let (north, east) = self.tracker.filter().particles();
-        let stride = north.len().div_ceil(STATUS_PARTICLES).max(1);
-        north
-            .iter()
-            .zip(east)
-            .step_by(stride)
-            .map(|(&n, &e)| [n, e])
-            .collect()
-    }
-
-    /// Mark the status as changed.
-    fn publish(&mut self) {
-        self.status_dirty = true;
-    }
-
-    /// The latest state of the service.
-    pub fn status(&self) -> Status {
-        let last = self.tracker.last();
-        let s = Status {
-            phase: self.supervisor.phase(),
-            frames: self.frames,
-            rf_only_steps: self.rf_only_steps,
-            map_ne_m: last.map(|o| [o.estimate.map_ne_m.x, o.estimate.map_ne_m.y]),
-            mean_ne_m: last.map(|o| [o.estimate.mean_ne_m.x, o.estimate.mean_ne_m.y]),
-            cov_m2: last.map(|o| {
-                let c = &o.estimate.cov_m2;
-                [c[(0, 0)], c[(0, 1)], c[(1, 1)]]
-            }),
-            last_frame_seq: self.last_frame_seq,
-            first_detection_seq: self.tracker.first_detection_seq(),
-            energy_used_m: self.tracker.energy().used_m(),
-            reinitialisations: self.tracker.filter().stats().reinitialisations,
-            rssi_fused: self.rssi_fused,
-            particles_ne_m: self.particle_sample(),
-            gimbal_control: self.gimbal.state,
-            frames_before_search: self.frames_before_search,
-            speed_limit_mps: self.speed_limit_mps,
-            sensor_hold: self.data_hold_ned_m.is_some(),
-            counters: self.counters.snapshot(),
-        };
-        s
     }
 }
