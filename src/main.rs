@@ -38,9 +38,13 @@ struct Cli {
     /// Set autopilot.auto_start: set the guided mode, arm and take off without an operator.
     #[arg(long)]
     auto_start: bool,
-    /// Record every frame in and out to FILE (pymavlink .tlog layout).
+    /// Record every accepted frame in and every frame out to FILE (pymavlink .tlog layout).
     #[arg(long, value_name = "FILE")]
     tlog: Option<PathBuf>,
+    /// Size cap of the tlog in MiB: a full FILE is renamed to FILE.1 (replacing an older one)
+    /// and a fresh FILE is started. 0: no cap.
+    #[arg(long, value_name = "N", default_value_t = 256)]
+    tlog_max_mib: u64,
     /// Check the configuration and exit.
     #[arg(long)]
     check: bool,
@@ -99,7 +103,10 @@ fn main() -> ExitCode {
             return ExitCode::FAILURE;
         }
     };
-    let opts = RunOptions { tlog: cli.tlog };
+    let opts = RunOptions {
+        tlog: cli.tlog,
+        tlog_max_bytes: tlog_cap_bytes(cli.tlog_max_mib),
+    };
     match runtime.block_on(service::run(cfg, opts, shutdown_signal())) {
         Ok(status) => {
             tracing::info!(
@@ -118,6 +125,11 @@ fn main() -> ExitCode {
             ExitCode::FAILURE
         }
     }
+}
+
+/// `--tlog-max-mib` in bytes; 0 is no cap.
+fn tlog_cap_bytes(mib: u64) -> Option<u64> {
+    (mib > 0).then(|| mib.saturating_mul(1024 * 1024))
 }
 
 /// Completes on SIGINT or SIGTERM.
@@ -139,5 +151,19 @@ async fn shutdown_signal() {
     tokio::select! {
         _ = ctrl_c => {},
         _ = term => {},
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tlog_cap_defaults_to_256_mib() {
+        let cli = Cli::parse_from(["radiovis", "--tlog", "x.tlog"]);
+        assert_eq!(tlog_cap_bytes(cli.tlog_max_mib), Some(256 << 20));
+        let cli = Cli::parse_from(["radiovis", "--tlog-max-mib", "0"]);
+        assert_eq!(tlog_cap_bytes(cli.tlog_max_mib), None);
+        assert_eq!(tlog_cap_bytes(3), Some(3 << 20));
     }
 }

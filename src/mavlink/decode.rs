@@ -10,6 +10,10 @@
 //!   0.9..1.1, latitude/longitude outside +-90/+-180 deg, battery percent outside -1..100, gimbal
 //!   limits with min > max or beyond one turn -> `OutOfRange`;
 //! - any message without an [`Event`] variant -> `Unused`.
+//!
+//! NaN or infinity in a field the service ignores does not reject a message (autopilots send
+//! NaN for unknown values on purpose, e.g. ArduPilot's and PX4's gimbal angular velocities);
+//! [`has_nonfinite_ignored`] reports it, and the service counts it.
 
 use nalgebra::{Quaternion, UnitQuaternion, Vector3};
 
@@ -202,6 +206,39 @@ fn decode_rv(src: Source, msg: &radiovis::MavMessage) -> Result<Event, DropReaso
         }
         // Our own output: a second radiovis instance or a GCS echo is of no use to the filter.
         M::RADIOVIS_ESTIMATE(_) => Err(DropReason::Unused),
+    }
+}
+
+/// Whether `msg`, one of the messages [`decode`] turns into an [`Event`], carries a NaN or
+/// infinity in a float field the service ignores: ATTITUDE's angular rates,
+/// GIMBAL_DEVICE_ATTITUDE_STATUS's angular velocities and yaw deltas,
+/// GIMBAL_MANAGER_INFORMATION's roll limits, EKF_STATUS_REPORT's variances, and the image
+/// coordinates of a RADIOVIS_DETECTION without a detection. Pure; `false` for every other
+/// message (their float fields are all used and checked by [`decode`]).
+pub fn has_nonfinite_ignored(msg: &Msg) -> bool {
+    use apm::MavMessage as M;
+    use radiovis::MavMessage as R;
+    let any = |xs: &[f32]| xs.iter().any(|x| !x.is_finite());
+    match msg {
+        Msg::Std(M::ATTITUDE(d)) => any(&[d.rollspeed, d.pitchspeed, d.yawspeed]),
+        Msg::Std(M::GIMBAL_DEVICE_ATTITUDE_STATUS(d)) => any(&[
+            d.angular_velocity_x,
+            d.angular_velocity_y,
+            d.angular_velocity_z,
+            d.delta_yaw,
+            d.delta_yaw_velocity,
+        ]),
+        Msg::Std(M::GIMBAL_MANAGER_INFORMATION(d)) => any(&[d.roll_min, d.roll_max]),
+        Msg::Std(M::EKF_STATUS_REPORT(d)) => any(&[
+            d.velocity_variance,
+            d.pos_horiz_variance,
+            d.pos_vert_variance,
+            d.compass_variance,
+            d.terrain_alt_variance,
+            d.airspeed_variance,
+        ]),
+        Msg::Rv(R::RADIOVIS_DETECTION(d)) if d.detected == 0 => any(&[d.u, d.v]),
+        _ => false,
     }
 }
 
@@ -781,5 +818,66 @@ mod tests {
             radiovis::RADIOVIS_ESTIMATE_DATA::DEFAULT,
         ));
         assert_eq!(decode(&HDR, &est), Err(DropReason::Unused));
+    }
+
+    #[test]
+    fn nonfinite_in_ignored_fields_is_reported_not_dropped() {
+        // ArduPilot's and PX4's gimbal devices send NaN angular velocities: decoded, flagged.
+        let nan_rates = Msg::Std(gimbal_status([1.0, 0.0, 0.0, 0.0], 0));
+        assert!(decode(&HDR, &nan_rates).is_ok());
+        assert!(has_nonfinite_ignored(&nan_rates));
+        let clean = Msg::Std(apm::MavMessage::GIMBAL_DEVICE_ATTITUDE_STATUS(
+            apm::GIMBAL_DEVICE_ATTITUDE_STATUS_DATA {
+                q: [1.0, 0.0, 0.0, 0.0],
+                ..apm::GIMBAL_DEVICE_ATTITUDE_STATUS_DATA::DEFAULT
+            },
+        ));
+        assert!(!has_nonfinite_ignored(&clean));
+
+        let att = |yawspeed: f32| {
+            Msg::Std(apm::MavMessage::ATTITUDE(apm::ATTITUDE_DATA {
+                yawspeed,
+                ..apm::ATTITUDE_DATA::DEFAULT
+            }))
+        };
+        assert!(has_nonfinite_ignored(&att(f32::INFINITY)));
+        assert!(decode(&HDR, &att(f32::INFINITY)).is_ok());
+        assert!(!has_nonfinite_ignored(&att(0.5)));
+
+        let limits = Msg::Std(apm::MavMessage::GIMBAL_MANAGER_INFORMATION(
+            apm::GIMBAL_MANAGER_INFORMATION_DATA {
+                roll_min: f32::NAN,
+                ..apm::GIMBAL_MANAGER_INFORMATION_DATA::DEFAULT
+            },
+        ));
+        assert!(decode(&HDR, &limits).is_ok());
+        assert!(has_nonfinite_ignored(&limits));
+
+        let ekf = Msg::Std(apm::MavMessage::EKF_STATUS_REPORT(
+            apm::EKF_STATUS_REPORT_DATA {
+                compass_variance: f32::NAN,
+                ..apm::EKF_STATUS_REPORT_DATA::DEFAULT
+            },
+        ));
+        assert!(has_nonfinite_ignored(&ekf));
+
+        // No detection: u and v are ignored; with a detection they are checked (and rejected).
+        let miss = detection(0, f32::NAN, f32::NAN, 0.2);
+        assert!(decode(&HDR, &miss).is_ok());
+        assert!(has_nonfinite_ignored(&miss));
+        let hit = detection(1, f32::NAN, 0.5, 0.9);
+        assert_eq!(decode(&HDR, &hit), Err(DropReason::NotFinite));
+        assert!(!has_nonfinite_ignored(&hit));
+
+        // Used floats are not "ignored": NaN noise is "unknown", a NaN position is rejected.
+        assert!(!has_nonfinite_ignored(&rssi(-60.0, f32::NAN)));
+        let pos = Msg::Std(apm::MavMessage::LOCAL_POSITION_NED(
+            apm::LOCAL_POSITION_NED_DATA {
+                x: f32::NAN,
+                ..apm::LOCAL_POSITION_NED_DATA::DEFAULT
+            },
+        ));
+        assert!(!has_nonfinite_ignored(&pos));
+        assert_eq!(decode(&HDR, &pos), Err(DropReason::NotFinite));
     }
 }

@@ -1,31 +1,40 @@
-//! MAVLink links over tokio sockets, with drop counting and MAVLink 2 signing.
+//! MAVLink links over tokio sockets, with drop counting, MAVLink 2 signing and link trust.
 //!
 //! rust-mavlink's connection objects skip bad CRCs, unknown ids and bad signatures silently
 //! and retry UDP errors forever, so this module frames bytes itself: every datagram (or the
 //! buffered TCP stream) is scanned for MAVLink 1 (`0xFE`) and MAVLink 2 (`0xFD`) frames whose
 //! CRC checks with the CRC_EXTRA of [`Msg`]; each run of bytes between valid frames (garbage,
 //! truncated frames, bad CRCs, unknown ids, unsupported incompat flags) is reported once as
-//! [`DropReason::Malformed`]. With a signing key, signed frames must verify (replays included)
+//! [`DropReason::Malformed`], and so are empty datagrams and payloads longer than their
+//! message's full length. With a signing key, signed frames must verify (replays included)
 //! and, with `require_signed`, unsigned ones are dropped as [`DropReason::Unsigned`].
+//!
+//! Link trust ([`TrustOptions`], `docs/mavlink.md`, "Link trust"): a [`SourceFilter`] of
+//! accepted sender systems (`UnknownSource`), a locked peer address on `udpin` and the target
+//! only on `udpout` (`UnknownPeer`), a cap of frames per datagram and a token bucket of frames
+//! per second (`RateLimited`).
 //!
 //! - [`Endpoint`]: `udpin:HOST:PORT`, `udpout:HOST:PORT`, `tcpout:HOST:PORT`, `serial:PATH:BAUD`.
 //! - [`Link::recv`] yields [`Received::Frame`] (header, message, raw bytes, signature state) or
-//!   [`Received::Dropped`]; it is cancel-safe (use it in `select!`).
+//!   [`Received::Dropped`] (one per dropped frame or byte run); it is cancel-safe (use it in
+//!   `select!`).
 //! - [`Link::send`] writes MAVLink 2, signed when a key is configured, with a sequence counter
 //!   per sender (system, component): receivers count loss per component, and several
-//!   components may share a link. `udpin` replies to the last peer a valid frame came from and
-//!   sends nothing (`Ok(0)`) before one was heard.
-//! - [`RawSink`] (e.g. [`Tlog`](super::tlog::Tlog)) sees every accepted frame in and every
-//!   frame out.
+//!   components may share a link. `udpin` replies to its locked peer and sends nothing
+//!   (`Ok(0)`) before one was accepted.
+//! - [`RawSink`] (e.g. [`Tlog`](super::tlog::Tlog)) sees every accepted frame in (after the
+//!   trust checks) and every frame out.
 //! - [`deframe`] and [`to_frame`] are the pure byte-level halves, for tests and tools.
 
 use std::collections::{HashMap, VecDeque};
 use std::fmt;
 use std::io;
 use std::net::{IpAddr, Ipv4Addr, Ipv6Addr, SocketAddr, ToSocketAddrs};
+use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use std::sync::Arc;
+use std::time::Duration;
 
 use mavlink::{
     MAVLinkV2MessageRaw, MavHeader, MavlinkVersion, Message, SigningConfig, SigningData, MAV_STX,
@@ -33,8 +42,10 @@ use mavlink::{
 };
 use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
 use tokio::net::{TcpStream, UdpSocket};
+use tokio::time::Instant;
+use tracing::info;
 
-use super::dialect::Msg;
+use super::dialect::{apm, Msg};
 use super::types::DropReason;
 
 const IFLAG_SIGNED: u8 = mavlink::consts::v2::IFLAG_SIGNED;
@@ -293,6 +304,319 @@ impl fmt::Debug for Signing {
 }
 
 // ---------------------------------------------------------------------------------------------
+// Link trust: who may talk on a link, and how much
+
+/// Frames taken from one datagram; the rest are counted [`DropReason::RateLimited`] unparsed.
+/// A datagram within a 1500-byte Ethernet MTU (1472 bytes of UDP payload) holds at most 113
+/// MAVLink 2 frames (the smallest is 13 bytes: a one-byte payload), so no MAVLink 2 sender
+/// that stays within the MTU is ever cut.
+pub const FRAMES_PER_DATAGRAM: usize = 128;
+
+/// Sustained accepted frames per second of one link (token-bucket refill rate). The service's
+/// own stream requests plus the gimbal's attitude come to about 70 frames/s from a real
+/// autopilot; the SITL at 30x simulated speed sends about 2000 frames/s.
+pub const FRAMES_PER_S: u32 = 4000;
+
+/// Accepted frames one link may take in a burst above [`FRAMES_PER_S`] (token-bucket depth):
+/// a full parameter download (about 1000 PARAM_VALUE) fits with room to spare.
+pub const FRAME_BURST: u32 = 2000;
+
+/// How long a `udpin` link stays locked to a silent peer by default (the default
+/// `autopilot.link_timeout_s`).
+pub const PEER_TIMEOUT: Duration = Duration::from_secs(2);
+
+/// Which senders, by header system id, a link accepts.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub enum SourceFilter {
+    /// Every system (a ground-station link).
+    #[default]
+    Any,
+    /// Only frames whose header system id is one of `systems` (any component).
+    Systems {
+        /// The accepted system ids.
+        systems: Vec<u8>,
+        /// A HEARTBEAT of MAV_TYPE_GCS from another system is dropped as
+        /// [`DropReason::Unused`] (a ground station's heartbeat routed by the autopilot, as
+        /// ArduPilot does), not as [`DropReason::UnknownSource`].
+        gcs_heartbeat_unused: bool,
+    },
+}
+
+impl SourceFilter {
+    /// `Ok` if the sender of `msg` is accepted, else why the frame is dropped.
+    pub fn check(&self, header: &MavHeader, msg: &Msg) -> Result<(), DropReason> {
+        let Self::Systems {
+            systems,
+            gcs_heartbeat_unused,
+        } = self
+        else {
+            return Ok(());
+        };
+        if u8::try_from(header.system_id).is_ok_and(|s| systems.contains(&s)) {
+            Ok(())
+        } else if *gcs_heartbeat_unused && is_gcs_heartbeat(msg) {
+            Err(DropReason::Unused)
+        } else {
+            Err(DropReason::UnknownSource)
+        }
+    }
+}
+
+/// A HEARTBEAT of a ground station (MAV_TYPE_GCS).
+fn is_gcs_heartbeat(msg: &Msg) -> bool {
+    matches!(msg, Msg::Std(apm::MavMessage::HEARTBEAT(d)) if d.mavtype == apm::MavType::MAV_TYPE_GCS)
+}
+
+/// Frame-rate limits of a link.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RateLimits {
+    /// Frames parsed from one datagram; further frames are counted as dropped, unparsed.
+    pub frames_per_datagram: usize,
+    /// Accepted frames per second, sustained (token-bucket refill rate).
+    pub frames_per_s: u32,
+    /// Accepted frames in a burst (token-bucket depth).
+    pub burst: u32,
+}
+
+impl Default for RateLimits {
+    fn default() -> Self {
+        Self {
+            frames_per_datagram: FRAMES_PER_DATAGRAM,
+            frames_per_s: FRAMES_PER_S,
+            burst: FRAME_BURST,
+        }
+    }
+}
+
+/// What a link accepts beyond CRC and signing: senders, peer locking, rates.
+///
+/// A frame is accepted when it passes, in order: CRC and length, signing, the peer check
+/// (`udpin`: while a peer is locked, frames from other addresses are
+/// [`DropReason::UnknownPeer`]; `udpout`: datagrams from anyone but the target are, unparsed),
+/// the [`SourceFilter`], and the token bucket ([`DropReason::RateLimited`]).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TrustOptions {
+    /// Accepted sender systems.
+    pub sources: SourceFilter,
+    /// `udpin`: the locked peer is released after this long without an accepted frame from
+    /// it; the next accepted peer is then locked.
+    pub peer_timeout: Duration,
+    /// Frames per datagram and per second.
+    pub limits: RateLimits,
+}
+
+impl Default for TrustOptions {
+    fn default() -> Self {
+        Self {
+            sources: SourceFilter::Any,
+            peer_timeout: PEER_TIMEOUT,
+            limits: RateLimits::default(),
+        }
+    }
+}
+
+/// A token bucket of frames: `rate` tokens per second up to `burst`, starting full.
+#[derive(Debug, Clone)]
+struct TokenBucket {
+    rate: f64,
+    burst: f64,
+    tokens: f64,
+    last: Option<Instant>,
+}
+
+impl TokenBucket {
+    fn new(limits: &RateLimits) -> Self {
+        let burst = f64::from(limits.burst.max(1));
+        Self {
+            rate: f64::from(limits.frames_per_s),
+            burst,
+            tokens: burst,
+            last: None,
+        }
+    }
+
+    /// Take one token at `now`; `false` if the bucket is empty.
+    fn take(&mut self, now: Instant) -> bool {
+        if let Some(last) = self.last {
+            let dt = now.saturating_duration_since(last).as_secs_f64();
+            self.tokens = (self.tokens + dt * self.rate).min(self.burst);
+        }
+        self.last = Some(now);
+        if self.tokens >= 1.0 {
+            self.tokens -= 1.0;
+            true
+        } else {
+            false
+        }
+    }
+}
+
+/// The `udpin` peer: the address replies go to, locked by its first accepted frame.
+#[derive(Debug, Clone, Default)]
+struct PeerLock {
+    addr: Option<SocketAddr>,
+    last_accepted: Option<Instant>,
+}
+
+impl PeerLock {
+    /// `from` is not the locked peer, and the locked peer sent an accepted frame within
+    /// `timeout` of `now`.
+    fn rejects(&self, from: SocketAddr, now: Instant, timeout: Duration) -> bool {
+        match (self.addr, self.last_accepted) {
+            (Some(peer), Some(t)) => peer != from && now.saturating_duration_since(t) < timeout,
+            _ => false,
+        }
+    }
+
+    /// An accepted frame from `from` at `now`: lock it (logged when the peer changes).
+    fn accepted(&mut self, from: SocketAddr, now: Instant, label: &str) {
+        match self.addr {
+            Some(peer) if peer == from => {}
+            Some(peer) => info!(
+                link = label,
+                old = %peer,
+                new = %from,
+                "peer changed: the locked peer was silent for the peer timeout"
+            ),
+            None => info!(link = label, peer = %from, "peer locked: the link answers only it"),
+        }
+        self.addr = Some(from);
+        self.last_accepted = Some(now);
+    }
+}
+
+/// The trust state of one link: options, token bucket, `udpin` peer.
+#[derive(Debug, Clone)]
+struct Admission {
+    trust: TrustOptions,
+    bucket: TokenBucket,
+    peer: PeerLock,
+}
+
+impl Admission {
+    fn new(trust: TrustOptions) -> Self {
+        Self {
+            bucket: TokenBucket::new(&trust.limits),
+            trust,
+            peer: PeerLock::default(),
+        }
+    }
+
+    /// The trust checks of one parsed item at `now`: drops pass through; a frame from `from`
+    /// goes through the peer lock (when `locks`, i.e. `udpin`), the source filter and the
+    /// token bucket.
+    fn admit(
+        &mut self,
+        item: Received,
+        from: Option<SocketAddr>,
+        locks: bool,
+        now: Instant,
+        label: &str,
+    ) -> Received {
+        let Received::Frame(frame) = item else {
+            return item;
+        };
+        let locked_from = from.filter(|_| locks);
+        if let Some(addr) = locked_from {
+            if self.peer.rejects(addr, now, self.trust.peer_timeout) {
+                return Received::Dropped(DropReason::UnknownPeer);
+            }
+        }
+        if let Err(reason) = self.trust.sources.check(&frame.header, &frame.msg) {
+            return Received::Dropped(reason);
+        }
+        if !self.bucket.take(now) {
+            // Over the rate, yet from the accepted sender: the locked peer is alive.
+            if locked_from.is_some() && locked_from == self.peer.addr {
+                self.peer.last_accepted = Some(now);
+            }
+            return Received::Dropped(DropReason::RateLimited);
+        }
+        if let Some(addr) = locked_from {
+            self.peer.accepted(addr, now, label);
+        }
+        Received::Frame(frame)
+    }
+}
+
+/// An entry of a link's receive queue: one item, or `n` drops of one reason (the frames of a
+/// datagram beyond the cap, counted without parsing them).
+#[derive(Debug, Clone)]
+#[allow(clippy::large_enum_variant)] // Nearly every item is one frame; boxing = one more alloc.
+enum Item {
+    One(Received),
+    Repeat(DropReason, u32),
+}
+
+/// The items of one datagram from `from` at `now`: `target` is `Some` for `udpout` (only the
+/// target is heard), `None` for `udpin` (peer locking). Pure given the state.
+#[allow(clippy::too_many_arguments)] // The split borrows of one link.
+fn admit_datagram(
+    bytes: &[u8],
+    from: SocketAddr,
+    target: Option<SocketAddr>,
+    now: Instant,
+    signing: Option<&Signing>,
+    admission: &mut Admission,
+    label: &str,
+    out: &mut VecDeque<Item>,
+) {
+    if target.is_some_and(|t| t.ip() != from.ip() || t.port() != from.port()) {
+        out.push_back(Item::One(Received::Dropped(DropReason::UnknownPeer)));
+        return;
+    }
+    if bytes.is_empty() {
+        out.push_back(Item::One(Received::Dropped(DropReason::Malformed)));
+        return;
+    }
+    let locks = target.is_none();
+    let cap = admission.trust.limits.frames_per_datagram;
+    // A datagram is complete: no garbage run continues into the next one.
+    let mut in_garbage = false;
+    let (used, capped) = deframe_each(
+        bytes,
+        true,
+        &mut in_garbage,
+        signing,
+        Some(from),
+        cap,
+        |r| {
+            out.push_back(Item::One(admission.admit(r, Some(from), locks, now, label)));
+        },
+    );
+    if capped {
+        let n = count_frames(&bytes[used..]);
+        if n > 0 {
+            out.push_back(Item::Repeat(DropReason::RateLimited, n));
+        }
+    }
+}
+
+/// Frames in `buf` by their header lengths alone (no CRC): the cheap count of frames that are
+/// not parsed.
+fn count_frames(buf: &[u8]) -> u32 {
+    let is_stx = |b: &u8| *b == MAV_STX || *b == MAV_STX_V2;
+    let mut pos = 0;
+    let mut n = 0u32;
+    while pos < buf.len() {
+        match layout(&buf[pos..]) {
+            Layout::Frame(_, len) if len <= buf.len() - pos => {
+                n = n.saturating_add(1);
+                pos += len;
+            }
+            _ => {
+                pos += 1;
+                pos += buf[pos..]
+                    .iter()
+                    .position(is_stx)
+                    .unwrap_or(buf.len() - pos);
+            }
+        }
+    }
+    n
+}
+
+// ---------------------------------------------------------------------------------------------
 // Pure framing
 
 /// A received, CRC-valid and accepted frame.
@@ -404,14 +728,15 @@ fn crc_ok(frame: &[u8], version: MavlinkVersion) -> bool {
         == u16::from_le_bytes([frame[crc_at], frame[crc_at + 1]])
 }
 
-/// Split `buf` into CRC-valid frames (`Some`) and garbage runs (`None`), in order. `complete`: no more bytes will follow
-/// (a datagram), so an incomplete candidate is garbage; otherwise (a stream) scanning stops
-/// there. `in_garbage` carries an open garbage run across calls. Returns bytes consumed.
+/// Split `buf` into CRC-valid frames (`Some`) and garbage runs (`None`), in order; `on_item`
+/// may stop the scan after a frame with [`ControlFlow::Break`]. `complete`: no more bytes will
+/// follow (a datagram), so an incomplete candidate is garbage; otherwise (a stream) scanning
+/// stops there. `in_garbage` carries an open garbage run across calls. Returns bytes consumed.
 fn scan<'a>(
     buf: &'a [u8],
     complete: bool,
     in_garbage: &mut bool,
-    mut on_item: impl FnMut(Option<(&'a [u8], MavlinkVersion)>),
+    mut on_item: impl FnMut(Option<(&'a [u8], MavlinkVersion)>) -> ControlFlow<()>,
 ) -> usize {
     let is_stx = |b: &u8| *b == MAV_STX || *b == MAV_STX_V2;
     let mut pos = 0;
@@ -426,10 +751,13 @@ fn scan<'a>(
             Layout::Frame(version, n) if rest.len() >= n => {
                 if crc_ok(&rest[..n], version) {
                     if std::mem::take(in_garbage) {
-                        on_item(None);
+                        // A garbage run is never a reason to stop.
+                        let _ = on_item(None);
                     }
-                    on_item(Some((&rest[..n], version)));
                     pos += n;
+                    if on_item(Some((&rest[..n], version))).is_break() {
+                        return pos;
+                    }
                 } else {
                     // Retry from the next byte: a real frame may start inside this one.
                     *in_garbage = true;
@@ -448,7 +776,7 @@ fn scan<'a>(
         }
     }
     if (complete || pos == buf.len()) && std::mem::take(in_garbage) {
-        on_item(None);
+        let _ = on_item(None);
     }
     pos
 }
@@ -497,6 +825,11 @@ fn accept(
     };
     let start = header_len(version);
     let payload = &raw[start..start + usize::from(raw[1])];
+    // MAVLink 2 may truncate trailing zero bytes (shorter is fine); longer than the message's
+    // full length is not MAVLink (rust-mavlink would ignore the excess).
+    if payload.len() > max_payload_len(id) {
+        return Received::Dropped(DropReason::Malformed);
+    }
     match Msg::parse(version, id, payload) {
         Ok(msg) => Received::Frame(Frame {
             header,
@@ -510,27 +843,64 @@ fn accept(
     }
 }
 
-/// Every frame and drop in one complete buffer (a datagram, a file): pure.
-pub fn deframe(bytes: &[u8], signing: Option<&Signing>) -> Vec<Received> {
-    let mut out = VecDeque::new();
-    deframe_into(bytes, true, &mut false, signing, None, &mut out);
-    out.into()
+/// The full (untruncated) payload length of message `id`, extension fields included; 255 for
+/// an id neither dialect knows. Serialises the default message into buffers pre-filled with
+/// two different bytes: the serialiser writes every byte of the full payload (MAVLink 2
+/// truncation only shortens the length it returns), so the longer of the two written spans is
+/// the full length.
+fn max_payload_len(id: u32) -> usize {
+    let Some(msg) = Msg::default_message_from_id(id) else {
+        return usize::from(u8::MAX);
+    };
+    let mut longest = 0;
+    for fill in [0x00u8, 0xFF] {
+        let mut buf = [fill; 255];
+        msg.ser(MavlinkVersion::V2, &mut buf);
+        let written = buf.iter().rposition(|&b| b != fill).map_or(0, |i| i + 1);
+        longest = longest.max(written);
+    }
+    longest.max(1)
 }
 
-fn deframe_into(
+/// Every frame and drop in one complete buffer (a datagram, a file): pure. No trust checks
+/// (sources, peers, rates): those need a link's state.
+pub fn deframe(bytes: &[u8], signing: Option<&Signing>) -> Vec<Received> {
+    let mut out = Vec::new();
+    deframe_each(bytes, true, &mut false, signing, None, usize::MAX, |r| {
+        out.push(r)
+    });
+    out
+}
+
+/// Scan `bytes` and hand each item to `emit`: a CRC-valid frame after the signature policy and
+/// payload parsing ([`accept`]), a garbage run as `Malformed`. Stops after `max_frames` frames.
+/// Returns the bytes consumed and whether the scan stopped at the cap with bytes left.
+fn deframe_each(
     bytes: &[u8],
     complete: bool,
     in_garbage: &mut bool,
     signing: Option<&Signing>,
     peer: Option<SocketAddr>,
-    out: &mut VecDeque<Received>,
-) -> usize {
-    scan(bytes, complete, in_garbage, |item| {
-        out.push_back(match item {
-            Some((raw, version)) => accept(raw, version, signing, peer),
-            None => Received::Dropped(DropReason::Malformed),
-        })
-    })
+    max_frames: usize,
+    mut emit: impl FnMut(Received),
+) -> (usize, bool) {
+    let mut frames = 0usize;
+    let used = scan(bytes, complete, in_garbage, |item| match item {
+        Some((raw, version)) => {
+            emit(accept(raw, version, signing, peer));
+            frames += 1;
+            if frames >= max_frames {
+                ControlFlow::Break(())
+            } else {
+                ControlFlow::Continue(())
+            }
+        }
+        None => {
+            emit(Received::Dropped(DropReason::Malformed));
+            ControlFlow::Continue(())
+        }
+    });
+    (used, frames >= max_frames && used < bytes.len())
 }
 
 /// One message as a MAVLink 2 frame, signed when `signing` is given.
@@ -554,10 +924,8 @@ trait StreamIo: AsyncRead + AsyncWrite + Send + Unpin {}
 impl<T: AsyncRead + AsyncWrite + Send + Unpin> StreamIo for T {}
 
 enum Transport {
-    UdpIn {
-        socket: UdpSocket,
-        peer: Option<SocketAddr>,
-    },
+    /// The peer is the link's [`Admission`] peer lock.
+    UdpIn { socket: UdpSocket },
     UdpOut {
         socket: UdpSocket,
         target: SocketAddr,
@@ -577,10 +945,11 @@ pub struct Link {
     signing: Option<Signing>,
     /// The next sequence number of each (system, component) sending on this link.
     sequences: HashMap<(u32, u8), u8>,
-    queue: VecDeque<Received>,
+    queue: VecDeque<Item>,
     in_garbage: bool,
     rx_buf: Box<[u8]>,
     sink: Option<Arc<dyn RawSink>>,
+    admission: Admission,
 }
 
 impl fmt::Debug for Link {
@@ -594,7 +963,10 @@ impl fmt::Debug for Link {
 }
 
 impl Link {
-    /// Open `endpoint` (binds, or connects for TCP; wrap in a timeout for TCP).
+    /// Open `endpoint` (binds, or connects for TCP; wrap in a timeout for TCP), with the
+    /// default [`TrustOptions`] (any source; see [`Link::set_trust`]). `udpout` binds
+    /// `127.0.0.1:0` (`[::1]:0`) when the target is a loopback address, `0.0.0.0:0` (`[::]:0`)
+    /// otherwise.
     pub async fn open(endpoint: &Endpoint, options: &LinkOptions) -> Result<Self, LinkError> {
         let label = endpoint.to_string();
         let io_err = |source| LinkError::Io {
@@ -604,19 +976,13 @@ impl Link {
         let transport = match endpoint {
             Endpoint::UdpIn(addr) => Transport::UdpIn {
                 socket: UdpSocket::bind(addr).await.map_err(io_err)?,
-                peer: None,
             },
-            Endpoint::UdpOut(target) => {
-                let any: IpAddr = if target.is_ipv4() {
-                    Ipv4Addr::UNSPECIFIED.into()
-                } else {
-                    Ipv6Addr::UNSPECIFIED.into()
-                };
-                Transport::UdpOut {
-                    socket: UdpSocket::bind((any, 0)).await.map_err(io_err)?,
-                    target: *target,
-                }
-            }
+            Endpoint::UdpOut(target) => Transport::UdpOut {
+                socket: UdpSocket::bind(udpout_bind_addr(target))
+                    .await
+                    .map_err(io_err)?,
+                target: *target,
+            },
             Endpoint::TcpOut(addr) => {
                 let stream = TcpStream::connect(addr).await.map_err(io_err)?;
                 stream.set_nodelay(true).map_err(io_err)?;
@@ -668,7 +1034,21 @@ impl Link {
             in_garbage: false,
             rx_buf: vec![0u8; DATAGRAM_MAX].into_boxed_slice(),
             sink: None,
+            admission: Admission::new(TrustOptions::default()),
         }
+    }
+
+    /// Apply `trust` (sources, peer timeout, rate limits) to the frames received from now on;
+    /// a locked `udpin` peer stays locked.
+    pub fn set_trust(&mut self, trust: TrustOptions) {
+        let peer = std::mem::take(&mut self.admission.peer);
+        self.admission = Admission::new(trust);
+        self.admission.peer = peer;
+    }
+
+    /// The trust options in force.
+    pub fn trust(&self) -> &TrustOptions {
+        &self.admission.trust
     }
 
     /// Record every accepted incoming and every outgoing frame to `sink` (e.g. a tlog).
@@ -691,11 +1071,12 @@ impl Link {
         }
     }
 
-    /// Where [`Link::send`] goes: the last peer (`udpin`), the target (`udpout`), the stream
-    /// peer (`tcpout`).
+    /// Where [`Link::send`] goes: the locked peer (`udpin`), the target (`udpout`), the
+    /// stream peer (`tcpout`).
     pub fn peer_addr(&self) -> Option<SocketAddr> {
         match &self.transport {
-            Transport::UdpIn { peer, .. } | Transport::Stream { peer, .. } => *peer,
+            Transport::UdpIn { .. } => self.admission.peer.addr,
+            Transport::Stream { peer, .. } => *peer,
             Transport::UdpOut { target, .. } => Some(*target),
         }
     }
@@ -708,10 +1089,22 @@ impl Link {
     /// The next accepted frame or drop. Cancel-safe: a cancelled call loses nothing.
     pub async fn recv(&mut self) -> Result<Received, LinkError> {
         loop {
-            if let Some(r) = self.queue.pop_front() {
-                return Ok(r);
+            match self.queue.front_mut() {
+                Some(Item::Repeat(reason, n)) => {
+                    let reason = *reason;
+                    *n = n.saturating_sub(1);
+                    if *n == 0 {
+                        self.queue.pop_front();
+                    }
+                    return Ok(Received::Dropped(reason));
+                }
+                Some(Item::One(_)) => {
+                    if let Some(Item::One(r)) = self.queue.pop_front() {
+                        return Ok(r);
+                    }
+                }
+                None => self.fill().await?,
             }
-            self.fill().await?;
         }
     }
 
@@ -724,32 +1117,44 @@ impl Link {
             in_garbage,
             rx_buf,
             sink,
+            admission,
             ..
         } = self;
         let first_new = queue.len();
         match transport {
-            Transport::UdpIn { socket, .. } | Transport::UdpOut { socket, .. } => {
+            Transport::UdpIn { socket } => {
                 let Some((n, from)) = recv_datagram(socket, rx_buf, label).await? else {
                     return Ok(());
                 };
-                deframe_into(
-                    &rx_buf[..n],
-                    true,
-                    in_garbage,
+                let now = Instant::now();
+                let bytes = &rx_buf[..n];
+                admit_datagram(
+                    bytes,
+                    from,
+                    None,
+                    now,
                     signing.as_ref(),
-                    Some(from),
+                    admission,
+                    label,
                     queue,
                 );
-                // udpin replies only to senders of valid frames (garbage cannot redirect it).
-                if let Transport::UdpIn { peer, .. } = transport {
-                    if queue
-                        .iter()
-                        .skip(first_new)
-                        .any(|r| matches!(r, Received::Frame(_)))
-                    {
-                        *peer = Some(from);
-                    }
-                }
+            }
+            Transport::UdpOut { socket, target } => {
+                let Some((n, from)) = recv_datagram(socket, rx_buf, label).await? else {
+                    return Ok(());
+                };
+                let now = Instant::now();
+                let (bytes, target) = (&rx_buf[..n], Some(*target));
+                admit_datagram(
+                    bytes,
+                    from,
+                    target,
+                    now,
+                    signing.as_ref(),
+                    admission,
+                    label,
+                    queue,
+                );
             }
             Transport::Stream {
                 io, peer, pending, ..
@@ -766,13 +1171,25 @@ impl Link {
                     }
                 };
                 pending.extend_from_slice(&rx_buf[..n]);
-                let used = deframe_into(pending, false, in_garbage, signing.as_ref(), *peer, queue);
+                let now = Instant::now();
+                let peer = *peer;
+                let (used, _) = deframe_each(
+                    pending,
+                    false,
+                    in_garbage,
+                    signing.as_ref(),
+                    peer,
+                    usize::MAX,
+                    |r| {
+                        queue.push_back(Item::One(admission.admit(r, peer, false, now, label)));
+                    },
+                );
                 pending.drain(..used);
             }
         }
         if let Some(sink) = sink {
-            for r in queue.iter().skip(first_new) {
-                if let Received::Frame(f) = r {
+            for item in queue.iter().skip(first_new) {
+                if let Item::One(Received::Frame(f)) = item {
                     sink.record(Direction::In, &f.raw);
                 }
             }
@@ -784,7 +1201,8 @@ impl Link {
     /// that sender's counter on this link), signed when a key is configured. Returns the bytes
     /// sent; `Ok(0)` from `udpin` before any peer was heard (no sequence number is used).
     pub async fn send(&mut self, header: MavHeader, msg: &Msg) -> Result<usize, LinkError> {
-        if let Transport::UdpIn { peer: None, .. } = self.transport {
+        let udpin_peer = self.admission.peer.addr;
+        if matches!(self.transport, Transport::UdpIn { .. }) && udpin_peer.is_none() {
             return Ok(0);
         }
         let sender = (header.system_id, header.component_id);
@@ -798,13 +1216,12 @@ impl Link {
             source,
         };
         match &mut self.transport {
-            Transport::UdpIn {
-                socket,
-                peer: Some(peer),
-            } => {
-                socket.send_to(&bytes, *peer).await.map_err(io_err)?;
-            }
-            Transport::UdpIn { peer: None, .. } => return Ok(0),
+            Transport::UdpIn { socket } => match udpin_peer {
+                Some(peer) => {
+                    socket.send_to(&bytes, peer).await.map_err(io_err)?;
+                }
+                None => return Ok(0),
+            },
             Transport::UdpOut { socket, target } => {
                 socket.send_to(&bytes, *target).await.map_err(io_err)?;
             }
@@ -827,6 +1244,18 @@ impl Link {
         }
         Ok(bytes.len())
     }
+}
+
+/// The local address a `udpout` link binds for `target`: loopback for a loopback target (only
+/// local processes can reach the socket), any interface otherwise; an OS-chosen port.
+fn udpout_bind_addr(target: &SocketAddr) -> SocketAddr {
+    let ip: IpAddr = match (target.ip().is_loopback(), target.is_ipv4()) {
+        (true, true) => Ipv4Addr::LOCALHOST.into(),
+        (true, false) => Ipv6Addr::LOCALHOST.into(),
+        (false, true) => Ipv4Addr::UNSPECIFIED.into(),
+        (false, false) => Ipv6Addr::UNSPECIFIED.into(),
+    };
+    SocketAddr::new(ip, 0)
 }
 
 /// A stream error that means the peer went away.
@@ -1016,13 +1445,15 @@ mod tests {
         for chunk in [1, 2, 7, 40, all.len()] {
             let mut pending = Vec::new();
             let mut garbage = false;
-            let mut out = VecDeque::new();
+            let mut out = Vec::new();
             for piece in all.chunks(chunk) {
                 pending.extend_from_slice(piece);
-                let used = deframe_into(&pending, false, &mut garbage, None, None, &mut out);
+                let (used, _) =
+                    deframe_each(&pending, false, &mut garbage, None, None, usize::MAX, |r| {
+                        out.push(r)
+                    });
                 pending.drain(..used);
             }
-            let out: Vec<Received> = out.into();
             assert_eq!(frames(&out).len(), 3, "chunk {chunk}");
             assert!(pending.is_empty());
         }
@@ -1106,5 +1537,411 @@ mod tests {
         assert_eq!(frame_len(&f), Some(f.len()));
         assert_eq!(frame_len(&f[..2]), None);
         assert_eq!(frame_len(b"x"), None);
+    }
+
+    // -- Link trust ------------------------------------------------------------------------
+
+    fn from_sys(system_id: u32, msg: &Msg) -> Vec<u8> {
+        to_frame(MavHeader { system_id, ..HDR }, msg, None)
+    }
+
+    fn gcs_heartbeat() -> Msg {
+        Msg::Std(apm::MavMessage::HEARTBEAT(apm::HEARTBEAT_DATA {
+            mavtype: apm::MavType::MAV_TYPE_GCS,
+            ..apm::HEARTBEAT_DATA::DEFAULT
+        }))
+    }
+
+    fn only(systems: &[u8], gcs_heartbeat_unused: bool) -> SourceFilter {
+        SourceFilter::Systems {
+            systems: systems.to_vec(),
+            gcs_heartbeat_unused,
+        }
+    }
+
+    fn trust(sources: SourceFilter) -> TrustOptions {
+        TrustOptions {
+            sources,
+            ..TrustOptions::default()
+        }
+    }
+
+    /// The items of one datagram, with repeated drops expanded.
+    fn datagram(
+        adm: &mut Admission,
+        bytes: &[u8],
+        from: SocketAddr,
+        target: Option<SocketAddr>,
+        now: Instant,
+    ) -> Vec<Received> {
+        let mut q = VecDeque::new();
+        admit_datagram(bytes, from, target, now, None, adm, "test", &mut q);
+        q.into_iter()
+            .flat_map(|item| match item {
+                Item::One(r) => vec![r],
+                Item::Repeat(reason, n) => vec![Received::Dropped(reason); n as usize],
+            })
+            .collect()
+    }
+
+    fn reasons(r: &[Received]) -> Vec<Option<DropReason>> {
+        r.iter()
+            .map(|r| match r {
+                Received::Frame(_) => None,
+                Received::Dropped(d) => Some(*d),
+            })
+            .collect()
+    }
+
+    fn addr(s: &str) -> SocketAddr {
+        s.parse().unwrap()
+    }
+
+    #[test]
+    fn source_filter_accepts_listed_systems_only() {
+        let ap = only(&[1], true);
+        let hdr = |system_id| MavHeader { system_id, ..HDR };
+        for comp_hdr in [
+            HDR,
+            MavHeader {
+                component_id: 154,
+                ..HDR
+            },
+        ] {
+            assert_eq!(ap.check(&comp_hdr, &heartbeat()), Ok(()), "any component");
+        }
+        assert_eq!(
+            ap.check(&hdr(9), &heartbeat()),
+            Err(DropReason::UnknownSource)
+        );
+        assert_eq!(ap.check(&hdr(9), &rssi()), Err(DropReason::UnknownSource));
+        assert_eq!(ap.check(&hdr(300), &rssi()), Err(DropReason::UnknownSource));
+        // A ground station's heartbeat routed by the autopilot: Unused, not a stranger.
+        assert_eq!(
+            ap.check(&hdr(255), &gcs_heartbeat()),
+            Err(DropReason::Unused)
+        );
+        let sensors = only(&[2], false);
+        assert_eq!(
+            sensors.check(&hdr(255), &gcs_heartbeat()),
+            Err(DropReason::UnknownSource)
+        );
+        assert_eq!(sensors.check(&hdr(2), &rssi()), Ok(()));
+        assert_eq!(SourceFilter::Any.check(&hdr(77), &rssi()), Ok(()));
+    }
+
+    #[test]
+    fn udpin_locks_its_first_accepted_peer_until_it_falls_silent() {
+        let mut adm = Admission::new(trust(only(&[1], true)));
+        let (a, b) = (addr("127.0.0.1:5000"), addr("127.0.0.1:6000"));
+        let t0 = Instant::now();
+        let ms = |n: u64| t0 + Duration::from_millis(n);
+        let hb1 = from_sys(1, &heartbeat());
+        let hb9 = from_sys(9, &heartbeat());
+        // Dropped frames never lock: a stranger system, garbage, a GCS heartbeat.
+        assert_eq!(
+            reasons(&datagram(&mut adm, &hb9, b, None, ms(0))),
+            [Some(DropReason::UnknownSource)]
+        );
+        assert_eq!(
+            reasons(&datagram(&mut adm, b"junk", b, None, ms(0))),
+            [Some(DropReason::Malformed)]
+        );
+        let gcs = from_sys(255, &gcs_heartbeat());
+        assert_eq!(
+            reasons(&datagram(&mut adm, &gcs, b, None, ms(0))),
+            [Some(DropReason::Unused)]
+        );
+        assert_eq!(adm.peer.addr, None);
+        // The first accepted frame locks its sender.
+        assert_eq!(reasons(&datagram(&mut adm, &hb1, a, None, ms(10))), [None]);
+        assert_eq!(adm.peer.addr, Some(a));
+        // Others are unknown peers, whatever system they claim; the lock does not move.
+        for f in [&hb1, &hb9, &gcs] {
+            assert_eq!(
+                reasons(&datagram(&mut adm, f, b, None, ms(20))),
+                [Some(DropReason::UnknownPeer)]
+            );
+        }
+        // A frame the filter drops does not refresh the lock; an accepted one does.
+        assert_eq!(
+            reasons(&datagram(&mut adm, &hb9, a, None, ms(1500))),
+            [Some(DropReason::UnknownSource)]
+        );
+        assert_eq!(
+            reasons(&datagram(&mut adm, &hb1, b, None, ms(2009))),
+            [Some(DropReason::UnknownPeer)],
+            "within the timeout of the last accepted frame"
+        );
+        assert_eq!(
+            reasons(&datagram(&mut adm, &hb1, a, None, ms(2000))),
+            [None]
+        );
+        assert_eq!(
+            reasons(&datagram(&mut adm, &hb1, b, None, ms(3999))),
+            [Some(DropReason::UnknownPeer)]
+        );
+        // Silent for the timeout: the next accepted peer is locked.
+        assert_eq!(
+            reasons(&datagram(&mut adm, &hb1, b, None, ms(4000))),
+            [None]
+        );
+        assert_eq!(adm.peer.addr, Some(b));
+        assert_eq!(
+            reasons(&datagram(&mut adm, &hb1, a, None, ms(4001))),
+            [Some(DropReason::UnknownPeer)]
+        );
+    }
+
+    #[test]
+    fn udpout_hears_only_its_target() {
+        let mut adm = Admission::new(TrustOptions::default());
+        let target = addr("127.0.0.1:14550");
+        let three = [rssi(), heartbeat(), rssi()]
+            .iter()
+            .flat_map(|m| to_frame(HDR, m, None))
+            .collect::<Vec<u8>>();
+        let now = Instant::now();
+        // One drop per datagram from anyone else, unparsed (garbage or frames alike).
+        for stranger in ["127.0.0.1:14551", "10.0.0.1:14550"] {
+            for bytes in [&three[..], b"junk", &[]] {
+                assert_eq!(
+                    reasons(&datagram(
+                        &mut adm,
+                        bytes,
+                        addr(stranger),
+                        Some(target),
+                        now
+                    )),
+                    [Some(DropReason::UnknownPeer)]
+                );
+            }
+        }
+        assert_eq!(
+            reasons(&datagram(&mut adm, &three, target, Some(target), now)),
+            [None, None, None]
+        );
+        assert_eq!(adm.peer.addr, None, "udpout does not lock");
+    }
+
+    #[test]
+    fn empty_datagrams_are_malformed() {
+        let mut adm = Admission::new(TrustOptions::default());
+        let a = addr("127.0.0.1:5000");
+        let now = Instant::now();
+        assert_eq!(
+            reasons(&datagram(&mut adm, &[], a, None, now)),
+            [Some(DropReason::Malformed)]
+        );
+        assert_eq!(
+            reasons(&datagram(&mut adm, &[], a, Some(a), now)),
+            [Some(DropReason::Malformed)]
+        );
+    }
+
+    #[test]
+    fn frames_beyond_the_datagram_cap_are_counted_rate_limited() {
+        // An all-zero RSSI truncates to a 1-byte payload: the smallest frame, 13 bytes.
+        let zero = radiovis::RADIOVIS_RSSI_DATA {
+            time_usec: 0,
+            rssi_dbm: 0.0,
+            noise_dbm: 0.0,
+            beacon_id: 0,
+            receiver_id: 0,
+        };
+        let tiny = from_sys(1, &Msg::Rv(radiovis::MavMessage::RADIOVIS_RSSI(zero)));
+        assert_eq!(tiny.len(), 13);
+        let n = 5000;
+        let bytes = tiny.repeat(n);
+        assert!(bytes.len() <= 65_507, "fits one UDP datagram");
+        let mut adm = Admission::new(trust(only(&[1], true)));
+        let got = datagram(
+            &mut adm,
+            &bytes,
+            addr("127.0.0.1:5000"),
+            None,
+            Instant::now(),
+        );
+        assert_eq!(got.len(), n);
+        let passed = got
+            .iter()
+            .filter(|r| matches!(r, Received::Frame(_)))
+            .count();
+        assert_eq!(passed, FRAMES_PER_DATAGRAM);
+        assert!(got[FRAMES_PER_DATAGRAM..]
+            .iter()
+            .all(|r| *r == Received::Dropped(DropReason::RateLimited)));
+        // The count of the unparsed rest uses header lengths: garbage in between is skipped.
+        let mut mixed = tiny.repeat(3);
+        mixed.extend(b"xx\xfd");
+        mixed.extend(tiny.repeat(2));
+        assert_eq!(count_frames(&mixed), 5);
+        assert_eq!(count_frames(&tiny[..5]), 0);
+    }
+
+    #[test]
+    fn token_bucket_limits_accepted_frames() {
+        let limits = RateLimits {
+            frames_per_datagram: 1000,
+            frames_per_s: 10,
+            burst: 5,
+        };
+        let mut bucket = TokenBucket::new(&limits);
+        let t0 = Instant::now();
+        assert_eq!(
+            (0..6).map(|_| bucket.take(t0)).collect::<Vec<_>>(),
+            [true, true, true, true, true, false]
+        );
+        assert!(
+            bucket.take(t0 + Duration::from_millis(100)),
+            "10/s: one token in 100 ms"
+        );
+        assert!(!bucket.take(t0 + Duration::from_millis(100)));
+        // A long pause refills up to the burst only.
+        let later = t0 + Duration::from_secs(60);
+        assert_eq!((0..6).filter(|_| bucket.take(later)).count(), 5);
+
+        // Through the link: over the rate is RateLimited, and the locked peer stays locked.
+        let mut adm = Admission::new(TrustOptions {
+            limits,
+            ..TrustOptions::default()
+        });
+        let (a, b) = (addr("127.0.0.1:5000"), addr("127.0.0.1:6000"));
+        let eight = to_frame(HDR, &rssi(), None).repeat(8);
+        let got = reasons(&datagram(&mut adm, &eight, a, None, t0));
+        assert_eq!(got[..5], [None; 5]);
+        assert_eq!(got[5..], [Some(DropReason::RateLimited); 3]);
+        // Rate-limited frames from the peer still count as signs of life.
+        let rssi1 = to_frame(HDR, &rssi(), None);
+        let t = t0 + PEER_TIMEOUT - Duration::from_millis(1);
+        assert_eq!(
+            reasons(&datagram(&mut adm, &rssi1.repeat(30), a, None, t))
+                .iter()
+                .filter(|r| r.is_none())
+                .count(),
+            5
+        );
+        assert_eq!(
+            reasons(&datagram(
+                &mut adm,
+                &rssi1,
+                b,
+                None,
+                t + Duration::from_millis(2)
+            )),
+            [Some(DropReason::UnknownPeer)]
+        );
+    }
+
+    /// A MAVLink 2 frame with any payload and a valid CRC.
+    fn raw_v2(msgid: u32, payload: &[u8]) -> Vec<u8> {
+        let id = msgid.to_le_bytes();
+        let mut f = vec![
+            0xFD,
+            payload.len() as u8,
+            0,
+            0,
+            0,
+            1,
+            1,
+            id[0],
+            id[1],
+            id[2],
+        ];
+        f.extend_from_slice(payload);
+        let extra = Msg::checked_extra_crc(msgid).unwrap();
+        let crc = mavlink::calculate_crc(&f[1..], extra);
+        f.extend_from_slice(&crc.to_le_bytes());
+        f
+    }
+
+    #[test]
+    fn payload_longer_than_the_message_is_malformed() {
+        // Full payload lengths, extension fields included.
+        assert_eq!(max_payload_len(0), 9); // HEARTBEAT
+        assert_eq!(max_payload_len(30), 28); // ATTITUDE
+        assert_eq!(max_payload_len(77), 10); // COMMAND_ACK (3 + 7 extension bytes)
+        assert_eq!(max_payload_len(285), 49); // GIMBAL_DEVICE_ATTITUDE_STATUS
+        assert_eq!(max_payload_len(61500), 21); // RADIOVIS_RSSI
+        let mut hb = vec![0u8; 9];
+        hb[4] = 2; // MAV_TYPE_QUADROTOR
+        hb[8] = 3;
+        assert!(matches!(
+            deframe(&raw_v2(0, &hb), None)[..],
+            [Received::Frame(_)]
+        ));
+        // Truncated trailing zeros (MAVLink 2) are fine.
+        assert!(matches!(
+            deframe(&raw_v2(0, &hb[..5]), None)[..],
+            [Received::Frame(_)]
+        ));
+        // One byte too many: not MAVLink, even though rust-mavlink would parse it.
+        let mut long = hb.clone();
+        long.push(0x55);
+        assert_eq!(
+            deframe(&raw_v2(0, &long), None),
+            [Received::Dropped(DropReason::Malformed)]
+        );
+        assert!(Msg::parse(MavlinkVersion::V2, 0, &long).is_ok());
+    }
+
+    #[test]
+    fn udpout_binds_loopback_for_a_loopback_target() {
+        assert_eq!(
+            udpout_bind_addr(&addr("127.0.0.1:14550")),
+            addr("127.0.0.1:0")
+        );
+        assert_eq!(udpout_bind_addr(&addr("[::1]:14550")), addr("[::1]:0"));
+        assert_eq!(
+            udpout_bind_addr(&addr("192.168.1.5:14550")),
+            addr("0.0.0.0:0")
+        );
+        assert_eq!(
+            udpout_bind_addr(&addr("[2001:db8::1]:14550")),
+            addr("[::]:0")
+        );
+    }
+
+    #[derive(Default)]
+    struct Capture(std::sync::Mutex<Vec<(Direction, Vec<u8>)>>);
+
+    impl RawSink for Capture {
+        fn record(&self, direction: Direction, frame: &[u8]) {
+            self.0.lock().unwrap().push((direction, frame.to_vec()));
+        }
+    }
+
+    #[tokio::test]
+    async fn sink_records_only_accepted_frames() {
+        use tokio::io::AsyncWriteExt;
+        let (ours, mut theirs) = tokio::io::duplex(4096);
+        let mut link = Link::from_stream("duplex", ours, &LinkOptions::default());
+        link.set_trust(trust(only(&[1], false)));
+        let capture = Arc::new(Capture::default());
+        link.set_raw_sink(capture.clone());
+        let good = from_sys(1, &rssi());
+        let bytes = [from_sys(9, &rssi()), b"junk".to_vec(), good.clone()].concat();
+        theirs.write_all(&bytes).await.unwrap();
+        let mut got = Vec::new();
+        for _ in 0..3 {
+            let r = tokio::time::timeout(Duration::from_secs(2), link.recv())
+                .await
+                .unwrap()
+                .unwrap();
+            got.push(r);
+        }
+        assert_eq!(
+            reasons(&got),
+            [
+                Some(DropReason::UnknownSource),
+                Some(DropReason::Malformed),
+                None
+            ]
+        );
+        link.send(HDR, &heartbeat()).await.unwrap();
+        let cap = capture.0.lock().unwrap();
+        assert_eq!(cap.len(), 2, "the accepted frame in and the frame out");
+        assert_eq!(cap[0], (Direction::In, good));
+        assert_eq!(cap[1].0, Direction::Out);
     }
 }

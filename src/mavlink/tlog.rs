@@ -6,6 +6,10 @@
 //! task (through [`RawSink`]) and any other task can append; a record is a
 //! memory copy except when the 64 KiB buffer fills and is written on the caller's thread.
 //! Call [`Tlog::flush`] on shutdown; the last handle dropped also flushes.
+//!
+//! [`Tlog::create_capped`] bounds the file: when a record would take it past the cap, the
+//! file is renamed to `<path>.1` (replacing an older one) and a fresh file is started, so at
+//! most about twice the cap is on disk. [`Tlog::rotations`] counts the renames.
 
 use std::fs::File;
 use std::io::{self, BufWriter, Write};
@@ -25,10 +29,19 @@ pub struct Tlog {
 }
 
 struct Inner {
-    out: Mutex<Box<dyn Write + Send>>,
+    out: Mutex<Output>,
     path: Option<PathBuf>,
+    /// Rotate before the file would exceed this many bytes (only with a path).
+    max_bytes: Option<u64>,
     frames: AtomicU64,
     write_errors: AtomicU64,
+    rotations: AtomicU64,
+}
+
+/// The writer and the bytes written to the current file.
+struct Output {
+    writer: Box<dyn Write + Send>,
+    written: u64,
 }
 
 impl std::fmt::Debug for Tlog {
@@ -43,29 +56,45 @@ impl std::fmt::Debug for Tlog {
 impl Tlog {
     /// Create (or truncate) the log at `path`, creating missing parent directories.
     pub fn create(path: impl AsRef<Path>) -> io::Result<Self> {
+        Self::create_capped(path, None)
+    }
+
+    /// [`Tlog::create`] with a size cap: before a record would take the file past `max_bytes`,
+    /// the file is renamed to `<path>.1` (replacing an older `.1`) and a fresh one is started.
+    /// A single record larger than the cap still goes into a fresh file. `None`: no cap.
+    pub fn create_capped(path: impl AsRef<Path>, max_bytes: Option<u64>) -> io::Result<Self> {
         let path = path.as_ref();
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir)?;
         }
-        let file = File::create(path)?;
         Ok(Self::with_writer(
-            BufWriter::with_capacity(BUFFER_BYTES, file),
+            open_file(path)?,
             Some(path.to_path_buf()),
+            max_bytes,
         ))
     }
 
-    /// A log written to any writer (tests, pipes); `write` is called under a mutex.
+    /// A log written to any writer (tests, pipes); `write` is called under a mutex. No cap.
     pub fn from_writer(w: impl Write + Send + 'static) -> Self {
-        Self::with_writer(w, None)
+        Self::with_writer(w, None, None)
     }
 
-    fn with_writer(w: impl Write + Send + 'static, path: Option<PathBuf>) -> Self {
+    fn with_writer(
+        w: impl Write + Send + 'static,
+        path: Option<PathBuf>,
+        max_bytes: Option<u64>,
+    ) -> Self {
         Self {
             inner: Arc::new(Inner {
-                out: Mutex::new(Box::new(w)),
+                out: Mutex::new(Output {
+                    writer: Box::new(w),
+                    written: 0,
+                }),
+                max_bytes: max_bytes.filter(|_| path.is_some()),
                 path,
                 frames: AtomicU64::new(0),
                 write_errors: AtomicU64::new(0),
+                rotations: AtomicU64::new(0),
             }),
         }
     }
@@ -78,10 +107,32 @@ impl Tlog {
     /// Record one frame with timestamp `time_us` (microseconds since the UNIX epoch).
     pub fn record_at(&self, time_us: u64, frame: &[u8]) -> io::Result<()> {
         let mut out = self.inner.out.lock().unwrap_or_else(|e| e.into_inner());
-        out.write_all(&time_us.to_be_bytes())?;
-        out.write_all(frame)?;
+        let size = 8 + frame.len() as u64;
+        if let (Some(cap), Some(path)) = (self.inner.max_bytes, &self.inner.path) {
+            if out.written > 0 && out.written.saturating_add(size) > cap {
+                self.rotate(&mut out, path)?;
+            }
+        }
+        out.writer.write_all(&time_us.to_be_bytes())?;
+        out.writer.write_all(frame)?;
+        out.written += size;
         self.inner.frames.fetch_add(1, Ordering::Relaxed);
         Ok(())
+    }
+
+    /// Close the current file, rename it to `<path>.1` and continue in a fresh file. If the
+    /// rename fails the file is truncated anyway (the cap holds) and the error is returned.
+    fn rotate(&self, out: &mut Output, path: &Path) -> io::Result<()> {
+        let flushed = out.writer.flush();
+        // Close the file before renaming it (required on Windows).
+        out.writer = Box::new(io::sink());
+        let old = rotated_path(path);
+        let renamed = std::fs::rename(path, &old);
+        out.writer = Box::new(open_file(path)?);
+        out.written = 0;
+        let n = self.inner.rotations.fetch_add(1, Ordering::Relaxed) + 1;
+        tracing::info!(path = %path.display(), old = %old.display(), rotations = n, "tlog rotated");
+        flushed.and(renamed)
     }
 
     /// Write everything buffered to the file.
@@ -90,7 +141,13 @@ impl Tlog {
             .out
             .lock()
             .unwrap_or_else(|e| e.into_inner())
+            .writer
             .flush()
+    }
+
+    /// Times the file was renamed to `<path>.1` because of the size cap.
+    pub fn rotations(&self) -> u64 {
+        self.inner.rotations.load(Ordering::Relaxed)
     }
 
     /// Frames recorded so far.
@@ -117,6 +174,18 @@ impl RawSink for Tlog {
             }
         }
     }
+}
+
+/// Create (or truncate) `path`, buffered.
+fn open_file(path: &Path) -> io::Result<BufWriter<File>> {
+    Ok(BufWriter::with_capacity(BUFFER_BYTES, File::create(path)?))
+}
+
+/// `<path>.1`: where a full log goes on rotation.
+pub fn rotated_path(path: &Path) -> PathBuf {
+    let mut name = path.as_os_str().to_owned();
+    name.push(".1");
+    PathBuf::from(name)
 }
 
 /// Microseconds since the UNIX epoch (0 if the clock is before it).
@@ -219,5 +288,60 @@ mod tests {
             read_tlog(&bytes[..3]).unwrap_err().reason,
             "truncated timestamp"
         );
+    }
+
+    /// A unique empty directory under the temp directory.
+    fn temp_dir(stem: &str) -> PathBuf {
+        let nanos = SystemTime::now()
+            .duration_since(UNIX_EPOCH)
+            .map(|d| d.as_nanos())
+            .unwrap_or(0);
+        let dir = std::env::temp_dir().join(format!(
+            "radiovis-tlog-{stem}-{}-{nanos}",
+            std::process::id()
+        ));
+        std::fs::create_dir_all(&dir).unwrap();
+        dir
+    }
+
+    #[test]
+    fn size_cap_rotates_to_dot_one() {
+        let dir = temp_dir("cap");
+        let path = dir.join("flight.tlog");
+        // A 17-byte MAVLink 1 frame: 25 bytes a record; a 60-byte cap holds two.
+        let frame = [&[0xFE, 9][..], &[0; 4 + 9 + 2]].concat();
+        let log = Tlog::create_capped(&path, Some(60)).unwrap();
+        for t in 0..5u64 {
+            log.record_at(t, &frame).unwrap();
+        }
+        log.flush().unwrap();
+        assert_eq!(log.frames(), 5);
+        // Records 0,1 -> rotated away (replaced), 2,3 -> .1, 4 -> the current file.
+        assert_eq!(log.rotations(), 2);
+        let times = |p: &Path| -> Vec<u64> {
+            read_tlog(&std::fs::read(p).unwrap())
+                .unwrap()
+                .iter()
+                .map(|r| r.time_us)
+                .collect()
+        };
+        assert_eq!(times(&path), [4]);
+        assert_eq!(times(&rotated_path(&path)), [2, 3]);
+        assert!(std::fs::metadata(&path).unwrap().len() <= 60);
+        // A record larger than the cap still goes into a (fresh) file.
+        let tiny = Tlog::create_capped(dir.join("tiny.tlog"), Some(10)).unwrap();
+        tiny.record_at(1, &frame).unwrap();
+        tiny.record_at(2, &frame).unwrap();
+        tiny.flush().unwrap();
+        assert_eq!(tiny.rotations(), 1);
+        assert_eq!(times(&dir.join("tiny.tlog")), [2]);
+        // No cap: no rotation.
+        let free = Tlog::create(dir.join("free.tlog")).unwrap();
+        for t in 0..100 {
+            free.record_at(t, &frame).unwrap();
+        }
+        assert_eq!(free.rotations(), 0);
+        assert_eq!(rotated_path(Path::new("a/b.tlog")), Path::new("a/b.tlog.1"));
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

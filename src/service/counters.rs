@@ -17,6 +17,7 @@ struct Inner {
     frames_in: AtomicU64,
     frames_out: AtomicU64,
     send_failures: AtomicU64,
+    ignored_nonfinite: AtomicU64,
 }
 
 /// A copy of the counters at one moment.
@@ -30,6 +31,9 @@ pub struct CounterSnapshot {
     pub frames_out: u64,
     /// Frames that could not be sent (queue full or socket error).
     pub send_failures: u64,
+    /// Accepted messages with a NaN or infinity in a field the service ignores (not dropped:
+    /// autopilots send NaN for unknown values, e.g. gimbal angular velocities).
+    pub ignored_nonfinite: u64,
 }
 
 impl CounterSnapshot {
@@ -83,6 +87,11 @@ impl Counters {
         self.inner.send_failures.fetch_add(1, Ordering::Relaxed);
     }
 
+    /// Count an accepted message with a non-finite value in a field the service ignores.
+    pub fn ignored_nonfinite(&self) {
+        self.inner.ignored_nonfinite.fetch_add(1, Ordering::Relaxed);
+    }
+
     /// The current values.
     pub fn snapshot(&self) -> CounterSnapshot {
         let mut dropped = [0; DropReason::ALL.len()];
@@ -94,6 +103,30 @@ impl Counters {
             frames_in: self.inner.frames_in.load(Ordering::Relaxed),
             frames_out: self.inner.frames_out.load(Ordering::Relaxed),
             send_failures: self.inner.send_failures.load(Ordering::Relaxed),
+            ignored_nonfinite: self.inner.ignored_nonfinite.load(Ordering::Relaxed),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn counts_and_snapshots() {
+        let c = Counters::default();
+        let shared = c.clone();
+        c.drop(DropReason::CoreBusy);
+        shared.drop(DropReason::CoreBusy);
+        c.drop(DropReason::Unused);
+        c.ignored_nonfinite();
+        c.frame_in();
+        let s = c.snapshot();
+        assert_eq!(s.dropped(DropReason::CoreBusy), 2);
+        assert_eq!(s.rejected(), 2, "Unused is not a rejection");
+        assert_eq!(s.ignored_nonfinite, 1);
+        assert_eq!(s.frames_in, 1);
+        assert_eq!(s.drops_line(), "unused=1 core_busy=2");
+        assert_eq!(CounterSnapshot::default().drops_line(), "none");
     }
 }

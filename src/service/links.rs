@@ -1,22 +1,39 @@
 //! Link tasks: one per configured endpoint. Each owns its [`Link`], decodes accepted frames to
 //! events for the core, counts what it drops, and sends what the core queues for it.
+//!
+//! Link trust ([`trust_options`], `docs/mavlink.md` "Link trust"): the autopilot link accepts
+//! the autopilot's system (and the sensors' when they share the link), the sensors link the
+//! sensors' system, the GCS link any system; a `udpin` link answers only its locked peer; rates
+//! per datagram and per link are capped. What the link drops never reaches the core or the
+//! tlog. On shutdown every task ends: those still opening their endpoint at once, the others
+//! after sending what is queued (bounded; then aborted).
 
 use std::collections::HashSet;
 use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::Context;
-use tokio::sync::mpsc;
+use tokio::sync::{mpsc, watch};
 use tokio::task::JoinHandle;
+use tokio::time::Instant;
 use tracing::{debug, info, warn};
 
 use super::counters::Counters;
 use super::{Inbound, RunOptions};
 use crate::config::Config;
-use crate::mavlink::encode::encode;
-use crate::mavlink::link::{load_key, Endpoint, Link, LinkOptions, Received, SigningOptions};
-use crate::mavlink::types::{Command, DropReason, Source};
+use crate::mavlink::decode::has_nonfinite_ignored;
+use crate::mavlink::link::{
+    load_key, Endpoint, Link, LinkError, LinkOptions, RateLimits, Received, SigningOptions,
+    SourceFilter, TrustOptions,
+};
+use crate::mavlink::types::{DropReason, Source};
 use crate::mavlink::{decode, MavHeader, Msg, Tlog};
+
+/// How long [`Links::finish`] lets the tasks send what is queued before aborting them.
+const FINISH_TIMEOUT: Duration = Duration::from_secs(2);
+
+/// At most one "core busy" summary warning per link in this period.
+const CORE_BUSY_WARN_PERIOD: Duration = Duration::from_secs(1);
 
 /// Which link an event came in on, or a frame goes out on.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -61,40 +78,6 @@ impl Outbound {
             self.counters.send_failure();
         }
     }
-
-    /// Queue `cmd` on every link (HEARTBEAT).
-    pub(crate) fn send_all(&self, own: Source, cmd: &Command) {
-        for role in [LinkRole::Autopilot, LinkRole::Sensors, LinkRole::Gcs] {
-            if self.queue(role).is_some() {
-                self.send(role, own, encode(cmd, broadcast()));
-            }
-        }
-    }
-
-    /// Queue a status message (RADIOVIS_ESTIMATE) for the sensors and GCS links. The autopilot
-    /// link is skipped when it is separate: ArduPilot drops ids it does not know.
-    pub(crate) fn send_status(&self, own: Source, cmd: &Command) {
-        let msg = encode(cmd, broadcast());
-        match &self.sensors {
-            Some(_) => self.send(LinkRole::Sensors, own, msg.clone()),
-            None => self.send(LinkRole::Autopilot, own, msg.clone()),
-        }
-        self.send(LinkRole::Gcs, own, msg);
-    }
-
-    /// Queue `cmd` for the GCS link only.
-    pub(crate) fn send_gcs(&self, own: Source, cmd: &Command) {
-        if self.gcs.is_some() {
-            self.send(LinkRole::Gcs, own, encode(cmd, broadcast()));
-        }
-    }
-}
-
-fn broadcast() -> Source {
-    Source {
-        system: 0,
-        component: 0,
-    }
 }
 
 /// The running link tasks.
@@ -103,32 +86,81 @@ pub(crate) struct Links {
     pub outbound: Outbound,
     tasks: Vec<JoinHandle<()>>,
     tlog: Option<Tlog>,
+    /// Set to `true` (or dropped) on shutdown: ends the tasks still opening their endpoint.
+    stop: watch::Sender<bool>,
 }
 
 impl Links {
-    /// Close the queues, let each task send what is queued, and flush the tlog.
+    /// Close the queues and signal the stop; let each open link send what is queued (within
+    /// [`FINISH_TIMEOUT`] for all), abort what is left, and flush the tlog. When this returns,
+    /// no link task is running.
     pub(crate) async fn finish(self) {
         let Links {
             outbound,
             tasks,
             tlog,
+            stop,
         } = self;
         drop(outbound);
-        for t in tasks {
-            if tokio::time::timeout(Duration::from_secs(2), t)
-                .await
-                .is_err()
-            {
-                warn!("a link task did not finish within 2 s");
+        stop.send_replace(true);
+        let deadline = Instant::now() + FINISH_TIMEOUT;
+        for mut t in tasks {
+            if tokio::time::timeout_at(deadline, &mut t).await.is_err() {
+                warn!(
+                    timeout_s = FINISH_TIMEOUT.as_secs_f64(),
+                    "a link task did not finish in time: aborted"
+                );
+                t.abort();
+                // Resolves once the task is gone (cancelled at its next await point).
+                let _ = t.await;
             }
         }
         if let Some(t) = tlog {
             match t.flush() {
-                Ok(()) => info!(frames = t.frames(), "tlog flushed"),
+                Ok(()) => info!(
+                    frames = t.frames(),
+                    rotations = t.rotations(),
+                    "tlog flushed"
+                ),
                 Err(e) => warn!(error = %e, "tlog flush failed"),
             }
         }
     }
+}
+
+/// The trust options of the link of `role`: its accepted source systems (autopilot link: the
+/// autopilot's system, plus the sensors' when they have no link of their own, and ground
+/// stations' HEARTBEATs counted `Unused`; sensors link: the sensors' system; GCS link: any),
+/// the peer timeout (`autopilot.link_timeout_s`) and the default rate limits.
+pub(crate) fn trust_options(cfg: &Config, role: LinkRole) -> TrustOptions {
+    let sources = match role {
+        LinkRole::Autopilot => {
+            let mut systems = vec![cfg.autopilot.system_id];
+            if cfg.links.sensors.is_none() && cfg.sensors.system_id != cfg.autopilot.system_id {
+                systems.push(cfg.sensors.system_id);
+            }
+            SourceFilter::Systems {
+                systems,
+                gcs_heartbeat_unused: true,
+            }
+        }
+        LinkRole::Sensors => SourceFilter::Systems {
+            systems: vec![cfg.sensors.system_id],
+            gcs_heartbeat_unused: false,
+        },
+        LinkRole::Gcs => SourceFilter::Any,
+    };
+    TrustOptions {
+        sources,
+        peer_timeout: Duration::try_from_secs_f64(cfg.autopilot.link_timeout_s)
+            .unwrap_or(crate::mavlink::link::PEER_TIMEOUT),
+        limits: RateLimits::default(),
+    }
+}
+
+/// Completes when the stop is signalled or its sender is gone.
+async fn stopped(stop: &mut watch::Receiver<bool>) {
+    let _ = stop.wait_for(|s| *s).await;
 }
 
 /// Open every configured link and start its task.
@@ -148,9 +180,13 @@ pub(crate) async fn start(
     };
     let options = LinkOptions { signing };
     let tlog = match &opts.tlog {
-        Some(p) => Some(Tlog::create(p).with_context(|| format!("cannot create {}", p.display()))?),
+        Some(p) => Some(
+            Tlog::create_capped(p, opts.tlog_max_bytes)
+                .with_context(|| format!("cannot create {}", p.display()))?,
+        ),
         None => None,
     };
+    let (stop, stop_rx) = watch::channel(false);
     let mut tasks = Vec::new();
     let mut open = |role: LinkRole, spec: &str| -> anyhow::Result<Queue> {
         let endpoint: Endpoint = spec
@@ -162,14 +198,21 @@ pub(crate) async fn start(
         let inbound = inbound.clone();
         let tlog = tlog.clone();
         let spec = spec.to_string();
+        let trust = trust_options(cfg, role);
+        let mut stop = stop_rx.clone();
         // Opening is synchronous for UDP; TCP connects inside the task with retries.
         tasks.push(tokio::spawn(async move {
             let mut rx = rx;
             // A stream link (TCP, serial) whose peer closes is reopened.
             loop {
-                let Some(mut link) = open_with_retry(&endpoint, &options, &spec).await else {
+                let opened = tokio::select! {
+                    link = open_with_retry(&endpoint, &options, &spec) => link,
+                    () = stopped(&mut stop) => None,
+                };
+                let Some(mut link) = opened else {
                     return;
                 };
+                link.set_trust(trust.clone());
                 if let Some(t) = &tlog {
                     link.set_raw_sink(Arc::new(t.clone()));
                 }
@@ -203,6 +246,7 @@ pub(crate) async fn start(
         },
         tasks,
         tlog,
+        stop,
     })
 }
 
@@ -214,7 +258,7 @@ async fn open_with_retry(endpoint: &Endpoint, options: &LinkOptions, spec: &str)
                 info!(link = spec, local = ?link.local_addr(), "link open");
                 return Some(link);
             }
-            Ok(Err(e @ crate::mavlink::link::LinkError::Unsupported(_))) => {
+            Ok(Err(e @ LinkError::Unsupported(_))) => {
                 warn!(error = %e, "link unavailable");
                 return None;
             }
@@ -233,12 +277,112 @@ enum LinkEnd {
     Closed,
 }
 
+/// Rate-limits a repeated warning: the first occurrence is reported at once, later ones at
+/// most once per `period`, with the count since the last report.
+#[derive(Debug)]
+struct WarnLimiter {
+    period: Duration,
+    last: Option<Instant>,
+    pending: u64,
+}
+
+impl WarnLimiter {
+    fn new(period: Duration) -> Self {
+        Self {
+            period,
+            last: None,
+            pending: 0,
+        }
+    }
+
+    /// One more occurrence at `now`: `Some(n)` when a warning is due, `n` occurrences since
+    /// the last one (this one included); `None` while within the period.
+    fn hit(&mut self, now: Instant) -> Option<u64> {
+        self.pending += 1;
+        match self.last {
+            Some(t) if now.saturating_duration_since(t) < self.period => None,
+            _ => {
+                self.last = Some(now);
+                Some(std::mem::take(&mut self.pending))
+            }
+        }
+    }
+
+    /// Occurrences not yet reported (for a last summary).
+    fn take_pending(&mut self) -> u64 {
+        std::mem::take(&mut self.pending)
+    }
+}
+
+/// Hand `event` to the core without waiting; a full queue drops it as `CoreBusy` (warned at
+/// most once a second per link, with the count).
+fn forward(
+    inbound: &mpsc::Sender<Inbound>,
+    inb: Inbound,
+    counters: &Counters,
+    busy: &mut WarnLimiter,
+    label: &str,
+) {
+    if inbound.try_send(inb).is_ok() {
+        return;
+    }
+    counters.drop(DropReason::CoreBusy);
+    match busy.hit(Instant::now()) {
+        Some(1) => warn!(
+            link = label,
+            "core busy: event dropped (later ones summarised at most once a second; all \
+             counted as core_busy)"
+        ),
+        Some(n) => warn!(link = label, dropped = n, "core busy: events dropped"),
+        None => {}
+    }
+}
+
+/// What a drop reason at the link means, for the first log line of each kind.
+fn link_drop_text(reason: DropReason) -> &'static str {
+    match reason {
+        DropReason::UnknownSource => "dropped a frame from a system this link does not accept",
+        DropReason::UnknownPeer => {
+            "dropped input from an address other than the link's peer (udpin: the locked \
+             peer; udpout: the target)"
+        }
+        DropReason::RateLimited => {
+            "dropped frames over the link's rate limits (frames per datagram or per second)"
+        }
+        _ => {
+            "dropped bytes that are no valid MAVLink frame (bad CRC, an id outside the \
+             dialect, truncated, too long, empty, or unsigned where signing is required)"
+        }
+    }
+}
+
 async fn run_link(
     role: LinkRole,
     mut link: Link,
     outgoing: &mut mpsc::Receiver<(MavHeader, Msg)>,
     counters: &Counters,
     inbound: &mpsc::Sender<Inbound>,
+) -> LinkEnd {
+    let mut busy = WarnLimiter::new(CORE_BUSY_WARN_PERIOD);
+    let end = link_loop(role, &mut link, outgoing, counters, inbound, &mut busy).await;
+    let unreported = busy.take_pending();
+    if unreported > 0 {
+        warn!(
+            link = link.label(),
+            dropped = unreported,
+            "core busy: events dropped"
+        );
+    }
+    end
+}
+
+async fn link_loop(
+    role: LinkRole,
+    link: &mut Link,
+    outgoing: &mut mpsc::Receiver<(MavHeader, Msg)>,
+    counters: &Counters,
+    inbound: &mpsc::Sender<Inbound>,
+    busy: &mut WarnLimiter,
 ) -> LinkEnd {
     // Kinds of drop already logged at info: (reason, message id; u32::MAX for raw bytes).
     let mut first_drops: HashSet<(DropReason, u32)> = HashSet::new();
@@ -261,10 +405,10 @@ async fn run_link(
                     counters.frame_in();
                     match decode(&frame.header, &frame.msg) {
                         Ok(event) => {
-                            if inbound.try_send(Inbound { role, event }).is_err() {
-                                warn!(link = link.label(), "core busy: event dropped");
-                                counters.send_failure();
+                            if has_nonfinite_ignored(&frame.msg) {
+                                counters.ignored_nonfinite();
                             }
+                            forward(inbound, Inbound { role, event }, counters, busy, link.label());
                         }
                         Err(reason) => {
                             counters.drop(reason);
@@ -289,24 +433,129 @@ async fn run_link(
                 }
                 Ok(Received::Dropped(reason)) => {
                     counters.drop(reason);
-                    if first_drops.insert((reason, u32::MAX)) {
+                    if reason != DropReason::Unused && first_drops.insert((reason, u32::MAX)) {
                         info!(
                             link = link.label(),
                             reason = reason.name(),
-                            "dropped bytes that are no valid MAVLink frame (bad CRC, an id \
-                             outside the dialect, truncated, or unsigned where signing is \
-                             required); later ones at debug"
+                            "{}; later ones at debug, all in the drop counters",
+                            link_drop_text(reason)
                         );
                     } else {
-                        debug!(link = link.label(), reason = reason.name(), "dropped bytes");
+                        debug!(link = link.label(), reason = reason.name(), "dropped at the link");
                     }
                 }
-                Err(crate::mavlink::link::LinkError::Closed(_)) => return LinkEnd::Closed,
+                Err(LinkError::Closed(_)) => return LinkEnd::Closed,
                 Err(e) => {
                     warn!(link = link.label(), error = %e, "receive failed");
                     tokio::time::sleep(Duration::from_millis(100)).await;
                 }
             },
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mavlink::types::Event;
+
+    #[test]
+    fn each_role_accepts_its_systems() {
+        let mut cfg = Config::default();
+        cfg.autopilot.system_id = 1;
+        cfg.sensors.system_id = 2;
+        cfg.autopilot.link_timeout_s = 0.75;
+        cfg.links.sensors = None;
+        let systems = |cfg: &Config, role| match trust_options(cfg, role).sources {
+            SourceFilter::Systems {
+                systems,
+                gcs_heartbeat_unused,
+            } => Some((systems, gcs_heartbeat_unused)),
+            SourceFilter::Any => None,
+        };
+        // Sensors on the autopilot link: both systems there.
+        assert_eq!(systems(&cfg, LinkRole::Autopilot), Some((vec![1, 2], true)));
+        cfg.links.sensors = Some("udpin:127.0.0.1:14560".into());
+        assert_eq!(systems(&cfg, LinkRole::Autopilot), Some((vec![1], true)));
+        assert_eq!(systems(&cfg, LinkRole::Sensors), Some((vec![2], false)));
+        assert_eq!(systems(&cfg, LinkRole::Gcs), None);
+        // Shared system id: listed once.
+        cfg.sensors.system_id = 1;
+        cfg.links.sensors = None;
+        assert_eq!(systems(&cfg, LinkRole::Autopilot), Some((vec![1], true)));
+        let t = trust_options(&cfg, LinkRole::Gcs);
+        assert_eq!(t.peer_timeout, Duration::from_millis(750));
+        assert_eq!(t.limits, RateLimits::default());
+    }
+
+    #[test]
+    fn warnings_are_summarised_at_most_once_a_period() {
+        let mut w = WarnLimiter::new(Duration::from_secs(1));
+        let t0 = Instant::now();
+        let at = |ms| t0 + Duration::from_millis(ms);
+        assert_eq!(w.hit(at(0)), Some(1), "the first at once");
+        assert_eq!(w.hit(at(100)), None);
+        assert_eq!(w.hit(at(999)), None);
+        assert_eq!(
+            w.hit(at(1000)),
+            Some(3),
+            "then the count since the last one"
+        );
+        assert_eq!(w.hit(at(1500)), None);
+        assert_eq!(w.take_pending(), 1);
+        assert_eq!(w.take_pending(), 0);
+        assert_eq!(w.hit(at(5000)), Some(1));
+    }
+
+    #[test]
+    fn a_full_core_queue_counts_core_busy() {
+        let (tx, mut rx) = mpsc::channel(1);
+        let counters = Counters::default();
+        let mut busy = WarnLimiter::new(CORE_BUSY_WARN_PERIOD);
+        let event = || Inbound {
+            role: LinkRole::Autopilot,
+            event: Event::SysStatus {
+                src: Source {
+                    system: 1,
+                    component: 1,
+                },
+                prearm_ok: None,
+            },
+        };
+        for _ in 0..4 {
+            forward(&tx, event(), &counters, &mut busy, "test");
+        }
+        let s = counters.snapshot();
+        assert_eq!(s.dropped(DropReason::CoreBusy), 3);
+        assert_eq!(s.send_failures, 0, "a busy core is not a send failure");
+        assert!(rx.try_recv().is_ok());
+    }
+
+    #[tokio::test]
+    async fn finish_ends_a_task_stuck_opening_its_endpoint() {
+        // A TCP port nobody listens on: the link task retries opening it forever.
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .and_then(|l| l.local_addr())
+            .map(|a| a.port())
+            .unwrap();
+        let mut cfg = Config::default();
+        cfg.links.autopilot = format!("tcpout:127.0.0.1:{port}");
+        cfg.links.sensors = None;
+        cfg.links.gcs = None;
+        let (tx, _rx) = mpsc::channel(8);
+        let links = tokio::time::timeout(
+            Duration::from_secs(2),
+            start(&cfg, &RunOptions::default(), Counters::default(), tx),
+        )
+        .await
+        .unwrap()
+        .unwrap();
+        let handles: Vec<_> = links.tasks.iter().map(|t| t.abort_handle()).collect();
+        assert_eq!(handles.len(), 1);
+        // Well before FINISH_TIMEOUT: the stop signal, not the abort, ended it.
+        tokio::time::timeout(FINISH_TIMEOUT / 2, links.finish())
+            .await
+            .expect("finish returns at once");
+        assert!(handles.iter().all(|h| h.is_finished()));
     }
 }

@@ -42,8 +42,13 @@ use supervisor::Phase;
 /// Options that are not part of the configuration file.
 #[derive(Debug, Clone, Default)]
 pub struct RunOptions {
-    /// Record every frame in and out to this pymavlink-compatible .tlog file.
+    /// Record every accepted frame in and every frame out to this pymavlink-compatible .tlog
+    /// file (frames dropped at a link are not recorded).
     pub tlog: Option<PathBuf>,
+    /// Size cap of the tlog: before a record would take the file past it, the file is renamed
+    /// to `<tlog>.1` (replacing an older one) and a fresh file is started. `None`: no cap (the
+    /// command line defaults to 256 MiB).
+    pub tlog_max_bytes: Option<u64>,
 }
 
 /// The latest state of the service, published on a `watch` channel.
