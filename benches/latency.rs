@@ -1,5 +1,6 @@
 //! Latency of the service from a RADIOVIS_DETECTION frame's arrival to the setpoint and gimbal
-//! messages leaving, over loopback UDP, at N = 300 and N = 10 000 particles; and the service's
+//! messages leaving, over loopback UDP, at N = 300 and N = 10 000 particles, with the search
+//! planner (the default) and with the gradient controller; and the service's
 //! resident memory. Runs the real `radiovis` binary (release) beside a scripted autopilot.
 //!
 //! `cargo bench --bench latency` (add `-- --frames 2000` for more samples).
@@ -121,11 +122,11 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[k.min(sorted.len() - 1)]
 }
 
-async fn run(particles: usize, frames: u32) -> anyhow::Result<()> {
+async fn run(particles: usize, controller: &str, frames: u32) -> anyhow::Result<()> {
     let ap = UdpSocket::bind("127.0.0.1:0").await?;
     let sensors = UdpSocket::bind("127.0.0.1:0").await?;
     let dir = std::env::temp_dir().join(format!(
-        "radiovis-latency-{}-{particles}",
+        "radiovis-latency-{}-{particles}-{controller}",
         std::process::id()
     ));
     std::fs::create_dir_all(&dir)?;
@@ -137,7 +138,8 @@ async fn run(particles: usize, frames: u32) -> anyhow::Result<()> {
              [links]\nautopilot = \"udpout:{}\"\nsensors = \"udpout:{}\"\n\
              [sensors]\nframe_period_s = 0.05\ncamera_timeout_s = 5.0\n\
              [mission]\nsetpoint_rate_hz = 2.0\ngimbal_rate_hz = 5.0\n\
-             [filter]\nparticles = {particles}\nprior_cov_m2 = [[400.0, 0.0], [0.0, 400.0]]\n",
+             [filter]\nparticles = {particles}\nprior_cov_m2 = [[400.0, 0.0], [0.0, 400.0]]\n\
+             [controller]\nkind = \"{controller}\"\n",
             ap.local_addr()?,
             sensors.local_addr()?
         ),
@@ -233,7 +235,7 @@ async fn run(particles: usize, frames: u32) -> anyhow::Result<()> {
         v.sort_by(f64::total_cmp);
     }
     println!(
-        "N = {particles:>6}: {} of {frames} frames answered; detection -> setpoint p50 {:.0} us p99 {:.0} us max {:.0} us; -> gimbal p50 {:.0} us p99 {:.0} us; service RSS {} KiB",
+        "N = {particles:>6}, {controller:>8}: {} of {frames} frames answered; detection -> setpoint p50 {:.0} us p99 {:.0} us max {:.0} us; -> gimbal p50 {:.0} us p99 {:.0} us; service RSS {} KiB",
         setpoint_us.len(),
         percentile(&setpoint_us, 0.5),
         percentile(&setpoint_us, 0.99),
@@ -260,8 +262,10 @@ fn main() -> anyhow::Result<()> {
         "cores: {}",
         std::thread::available_parallelism().map_or(0, |n| n.get())
     );
-    for n in [300, 10_000] {
-        rt.block_on(run(n, frames))?;
+    for controller in ["search", "gradient"] {
+        for n in [300, 10_000] {
+            rt.block_on(run(n, controller, frames))?;
+        }
     }
     Ok(())
 }

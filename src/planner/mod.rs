@@ -86,6 +86,10 @@ pub struct SearchConfig {
     /// When the plan accounts for the process noise of the next prediction. Default `never`
     /// (measured: no gain for four times the cost; `docs/models.md`).
     pub process_noise: ProcessNoise,
+    /// Particles the objective is evaluated on, at most (>= 1): a larger belief is thinned by
+    /// a systematic draw by weight first, so a step costs the same at any filter size.
+    /// Default 300 (the paper's filter, which it leaves unchanged).
+    pub max_particles: u32,
     /// Frames the budget must last when the caller does not know how many remain (the
     /// service). Default 100.
     pub energy_frames: u32,
@@ -106,6 +110,7 @@ impl Default for SearchConfig {
             energy_reserve_m: 0.0,
             process_noise: ProcessNoise::Never,
             energy_frames: 100,
+            max_particles: 300,
         }
     }
 }
@@ -168,6 +173,12 @@ impl SearchConfig {
             self.energy_reserve_m,
             self.energy_reserve_m.is_finite() && self.energy_reserve_m >= 0.0,
             ">= 0",
+        )?;
+        check(
+            "search.max_particles",
+            self.max_particles as f64,
+            self.max_particles >= 1,
+            ">= 1",
         )?;
         check(
             "search.energy_frames",
@@ -681,8 +692,11 @@ impl Planner {
         let (mut best_w, mut map) = (f64::NEG_INFINITY, *c);
         let mut mean = Vector2::zeros();
         let mut total = 0.0;
-        for ((&n, &e), &w) in belief.north.iter().zip(belief.east).zip(belief.weights) {
-            if !(n.is_finite() && e.is_finite() && w.is_finite() && w > 0.0) {
+        let valid =
+            |n: f64, e: f64, w: f64| n.is_finite() && e.is_finite() && w.is_finite() && w > 0.0;
+        let particles = belief.north.iter().zip(belief.east).zip(belief.weights);
+        for ((&n, &e), &w) in particles.clone() {
+            if !valid(n, e, w) {
                 continue;
             }
             if w > best_w {
@@ -691,13 +705,44 @@ impl Planner {
             }
             mean += w * Vector2::new(n, e);
             total += w;
+        }
+        let sigma_points = &self.sigma_points_m;
+        let mut keep = |n: f64, e: f64, w: f64| {
             if (n - c.x).powi(2) + (e - c.y).powi(2) <= r2 {
                 if spread {
-                    for o in &self.sigma_points_m {
+                    for o in sigma_points {
                         s.order.push((n + o.x, e + o.y, 0.25 * w));
                     }
                 } else {
                     s.order.push((n, e, w));
+                }
+            }
+        };
+        let m = self.config.max_particles as usize;
+        if belief.weights.len() <= m || total <= 0.0 {
+            for ((&n, &e), &w) in particles {
+                if valid(n, e, w) {
+                    keep(n, e, w);
+                }
+            }
+        } else {
+            // Systematic thinning to `m` draws of weight total / m each; a particle drawn k
+            // times is kept once with k draws' weight.
+            let step = total / m as f64;
+            let mut u = rng.random::<f64>() * step;
+            let mut acc = 0.0;
+            for ((&n, &e), &w) in particles {
+                if !valid(n, e, w) {
+                    continue;
+                }
+                acc += w;
+                let mut k = 0u32;
+                while u < acc {
+                    k += 1;
+                    u += step;
+                }
+                if k > 0 {
+                    keep(n, e, f64::from(k) * step);
                 }
             }
         }
