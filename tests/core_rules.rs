@@ -50,6 +50,12 @@ struct Script {
     sensors_back_us: u64,
     /// The pilot switches to LOITER at this time.
     loiter_at_us: u64,
+    /// The autopilot link is silent in this window.
+    autopilot_off_us: (u64, u64),
+    /// Camera frames stop in this window (RSSI goes on).
+    camera_off_us: (u64, u64),
+    /// The autopilot reboots at this time: its boot clock restarts at 1 s.
+    reboot_at_us: u64,
 }
 
 impl Default for Script {
@@ -58,6 +64,9 @@ impl Default for Script {
             sensors_off_us: u64::MAX,
             sensors_back_us: u64::MAX,
             loiter_at_us: u64::MAX,
+            autopilot_off_us: (u64::MAX, u64::MAX),
+            camera_off_us: (u64::MAX, u64::MAX),
+            reboot_at_us: u64::MAX,
         }
     }
 }
@@ -131,7 +140,23 @@ impl Flight {
     }
 
     fn boot_ms(&self) -> u32 {
-        ((BOOT_US + self.now_us) / 1000) as u32
+        let t = self.now_us;
+        let since_boot = if t >= self.script.reboot_at_us {
+            1_000_000 + t - self.script.reboot_at_us
+        } else {
+            BOOT_US + t
+        };
+        (since_boot / 1000) as u32
+    }
+
+    fn autopilot_on(&self) -> bool {
+        let (a, b) = self.script.autopilot_off_us;
+        !(a..b).contains(&self.now_us)
+    }
+
+    fn camera_on(&self) -> bool {
+        let (a, b) = self.script.camera_off_us;
+        !(a..b).contains(&self.now_us)
     }
 
     fn sensors_on(&self) -> bool {
@@ -163,7 +188,7 @@ impl Flight {
                 let out = self.core.on_event(t, e);
                 self.absorb(out);
             }
-            if t % 1_000_000 == 0 {
+            if t % 1_000_000 == 0 && self.autopilot_on() {
                 let mode = if t >= self.script.loiter_at_us {
                     LOITER
                 } else {
@@ -188,7 +213,7 @@ impl Flight {
                     },
                 );
             }
-            if t % 60_000 == 0 {
+            if t % 60_000 == 0 && self.autopilot_on() {
                 let boot = self.boot_ms();
                 self.deliver(
                     LinkRole::Autopilot,
@@ -211,17 +236,19 @@ impl Flight {
             if t % 500_000 == 0 && self.sensors_on() {
                 self.frame_seq += 1;
                 let target = Vector3::new(20.0, 15.0, 0.0);
-                self.deliver(
-                    LinkRole::Sensors,
-                    Event::Detection {
-                        src: CAMERA,
-                        time_usec: 5_000_000 + t,
-                        frame_seq: self.frame_seq,
-                        detection: None,
-                        confidence: 0.9,
-                        class_id: 0,
-                    },
-                );
+                if self.camera_on() {
+                    self.deliver(
+                        LinkRole::Sensors,
+                        Event::Detection {
+                            src: CAMERA,
+                            time_usec: 5_000_000 + t,
+                            frame_seq: self.frame_seq,
+                            detection: None,
+                            confidence: 0.9,
+                            class_id: 0,
+                        },
+                    );
+                }
                 let d = (target - self.position).norm().max(1.0);
                 self.deliver(
                     LinkRole::Sensors,
@@ -527,4 +554,172 @@ fn a_mode_change_stops_the_streams() {
         })
         .collect();
     assert!(after.is_empty(), "{} commands after LOITER", after.len());
+}
+
+/// Autopilot link lost for 3 s: nothing is commanded while it is gone; when traffic returns
+/// the service waits for a fresh HEARTBEAT, then resumes.
+#[test]
+fn a_lost_autopilot_link_stops_commanding_until_a_fresh_heartbeat() {
+    let script = Script {
+        autopilot_off_us: (20_000_000, 23_000_000),
+        ..Script::default()
+    };
+    let mut f = Flight::new(script);
+    f.run_until(20_000_000);
+    assert_eq!(f.core.status().phase, Phase::Engaged);
+    f.run_until(22_900_000);
+    assert_eq!(f.core.status().phase, Phase::LinkLost);
+    // Link timeout 2 s after the last message (19.98 s); a setpoint period's slack.
+    let lost = f.setpoints_between(22_300_000, 23_000_000);
+    assert!(
+        lost.is_empty(),
+        "{} setpoints with the link lost",
+        lost.len()
+    );
+    f.run_until(26_000_000);
+    assert_eq!(f.core.status().phase, Phase::Engaged);
+    assert!(!f.setpoints_between(24_100_000, 26_000_000).is_empty());
+}
+
+/// Camera silent, radio on: RF-only steps, at most one per frame period and each on new RSSI.
+#[test]
+fn camera_silence_runs_rf_only_steps_on_new_rssi() {
+    let script = Script {
+        camera_off_us: (20_000_000, 30_000_000),
+        ..Script::default()
+    };
+    let mut f = Flight::new(script);
+    f.run_until(20_000_000);
+    let before = f.core.status();
+    assert_eq!(before.rf_only_steps, 0);
+    f.run_until(29_980_000);
+    let after = f.core.status();
+    assert_eq!(after.frames, before.frames, "no camera frames");
+    assert!(!after.sensor_hold, "RSSI keeps the sensor failsafe off");
+    // The last frame came at 19.5 s; the camera failsafe starts 2 s (camera_timeout_s) later,
+    // at 22 s, and then steps at most every 0.5 s (frame_period_s), each on new RSSI: 16 or 17
+    // steps by 29.98 s, depending on where the step's period falls against the samples'.
+    let steps = after.rf_only_steps - before.rf_only_steps;
+    assert!((16..=17).contains(&steps), "{steps} RF-only steps");
+    // Every sample since the last frame is fused exactly once (the first step takes the six
+    // that came from 19.5 s to 22 s), and no step runs without one.
+    let fused = after.rssi_fused - before.rssi_fused;
+    assert!(
+        fused >= steps && fused <= 22,
+        "{fused} RSSI samples fused in {steps} steps"
+    );
+    let texts = f.texts();
+    assert!(texts
+        .iter()
+        .any(|(t, s)| *t > 20_000_000 && s.contains("camera silent")));
+}
+
+/// Another component takes primary gimbal control: the service stops its gimbal commands at
+/// once and says so; when control is released to nobody it takes it again.
+#[test]
+fn gimbal_control_taken_away_stops_gimbal_commands() {
+    let gcs = Source {
+        system: 255,
+        component: 190,
+    };
+    let status = |primary: Source| Event::GimbalManagerStatus {
+        src: AP,
+        gimbal_device_id: 154,
+        primary,
+    };
+    let mut f = Flight::new(Script::default());
+    f.run_until(10_000_000);
+    let own = Source {
+        system: 1,
+        component: 191,
+    };
+    f.extra = vec![
+        (
+            10_010_000,
+            Inbound {
+                role: LinkRole::Autopilot,
+                event: status(own),
+            },
+        ),
+        (
+            12_010_000,
+            Inbound {
+                role: LinkRole::Autopilot,
+                event: status(gcs),
+            },
+        ),
+        (
+            16_010_000,
+            Inbound {
+                role: LinkRole::Autopilot,
+                event: status(Source {
+                    system: 0,
+                    component: 0,
+                }),
+            },
+        ),
+    ];
+    f.run_until(15_000_000);
+    assert_eq!(
+        f.core.status().gimbal_control,
+        radiovis::service::GimbalControl::TakenBy(gcs)
+    );
+    let gimbal_between = |f: &Flight, a: u64, b: u64| {
+        f.sent
+            .iter()
+            .filter(|(t, o)| {
+                (a..b).contains(t) && matches!(o.command, Command::GimbalAttitude { .. })
+            })
+            .count()
+    };
+    assert!(gimbal_between(&f, 11_000_000, 12_000_000) > 0);
+    assert_eq!(
+        gimbal_between(&f, 12_020_000, 16_000_000),
+        0,
+        "gimbal commands while taken"
+    );
+    assert!(f
+        .texts()
+        .iter()
+        .any(|(_, s)| s.contains("gimbal taken by 255/190")));
+    // Released to nobody: taken again after the grace period (1.5 s), commands resume.
+    f.run_until(20_000_000);
+    assert_eq!(
+        f.core.status().gimbal_control,
+        radiovis::service::GimbalControl::InControl
+    );
+    assert!(gimbal_between(&f, 17_600_000, 20_000_000) > 0);
+}
+
+/// The autopilot reboots (its boot clock restarts): believed after three samples of the new
+/// clock, vehicle state reset, and the operator must arm and enter GUIDED again (the script's
+/// HEARTBEAT says armed and GUIDED, so it re-engages).
+#[test]
+fn an_autopilot_reboot_is_believed_after_three_samples_and_resets_the_vehicle() {
+    let script = Script {
+        reboot_at_us: 20_000_000,
+        ..Script::default()
+    };
+    let mut f = Flight::new(script);
+    f.run_until(19_990_000);
+    let before = f.counters.snapshot().dropped(DropReason::Reordered);
+    f.run_until(22_000_000);
+    let texts = f.texts();
+    let noticed = texts
+        .iter()
+        .find(|(_, s)| s.contains("reboot"))
+        .map(|(t, _)| *t)
+        .expect("reboot noticed");
+    // Positions and attitudes every 60 ms: the third position sample of the new clock.
+    assert!(
+        (20_100_000..20_300_000).contains(&noticed),
+        "noticed at {noticed} us"
+    );
+    let reordered = f.counters.snapshot().dropped(DropReason::Reordered) - before;
+    assert!(
+        reordered <= 4,
+        "{reordered} samples dropped before the reboot was believed"
+    );
+    f.run_until(25_000_000);
+    assert_eq!(f.core.status().phase, Phase::Engaged);
 }

@@ -12,14 +12,13 @@ use std::collections::HashSet;
 use std::sync::Arc;
 use std::time::Duration;
 
-use anyhow::Context;
 use tokio::sync::{mpsc, watch};
 use tokio::task::JoinHandle;
 use tokio::time::Instant;
 use tracing::{debug, info, warn};
 
 use super::counters::Counters;
-use super::{Inbound, RunOptions};
+use super::{Inbound, RunOptions, ServiceError};
 use crate::config::Config;
 use crate::mavlink::decode::has_nonfinite_ignored;
 use crate::mavlink::link::{
@@ -169,10 +168,10 @@ pub(crate) async fn start(
     opts: &RunOptions,
     counters: Counters,
     inbound: mpsc::Sender<Inbound>,
-) -> anyhow::Result<Links> {
+) -> Result<Links, ServiceError> {
     let signing = match &cfg.signing.key_file {
         Some(path) => Some(SigningOptions {
-            key: load_key(path)?,
+            key: load_key(path).map_err(ServiceError::SigningKey)?,
             link_id: cfg.signing.link_id,
             require_signed: cfg.signing.require_signed,
         }),
@@ -181,17 +180,20 @@ pub(crate) async fn start(
     let options = LinkOptions { signing };
     let tlog = match &opts.tlog {
         Some(p) => Some(
-            Tlog::create_capped(p, opts.tlog_max_bytes)
-                .with_context(|| format!("cannot create {}", p.display()))?,
+            Tlog::create_capped(p, opts.tlog_max_bytes).map_err(|source| ServiceError::Tlog {
+                path: p.clone(),
+                source,
+            })?,
         ),
         None => None,
     };
     let (stop, stop_rx) = watch::channel(false);
     let mut tasks = Vec::new();
-    let mut open = |role: LinkRole, spec: &str| -> anyhow::Result<Queue> {
-        let endpoint: Endpoint = spec
-            .parse()
-            .with_context(|| format!("bad endpoint {spec:?}"))?;
+    let mut open = |role: LinkRole, spec: &str| -> Result<Queue, ServiceError> {
+        let endpoint: Endpoint = spec.parse().map_err(|source| ServiceError::Endpoint {
+            spec: spec.to_string(),
+            source,
+        })?;
         let (tx, rx) = mpsc::channel(256);
         let options = options.clone();
         let counters = counters.clone();

@@ -39,6 +39,35 @@ pub use links::LinkRole;
 use links::Outbound;
 use supervisor::Phase;
 
+/// Why the service could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum ServiceError {
+    /// The signing key file could not be read or parsed.
+    #[error("signing key: {0}")]
+    SigningKey(#[source] crate::mavlink::link::LinkError),
+    /// A link endpoint does not parse.
+    #[error("bad endpoint {spec:?}: {source}")]
+    Endpoint {
+        /// The endpoint as configured.
+        spec: String,
+        /// What is wrong with it.
+        #[source]
+        source: crate::mavlink::link::EndpointError,
+    },
+    /// The tlog file could not be created.
+    #[error("cannot create the tlog {}: {source}", path.display())]
+    Tlog {
+        /// Where.
+        path: PathBuf,
+        /// Why.
+        #[source]
+        source: std::io::Error,
+    },
+    /// The filter could not be built from the configuration.
+    #[error("filter: {0}")]
+    Filter(#[from] crate::estimator::FilterError),
+}
+
 /// Options that are not part of the configuration file.
 #[derive(Debug, Clone, Default)]
 pub struct RunOptions {
@@ -148,7 +177,7 @@ pub async fn run(
     cfg: Config,
     opts: RunOptions,
     shutdown: impl Future<Output = ()>,
-) -> anyhow::Result<Status> {
+) -> Result<Status, ServiceError> {
     let (status_tx, _status_rx) = watch::channel(Status::initial());
     run_with_status(cfg, opts, shutdown, status_tx).await
 }
@@ -160,7 +189,7 @@ pub async fn run_with_status(
     opts: RunOptions,
     shutdown: impl Future<Output = ()>,
     status: watch::Sender<Status>,
-) -> anyhow::Result<Status> {
+) -> Result<Status, ServiceError> {
     if cfg.signing.key_file.is_none() {
         tracing::warn!(
             "MAVLink signing is off (no signing.key_file): any sender that can reach the links \

@@ -1270,7 +1270,7 @@ pub struct Harness {
     pub started: Instant,
     pub cfg: Config,
     shutdown: Option<oneshot::Sender<()>>,
-    handle: Option<JoinHandle<anyhow::Result<Status>>>,
+    handle: Option<JoinHandle<Result<Status, radiovis::service::ServiceError>>>,
 }
 
 impl Harness {
