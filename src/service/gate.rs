@@ -111,6 +111,10 @@ pub enum Verdict {
 /// or forwards), or a vehicle's position as reset.
 pub const RESTART_STRIKES: u32 = 3;
 
+/// How long a run of restart evidence must last while the old stream's period is unknown
+/// (only one sample of it accepted), us.
+const UNKNOWN_PERIOD_SPAN_US: u64 = 1_000_000;
+
 /// MAV_TYPE_GCS.
 const MAV_TYPE_GCS: u8 = 6;
 
@@ -128,30 +132,41 @@ enum Stream {
 #[derive(Debug, Clone, Copy, Default)]
 struct Strikes {
     count: u32,
+    first_local_us: u64,
     last_remote_us: u64,
     last_position: Option<Vector3<f64>>,
 }
 
 impl Strikes {
-    /// Count a sample at `remote_us` (at `position`, for positions); returns the strikes so
-    /// far. A sample that is not later than the run's last one, or (for positions) not
-    /// reachable from it, starts a new run.
+    /// Count a sample at `remote_us` (at `position`, for positions) that arrived at `local_us`;
+    /// returns whether the run is now evidence: [`RESTART_STRIKES`] samples, each later than
+    /// the one before (and, for positions, reachable from it), spanning at least `span_us` of
+    /// our time. Any accepted sample of the old stream ends the run (the caller replaces the
+    /// stream's state), so a forger must keep the old sender silent for `span_us`, which is
+    /// twice the old stream's period: impossible while the real sender is alive.
     fn strike(
         &mut self,
         remote_us: u64,
+        local_us: u64,
         position: Option<Vector3<f64>>,
         limits: &Plausibility,
-    ) -> u32 {
+        span_us: u64,
+    ) -> bool {
         let consistent = self.count > 0
             && remote_us > self.last_remote_us
             && match (self.last_position, position) {
                 (Some(a), Some(b)) => limits.reachable(&a, &b, remote_us - self.last_remote_us),
                 _ => true,
             };
-        self.count = if consistent { self.count + 1 } else { 1 };
+        if consistent {
+            self.count += 1;
+        } else {
+            self.count = 1;
+            self.first_local_us = local_us;
+        }
         self.last_remote_us = remote_us;
         self.last_position = position;
-        self.count
+        self.count >= RESTART_STRIKES && local_us.saturating_sub(self.first_local_us) >= span_us
     }
 }
 
@@ -161,6 +176,8 @@ struct Last {
     local_us: u64,
     seq: Option<u32>,
     position: Option<Vector3<f64>>,
+    /// Our time between the last two accepted samples, us (0 before the second).
+    period_us: u64,
     /// Samples more than a second behind the stream (a restart?).
     behind: Strikes,
     /// Samples far ahead of the stream's clock (a clock set forward?).
@@ -320,11 +337,23 @@ impl InputGate {
         };
         let key = (src, stream);
         let mut verdict = Verdict::Accept;
+        let mut period_us = 0;
         if let Some(last) = self.last.get_mut(&key) {
+            period_us = now_us.saturating_sub(last.local_us);
+            // Evidence for a restart or reset must outlast two of the old stream's periods (a
+            // second while its period is not known yet).
+            let span_us = if last.period_us > 0 {
+                2 * last.period_us
+            } else {
+                UNKNOWN_PERIOD_SPAN_US
+            };
             if remote_us + 1_000_000 < last.remote_us {
                 // More than a second behind: a restart, once several samples agree (its
                 // sequence numbers restart too). Until then the old stream stands.
-                if last.behind.strike(remote_us, position, &limits) < RESTART_STRIKES {
+                if !last
+                    .behind
+                    .strike(remote_us, now_us, position, &limits, span_us)
+                {
                     return Err(DropReason::Reordered);
                 }
                 verdict = restarted;
@@ -338,13 +367,19 @@ impl InputGate {
                 if remote_step > local_step + self.cfg.max_future_us {
                     // A far-future stamp is dropped; a run of them that keeps advancing is a
                     // clock that was set forward (e.g. synced): re-anchor on it.
-                    if last.ahead.strike(remote_us, position, &limits) < RESTART_STRIKES {
+                    if !last
+                        .ahead
+                        .strike(remote_us, now_us, position, &limits, span_us)
+                    {
                         return Err(DropReason::FutureTimestamp);
                     }
                     verdict = restarted;
                 } else if let (Some(from), Some(to)) = (last.position, position) {
                     if !limits.reachable(&from, &to, remote_step) {
-                        if last.jumped.strike(remote_us, position, &limits) < RESTART_STRIKES {
+                        if !last
+                            .jumped
+                            .strike(remote_us, now_us, position, &limits, span_us)
+                        {
                             return Err(DropReason::Implausible);
                         }
                         verdict = Verdict::PositionReset;
@@ -364,6 +399,7 @@ impl InputGate {
                 local_us: now_us,
                 seq,
                 position,
+                period_us,
                 behind: Strikes::default(),
                 ahead: Strikes::default(),
                 jumped: Strikes::default(),
@@ -638,23 +674,44 @@ mod tests {
                 Ok(Verdict::Accept)
             );
         }
-        // A real reset (the EKF jumps 300 m and stays): believed at the third sample.
+        // A forger faster than the real stream (period 100 ms): three consistent jumped
+        // samples within 50 ms are not enough, and the next real sample ends the run.
+        for (i, dt) in [0u64, 20_000, 40_000].into_iter().enumerate() {
+            let t = 2_110 + 20 * i as u32;
+            assert_eq!(
+                g.check(
+                    AP_LINK,
+                    &pos_at(t, 300.0 + i as f64 * 0.1, 0.0),
+                    1_110_000 + dt
+                ),
+                Err(DropReason::Implausible)
+            );
+        }
+        assert_eq!(
+            g.check(AP_LINK, &pos_at(2_200, 0.5, 0.0), 1_200_000),
+            Ok(Verdict::Accept)
+        );
+        // A real reset (the EKF jumps 300 m and stays): believed once three samples span two
+        // of the old stream's periods (2 x 100 ms), here at the fifth, 200 ms after the first.
         let t0 = 3_000u32;
         let at = |k: u32| ((t0 + 50 * k) as u64) * 1000 - 1_000_000;
+        for k in 0..4 {
+            assert_eq!(
+                g.check(
+                    AP_LINK,
+                    &pos_at(t0 + 50 * k, 300.0 + 0.1 * k as f64, 0.0),
+                    at(k)
+                ),
+                Err(DropReason::Implausible),
+                "sample {k}"
+            );
+        }
         assert_eq!(
-            g.check(AP_LINK, &pos_at(t0, 300.0, 0.0), at(0)),
-            Err(DropReason::Implausible)
-        );
-        assert_eq!(
-            g.check(AP_LINK, &pos_at(t0 + 50, 300.1, 0.0), at(1)),
-            Err(DropReason::Implausible)
-        );
-        assert_eq!(
-            g.check(AP_LINK, &pos_at(t0 + 100, 300.2, 0.0), at(2)),
+            g.check(AP_LINK, &pos_at(t0 + 200, 300.4, 0.0), at(4)),
             Ok(Verdict::PositionReset)
         );
         assert_eq!(
-            g.check(AP_LINK, &pos_at(t0 + 150, 300.3, 0.0), at(3)),
+            g.check(AP_LINK, &pos_at(t0 + 250, 300.5, 0.0), at(5)),
             Ok(Verdict::Accept)
         );
     }
@@ -767,15 +824,48 @@ mod tests {
         );
     }
 
+    /// A forger with the camera's ids, faster than the camera (10 Hz), sends consistent
+    /// far-future frames between the real ones: it never re-anchors the camera's clock (the
+    /// run must outlast two of the real stream's periods without a real frame), so the real
+    /// frames keep being accepted.
+    #[test]
+    fn a_fast_forger_cannot_reanchor_a_live_stream() {
+        let mut g = gate();
+        let mut check = |e: &Event, now: u64| g.check(SENSORS_LINK, e, now);
+        let hour = 3_600_000_000;
+        let mut forged = 0;
+        for k in 0..50u64 {
+            let now = 1_000_000 + k * 100_000;
+            assert_eq!(
+                check(&det(CAM, now + 5_000_000, k as u32), now),
+                Ok(Verdict::Accept),
+                "real frame {k}"
+            );
+            for j in 1..=10u64 {
+                forged += 1;
+                assert_eq!(
+                    check(
+                        &det(CAM, hour + forged * 1_000, 10_000 + forged as u32),
+                        now + j * 9_000
+                    ),
+                    Err(DropReason::FutureTimestamp)
+                );
+            }
+        }
+    }
+
     #[test]
     fn autopilot_clock_going_back_is_a_reboot_after_three_samples() {
         let mut g = gate();
         let mut check = |e: &Event, now: u64| g.check(AP_LINK, e, now);
-        assert_eq!(check(&pos(60_000), 0), Ok(Verdict::Accept));
-        assert_eq!(check(&pos(59_900), 1), Err(DropReason::Reordered));
-        assert_eq!(check(&pos(1_000), 2), Err(DropReason::Reordered));
-        assert_eq!(check(&pos(1_050), 50_000), Err(DropReason::Reordered));
-        assert_eq!(check(&pos(1_100), 100_000), Ok(Verdict::AutopilotRebooted));
-        assert_eq!(check(&pos(1_150), 150_000), Ok(Verdict::Accept));
+        // Positions at 20 Hz: the stream's period is 50 ms.
+        assert_eq!(check(&pos(59_950), 0), Ok(Verdict::Accept));
+        assert_eq!(check(&pos(60_000), 50_000), Ok(Verdict::Accept));
+        assert_eq!(check(&pos(59_900), 50_001), Err(DropReason::Reordered));
+        // The reboot: three samples of the new clock spanning two periods (100 ms).
+        assert_eq!(check(&pos(1_000), 100_000), Err(DropReason::Reordered));
+        assert_eq!(check(&pos(1_050), 150_000), Err(DropReason::Reordered));
+        assert_eq!(check(&pos(1_100), 200_000), Ok(Verdict::AutopilotRebooted));
+        assert_eq!(check(&pos(1_150), 250_000), Ok(Verdict::Accept));
     }
 }
