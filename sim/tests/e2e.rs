@@ -7,7 +7,8 @@
 //!   tracked; progress is reported while it runs.
 //!
 //! The two tests share the machine's two cores with nothing else (a lock keeps them apart):
-//! at speed-up 30 a frame lasts 100 ms of wall-clock time.
+//! at speed-up 20 a frame lasts 150 ms of wall-clock time (30 was too tight for a loaded
+//! machine: 45/60 against 48/60 idle, with a CI run beside it).
 
 use std::path::Path;
 use std::sync::Mutex;
@@ -63,7 +64,7 @@ fn sitl_batch_success_matches_the_monte_carlo_on_the_same_worlds() {
     let runtime = tokio::runtime::Runtime::new().unwrap();
     let mut problems = Vec::new();
     let run = runtime
-        .block_on(batch::run(&exp, 30.0, 3, 0, |test, ep, _mc| {
+        .block_on(batch::run(&exp, 20.0, 3, 0, |test, ep, _mc| {
             for p in unexpected_drops(ep) {
                 problems.push(format!("world {test}: {p}"));
             }
