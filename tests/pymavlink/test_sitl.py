@@ -320,17 +320,21 @@ class SensorInjector:
 
 def test_bad_sensor_input_is_dropped_and_counted(sitl_rig, rv):
     """Garbage bytes, NaN and out-of-range RADIOVIS_RSSI / RADIOVIS_DETECTION and frames from
-    an unknown system, injected into the service's sensors link beside the SITL's stream,
-    leave the service running and engaged, its estimates finite and inside the geofence, and
-    are counted per reason in its status line; SIGTERM then exits 0. (The ArduPilot auto start
-    before it announces only "auto start" and "engaged".)"""
+    an unknown system, injected into the service's sensors link from another socket beside the
+    SITL's stream, leave the service running and engaged, its estimates finite and inside the
+    geofence, and are counted in its status line: the garbage as malformed, and every frame as
+    unknown_peer, since the sensors link (udpin) answers and accepts only the SITL, the first
+    peer whose frames passed its checks (the per-field reasons are reached only from an
+    accepted peer; the Rust loopback tests check them). SIGTERM then exits 0. (The ArduPilot
+    auto start before it announces only "auto start" and "engaged".)"""
     rig = sitl_rig(auto_start=True)
     rig.wait_engaged_airborne()
     assert rig.notices() == [NOTICE_AUTO_START, NOTICE_ENGAGED], rig.notices()
     before = status_lines(rig.service.output())
     assert before, "no status line before the injection"
     injected_reasons = ("malformed", "not_finite", "out_of_range", "unknown_source")
-    assert not any(before[-1].dropped.get(r) for r in injected_reasons), before[-1]
+    counted_reasons = ("malformed", "unknown_peer")
+    assert not any(before[-1].dropped.get(r) for r in counted_reasons), before[-1]
 
     inj = SensorInjector(rv, rig.service_sensors_port)
     try:
@@ -352,17 +356,22 @@ def test_bad_sensor_input_is_dropped_and_counted(sitl_rig, rv):
     assert not rig.notices(since=t_start), f"notices during the injection: {rig.notices()}"
     rig.wait_setpoint("setpoint after the injection", 2, since=t_end)
 
-    # Every injected input counted under its reason (the SITL's own stream adds none of these).
+    # Every injected input counted (the SITL's own stream adds none of these): garbage bytes
+    # as malformed, every frame from the stranger's socket as unknown_peer.
     # The service logs with tracing's default writer, stdout (the SITL logs on stderr).
+    frames = sum(n for r, n in inj.sent.items() if r != "malformed")
+    expected = {"malformed": inj.sent["malformed"], "unknown_peer": frames}
+
     def counted():
         lines = status_lines(rig.service.output())
         last = lines[-1] if lines else None
-        if last and all(last.dropped.get(r, 0) >= n for r, n in inj.sent.items()):
+        if last and all(last.dropped.get(r, 0) >= n for r, n in expected.items()):
             return last
         return None
 
-    last = wait_until(counted, 5, f"a status line counting {inj.sent}")
-    assert {r: last.dropped.get(r, 0) for r in inj.sent} == inj.sent, (last.dropped, inj.sent)
+    last = wait_until(counted, 5, f"a status line counting {expected}")
+    assert {r: last.dropped.get(r, 0) for r in expected} == expected, (last.dropped, expected)
+    assert not any(last.dropped.get(r) for r in ("not_finite", "out_of_range", "unknown_source")), last
     assert last.phase == "engaged", last
 
     # SIGTERM: exit 0 after a hold setpoint, the gimbal release and a notice.

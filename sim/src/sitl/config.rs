@@ -91,7 +91,9 @@ pub struct SitlConfig {
     pub px4: Px4Section,
     /// `autopilot = "external"`: no LOCAL_POSITION_NED from the real autopilot within this
     /// much simulation time after the start stops the episode with an error (the run fails
-    /// rather than computing truth at the origin), seconds (> 0). Default 5.
+    /// rather than computing truth at the origin), seconds (> 0). Default 120: a real
+    /// ArduPilot sends its first LOCAL_POSITION_NED only once its EKF has an origin, about
+    /// 42 s after boot in SITL.
     pub external_pose_timeout_s: f64,
 }
 
@@ -377,7 +379,7 @@ impl Default for SitlConfig {
             },
             battery: BatterySection::default(),
             px4: Px4Section::default(),
-            external_pose_timeout_s: 5.0,
+            external_pose_timeout_s: 120.0,
         }
     }
 }
