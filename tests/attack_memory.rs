@@ -100,9 +100,9 @@ async fn a_flood_of_lies_and_junk_does_not_grow_memory() {
     h.wait_phase(5.0, radiovis::service::supervisor::Phase::Engaged)
         .await;
     // Warm up: every path allocates what it keeps once.
-    for k in 0..200 {
+    for k in 0..1000 {
         attack_round(&h, k).await;
-        if k % 10 == 0 {
+        if k % 5 == 0 {
             tokio::time::sleep(std::time::Duration::from_millis(1)).await;
         }
     }
@@ -118,11 +118,11 @@ async fn a_flood_of_lies_and_junk_does_not_grow_memory() {
     let t_attack = std::time::Instant::now();
     let before_kib = rss_kib();
     let counted_before = h.status().counters;
-    for k in 200..3200 {
+    for k in 1000..4000 {
         attack_round(&h, k).await;
         // Paced, so that the kernel's socket buffer (whose overflow no one can count) does
         // not overflow; the service's own full queue would be counted `core_busy`.
-        if k % 10 == 0 {
+        if k % 5 == 0 {
             tokio::time::sleep(std::time::Duration::from_millis(1)).await;
         }
     }
