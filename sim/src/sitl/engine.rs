@@ -2190,8 +2190,12 @@ mod tests {
 
     #[test]
     fn external_mode_without_a_pose_fails_after_the_timeout() {
+        // The default waits 120 s (a real ArduPilot's first pose comes ~42 s after boot); the
+        // mechanism is the same at 5 s.
+        assert_eq!(SitlConfig::default().external_pose_timeout_s, 120.0);
         let cfg = SitlConfig {
             autopilot: SitlAutopilot::External,
+            external_pose_timeout_s: 5.0,
             ..SitlConfig::default()
         };
         let mut e = Engine::new(&cfg, [true, true, false], None);
