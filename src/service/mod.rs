@@ -200,7 +200,7 @@ pub async fn run_with_status(
     let counters = Counters::default();
     let (in_tx, mut in_rx) = mpsc::channel(1024);
     let links = links::start(&cfg, &opts, counters.clone(), in_tx).await?;
-    let mut core = Core::new(&cfg, counters)?;
+    let mut core = Core::new(&cfg, counters.clone())?;
     let own = Source {
         system: cfg.service.system_id,
         component: cfg.service.component_id,
@@ -260,10 +260,13 @@ pub async fn run_with_status(
     core.on_shutdown(now_us());
     let outbox = core.drain();
     io.deliver(&mut core, outbox);
-    let final_status = core.status();
+    let mut final_status = core.status();
     status.send_replace(final_status.clone());
     drop(core);
     links.finish().await;
+    // The links received (and counted, and recorded) until they ended: the final counters.
+    final_status.counters = counters.snapshot();
+    status.send_replace(final_status.clone());
     Ok(final_status)
 }
 
