@@ -82,9 +82,9 @@ fn free_udp_port() -> u16 {
         .unwrap()
 }
 
-#[tokio::test]
-async fn udpin_link_answers_only_its_first_accepted_peer() {
-    let mut link = within(
+/// A bare `udpin` link on an OS-chosen loopback port, with the default trust settings.
+async fn open_udpin() -> Link {
+    within(
         2.0,
         "open",
         Link::open(
@@ -93,7 +93,12 @@ async fn udpin_link_answers_only_its_first_accepted_peer() {
         ),
     )
     .await
-    .unwrap();
+    .unwrap()
+}
+
+#[tokio::test]
+async fn udpin_link_answers_only_its_first_accepted_peer() {
+    let mut link = open_udpin().await;
     let at = link.local_addr().unwrap();
     let (first, stranger) = (bind().await, bind().await);
     send(&first, &to_frame(hdr(1, 1), &heartbeat(0), None), at).await;
@@ -161,16 +166,7 @@ async fn udpout_link_ignores_a_stranger() {
 
 #[tokio::test]
 async fn a_datagram_of_5000_frames_is_cut_at_the_cap() {
-    let mut link = within(
-        2.0,
-        "open",
-        Link::open(
-            &"udpin:127.0.0.1:0".parse().unwrap(),
-            &LinkOptions::default(),
-        ),
-    )
-    .await
-    .unwrap();
+    let mut link = open_udpin().await;
     let at = link.local_addr().unwrap();
     let client = bind().await;
     let n = 5000;
