@@ -24,9 +24,19 @@ impl DetectionModel {
     /// focal length `focal_m`; in `[0, 1]`.
     #[inline]
     pub fn probability(&self, d_m: f64, focal_m: f64) -> f64 {
-        let num = 1.0 + (-self.gamma * self.eps).exp();
-        let den = 1.0 + (self.gamma * (d_m / focal_m - self.eps)).exp();
-        (num / den).min(1.0)
+        self.at_focal(focal_m).probability(d_m)
+    }
+
+    /// `Upsilon` for one focal length, with its constant numerator computed once (for loops
+    /// over many distances; the values are those of [`DetectionModel::probability`]).
+    #[inline]
+    pub fn at_focal(&self, focal_m: f64) -> Upsilon {
+        Upsilon {
+            num: 1.0 + (-self.gamma * self.eps).exp(),
+            gamma: self.gamma,
+            eps: self.eps,
+            focal_m,
+        }
     }
 
     /// Probability of detecting a target at ground point `p_ne_m` through `view` (eq. POD):
@@ -39,6 +49,24 @@ impl DetectionModel {
         } else {
             0.0
         }
+    }
+}
+
+/// [`DetectionModel`]'s `Upsilon(d)` at one focal length ([`DetectionModel::at_focal`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Upsilon {
+    num: f64,
+    gamma: f64,
+    eps: f64,
+    focal_m: f64,
+}
+
+impl Upsilon {
+    /// Detection probability at 3D distance `d_m`; in `[0, 1]`.
+    #[inline]
+    pub fn probability(&self, d_m: f64) -> f64 {
+        let den = 1.0 + (self.gamma * (d_m / self.focal_m - self.eps)).exp();
+        (self.num / den).min(1.0)
     }
 }
 

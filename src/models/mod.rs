@@ -17,7 +17,7 @@ pub use camera::{
     aim_at, axis_ground_point, axis_ground_point_formula, axis_ground_point_jacobian, Camera,
     CameraView, Pose,
 };
-pub use detection::DetectionModel;
+pub use detection::{DetectionModel, Upsilon};
 pub use energy::EnergyBudget;
 pub use motion::{Gaussian2, ModelError};
 pub use radio::{PathLoss, RadioModel};

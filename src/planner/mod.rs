@@ -268,6 +268,9 @@ struct Scratch {
     w: Vec<f64>,
     /// The same, as tuples, while sorting.
     order: Vec<(f64, f64, f64)>,
+    /// The whole belief (valid particles only), thinned to `max_particles` when larger: what
+    /// the look-ahead sums over.
+    coarse: Vec<(f64, f64, f64)>,
     /// Residual weight `w_i prod_k (1 - P_D)` along the plan being built.
     rw: Vec<f64>,
     /// `P_D` of one pose per particle.
@@ -538,11 +541,15 @@ impl Planner {
             ),
             None => (0, s.n.len(), f64::NEG_INFINITY, f64::INFINITY),
         };
-        let focal_m = self.camera.focal_m;
+        let upsilon_of = self.detection.at_focal(self.camera.focal_m);
         let mut g = 0.0;
-        for i in begin..end {
-            let (n, e) = (s.n[i], s.e[i]);
-            if e < lo_e || e > hi_e || rw[i] == 0.0 {
+        let strip = s.n[begin..end]
+            .iter()
+            .zip(&s.e[begin..end])
+            .zip(&rw[begin..end])
+            .zip(&mut cache.values[begin..end]);
+        for (j, (((&n, &e), &w), cached)) in strip.enumerate() {
+            if e < lo_e || e > hi_e || w == 0.0 {
                 continue;
             }
             // eq. POD, as `DetectionModel::probability_in_view`, with Upsilon cached.
@@ -550,16 +557,12 @@ impl Planner {
             if !view.sees_ground(&p) {
                 continue;
             }
-            let mut upsilon = cache.values[i];
-            if upsilon.is_nan() {
-                upsilon = self
-                    .detection
-                    .probability(view.distance_to_ground_m(&p), focal_m);
-                cache.values[i] = upsilon;
+            if cached.is_nan() {
+                *cached = upsilon_of.probability(view.distance_to_ground_m(&p));
             }
-            g += rw[i] * upsilon;
+            g += w * *cached;
             if let Some(out) = out.as_deref_mut() {
-                out[i] = upsilon;
+                out[begin + j] = *cached;
             }
         }
         g
@@ -568,20 +571,19 @@ impl Planner {
     /// The look-ahead term at position `c`: the belief mass weighted by
     /// `1 / (1 + |c - p|^2 / L^2)`, `L` = one frame's step plus the camera's reach (a heavy
     /// tail, so that mass far beyond the horizon still pulls).
-    fn lookahead(&self, belief: &Belief<'_>, c: &Vector2<f64>) -> f64 {
+    /// The sum runs over the thinned belief (`Scratch::coarse`): the kernel is wider than a
+    /// frame's step, so `max_particles` draws represent it well, and a 10 000-particle belief
+    /// costs what a 300-particle one does.
+    fn lookahead(&self, c: &Vector2<f64>) -> f64 {
         if self.config.lookahead_weight == 0.0 {
             return 0.0;
         }
         let l = (self.step_cap_m + self.reach_m.min(1e4)).max(1.0);
         let k = 1.0 / (l * l);
         let mut t = 0.0;
-        for ((&n, &e), &w) in belief.north.iter().zip(belief.east).zip(belief.weights) {
+        for &(n, e, w) in &self.scratch.coarse {
             let d2 = (n - c.x).powi(2) + (e - c.y).powi(2);
-            let term = w / (1.0 + k * d2);
-            // Non-finite particles (never in a healthy filter) are ignored, as in `gather`.
-            if term.is_finite() {
-                t += term;
-            }
+            t += w / (1.0 + k * d2);
         }
         self.config.lookahead_weight * t
     }
@@ -688,6 +690,7 @@ impl Planner {
         s.e.clear();
         s.w.clear();
         s.order.clear();
+        s.coarse.clear();
         let r2 = radius_m * radius_m;
         let (mut best_w, mut map) = (f64::NEG_INFINITY, *c);
         let mut mean = Vector2::zeros();
@@ -707,7 +710,9 @@ impl Planner {
             total += w;
         }
         let sigma_points = &self.sigma_points_m;
+        let coarse = &mut s.coarse;
         let mut keep = |n: f64, e: f64, w: f64| {
+            coarse.push((n, e, w));
             if (n - c.x).powi(2) + (e - c.y).powi(2) <= r2 {
                 if spread {
                     for o in sigma_points {
@@ -824,7 +829,6 @@ impl Planner {
     pub fn plan<R: Rng + ?Sized>(&mut self, situation: &Situation<'_>, rng: &mut R) -> PlanOutput {
         let cfg = self.config;
         let start = situation.pose;
-        let belief = &situation.belief;
         let (horizon, energy, radius1) = self.prepare(situation, rng);
         let price = self.energy_price(energy, situation.frames_left);
         let mut evaluations = 0u32;
@@ -847,7 +851,7 @@ impl Planner {
                 let t = match last {
                     Some((c, t)) if c == cand.pose.c_ne_m => t,
                     _ => {
-                        let t = self.lookahead(belief, &cand.pose.c_ne_m);
+                        let t = self.lookahead(&cand.pose.c_ne_m);
                         last = Some((cand.pose.c_ne_m, t));
                         t
                     }
@@ -904,7 +908,7 @@ impl Planner {
             }
             let total = if beam > 1 {
                 let end = plan[plan.len() - 1].pose.c_ne_m;
-                p - cost + self.lookahead(belief, &end)
+                p - cost + self.lookahead(&end)
             } else {
                 0.0
             };
@@ -944,7 +948,7 @@ impl Planner {
             let d = (pose.c_ne_m - start.c_ne_m).norm();
             let mut s = base + planner.gain(pose, 1, rw, None, cache) - price * d;
             if lookahead_first {
-                s += planner.lookahead(belief, &pose.c_ne_m);
+                s += planner.lookahead(&pose.c_ne_m);
             }
             (s, d)
         };
