@@ -3,7 +3,8 @@
 //! planner (the default) and with the gradient controller; and the service's
 //! resident memory. Runs the real `radiovis` binary (release) beside a scripted autopilot.
 //!
-//! `cargo bench --bench latency` (add `-- --frames 2000` for more samples).
+//! `cargo bench --bench latency` (add `-- --frames 2000` for more samples, `-- --only search:10000`
+//! for one configuration).
 
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -262,9 +263,20 @@ fn main() -> anyhow::Result<()> {
         "cores: {}",
         std::thread::available_parallelism().map_or(0, |n| n.get())
     );
+    // `--only search:10000` (controller:particles) times one configuration.
+    let only = args
+        .iter()
+        .position(|a| a == "--only")
+        .and_then(|i| args.get(i + 1))
+        .cloned();
     for controller in ["search", "gradient"] {
         for n in [300, 10_000] {
-            rt.block_on(run(n, controller, frames))?;
+            if only
+                .as_ref()
+                .is_none_or(|o| *o == format!("{controller}:{n}"))
+            {
+                rt.block_on(run(n, controller, frames))?;
+            }
         }
     }
     Ok(())

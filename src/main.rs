@@ -93,7 +93,10 @@ fn main() -> ExitCode {
         .with_writer(std::io::stderr)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
-    let runtime = match tokio::runtime::Builder::new_multi_thread()
+    // One thread: the core's step is the only CPU work, and a frame's path from socket to
+    // core to socket then needs no cross-thread wake-up (the latency bench measured p50
+    // 740 -> 586 us at N = 10 000 against the multi-threaded runtime on 2 cores).
+    let runtime = match tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()
     {
