@@ -1,5 +1,7 @@
 //! `radiovis-sim`: the Monte Carlo runner, the SITL, the end-to-end demo and batches.
 
+mod calibrate;
+
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -178,6 +180,9 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Fit the radio model (`[radio]` kappa_dbm, exponent, sigma_db) to a calibration walk (a
+    /// CSV or the service's tlog) and write radio.toml, samples.csv and residuals.svg.
+    Calibrate(calibrate::CalibrateArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -401,6 +406,7 @@ fn main() -> anyhow::Result<()> {
             println!("wrote {}", out.display());
             Ok(())
         }
+        Command::Calibrate(args) => calibrate(&args),
         Command::Trace {
             config,
             test,
@@ -587,6 +593,11 @@ fn write_world(
         fmt_td(prediction.t_d_p90),
         out.display()
     );
+    Ok(())
+}
+
+fn calibrate(args: &calibrate::CalibrateArgs) -> anyhow::Result<()> {
+    print!("{}", calibrate::run(args)?);
     Ok(())
 }
 

@@ -6,6 +6,7 @@
 //! The [`ParticleFilter`] owns the particles (structure of arrays), log-domain weights, the
 //! prior it re-initialises from and the process model. No IO, clock or global RNG.
 
+pub mod calibration;
 mod filter;
 mod likelihood;
 mod resample;
