@@ -507,16 +507,37 @@ async fn tcpout_stream_keeps_partial_frames_across_reads() {
     }
 }
 
+/// `recv` may be cancelled (by a `select!` or a timeout) while a frame is half read: the bytes
+/// already taken from the socket stay in the link, and the next `recv` completes the frame.
 #[tokio::test]
 async fn recv_is_cancel_safe() {
-    let opts = LinkOptions::default();
-    let (mut srv, mut cli) = udp_pair(&opts, &opts).await;
-    // A recv cancelled by a timeout loses nothing.
-    assert!(tokio::time::timeout(Duration::from_millis(20), srv.recv())
+    let listener = within(TcpListener::bind("127.0.0.1:0")).await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let (endpoint, opts) = (Endpoint::TcpOut(addr), LinkOptions::default());
+    let (link, accepted) = tokio::join!(
+        within(Link::open(&endpoint, &opts)),
+        within(listener.accept())
+    );
+    let mut link = link.unwrap();
+    let (mut peer, _) = accepted.unwrap();
+    let frame = link::to_frame(RADIO, &rssi_msg(), None);
+    let (head, tail) = frame.split_at(frame.len() / 2);
+    peer.write_all(head).await.unwrap();
+    peer.flush().await.unwrap();
+    // The first half arrives and is read; the frame is incomplete, so recv waits and is then
+    // cancelled by the timeout with those bytes inside the link.
+    for _ in 0..3 {
+        assert!(tokio::time::timeout(Duration::from_millis(50), link.recv())
+            .await
+            .is_err());
+    }
+    peer.write_all(tail).await.unwrap();
+    peer.flush().await.unwrap();
+    assert!(same(&next_frame(&mut link).await.msg, &rssi_msg()));
+    // Nothing else was made of the halves (no malformed bytes counted, no second frame).
+    assert!(tokio::time::timeout(Duration::from_millis(50), link.recv())
         .await
         .is_err());
-    within(cli.send(RADIO, &rssi_msg())).await.unwrap();
-    assert!(same(&next_frame(&mut srv).await.msg, &rssi_msg()));
 }
 
 #[tokio::test]
