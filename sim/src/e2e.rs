@@ -200,7 +200,11 @@ pub fn setup(
     service.mission.geofence_north_m = [-1e4, 1e4];
     service.mission.geofence_east_m = [-1e4, 1e4];
     service.mission.max_speed_mps = e2e.max_speed_mps;
-    service.mission.max_gimbal_rate_rps = e2e.gimbal_rate_rps;
+    // The service ramps its gimbal commands at this rate over its own clock, which runs
+    // `speedup` times slower than the SITL's gimbal: at the SITL's rate the ramp would allow
+    // 0.3 rad per 3 s frame at speed-up 20 where the Monte Carlo's gimbal turns at once. (The
+    // per-frame cap, rate x frame period, stays far above the pan/tilt box either way.)
+    service.mission.max_gimbal_rate_rps = e2e.gimbal_rate_rps * speedup;
     service.camera = radiovis::models::Camera {
         width_px: exp.camera.width_px,
         height_px: exp.camera.height_px,
