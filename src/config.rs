@@ -85,6 +85,20 @@ pub enum AutopilotChoice {
     Px4,
 }
 
+/// What the camera sends as its detections.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CameraSource {
+    /// RADIOVIS_DETECTION, one per frame, stamped at exposure, on the sensors link.
+    #[default]
+    Radiovis,
+    /// CAMERA_TRACKING_IMAGE_STATUS of a camera with onboard tracking (MAVLink camera
+    /// protocol), on the sensors or the autopilot link, one per frame: idle is a frame without
+    /// the target, active gives the tracked point or rectangle. It carries no time: a frame is
+    /// taken as exposed `tracking_latency_s` before it arrived.
+    TrackingStatus,
+}
+
 /// What to do when the energy budget is spent.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -168,6 +182,12 @@ pub struct SensorsSection {
     /// How much gimbal attitude and vehicle position history is kept for projecting
     /// detections at their exposure time, seconds (> 0). Default 3.
     pub history_s: f64,
+    /// What the camera sends: `radiovis` (RADIOVIS_DETECTION) or `tracking-status`
+    /// (CAMERA_TRACKING_IMAGE_STATUS). Default `radiovis`.
+    pub camera_source: CameraSource,
+    /// With `camera_source = "tracking-status"`: time from exposure to the message's arrival,
+    /// seconds (>= 0, below `history_s`). Default 0.
+    pub tracking_latency_s: f64,
 }
 
 /// Mission geometry and outputs.
@@ -378,6 +398,8 @@ impl Default for SensorsSection {
             data_timeout_s: 10.0,
             max_future_s: 5.0,
             history_s: 3.0,
+            camera_source: CameraSource::Radiovis,
+            tracking_latency_s: 0.0,
         }
     }
 }
@@ -580,6 +602,15 @@ impl Config {
         ] {
             need(pos(v), format!("{name} = {v}: must be > 0"));
         }
+        need(
+            s.tracking_latency_s.is_finite()
+                && s.tracking_latency_s >= 0.0
+                && s.tracking_latency_s < s.history_s,
+            format!(
+                "sensors.tracking_latency_s = {}: must be >= 0 and below sensors.history_s",
+                s.tracking_latency_s
+            ),
+        );
 
         let m = &self.mission;
         need(

@@ -56,6 +56,8 @@ struct Script {
     camera_off_us: (u64, u64),
     /// The autopilot reboots at this time: its boot clock restarts at 1 s.
     reboot_at_us: u64,
+    /// The camera is a tracking camera (CAMERA_TRACKING_IMAGE_STATUS, idle).
+    tracking_camera: bool,
 }
 
 impl Default for Script {
@@ -67,6 +69,7 @@ impl Default for Script {
             autopilot_off_us: (u64::MAX, u64::MAX),
             camera_off_us: (u64::MAX, u64::MAX),
             reboot_at_us: u64::MAX,
+            tracking_camera: false,
         }
     }
 }
@@ -90,9 +93,13 @@ const BOOT_US: u64 = 60_000_000;
 
 impl Flight {
     fn new(script: Script) -> Self {
+        Self::with_config(script, &config())
+    }
+
+    fn with_config(script: Script, cfg: &Config) -> Self {
         let counters = Counters::default();
         Self {
-            core: Core::new(&config(), counters.clone()).expect("core"),
+            core: Core::new(cfg, counters.clone()).expect("core"),
             counters,
             now_us: 0,
             position: Vector3::new(0.0, 0.0, -10.0),
@@ -236,7 +243,15 @@ impl Flight {
             if t % 500_000 == 0 && self.sensors_on() {
                 self.frame_seq += 1;
                 let target = Vector3::new(20.0, 15.0, 0.0);
-                if self.camera_on() {
+                if self.camera_on() && self.script.tracking_camera {
+                    self.deliver(
+                        LinkRole::Sensors,
+                        Event::TrackingImage {
+                            src: CAMERA,
+                            detection: None,
+                        },
+                    );
+                } else if self.camera_on() {
                     self.deliver(
                         LinkRole::Sensors,
                         Event::Detection {
@@ -322,6 +337,36 @@ fn the_scripted_flight_engages_and_searches() {
         "the planner moves the vehicle"
     );
     assert_eq!(f.counters.snapshot().rejected(), 0);
+}
+
+/// A tracking camera's CAMERA_TRACKING_IMAGE_STATUS frames are fused as frames with
+/// `camera_source = "tracking-status"`, and dropped as unused with the default source (and the
+/// default source's RADIOVIS_DETECTION with the tracking source).
+#[test]
+fn the_camera_source_selects_the_detection_message() {
+    let tracking = Script {
+        tracking_camera: true,
+        ..Script::default()
+    };
+    let mut cfg = config();
+    cfg.sensors.camera_source = radiovis::config::CameraSource::TrackingStatus;
+    let mut f = Flight::with_config(tracking, &cfg);
+    f.run_until(40_000_000);
+    let s = f.core.status();
+    assert!(s.frames >= 77, "{} tracking frames fused", s.frames);
+    assert_eq!(f.counters.snapshot().dropped(DropReason::Unused), 0);
+
+    let mut f = Flight::new(tracking);
+    f.run_until(40_000_000);
+    let s = f.core.status();
+    assert_eq!(s.frames, 0, "tracking frames are not the default source");
+    assert!(f.counters.snapshot().dropped(DropReason::Unused) >= 77);
+
+    let mut f = Flight::with_config(Script::default(), &cfg);
+    f.run_until(40_000_000);
+    let s = f.core.status();
+    assert_eq!(s.frames, 0, "RADIOVIS_DETECTION is not the tracking source");
+    assert!(f.counters.snapshot().dropped(DropReason::Unused) >= 77);
 }
 
 /// Lies of every class, each from a sender the trust rules exclude, interleaved with the

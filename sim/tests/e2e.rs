@@ -228,3 +228,51 @@ fn demo_world_is_detected_within_the_predicted_frames_and_tracked() {
         assert!(view.footprint().is_some(), "frame {}: {t:?}", t.frame_seq);
     }
 }
+
+/// A gimbal camera with onboard tracking (CAMERA_TRACKING_IMAGE_STATUS instead of
+/// RADIOVIS_DETECTION, stamped on arrival): the service fuses its frames and detects the demo's
+/// target end to end.
+#[test]
+fn a_tracking_status_camera_reaches_a_detection() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let cfg = experiment("demo.toml");
+    let exp = batch::single_row(&cfg, None, "RF+V", 1).unwrap();
+    let (scenario, strategy) = (&exp.scenarios[0], Strategy::parse("RF+V").unwrap());
+    let world = World::generate(&exp, 0);
+    let prediction = e2e::predict(&exp, scenario, &strategy, &world, 100);
+    let latest = prediction.t_d.iter().flatten().max().copied().unwrap();
+    let mut setup = e2e::setup(&exp, scenario, &strategy, &world, 30.0).unwrap();
+    setup.sitl.camera.output = radiovis::config::CameraSource::TrackingStatus;
+    setup.service.sensors.camera_source = radiovis::config::CameraSource::TrackingStatus;
+    let runtime = tokio::runtime::Runtime::new().unwrap();
+    let ep = runtime
+        .block_on(e2e::run(
+            setup,
+            Duration::from_secs(60),
+            Duration::from_secs(3600),
+            |_| {},
+        ))
+        .unwrap();
+    assert!(
+        unexpected_drops(&ep).is_empty(),
+        "{:?}",
+        unexpected_drops(&ep)
+    );
+    // Every frame the SITL exposed was fused (the service numbers them in arrival order).
+    assert!(
+        ep.status.frames + ep.status.frames_before_search >= u64::from(exp.frames),
+        "{} frames fused, {} before the search, of {}",
+        ep.status.frames,
+        ep.status.frames_before_search,
+        exp.frames
+    );
+    let t_d = ep.result.t_d.expect("the target is detected");
+    assert!(
+        t_d <= latest,
+        "detected at frame {t_d}, later than any of the Monte Carlo's 100 replicas ({latest})"
+    );
+    assert!(
+        ep.status.first_detection_seq.is_some(),
+        "the service saw the detection"
+    );
+}

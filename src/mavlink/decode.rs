@@ -154,6 +154,7 @@ fn decode_std(src: Source, msg: &apm::MavMessage) -> Result<Event, DropReason> {
             command: d.command as u16,
             result: d.result as u8,
         }),
+        M::CAMERA_TRACKING_IMAGE_STATUS(d) => tracking_image(src, d),
         M::BATTERY_STATUS(d) => Ok(Event::Battery {
             src,
             remaining_pct: match d.battery_remaining {
@@ -164,6 +165,44 @@ fn decode_std(src: Source, msg: &apm::MavMessage) -> Result<Event, DropReason> {
         }),
         _ => Err(DropReason::Unused),
     }
+}
+
+/// CAMERA_TRACKING_IMAGE_STATUS as a detection: idle is "no target in view"; active gives the
+/// tracked point (point mode) or the centre of the tracked rectangle (rectangle mode). An
+/// error, a coasting tracker (predicting a target it does not see) or an active status without
+/// a point or rectangle is not a measurement.
+fn tracking_image(
+    src: Source,
+    d: &apm::CAMERA_TRACKING_IMAGE_STATUS_DATA,
+) -> Result<Event, DropReason> {
+    use apm::{CameraTrackingMode as Mode, CameraTrackingStatusFlags as Flags};
+    let status = d.tracking_status;
+    if status.intersects(Flags::CAMERA_TRACKING_STATUS_FLAGS_ERROR)
+        || status.intersects(Flags::CAMERA_TRACKING_STATUS_FLAGS_COASTING)
+    {
+        return Err(DropReason::Unused);
+    }
+    let unit = (0.0, 1.0);
+    let detection = if !status.contains(Flags::CAMERA_TRACKING_STATUS_FLAGS_ACTIVE) {
+        None
+    } else {
+        match d.tracking_mode {
+            Mode::CAMERA_TRACKING_MODE_POINT => Some((
+                in_range(finite(d.point_x)?, unit)?,
+                in_range(finite(d.point_y)?, unit)?,
+            )),
+            Mode::CAMERA_TRACKING_MODE_RECTANGLE => {
+                let [x0, y0, x1, y1] =
+                    finite_all([d.rec_top_x, d.rec_top_y, d.rec_bottom_x, d.rec_bottom_y])?;
+                for c in [x0, y0, x1, y1] {
+                    in_range(c, unit)?;
+                }
+                Some((0.5 * (x0 + x1), 0.5 * (y0 + y1)))
+            }
+            _ => return Err(DropReason::Unused),
+        }
+    };
+    Ok(Event::TrackingImage { src, detection })
 }
 
 fn decode_rv(src: Source, msg: &radiovis::MavMessage) -> Result<Event, DropReason> {
@@ -642,6 +681,96 @@ mod tests {
             (-60.0, 3.0, DropReason::OutOfRange),
         ] {
             assert_eq!(decode(&HDR, &rssi(r, n)), Err(want), "{r} {n}");
+        }
+    }
+
+    #[test]
+    fn tracking_image_status_is_a_detection() {
+        use apm::{CameraTrackingMode as Mode, CameraTrackingStatusFlags as Flags};
+        let msg = |status: Flags, mode: Mode, point: [f32; 2], rect: [f32; 4]| {
+            std(apm::MavMessage::CAMERA_TRACKING_IMAGE_STATUS(
+                apm::CAMERA_TRACKING_IMAGE_STATUS_DATA {
+                    tracking_status: status,
+                    tracking_mode: mode,
+                    point_x: point[0],
+                    point_y: point[1],
+                    rec_top_x: rect[0],
+                    rec_top_y: rect[1],
+                    rec_bottom_x: rect[2],
+                    rec_bottom_y: rect[3],
+                    ..Default::default()
+                },
+            ))
+        };
+        let nan2 = [f32::NAN; 2];
+        let nan4 = [f32::NAN; 4];
+        let active = Flags::CAMERA_TRACKING_STATUS_FLAGS_ACTIVE;
+        let (point, rect) = (
+            Mode::CAMERA_TRACKING_MODE_POINT,
+            Mode::CAMERA_TRACKING_MODE_RECTANGLE,
+        );
+        let hit = |e: Result<Event, DropReason>| match e {
+            Ok(Event::TrackingImage { src, detection }) => {
+                assert_eq!(src, SRC);
+                detection
+            }
+            other => panic!("{other:?}"),
+        };
+        assert_eq!(
+            hit(msg(active, point, [0.25, 0.75], nan4)),
+            Some((0.25, 0.75))
+        );
+        // A rectangle's centre.
+        assert_eq!(
+            hit(msg(active, rect, nan2, [0.5, 0.25, 0.75, 0.5])),
+            Some((0.625, 0.375))
+        );
+        // Idle: no target in view.
+        let idle = Flags::CAMERA_TRACKING_STATUS_FLAGS_IDLE;
+        assert_eq!(
+            hit(msg(idle, Mode::CAMERA_TRACKING_MODE_NONE, nan2, nan4)),
+            None
+        );
+        for (status, mode, p, r, want) in [
+            (
+                Flags::CAMERA_TRACKING_STATUS_FLAGS_ERROR,
+                point,
+                [0.5, 0.5],
+                nan4,
+                DropReason::Unused,
+            ),
+            (
+                active | Flags::CAMERA_TRACKING_STATUS_FLAGS_COASTING,
+                point,
+                [0.5, 0.5],
+                nan4,
+                DropReason::Unused,
+            ),
+            (
+                active,
+                Mode::CAMERA_TRACKING_MODE_NONE,
+                nan2,
+                nan4,
+                DropReason::Unused,
+            ),
+            (active, point, nan2, nan4, DropReason::NotFinite),
+            (active, point, [1.5, 0.5], nan4, DropReason::OutOfRange),
+            (
+                active,
+                rect,
+                nan2,
+                [0.5, 0.25, f32::NAN, 0.5],
+                DropReason::NotFinite,
+            ),
+            (
+                active,
+                rect,
+                nan2,
+                [0.5, -0.25, 0.75, 0.5],
+                DropReason::OutOfRange,
+            ),
+        ] {
+            assert_eq!(msg(status, mode, p, r), Err(want), "{status:?} {mode:?}");
         }
     }
 

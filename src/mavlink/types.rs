@@ -210,6 +210,15 @@ pub enum Event {
         /// Detector class.
         class_id: u16,
     },
+    /// CAMERA_TRACKING_IMAGE_STATUS of a camera with onboard tracking, as a detection: it has
+    /// no time stamp or frame number (the service stamps it on arrival).
+    TrackingImage {
+        /// Sender.
+        src: Source,
+        /// Normalised image coordinates `(u, v)` in [0, 1] of the tracked point (or of the
+        /// tracked rectangle's centre) while tracking is active; `None` when idle (no target).
+        detection: Option<(f64, f64)>,
+    },
 }
 
 impl Event {
@@ -230,7 +239,8 @@ impl Event {
             | Event::CommandAck { src, .. }
             | Event::Battery { src, .. }
             | Event::Rssi { src, .. }
-            | Event::Detection { src, .. } => *src,
+            | Event::Detection { src, .. }
+            | Event::TrackingImage { src, .. } => *src,
         }
     }
 }

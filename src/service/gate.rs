@@ -260,6 +260,9 @@ impl InputGate {
             Event::GimbalAttitude { .. } => (src == s.gimbal, role != LinkRole::Gcs),
             Event::Rssi { .. } => (src == s.radio, role == sensors_role),
             Event::Detection { .. } => (src == s.camera, role == sensors_role),
+            // A gimbal camera with onboard tracking is usually wired to the autopilot, which
+            // routes its messages to us; or it talks to the companion directly.
+            Event::TrackingImage { .. } => (src == s.camera, role != LinkRole::Gcs),
         };
         if !source_ok {
             Err(DropReason::UnknownSource)

@@ -275,6 +275,10 @@ pub struct CameraSection {
     pub pixel_sigma_px: f64,
     /// class_id in RADIOVIS_DETECTION. Default 0.
     pub class_id: u16,
+    /// What the camera sends per frame: `radiovis` (RADIOVIS_DETECTION) or `tracking-status`
+    /// (CAMERA_TRACKING_IMAGE_STATUS, as a gimbal camera with onboard tracking: idle without
+    /// the target, active with the tracked point). Default `radiovis`.
+    pub output: radiovis::config::CameraSource,
 }
 
 /// Battery: the remaining charge drops linearly with time, faster when armed.
@@ -486,6 +490,7 @@ impl Default for CameraSection {
             frame_period_s: 0.5,
             pixel_sigma_px: 3.0,
             class_id: 0,
+            output: radiovis::config::CameraSource::Radiovis,
         }
     }
 }

@@ -5,6 +5,7 @@
 use std::collections::{BTreeMap, HashSet};
 
 use nalgebra::{Quaternion, UnitQuaternion, Vector2, Vector3};
+use radiovis::config::CameraSource;
 use radiovis::mavlink::dialect::{apm, Msg};
 use radiovis::mavlink::gimbal::yaw_in_earth_frame;
 use radiovis::mavlink::link::Received;
@@ -142,6 +143,7 @@ pub struct Engine {
     home: (f64, f64, f64),
     beacon_id: u32,
     class_id: u16,
+    camera_output: CameraSource,
     battery_full_v: f64,
     battery_empty_v: f64,
     battery_current_a: f64,
@@ -327,6 +329,7 @@ impl Engine {
             home: (cfg.home.lat_deg, cfg.home.lon_deg, cfg.home.alt_m),
             beacon_id: cfg.radio.beacon_id,
             class_id: cfg.camera.class_id,
+            camera_output: cfg.camera.output,
             battery_full_v: cfg.battery.full_voltage_v,
             battery_empty_v: cfg.battery.empty_voltage_v,
             battery_current_a: cfg.battery.armed_current_a,
@@ -876,13 +879,16 @@ impl Engine {
         } else {
             0.0
         };
-        let msg = m::detection(
-            at_us,
-            f.row.frame_seq,
-            f.detection,
-            confidence,
-            self.class_id,
-        );
+        let msg = match self.camera_output {
+            CameraSource::Radiovis => m::detection(
+                at_us,
+                f.row.frame_seq,
+                f.detection,
+                confidence,
+                self.class_id,
+            ),
+            CameraSource::TrackingStatus => m::tracking_image(f.detection),
+        };
         self.push(port, self.camera_comp, msg);
         if f.row.detected && self.first_detection.is_none() {
             self.first_detection = Some(f.row.frame_seq);

@@ -573,6 +573,43 @@ pub fn detection(
     .into()
 }
 
+/// CAMERA_TRACKING_IMAGE_STATUS of a camera with onboard tracking in point mode: active with
+/// the tracked point `(u, v)` (normalised), or idle.
+pub fn tracking_image(uv: Option<(f64, f64)>) -> Msg {
+    use apm::CameraTrackingTargetData as Data;
+    use apm::{CameraTrackingMode as Mode, CameraTrackingStatusFlags as Flags};
+    let (status, mode, data, x, y) = match uv {
+        Some((u, v)) => (
+            Flags::CAMERA_TRACKING_STATUS_FLAGS_ACTIVE,
+            Mode::CAMERA_TRACKING_MODE_POINT,
+            Data::CAMERA_TRACKING_TARGET_DATA_IN_STATUS,
+            u as f32,
+            v as f32,
+        ),
+        None => (
+            Flags::CAMERA_TRACKING_STATUS_FLAGS_IDLE,
+            Mode::CAMERA_TRACKING_MODE_NONE,
+            Data::empty(),
+            f32::NAN,
+            f32::NAN,
+        ),
+    };
+    apm::MavMessage::CAMERA_TRACKING_IMAGE_STATUS(apm::CAMERA_TRACKING_IMAGE_STATUS_DATA {
+        tracking_status: status,
+        tracking_mode: mode,
+        target_data: data,
+        point_x: x,
+        point_y: y,
+        radius: f32::NAN,
+        rec_top_x: f32::NAN,
+        rec_top_y: f32::NAN,
+        rec_bottom_x: f32::NAN,
+        rec_bottom_y: f32::NAN,
+        camera_device_id: 0,
+    })
+    .into()
+}
+
 /// A short name of a message for logs (the variant name).
 pub fn name(msg: &Msg) -> String {
     let s = format!("{msg:?}");

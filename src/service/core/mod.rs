@@ -17,11 +17,11 @@ use super::links::LinkRole;
 use super::supervisor::{Action, Phase, Supervisor, SupervisorConfig};
 use super::tracker::{ClockMap, FrameInput, Tracker};
 use super::{GimbalControl, Status, STATUS_PARTICLES};
-use crate::config::Config;
+use crate::config::{CameraSource, Config};
 use crate::estimator::FilterError;
 use crate::mavlink::consts::{command, result, severity};
 use crate::mavlink::gimbal::{axis_yaw_pitch, pan_tilt_axis_ned};
-use crate::mavlink::types::{AutopilotKind, Command, EstimateReport, Event, Source};
+use crate::mavlink::types::{AutopilotKind, Command, DropReason, EstimateReport, Event, Source};
 use crate::models::geodesy;
 
 mod gimbal;
@@ -80,6 +80,7 @@ struct Periods {
     data_timeout_us: u64,
     command_timeout_us: u64,
     status_us: u64,
+    tracking_latency_us: u64,
 }
 
 /// Seconds to microseconds (the configuration is validated: finite and positive).
@@ -97,6 +98,7 @@ impl Periods {
             data_timeout_us: us(cfg.sensors.data_timeout_s),
             command_timeout_us: us(cfg.autopilot.command_timeout_s),
             status_us: us(cfg.service.status_period_s),
+            tracking_latency_us: us(cfg.sensors.tracking_latency_s),
         }
     }
 }
@@ -162,6 +164,10 @@ pub struct Core {
     speed_param: Option<SpeedParam>,
     speed_limit_mps: f64,
     frames_before_search: u64,
+    /// What the camera sends, and the frames numbered so far of a tracking camera (its
+    /// messages carry no frame number).
+    camera_source: CameraSource,
+    tracking_frames: u32,
     /// The local frame's origin: latitude, longitude (degrees), altitude AMSL (metres).
     origin: Option<(f64, f64, f64)>,
     next_marker_us: u64,
@@ -263,6 +269,8 @@ impl Core {
             speed_param: None,
             speed_limit_mps: cfg.mission.max_speed_mps,
             frames_before_search: 0,
+            camera_source: cfg.sensors.camera_source,
+            tracking_frames: 0,
             origin: None,
             next_marker_us: 0,
             vehicle_speed_mps: 0.0,
@@ -305,9 +313,43 @@ impl Core {
         self.drain()
     }
 
+    /// A camera frame exposed at service time `exposure` (either camera message).
+    fn camera_frame(&mut self, now: u64, exposure: u64, frame_seq: u32, hit: Option<(f64, f64)>) {
+        if self.supervisor.search_started() {
+            self.frame(FrameInput::Camera {
+                exposure_us: exposure,
+                seq: frame_seq,
+                hit,
+            });
+        } else {
+            // Frame 0 of the search is the first one at the search altitude.
+            self.frames_before_search += 1;
+            debug!(
+                frame_seq,
+                "camera frame before the search started: not fused"
+            );
+        }
+        self.last_frame_us = Some(now);
+        self.sensor_data_back();
+        if self.camera_warned {
+            self.camera_warned = false;
+            self.notice(severity::NOTICE, "radiovis: camera frames back");
+        }
+    }
+
     fn on_inbound(&mut self, inbound: Inbound) {
         let now = self.now_us();
         let event = inbound.event;
+        // One detection source at a time: the other camera message is of no use.
+        let other_source = matches!(
+            (&event, self.camera_source),
+            (Event::Detection { .. }, CameraSource::TrackingStatus)
+                | (Event::TrackingImage { .. }, CameraSource::Radiovis)
+        );
+        if other_source {
+            self.counters.drop(DropReason::Unused);
+            return;
+        }
         let verdict = match self.gate.check(inbound.role, &event, now) {
             Ok(v) => v,
             Err(reason) => {
@@ -440,26 +482,15 @@ impl Core {
             } => {
                 self.camera_clock.observe(*time_usec, now);
                 let exposure = self.camera_clock.to_local(*time_usec);
-                if self.supervisor.search_started() {
-                    self.frame(FrameInput::Camera {
-                        exposure_us: exposure,
-                        seq: *frame_seq,
-                        hit: *detection,
-                    });
-                } else {
-                    // Frame 0 of the search is the first one at the search altitude.
-                    self.frames_before_search += 1;
-                    debug!(
-                        frame_seq,
-                        "camera frame before the search started: not fused"
-                    );
-                }
-                self.last_frame_us = Some(now);
-                self.sensor_data_back();
-                if self.camera_warned {
-                    self.camera_warned = false;
-                    self.notice(severity::NOTICE, "radiovis: camera frames back");
-                }
+                self.camera_frame(now, exposure, *frame_seq, *detection);
+            }
+            Event::TrackingImage { detection, .. } => {
+                // No stamp and no frame number: exposed the configured latency before it
+                // arrived, numbered in arrival order.
+                let exposure = now.saturating_sub(self.periods.tracking_latency_us);
+                let seq = self.tracking_frames;
+                self.tracking_frames = self.tracking_frames.wrapping_add(1);
+                self.camera_frame(now, exposure, seq, *detection);
             }
             _ => {}
         }
