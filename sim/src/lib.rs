@@ -16,13 +16,15 @@
 //! - [`sitl`]: the simulated autopilot, gimbal, radio, camera and target over MAVLink/UDP.
 //! - [`e2e`]: one world flown end to end (SITL + service in process), and what the Monte
 //!   Carlo predicts for it; [`batch`]: a row of worlds end to end against the Monte Carlo;
-//!   [`demo`]: the demo's progress lines, summary and map.
+//!   [`demo`]: the demo's progress lines, summary and map; [`lockstep`]: the service's core
+//!   flown in lockstep with a Monte Carlo world (no SITL, no sockets).
 
 pub mod batch;
 pub mod demo;
 pub mod e2e;
 pub mod episode;
 pub mod experiment;
+pub mod lockstep;
 pub mod mc;
 pub mod report;
 pub mod sitl;

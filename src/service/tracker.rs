@@ -177,7 +177,12 @@ pub struct Tracker {
 impl Tracker {
     /// A tracker configured by `cfg`.
     pub fn new(cfg: &Config) -> Result<Self, FilterError> {
-        let mut rng = ChaCha8Rng::seed_from_u64(cfg.service.seed);
+        Self::with_rng(cfg, ChaCha8Rng::seed_from_u64(cfg.service.seed))
+    }
+
+    /// [`Tracker::new`] with the filter's random generator given (it draws the prior, the
+    /// predictions and the resampling).
+    pub fn with_rng(cfg: &Config, mut rng: ChaCha8Rng) -> Result<Self, FilterError> {
         let (prior, process) = cfg.filter_models();
         let filter = ParticleFilter::new(
             FilterConfig {

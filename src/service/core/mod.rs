@@ -9,6 +9,8 @@ use std::f64::consts::{PI, TAU};
 use std::sync::Arc;
 
 use nalgebra::{UnitQuaternion, Vector2, Vector3};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
 use tracing::{debug, info, warn};
 
 use super::counters::Counters;
@@ -181,6 +183,17 @@ pub struct Core {
 impl Core {
     /// A core configured by `cfg` (validated), counting drops in `counters`.
     pub fn new(cfg: &Config, counters: Counters) -> Result<Self, FilterError> {
+        Self::with_rng(cfg, counters, ChaCha8Rng::seed_from_u64(cfg.service.seed))
+    }
+
+    /// [`Core::new`] with the filter's random generator given instead of seeded from
+    /// `service.seed` (the Monte Carlo's per-test stream, for flying the core in lockstep with
+    /// a Monte Carlo episode).
+    pub fn with_rng(
+        cfg: &Config,
+        counters: Counters,
+        rng: ChaCha8Rng,
+    ) -> Result<Self, FilterError> {
         let s = &cfg.sensors;
         let src = |component| Source {
             system: s.system_id,
@@ -228,7 +241,7 @@ impl Core {
                 ready_timeout_us: us(a.ready_timeout_s),
                 on_energy_exhausted: a.on_energy_exhausted,
             }),
-            tracker: Tracker::new(cfg)?,
+            tracker: Tracker::with_rng(cfg, rng)?,
             counters,
             own: Source {
                 system: cfg.service.system_id,
