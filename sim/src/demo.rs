@@ -10,7 +10,6 @@ use serde::Serialize;
 
 use crate::e2e::{E2eEpisode, FrameEstimate, Progress};
 use crate::experiment::EstimateKind;
-use crate::sitl::TruthRow;
 use radiovis::models::{Camera, CameraView};
 
 /// One progress line: simulation time, frame, phase, belief spread, estimate error, energy.
@@ -198,8 +197,24 @@ fn cloud_frames(frames: usize, t_d: Option<u32>, n: usize) -> Vec<usize> {
     v
 }
 
-/// The map: target path, UAV path, field-of-view footprints, particle clouds at a few frames
-/// and the estimate path, north up, east right, equal scales.
+/// One camera frame as [`plot_frames`] draws it.
+#[derive(Debug, Clone)]
+pub struct MapFrame {
+    /// The target's true position, north/east metres (`None` when unknown, as in a replay).
+    pub target_ne_m: Option<[f64; 2]>,
+    /// The UAV's position, NED metres.
+    pub uav_ned_m: [f64; 3],
+    /// Gimbal pitch (negative down), radians, earth frame.
+    pub gimbal_pitch_rad: f64,
+    /// Gimbal yaw relative to north, radians.
+    pub gimbal_yaw_rad: f64,
+    /// The camera detected the target.
+    pub detected: bool,
+    /// The service's belief after the frame.
+    pub estimate: Option<FrameEstimate>,
+}
+
+/// The map of an end-to-end episode ([`plot_frames`] of its truth and beliefs).
 pub fn plot_map(
     path: &Path,
     title: &str,
@@ -207,10 +222,37 @@ pub fn plot_map(
     camera: Camera,
     kind: EstimateKind,
 ) -> anyhow::Result<()> {
-    let truth = &ep.truth;
+    let frames: Vec<MapFrame> = ep
+        .truth
+        .iter()
+        .zip(&ep.estimates)
+        .map(|(t, e)| MapFrame {
+            target_ne_m: Some(t.target_ne_m),
+            uav_ned_m: t.uav_ned_m,
+            gimbal_pitch_rad: t.gimbal_pitch_rad,
+            gimbal_yaw_rad: t.gimbal_yaw_rad,
+            detected: t.detected,
+            estimate: e.clone(),
+        })
+        .collect();
+    plot_frames(path, title, &frames, ep.result.t_d, camera, kind)
+}
+
+/// The map: target path (when known), UAV path, field-of-view footprints, particle clouds at a
+/// few frames and the estimate path, north up, east right, equal scales. `t_d` is the index of
+/// the first detection in `frames`.
+pub fn plot_frames(
+    path: &Path,
+    title: &str,
+    frames: &[MapFrame],
+    t_d: Option<u32>,
+    camera: Camera,
+    kind: EstimateKind,
+) -> anyhow::Result<()> {
+    let truth = frames;
     anyhow::ensure!(!truth.is_empty(), "no camera frames to plot");
-    let clouds = cloud_frames(truth.len(), ep.result.t_d, 4);
-    let footprint = |t: &TruthRow| -> Option<Vec<(f64, f64)>> {
+    let clouds = cloud_frames(truth.len(), t_d, 4);
+    let footprint = |t: &MapFrame| -> Option<Vec<(f64, f64)>> {
         let q =
             nalgebra::UnitQuaternion::from_euler_angles(0.0, t.gimbal_pitch_rad, t.gimbal_yaw_rad);
         let view =
@@ -219,13 +261,16 @@ pub fn plot_map(
             .map(|c| c.iter().map(|p| (p.y, p.x)).collect())
     };
     // Plot coordinates are (east, north).
-    let mut pts: Vec<(f64, f64)> = Vec::new();
-    pts.extend(truth.iter().map(|t| (t.target_ne_m[1], t.target_ne_m[0])));
-    pts.extend(truth.iter().map(|t| (t.uav_ned_m[1], t.uav_ned_m[0])));
-    let estimates: Vec<(f64, f64)> = ep
-        .estimates
+    let targets: Vec<(f64, f64)> = truth
         .iter()
-        .flatten()
+        .filter_map(|t| t.target_ne_m)
+        .map(|p| (p[1], p[0]))
+        .collect();
+    let mut pts: Vec<(f64, f64)> = targets.clone();
+    pts.extend(truth.iter().map(|t| (t.uav_ned_m[1], t.uav_ned_m[0])));
+    let estimates: Vec<(f64, f64)> = truth
+        .iter()
+        .filter_map(|t| t.estimate.as_ref())
         .map(|e: &FrameEstimate| {
             let p = e.followed(kind);
             (p.y, p.x)
@@ -268,7 +313,7 @@ pub fn plot_map(
         RGBColor(102, 102, 102),
     ];
     for (i, &k) in clouds.iter().enumerate() {
-        let Some(Some(e)) = ep.estimates.get(k) else {
+        let Some(e) = truth.get(k).and_then(|t| t.estimate.as_ref()) else {
             continue;
         };
         let colour = palette[i % palette.len()];
@@ -293,7 +338,7 @@ pub fn plot_map(
     let fov_colour = RGBColor(44, 160, 44);
     let mut labelled = false;
     for (k, t) in truth.iter().enumerate() {
-        if !(k % 10 == 0 || Some(k as u32) == ep.result.t_d) {
+        if !(k % 10 == 0 || Some(k as u32) == t_d) {
             continue;
         }
         let Some(mut poly) = footprint(t) else {
@@ -315,15 +360,17 @@ pub fn plot_map(
         }
     }
     let target_colour = BLACK;
-    chart
-        .draw_series(LineSeries::new(
-            truth.iter().map(|t| (t.target_ne_m[1], t.target_ne_m[0])),
-            target_colour.stroke_width(2),
-        ))?
-        .label("target (truth)")
-        .legend(move |(x, y)| {
-            PathElement::new([(x, y), (x + 18, y)], target_colour.stroke_width(2))
-        });
+    if !targets.is_empty() {
+        chart
+            .draw_series(LineSeries::new(
+                targets.iter().copied(),
+                target_colour.stroke_width(2),
+            ))?
+            .label("target (truth)")
+            .legend(move |(x, y)| {
+                PathElement::new([(x, y), (x + 18, y)], target_colour.stroke_width(2))
+            });
+    }
     let uav_colour = RGBColor(31, 119, 180);
     chart
         .draw_series(LineSeries::new(
@@ -343,31 +390,24 @@ pub fn plot_map(
             EstimateKind::Mean => "estimate (mean)",
         })
         .legend(move |(x, y)| PathElement::new([(x, y), (x + 18, y)], est_colour.stroke_width(1)));
-    chart.draw_series(truth.iter().filter(|t| t.detected).map(|t| {
-        Cross::new(
-            (t.target_ne_m[1], t.target_ne_m[0]),
-            5,
-            est_colour.stroke_width(2),
-        )
-    }))?;
-    let (first, last) = (&truth[0], &truth[truth.len() - 1]);
-    chart.draw_series([
-        Circle::new(
-            (first.uav_ned_m[1], first.uav_ned_m[0]),
-            5,
-            uav_colour.filled(),
-        ),
-        Circle::new(
-            (first.target_ne_m[1], first.target_ne_m[0]),
-            5,
-            BLACK.filled(),
-        ),
-        Circle::new(
-            (last.target_ne_m[1], last.target_ne_m[0]),
-            5,
-            WHITE.filled(),
-        ),
-    ])?;
+    chart.draw_series(
+        truth
+            .iter()
+            .filter(|t| t.detected)
+            .filter_map(|t| t.target_ne_m)
+            .map(|p| Cross::new((p[1], p[0]), 5, est_colour.stroke_width(2))),
+    )?;
+    let first = &truth[0];
+    let mut marks = vec![Circle::new(
+        (first.uav_ned_m[1], first.uav_ned_m[0]),
+        5,
+        uav_colour.filled(),
+    )];
+    if let (Some(&(e0, n0)), Some(&(e1, n1))) = (targets.first(), targets.last()) {
+        marks.push(Circle::new((e0, n0), 5, BLACK.filled()));
+        marks.push(Circle::new((e1, n1), 5, WHITE.filled()));
+    }
+    chart.draw_series(marks)?;
     chart
         .configure_series_labels()
         .background_style(WHITE.mix(0.85))

@@ -113,6 +113,8 @@ pub struct EpisodeSetup {
     pub focal_m: f64,
     /// Frames `T_W`.
     pub frames: u32,
+    /// How the service runs (e.g. a tlog to record). Default: nothing recorded.
+    pub run_options: RunOptions,
 }
 
 /// The SITL and service configurations that fly `strategy` of `scenario` in `world`, with the
@@ -259,6 +261,7 @@ pub fn setup(
         estimate,
         focal_m: world.focal_m,
         frames: exp.frames,
+        run_options: RunOptions::default(),
     })
 }
 
@@ -297,6 +300,8 @@ pub struct E2eEpisode {
     pub estimates: Vec<Option<FrameEstimate>>,
     /// The service's final status.
     pub status: Status,
+    /// The service's configuration as flown (its links those of the episode).
+    pub config: Config,
     /// The SITL's report.
     pub sitl: SitlReport,
     /// Wall-clock seconds.
@@ -319,6 +324,7 @@ pub async fn run(
         estimate,
         focal_m,
         frames,
+        run_options,
     } = setup;
     sitl.links.autopilot_link = "udpin:127.0.0.1:0".into();
     sitl.links.sensors_link = "udpin:127.0.0.1:0".into();
@@ -334,6 +340,7 @@ pub async fn run(
     service
         .validate("end-to-end episode")
         .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let config = service.clone();
     let budget = service.mission.energy_budget_m;
     let prior_mean = Vector2::from(service.filter.prior_mean_m);
 
@@ -342,7 +349,7 @@ pub async fn run(
     let (stop_service, stop_rx) = oneshot::channel::<()>();
     let mut service_task = Task(tokio::spawn(service::run_with_status(
         service,
-        RunOptions::default(),
+        run_options,
         async move {
             let _ = stop_rx.await;
         },
@@ -454,6 +461,7 @@ pub async fn run(
         truth,
         estimates: per_frame,
         status,
+        config,
         sitl: report,
         wall_s: started.elapsed().as_secs_f64(),
     })

@@ -17,7 +17,8 @@
 //! - [`e2e`]: one world flown end to end (SITL + service in process), and what the Monte
 //!   Carlo predicts for it; [`batch`]: a row of worlds end to end against the Monte Carlo;
 //!   [`demo`]: the demo's progress lines, summary and map; [`lockstep`]: the service's core
-//!   flown in lockstep with a Monte Carlo world (no SITL, no sockets).
+//!   flown in lockstep with a Monte Carlo world (no SITL, no sockets); [`replay`]: a recorded
+//!   flight fed through the service's core offline.
 
 pub mod batch;
 pub mod demo;
@@ -26,6 +27,7 @@ pub mod episode;
 pub mod experiment;
 pub mod lockstep;
 pub mod mc;
+pub mod replay;
 pub mod report;
 pub mod sitl;
 pub mod world;

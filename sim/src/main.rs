@@ -183,6 +183,25 @@ enum Command {
     /// Fit the radio model (`[radio]` kappa_dbm, exponent, sigma_db) to a calibration walk (a
     /// CSV or the service's tlog) and write radio.toml, samples.csv and residuals.svg.
     Calibrate(calibrate::CalibrateArgs),
+    /// Feed a recorded flight (the service's tlog, exact with its core log `<tlog>.core`; or a
+    /// GCS's tlog, approximate) through the service's core offline, frame by frame, and write
+    /// map.svg, frames.csv and summary.json; with another --config, what that filter or radio
+    /// model would have estimated on the same data.
+    Replay {
+        /// The tlog (or its core log).
+        #[arg(long, value_name = "FILE")]
+        tlog: PathBuf,
+        /// Service configuration (TOML, as config/default.toml); default: the flight's own,
+        /// recorded in its core log.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Output directory: map.svg, frames.csv, summary.json.
+        #[arg(long, default_value = "out/replay")]
+        out: PathBuf,
+        /// Filter seed (overrides service.seed).
+        #[arg(long)]
+        seed: Option<u64>,
+    },
 }
 
 fn main() -> anyhow::Result<()> {
@@ -407,6 +426,12 @@ fn main() -> anyhow::Result<()> {
             Ok(())
         }
         Command::Calibrate(args) => calibrate(&args),
+        Command::Replay {
+            tlog,
+            config,
+            out,
+            seed,
+        } => replay(&tlog, config.as_deref(), &out, seed),
         Command::Trace {
             config,
             test,
@@ -598,6 +623,19 @@ fn write_world(
 
 fn calibrate(args: &calibrate::CalibrateArgs) -> anyhow::Result<()> {
     print!("{}", calibrate::run(args)?);
+    Ok(())
+}
+
+fn replay(
+    tlog: &std::path::Path,
+    config: Option<&std::path::Path>,
+    out: &std::path::Path,
+    seed: Option<u64>,
+) -> anyhow::Result<()> {
+    radiovis_sim::sitl::init_tracing("warn");
+    let summary = radiovis_sim::replay::run(tlog, config, out, seed)?;
+    print!("{}", summary.text());
+    println!("wrote {}", out.display());
     Ok(())
 }
 

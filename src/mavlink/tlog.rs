@@ -10,6 +10,14 @@
 //! [`Tlog::create_capped`] bounds the file: when a record would take it past the cap, the
 //! file is renamed to `<path>.1` (replacing an older one) and a fresh file is started, so at
 //! most about twice the cap is on disk. [`Tlog::rotations`] counts the renames.
+//!
+//! A tlog holds what crossed the wire, stamped by the link task (wall clock, before the core
+//! sees the frame), with no direction, link or core time. [`CoreLog`], written beside it as
+//! `<tlog>.core` ([`core_log_path`]), holds what the service's core was given, in order and at
+//! the service time it was given it: the start (UNIX time of service time 0 and the
+//! configuration), every tick, every event with its link and raw frame, the stop. Fed to a
+//! `Core` built from the same configuration ([`read_core_log`]; `radiovis-sim replay`), it
+//! reproduces the flight's estimates exactly (`docs/replay.md`).
 
 use std::fs::File;
 use std::io::{self, BufWriter, Write};
@@ -106,15 +114,23 @@ impl Tlog {
 
     /// Record one frame with timestamp `time_us` (microseconds since the UNIX epoch).
     pub fn record_at(&self, time_us: u64, frame: &[u8]) -> io::Result<()> {
+        self.record_parts(time_us, &[frame])
+    }
+
+    /// One record: the timestamp, then `parts` one after the other (kept together across a
+    /// rotation).
+    fn record_parts(&self, time_us: u64, parts: &[&[u8]]) -> io::Result<()> {
         let mut out = self.inner.out.lock().unwrap_or_else(|e| e.into_inner());
-        let size = 8 + frame.len() as u64;
+        let size = 8 + parts.iter().map(|p| p.len() as u64).sum::<u64>();
         if let (Some(cap), Some(path)) = (self.inner.max_bytes, &self.inner.path) {
             if out.written > 0 && out.written.saturating_add(size) > cap {
                 self.rotate(&mut out, path)?;
             }
         }
         out.writer.write_all(&time_us.to_be_bytes())?;
-        out.writer.write_all(frame)?;
+        for p in parts {
+            out.writer.write_all(p)?;
+        }
         out.written += size;
         self.inner.frames.fetch_add(1, Ordering::Relaxed);
         Ok(())
@@ -243,6 +259,231 @@ pub fn read_tlog(bytes: &[u8]) -> Result<Vec<TlogRecord>, TlogError> {
     Ok(out)
 }
 
+// ---------------------------------------------------------------------------------------------
+// Core log
+
+/// Kind byte of a [`CoreRecord::Start`].
+const CORE_START: u8 = b'S';
+/// Kind byte of a [`CoreRecord::Tick`].
+const CORE_TICK: u8 = b'T';
+/// Kind byte of a [`CoreRecord::Event`].
+const CORE_EVENT: u8 = b'E';
+/// Kind byte of a [`CoreRecord::Stop`].
+const CORE_STOP: u8 = b'X';
+
+/// Where the core log of the tlog at `tlog` goes: `<tlog>.core`.
+pub fn core_log_path(tlog: &Path) -> PathBuf {
+    let mut name = tlog.as_os_str().to_owned();
+    name.push(".core");
+    PathBuf::from(name)
+}
+
+/// The core's input log: every call the service makes into its core, in order, each with the
+/// service time (microseconds since the service started) it was made at. Records are a tlog's
+/// 8-byte big-endian timestamp, then a kind byte and its payload:
+///
+/// | kind | timestamp | payload |
+/// |---|---|---|
+/// | `S` start | UNIX time of service time 0, us | u32 big-endian length, configuration TOML, links byte |
+/// | `T` tick | service time, us | none |
+/// | `E` event | service time, us | link (0 autopilot, 1 sensors, 2 GCS), the raw frame |
+/// | `X` stop | service time, us | none |
+///
+/// The links byte says which optional links were configured (bit 0 sensors, bit 1 GCS): TOML
+/// cannot say that `links.sensors` is absent (the field defaults to a link). A frame's length
+/// comes from its header, as in a tlog. The ninth byte of the file is `S`
+/// (never a MAVLink start byte), so the two kinds of file cannot be confused
+/// ([`is_core_log`]). Written like a [`Tlog`] (buffered, optionally capped with rotation to
+/// `<path>.1`); write errors are counted and warned about once, never returned: recording
+/// must not stop the service.
+#[derive(Clone, Debug)]
+pub struct CoreLog {
+    log: Tlog,
+}
+
+impl CoreLog {
+    /// Create (or truncate) the log at `path`, capped at `max_bytes` like
+    /// [`Tlog::create_capped`].
+    pub fn create_capped(path: impl AsRef<Path>, max_bytes: Option<u64>) -> io::Result<Self> {
+        Ok(Self {
+            log: Tlog::create_capped(path, max_bytes)?,
+        })
+    }
+
+    /// A log written to any writer (tests). No cap.
+    pub fn from_writer(w: impl Write + Send + 'static) -> Self {
+        Self {
+            log: Tlog::from_writer(w),
+        }
+    }
+
+    /// The service started: `unix_us` is the UNIX time of service time 0, microseconds;
+    /// `config_toml` the configuration its core was built from, with a sensors link and a GCS
+    /// link configured or not.
+    pub fn start(&self, unix_us: u64, config_toml: &str, sensors_link: bool, gcs_link: bool) {
+        let len = u32::try_from(config_toml.len()).unwrap_or(u32::MAX);
+        let text = &config_toml.as_bytes()[..len as usize];
+        let links = u8::from(sensors_link) | u8::from(gcs_link) << 1;
+        self.write(
+            unix_us,
+            &[&[CORE_START], &len.to_be_bytes(), text, &[links]],
+        );
+    }
+
+    /// A tick of the core at service time `now_us`.
+    pub fn tick(&self, now_us: u64) {
+        self.write(now_us, &[&[CORE_TICK]]);
+    }
+
+    /// An event for the core at service time `now_us`, decoded from `frame` (raw bytes), which
+    /// came in on link `link` (0 autopilot, 1 sensors, 2 GCS).
+    pub fn event(&self, now_us: u64, link: u8, frame: &[u8]) {
+        self.write(now_us, &[&[CORE_EVENT, link], frame]);
+    }
+
+    /// The stop began at service time `now_us` (`Core::begin_stop`).
+    pub fn stop(&self, now_us: u64) {
+        self.write(now_us, &[&[CORE_STOP]]);
+    }
+
+    fn write(&self, time_us: u64, parts: &[&[u8]]) {
+        if let Err(e) = self.log.record_parts(time_us, parts) {
+            if self.log.inner.write_errors.fetch_add(1, Ordering::Relaxed) == 0 {
+                tracing::warn!(path = ?self.log.path(), error = %e, "core log write failed");
+            }
+        }
+    }
+
+    /// Write everything buffered to the file.
+    pub fn flush(&self) -> io::Result<()> {
+        self.log.flush()
+    }
+
+    /// Records written so far.
+    pub fn records(&self) -> u64 {
+        self.log.frames()
+    }
+
+    /// Records that could not be written.
+    pub fn write_errors(&self) -> u64 {
+        self.log.write_errors()
+    }
+
+    /// Times the file was renamed to `<path>.1` because of the size cap.
+    pub fn rotations(&self) -> u64 {
+        self.log.rotations()
+    }
+}
+
+/// One record of a [`CoreLog`].
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum CoreRecord {
+    /// The service started.
+    Start {
+        /// UNIX time of service time 0, us.
+        unix_us: u64,
+        /// The configuration its core was built from (TOML).
+        config_toml: String,
+        /// A sensors link was configured (`links.sensors`).
+        sensors_link: bool,
+        /// A GCS link was configured (`links.gcs`).
+        gcs_link: bool,
+    },
+    /// `Core::on_tick`.
+    Tick {
+        /// Service time, us.
+        now_us: u64,
+    },
+    /// `Core::on_event` of the event decoded from `frame`.
+    Event {
+        /// Service time, us.
+        now_us: u64,
+        /// The link it came in on: 0 autopilot, 1 sensors, 2 GCS.
+        link: u8,
+        /// The raw MAVLink frame.
+        frame: Vec<u8>,
+    },
+    /// `Core::begin_stop`.
+    Stop {
+        /// Service time, us.
+        now_us: u64,
+    },
+}
+
+/// Whether `bytes` start like a [`CoreLog`] (a start record) rather than a tlog.
+pub fn is_core_log(bytes: &[u8]) -> bool {
+    bytes.get(8) == Some(&CORE_START)
+}
+
+/// Split a [`CoreLog`] into records. On a bad record the error's offset is where it starts, so
+/// the records before it can be read from `&bytes[..offset]` (a log cut short by a crash).
+pub fn read_core_log(bytes: &[u8]) -> Result<Vec<CoreRecord>, TlogError> {
+    let mut out = Vec::new();
+    let mut pos = 0;
+    while pos < bytes.len() {
+        let err = |reason| TlogError {
+            offset: pos,
+            reason,
+        };
+        let ts: [u8; 8] = bytes
+            .get(pos..pos + 8)
+            .and_then(|b| b.try_into().ok())
+            .ok_or_else(|| err("truncated timestamp"))?;
+        let time_us = u64::from_be_bytes(ts);
+        let kind = *bytes.get(pos + 8).ok_or_else(|| err("truncated record"))?;
+        let body = pos + 9;
+        let (record, end) = match kind {
+            CORE_START => {
+                let len: [u8; 4] = bytes
+                    .get(body..body + 4)
+                    .and_then(|b| b.try_into().ok())
+                    .ok_or_else(|| err("truncated start record"))?;
+                let end = body + 4 + u32::from_be_bytes(len) as usize;
+                let text = bytes
+                    .get(body + 4..end)
+                    .ok_or_else(|| err("truncated configuration"))?;
+                let config_toml = String::from_utf8(text.to_vec())
+                    .map_err(|_| err("configuration is not UTF-8"))?;
+                let links = *bytes
+                    .get(end)
+                    .ok_or_else(|| err("truncated start record"))?;
+                (
+                    CoreRecord::Start {
+                        unix_us: time_us,
+                        config_toml,
+                        sensors_link: links & 1 != 0,
+                        gcs_link: links & 2 != 0,
+                    },
+                    end + 1,
+                )
+            }
+            CORE_TICK => (CoreRecord::Tick { now_us: time_us }, body),
+            CORE_STOP => (CoreRecord::Stop { now_us: time_us }, body),
+            CORE_EVENT => {
+                let link = *bytes.get(body).ok_or_else(|| err("truncated event"))?;
+                let start = body + 1;
+                let len = frame_len(bytes.get(start..).unwrap_or_default())
+                    .ok_or_else(|| err("not a MAVLink frame"))?;
+                let frame = bytes
+                    .get(start..start + len)
+                    .ok_or_else(|| err("truncated frame"))?;
+                (
+                    CoreRecord::Event {
+                        now_us: time_us,
+                        link,
+                        frame: frame.to_vec(),
+                    },
+                    start + len,
+                )
+            }
+            _ => return Err(err("unknown core log record")),
+        };
+        out.push(record);
+        pos = end;
+    }
+    Ok(out)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -287,6 +528,54 @@ mod tests {
         assert_eq!(
             read_tlog(&bytes[..3]).unwrap_err().reason,
             "truncated timestamp"
+        );
+    }
+
+    #[test]
+    fn core_log_reads_back_in_order() {
+        let buf = Shared::default();
+        let log = CoreLog::from_writer(buf.clone());
+        let v2 = [&[0xFD, 3, 0][..], &[0; 7 + 3 + 2]].concat();
+        log.start(1_700_000_000_000_000, "[service]\nseed = 7\n", true, false);
+        log.tick(0);
+        log.event(20_017, 1, &v2);
+        log.tick(20_000);
+        log.stop(40_001);
+        log.flush().unwrap();
+        assert_eq!(log.records(), 5);
+        let bytes = buf.0.lock().unwrap().clone();
+        assert!(is_core_log(&bytes));
+        assert!(!is_core_log(&[0; 8]));
+        let recs = read_core_log(&bytes).unwrap();
+        assert_eq!(
+            recs,
+            [
+                CoreRecord::Start {
+                    unix_us: 1_700_000_000_000_000,
+                    config_toml: "[service]\nseed = 7\n".into(),
+                    sensors_link: true,
+                    gcs_link: false,
+                },
+                CoreRecord::Tick { now_us: 0 },
+                CoreRecord::Event {
+                    now_us: 20_017,
+                    link: 1,
+                    frame: v2.clone()
+                },
+                CoreRecord::Tick { now_us: 20_000 },
+                CoreRecord::Stop { now_us: 40_001 },
+            ]
+        );
+        // Cut short inside the event: the error says where, the records before it read.
+        // Start 8 + 1 + 4 + 19 + 1, tick 9, then the event's stamp, kind, link and 12 of 15
+        // bytes.
+        let cut = 33 + 9 + 9 + 1 + 12;
+        let e = read_core_log(&bytes[..cut]).unwrap_err();
+        assert_eq!(e.reason, "truncated frame");
+        assert_eq!(read_core_log(&bytes[..e.offset]).unwrap(), recs[..2]);
+        assert_eq!(
+            core_log_path(Path::new("a/b.tlog")),
+            Path::new("a/b.tlog.core")
         );
     }
 

@@ -1,5 +1,6 @@
 //! Link tasks: one per configured endpoint. Each owns its [`Link`], decodes accepted frames to
-//! events for the core, counts what it drops, and sends what the core queues for it.
+//! events for the core (each with its raw frame, which the core loop writes to the core log
+//! beside the tlog), counts what it drops, and sends what the core queues for it.
 //!
 //! Link trust ([`trust_options`], `docs/mavlink.md` "Link trust"): the autopilot link accepts
 //! the autopilot's system (and the sensors' when they share the link), the sensors link the
@@ -43,6 +44,37 @@ pub enum LinkRole {
     Sensors,
     /// The ground station link.
     Gcs,
+}
+
+impl LinkRole {
+    /// The role's number in the core log ([`crate::mavlink::tlog::CoreLog`]): autopilot 0,
+    /// sensors 1, GCS 2.
+    pub fn log_index(self) -> u8 {
+        match self {
+            LinkRole::Autopilot => 0,
+            LinkRole::Sensors => 1,
+            LinkRole::Gcs => 2,
+        }
+    }
+
+    /// The role numbered `index` in the core log ([`LinkRole::log_index`]).
+    pub fn from_log_index(index: u8) -> Option<Self> {
+        match index {
+            0 => Some(LinkRole::Autopilot),
+            1 => Some(LinkRole::Sensors),
+            2 => Some(LinkRole::Gcs),
+            _ => None,
+        }
+    }
+}
+
+/// An event for the core with the frame it was decoded from (the core log records both).
+#[derive(Debug)]
+pub(crate) struct Arrival {
+    /// The event and its link.
+    pub inbound: Inbound,
+    /// The frame's bytes as received.
+    pub frame: Vec<u8>,
 }
 
 type Queue = mpsc::Sender<(MavHeader, Msg)>;
@@ -167,7 +199,7 @@ pub(crate) async fn start(
     cfg: &Config,
     opts: &RunOptions,
     counters: Counters,
-    inbound: mpsc::Sender<Inbound>,
+    inbound: mpsc::Sender<Arrival>,
 ) -> Result<Links, ServiceError> {
     let signing = match &cfg.signing.key_file {
         Some(path) => Some(SigningOptions {
@@ -316,16 +348,16 @@ impl WarnLimiter {
     }
 }
 
-/// Hand `event` to the core without waiting; a full queue drops it as `CoreBusy` (warned at
+/// Hand `arrival` to the core without waiting; a full queue drops it as `CoreBusy` (warned at
 /// most once a second per link, with the count).
 fn forward(
-    inbound: &mpsc::Sender<Inbound>,
-    inb: Inbound,
+    inbound: &mpsc::Sender<Arrival>,
+    arrival: Arrival,
     counters: &Counters,
     busy: &mut WarnLimiter,
     label: &str,
 ) {
-    if inbound.try_send(inb).is_ok() {
+    if inbound.try_send(arrival).is_ok() {
         return;
     }
     counters.drop(DropReason::CoreBusy);
@@ -363,7 +395,7 @@ async fn run_link(
     mut link: Link,
     outgoing: &mut mpsc::Receiver<(MavHeader, Msg)>,
     counters: &Counters,
-    inbound: &mpsc::Sender<Inbound>,
+    inbound: &mpsc::Sender<Arrival>,
 ) -> LinkEnd {
     let mut busy = WarnLimiter::new(CORE_BUSY_WARN_PERIOD);
     let end = link_loop(role, &mut link, outgoing, counters, inbound, &mut busy).await;
@@ -383,7 +415,7 @@ async fn link_loop(
     link: &mut Link,
     outgoing: &mut mpsc::Receiver<(MavHeader, Msg)>,
     counters: &Counters,
-    inbound: &mpsc::Sender<Inbound>,
+    inbound: &mpsc::Sender<Arrival>,
     busy: &mut WarnLimiter,
 ) -> LinkEnd {
     // Kinds of drop already logged at info: (reason, message id; u32::MAX for raw bytes).
@@ -410,7 +442,8 @@ async fn link_loop(
                             if has_nonfinite_ignored(&frame.msg) {
                                 counters.ignored_nonfinite();
                             }
-                            forward(inbound, Inbound { role, event }, counters, busy, link.label());
+                            let arrival = Arrival { inbound: Inbound { role, event }, frame: frame.raw };
+                            forward(inbound, arrival, counters, busy, link.label());
                         }
                         Err(reason) => {
                             counters.drop(reason);
@@ -514,15 +547,18 @@ mod tests {
         let (tx, mut rx) = mpsc::channel(1);
         let counters = Counters::default();
         let mut busy = WarnLimiter::new(CORE_BUSY_WARN_PERIOD);
-        let event = || Inbound {
-            role: LinkRole::Autopilot,
-            event: Event::SysStatus {
-                src: Source {
-                    system: 1,
-                    component: 1,
+        let event = || Arrival {
+            inbound: Inbound {
+                role: LinkRole::Autopilot,
+                event: Event::SysStatus {
+                    src: Source {
+                        system: 1,
+                        component: 1,
+                    },
+                    prearm_ok: None,
                 },
-                prearm_ok: None,
             },
+            frame: Vec::new(),
         };
         for _ in 0..4 {
             forward(&tx, event(), &counters, &mut busy, "test");

@@ -13,6 +13,10 @@
 //!   selects on inbound events, a 20 ms tick and the shutdown future; nothing in it blocks.
 //! - shutdown: on the shutdown future the core sends a hold setpoint, releases gimbal control,
 //!   lets the link tasks drain their queues and flush the tlog, and `run` returns.
+//! - core log: with a tlog, every call into the core (start and configuration, tick, event
+//!   with its link and raw frame, stop) is also recorded with its service time in
+//!   `<tlog>.core` ([`crate::mavlink::tlog::CoreLog`]), so a replay reproduces the flight's
+//!   estimates exactly (`docs/replay.md`).
 
 mod core;
 pub mod counters;
@@ -33,10 +37,11 @@ use tracing::info;
 pub use self::core::{Core, Inbound, Outbox, Outgoing};
 use crate::config::Config;
 use crate::mavlink::encode::encode;
+use crate::mavlink::tlog::{self, core_log_path, CoreLog};
 use crate::mavlink::types::Source;
 use counters::{CounterSnapshot, Counters};
 pub use links::LinkRole;
-use links::Outbound;
+use links::{Arrival, Outbound};
 use supervisor::Phase;
 
 /// Why the service could not run.
@@ -72,11 +77,12 @@ pub enum ServiceError {
 #[derive(Debug, Clone, Default)]
 pub struct RunOptions {
     /// Record every accepted frame in and every frame out to this pymavlink-compatible .tlog
-    /// file (frames dropped at a link are not recorded).
+    /// file (frames dropped at a link are not recorded), and every call into the core to its
+    /// core log `<tlog>.core` (for exact replays).
     pub tlog: Option<PathBuf>,
-    /// Size cap of the tlog: before a record would take the file past it, the file is renamed
-    /// to `<tlog>.1` (replacing an older one) and a fresh file is started. `None`: no cap (the
-    /// command line defaults to 256 MiB).
+    /// Size cap of the tlog, and separately of its core log: before a record would take the
+    /// file past it, the file is renamed to `<file>.1` (replacing an older one) and a fresh
+    /// file is started. `None`: no cap (the command line defaults to 256 MiB).
     pub tlog_max_bytes: Option<u64>,
 }
 
@@ -199,6 +205,7 @@ pub async fn run_with_status(
     }
     let counters = Counters::default();
     let (in_tx, mut in_rx) = mpsc::channel(1024);
+    let journal = Journal::create(&opts)?;
     let links = links::start(&cfg, &opts, counters.clone(), in_tx).await?;
     let mut core = Core::new(&cfg, counters.clone())?;
     let own = Source {
@@ -215,6 +222,7 @@ pub async fn run_with_status(
     // The one clock: service time, microseconds since start, read here and nowhere else.
     let start = Instant::now();
     let now_us = || start.elapsed().as_micros() as u64;
+    journal.start(tlog::now_us(), &cfg);
     let mut io = CoreIo {
         out: &links.outbound,
         status: &status,
@@ -228,15 +236,15 @@ pub async fn run_with_status(
         let outbox = tokio::select! {
             _ = &mut shutdown => break,
             inbound = in_rx.recv() => match inbound {
-                Some(inb) => core.on_event(now_us(), inb),
+                Some(a) => journal.event(&mut core, now_us(), a),
                 None => break,
             },
-            _ = tick.tick() => core.on_tick(now_us()),
+            _ = tick.tick() => journal.tick(&mut core, now_us()),
         };
         io.deliver(&mut core, outbox);
     }
     info!("shutting down");
-    if core.begin_stop(now_us()) {
+    if journal.begin_stop(&mut core, now_us()) {
         let outbox = core.drain();
         io.deliver(&mut core, outbox);
         // Hand the vehicle over to the autopilot's hold mode before going: stream the hold
@@ -249,10 +257,10 @@ pub async fn run_with_status(
                     break;
                 }
                 inbound = in_rx.recv() => match inbound {
-                    Some(inb) => core.on_event(now_us(), inb),
+                    Some(a) => journal.event(&mut core, now_us(), a),
                     None => break,
                 },
-                _ = tick.tick() => core.on_tick(now_us()),
+                _ = tick.tick() => journal.tick(&mut core, now_us()),
             };
             io.deliver(&mut core, outbox);
         }
@@ -263,11 +271,76 @@ pub async fn run_with_status(
     let mut final_status = core.status();
     status.send_replace(final_status.clone());
     drop(core);
+    journal.finish();
     links.finish().await;
     // The links received (and counted, and recorded) until they ended: the final counters.
     final_status.counters = counters.snapshot();
     status.send_replace(final_status.clone());
     Ok(final_status)
+}
+
+/// The core log of a run (none without a tlog): each call into the core is recorded, with the
+/// service time it is made at, just before it is made.
+struct Journal(Option<CoreLog>);
+
+impl Journal {
+    /// The core log beside `opts.tlog`, if any, with the tlog's cap.
+    fn create(opts: &RunOptions) -> Result<Self, ServiceError> {
+        let Some(tlog) = &opts.tlog else {
+            return Ok(Self(None));
+        };
+        let path = core_log_path(tlog);
+        CoreLog::create_capped(&path, opts.tlog_max_bytes)
+            .map(|l| Self(Some(l)))
+            .map_err(|source| ServiceError::Tlog { path, source })
+    }
+
+    /// Service time 0 is `unix_us` (UNIX time, us); the core is built from `cfg`.
+    fn start(&self, unix_us: u64, cfg: &Config) {
+        if let Some(log) = &self.0 {
+            let text = toml::to_string(cfg).unwrap_or_else(|e| {
+                tracing::warn!(error = %e, "core log: the configuration does not serialise");
+                String::new()
+            });
+            let l = &cfg.links;
+            log.start(unix_us, &text, l.sensors.is_some(), l.gcs.is_some());
+        }
+    }
+
+    fn event(&self, core: &mut Core, now_us: u64, a: Arrival) -> Outbox {
+        if let Some(log) = &self.0 {
+            log.event(now_us, a.inbound.role.log_index(), &a.frame);
+        }
+        core.on_event(now_us, a.inbound)
+    }
+
+    fn tick(&self, core: &mut Core, now_us: u64) -> Outbox {
+        if let Some(log) = &self.0 {
+            log.tick(now_us);
+        }
+        core.on_tick(now_us)
+    }
+
+    fn begin_stop(&self, core: &mut Core, now_us: u64) -> bool {
+        if let Some(log) = &self.0 {
+            log.stop(now_us);
+        }
+        core.begin_stop(now_us)
+    }
+
+    /// Flush the core log (the core is done).
+    fn finish(self) {
+        if let Some(log) = self.0 {
+            match log.flush() {
+                Ok(()) => info!(
+                    records = log.records(),
+                    rotations = log.rotations(),
+                    "core log flushed"
+                ),
+                Err(e) => tracing::warn!(error = %e, "core log flush failed"),
+            }
+        }
+    }
 }
 
 /// The IO side of the core: encodes what it sends (the one place commands become frames),
