@@ -20,6 +20,7 @@ use std::collections::HashMap;
 use nalgebra::Vector3;
 
 use super::links::LinkRole;
+use crate::config::CameraSource;
 use crate::mavlink::types::{DropReason, Event, Source};
 
 /// Who is allowed to send which kind of input.
@@ -86,6 +87,8 @@ pub struct GateConfig {
     pub plausibility: Plausibility,
     /// The target's beacon; `None`: the first beacon heard.
     pub beacon_id: Option<u32>,
+    /// Which camera message is the detection source; the other is `unused`.
+    pub camera_source: CameraSource,
 }
 
 /// What the gate decided for an accepted event.
@@ -259,6 +262,15 @@ impl InputGate {
             // sensors.
             Event::GimbalAttitude { .. } => (src == s.gimbal, role != LinkRole::Gcs),
             Event::Rssi { .. } => (src == s.radio, role == sensors_role),
+            // One detection source at a time: the other camera message is of no use.
+            Event::Detection { .. } if self.cfg.camera_source != CameraSource::Radiovis => {
+                return Err(DropReason::Unused);
+            }
+            Event::TrackingImage { .. }
+                if self.cfg.camera_source != CameraSource::TrackingStatus =>
+            {
+                return Err(DropReason::Unused);
+            }
             Event::Detection { .. } => (src == s.camera, role == sensors_role),
             // A gimbal camera with onboard tracking is usually wired to the autopilot, which
             // routes its messages to us; or it talks to the companion directly.
@@ -467,6 +479,7 @@ mod tests {
                 jump_margin_m: 5.0,
             },
             beacon_id: None,
+            camera_source: CameraSource::Radiovis,
         }
     }
 

@@ -19,11 +19,11 @@ use super::links::LinkRole;
 use super::supervisor::{Action, Phase, Supervisor, SupervisorConfig};
 use super::tracker::{ClockMap, FrameInput, Tracker};
 use super::{GimbalControl, Status, STATUS_PARTICLES};
-use crate::config::{CameraSource, Config};
+use crate::config::Config;
 use crate::estimator::FilterError;
 use crate::mavlink::consts::{command, result, severity};
 use crate::mavlink::gimbal::{axis_yaw_pitch, pan_tilt_axis_ned};
-use crate::mavlink::types::{AutopilotKind, Command, DropReason, EstimateReport, Event, Source};
+use crate::mavlink::types::{AutopilotKind, Command, EstimateReport, Event, Source};
 use crate::models::geodesy;
 
 mod gimbal;
@@ -166,9 +166,7 @@ pub struct Core {
     speed_param: Option<SpeedParam>,
     speed_limit_mps: f64,
     frames_before_search: u64,
-    /// What the camera sends, and the frames numbered so far of a tracking camera (its
-    /// messages carry no frame number).
-    camera_source: CameraSource,
+    /// Frames numbered so far of a tracking camera (its messages carry no frame number).
     tracking_frames: u32,
     /// The local frame's origin: latitude, longitude (degrees), altitude AMSL (metres).
     origin: Option<(f64, f64, f64)>,
@@ -229,6 +227,7 @@ impl Core {
                     jump_margin_m: JUMP_MARGIN_M,
                 },
                 beacon_id: cfg.radio.beacon_id,
+                camera_source: cfg.sensors.camera_source,
             }),
             supervisor: Supervisor::new(SupervisorConfig {
                 kind: a.kind,
@@ -282,7 +281,6 @@ impl Core {
             speed_param: None,
             speed_limit_mps: cfg.mission.max_speed_mps,
             frames_before_search: 0,
-            camera_source: cfg.sensors.camera_source,
             tracking_frames: 0,
             origin: None,
             next_marker_us: 0,
@@ -353,16 +351,6 @@ impl Core {
     fn on_inbound(&mut self, inbound: Inbound) {
         let now = self.now_us();
         let event = inbound.event;
-        // One detection source at a time: the other camera message is of no use.
-        let other_source = matches!(
-            (&event, self.camera_source),
-            (Event::Detection { .. }, CameraSource::TrackingStatus)
-                | (Event::TrackingImage { .. }, CameraSource::Radiovis)
-        );
-        if other_source {
-            self.counters.drop(DropReason::Unused);
-            return;
-        }
         let verdict = match self.gate.check(inbound.role, &event, now) {
             Ok(v) => v,
             Err(reason) => {
