@@ -231,6 +231,12 @@ pub struct TlogError {
     pub reason: &'static str,
 }
 
+/// The big-endian 8-byte timestamp that starts a record at `pos` (tlog and core log alike).
+fn read_stamp(bytes: &[u8], pos: usize) -> Option<u64> {
+    let ts: [u8; 8] = bytes.get(pos..pos + 8)?.try_into().ok()?;
+    Some(u64::from_be_bytes(ts))
+}
+
 /// Split a `.tlog` into records. Frame lengths come from the frame headers; CRCs are not
 /// checked (feed [`TlogRecord::frame`] to a reader for that).
 pub fn read_tlog(bytes: &[u8]) -> Result<Vec<TlogRecord>, TlogError> {
@@ -241,17 +247,14 @@ pub fn read_tlog(bytes: &[u8]) -> Result<Vec<TlogRecord>, TlogError> {
             offset: pos,
             reason,
         };
-        let ts: [u8; 8] = bytes
-            .get(pos..pos + 8)
-            .and_then(|b| b.try_into().ok())
-            .ok_or_else(|| err("truncated timestamp"))?;
+        let time_us = read_stamp(bytes, pos).ok_or_else(|| err("truncated timestamp"))?;
         let frame_start = pos + 8;
         let len = frame_len(&bytes[frame_start..]).ok_or_else(|| err("not a MAVLink frame"))?;
         let frame = bytes
             .get(frame_start..frame_start + len)
             .ok_or_else(|| err("truncated frame"))?;
         out.push(TlogRecord {
-            time_us: u64::from_be_bytes(ts),
+            time_us,
             frame: frame.to_vec(),
         });
         pos = frame_start + len;
@@ -425,11 +428,7 @@ pub fn read_core_log(bytes: &[u8]) -> Result<Vec<CoreRecord>, TlogError> {
             offset: pos,
             reason,
         };
-        let ts: [u8; 8] = bytes
-            .get(pos..pos + 8)
-            .and_then(|b| b.try_into().ok())
-            .ok_or_else(|| err("truncated timestamp"))?;
-        let time_us = u64::from_be_bytes(ts);
+        let time_us = read_stamp(bytes, pos).ok_or_else(|| err("truncated timestamp"))?;
         let kind = *bytes.get(pos + 8).ok_or_else(|| err("truncated record"))?;
         let body = pos + 9;
         let (record, end) = match kind {
