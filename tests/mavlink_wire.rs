@@ -50,6 +50,19 @@ async fn udp_pair(server: &LinkOptions, client: &LinkOptions) -> (Link, Link) {
     (srv, cli)
 }
 
+/// A `tcpout` link connected to a local listener: the link, the listener's end of the stream
+/// and its address.
+async fn tcpout_pair() -> (Link, tokio::net::TcpStream, std::net::SocketAddr) {
+    let listener = within(TcpListener::bind("127.0.0.1:0")).await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let (endpoint, opts) = (Endpoint::TcpOut(addr), LinkOptions::default());
+    let (link, accepted) = tokio::join!(
+        within(Link::open(&endpoint, &opts)),
+        within(listener.accept())
+    );
+    (link.unwrap(), accepted.unwrap().0, addr)
+}
+
 async fn next_frame(link: &mut Link) -> link::Frame {
     match within(link.recv()).await.unwrap() {
         Received::Frame(f) => f,
@@ -459,15 +472,7 @@ async fn signing_optional_accepts_unsigned_but_not_bad_signatures() {
 
 #[tokio::test]
 async fn tcpout_stream_keeps_partial_frames_across_reads() {
-    let listener = within(TcpListener::bind("127.0.0.1:0")).await.unwrap();
-    let addr = listener.local_addr().unwrap();
-    let (endpoint, opts) = (Endpoint::TcpOut(addr), LinkOptions::default());
-    let (link, accepted) = tokio::join!(
-        within(Link::open(&endpoint, &opts)),
-        within(listener.accept())
-    );
-    let mut link = link.unwrap();
-    let (mut peer, _) = accepted.unwrap();
+    let (mut link, mut peer, addr) = tcpout_pair().await;
     assert_eq!(link.peer_addr(), Some(addr));
 
     let mut bytes = b"noise".to_vec();
@@ -511,15 +516,7 @@ async fn tcpout_stream_keeps_partial_frames_across_reads() {
 /// already taken from the socket stay in the link, and the next `recv` completes the frame.
 #[tokio::test]
 async fn recv_is_cancel_safe() {
-    let listener = within(TcpListener::bind("127.0.0.1:0")).await.unwrap();
-    let addr = listener.local_addr().unwrap();
-    let (endpoint, opts) = (Endpoint::TcpOut(addr), LinkOptions::default());
-    let (link, accepted) = tokio::join!(
-        within(Link::open(&endpoint, &opts)),
-        within(listener.accept())
-    );
-    let mut link = link.unwrap();
-    let (mut peer, _) = accepted.unwrap();
+    let (mut link, mut peer, _) = tcpout_pair().await;
     let frame = link::to_frame(RADIO, &rssi_msg(), None);
     let (head, tail) = frame.split_at(frame.len() / 2);
     peer.write_all(head).await.unwrap();

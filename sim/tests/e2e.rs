@@ -119,13 +119,19 @@ fn sitl_batch_success_matches_the_monte_carlo_on_the_same_worlds() {
     );
 }
 
+/// The demo's world: its RF+V row, the strategy and world 0.
+fn demo_world() -> (ExperimentConfig, Strategy, World) {
+    let cfg = experiment("demo.toml");
+    let exp = batch::single_row(&cfg, None, "RF+V", 1).unwrap();
+    let world = World::generate(&exp, 0);
+    (exp, Strategy::parse("RF+V").unwrap(), world)
+}
+
 #[test]
 fn demo_world_is_detected_within_the_predicted_frames_and_tracked() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let cfg = experiment("demo.toml");
-    let exp = batch::single_row(&cfg, None, "RF+V", 1).unwrap();
-    let (scenario, strategy) = (&exp.scenarios[0], Strategy::parse("RF+V").unwrap());
-    let world = World::generate(&exp, 0);
+    let (exp, strategy, world) = demo_world();
+    let scenario = &exp.scenarios[0];
     // What the Monte Carlo predicts for this world over 100 independent estimator draws.
     let prediction = e2e::predict(&exp, scenario, &strategy, &world, 100);
     let latest = prediction.t_d.iter().flatten().max().copied();
@@ -235,10 +241,8 @@ fn demo_world_is_detected_within_the_predicted_frames_and_tracked() {
 #[test]
 fn a_tracking_status_camera_reaches_a_detection() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let cfg = experiment("demo.toml");
-    let exp = batch::single_row(&cfg, None, "RF+V", 1).unwrap();
-    let (scenario, strategy) = (&exp.scenarios[0], Strategy::parse("RF+V").unwrap());
-    let world = World::generate(&exp, 0);
+    let (exp, strategy, world) = demo_world();
+    let scenario = &exp.scenarios[0];
     let prediction = e2e::predict(&exp, scenario, &strategy, &world, 100);
     let latest = prediction.t_d.iter().flatten().max().copied().unwrap();
     let mut setup = e2e::setup(&exp, scenario, &strategy, &world, 30.0).unwrap();
