@@ -24,8 +24,10 @@ use crate::episode::EpisodeResult;
 use crate::experiment::{EpisodeEnd, EstimateKind, ExperimentConfig, Scenario, Strategy};
 use crate::sitl::{Sitl, SitlAutopilot, SitlConfig, SitlReport, TruthRow};
 use crate::world::World;
-use radiovis::config::{AutopilotChoice, Config, EstimateChoice, VisualLikelihoodChoice};
+use radiovis::config::{AutopilotChoice, Config, FilterSection};
+use radiovis::controller::{ConstraintMode, ControllerConfig};
 use radiovis::models::EnergyBudget;
+use radiovis::planner::SearchConfig;
 use radiovis::service::{self, supervisor::Phase, RunOptions, Status};
 
 /// What the service believed after one camera frame.
@@ -218,43 +220,39 @@ pub fn setup(
     service.radio.exponent = world.exponent_hat;
     service.radio.d0_m = truth.path_loss.d0_m;
     service.radio.sigma_db = world.sigma_hat_db;
-    let f = &exp.filter;
-    service.filter.particles = f.particles;
-    service.filter.resample_threshold = f.resample_threshold;
-    service.filter.prior_mean_m = world.prior_mean_ne_m.into();
-    service.filter.prior_cov_m2 = exp.world.prior_cov_m2;
-    service.filter.process_mean_m = f.process_mean_m;
-    service.filter.process_cov_m2 = f.process_cov_m2;
-    service.filter.pixel_sigma_px = exp.camera.pixel_sigma_px;
-    service.filter.visual_likelihood = match exp.visual_mode(scenario) {
-        radiovis::estimator::VisualMode::Binary => VisualLikelihoodChoice::Binary,
-        radiovis::estimator::VisualMode::Pixel { .. } => VisualLikelihoodChoice::Pixel,
-    };
-    let estimate = scenario.estimate.unwrap_or(f.estimate);
-    service.filter.estimate = match estimate {
-        EstimateKind::Map => EstimateChoice::Map,
-        EstimateKind::Mean => EstimateChoice::Mean,
+    let estimate = scenario.estimate.unwrap_or(exp.filter.estimate);
+    service.filter = FilterSection {
+        prior_mean_m: world.prior_mean_ne_m.into(),
+        visual_likelihood: scenario
+            .visual_likelihood
+            .unwrap_or(exp.filter.visual_likelihood),
+        estimate,
+        ..exp.filter.clone()
     };
     let c = &exp.controller;
-    service.controller.kind = c.kind;
-    service.controller.search = c.search;
-    // The Monte Carlo's planner knows the frames left of its T_W; the service counts them
-    // against `energy_frames`.
-    service.controller.search.energy_frames = exp.frames;
-    service.controller.gradient = c.gradient;
-    service.controller.gain_position = if strategy.move_platform {
-        c.gain_position
-    } else {
-        0.0
+    service.controller = ControllerConfig {
+        // The Monte Carlo's planner knows the frames left of its T_W; the service counts them
+        // against `energy_frames`.
+        search: SearchConfig {
+            energy_frames: exp.frames,
+            ..c.search
+        },
+        gain_position: if strategy.move_platform {
+            c.gain_position
+        } else {
+            0.0
+        },
+        gain_gimbal: if strategy.move_gimbal {
+            c.gain_gimbal
+        } else {
+            0.0
+        },
+        // The service projects; its step limits come from the speed and rate limits above.
+        constraints: ConstraintMode::Projection,
+        max_step_m: None,
+        max_gimbal_step_rad: None,
+        ..*c
     };
-    service.controller.gain_gimbal = if strategy.move_gimbal {
-        c.gain_gimbal
-    } else {
-        0.0
-    };
-    service.controller.tau_max = c.tau_max;
-    service.controller.pan_tilt_margin = c.pan_tilt_margin;
-    service.controller.diagonal_margin = c.diagonal_margin;
     Ok(EpisodeSetup {
         sitl,
         service,

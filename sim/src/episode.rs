@@ -95,7 +95,7 @@ pub fn run_episode_replica(
     };
     let visual_mode = cfg.visual_mode(scenario);
     let (mut filter_rng, mut control_rng) = estimator_rngs(cfg.seed, world.test, replica);
-    let prior = Gaussian2::from_rows(world.prior_mean_ne_m, cfg.world.prior_cov_m2)
+    let prior = Gaussian2::from_rows(world.prior_mean_ne_m, cfg.filter.prior_cov_m2)
         .expect("validated prior");
     let process = Gaussian2::from_rows(
         Vector2::from(cfg.filter.process_mean_m),

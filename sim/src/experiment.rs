@@ -1,13 +1,14 @@
 //! Monte Carlo experiment configuration (TOML): the world, the truth and filter models, the
 //! controller, and the rows to run as scenarios x strategies (`docs/experiments.md`).
 
-use std::fmt;
 use std::path::Path;
 
-use nalgebra::Vector2;
+use radiovis::config::sections::validate_intrinsics;
+use radiovis::config::{ConfigError, FilterSection, Problems, Validate};
 use radiovis::controller::ControllerConfig;
-use radiovis::estimator::{FilterConfig, VisualMode};
-use radiovis::models::{DetectionModel, Gaussian2, PathLoss, RadioModel};
+use radiovis::estimator::VisualMode;
+pub use radiovis::estimator::{EstimateKind, VisualLikelihoodKind};
+use radiovis::models::{DetectionModel, PathLoss, RadioModel};
 use serde::{Deserialize, Serialize};
 
 /// One experiment file.
@@ -98,10 +99,9 @@ pub struct WorldConfig {
     pub target_drift_m: [f64; 2],
     /// Target step covariance `Sigma_q`, m^2.
     pub target_step_cov_m2: [[f64; 2]; 2],
-    /// Prior mean `mu_0`: uniform in `[lo, hi]^2` per test, metres.
+    /// Prior mean `mu_0`: uniform in `[lo, hi]^2` per test, metres (the prior's covariance
+    /// is `filter.prior_cov_m2`).
     pub prior_mean_box_m: [f64; 2],
-    /// Prior covariance, m^2.
-    pub prior_cov_m2: [[f64; 2]; 2],
 }
 
 /// Radio truth, sampling period and calibration error.
@@ -151,62 +151,6 @@ pub struct CameraConfig {
     pub focal_m_range: [f64; 2],
     /// Detector pixel noise (truth and `pixel` likelihood), pixels (> 0).
     pub pixel_sigma_px: f64,
-}
-
-/// Which estimate feeds the controller.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum EstimateKind {
-    /// Highest-weight particle (the authors' choice).
-    #[default]
-    Map,
-    /// Weighted mean.
-    Mean,
-}
-
-/// Which visual likelihood the filter fuses.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum VisualLikelihoodKind {
-    /// Detection probability only (the authors' code).
-    #[default]
-    Binary,
-    /// Pixel Gaussian times detection probability (eq. likelihood_V).
-    Pixel,
-}
-
-/// Filter settings.
-#[derive(Debug, Clone, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct FilterSection {
-    /// Particles `N_s` (>= 1).
-    pub particles: usize,
-    /// Resample when `N_eff < resample_threshold * N`.
-    pub resample_threshold: f64,
-    /// Weight floor added before normalising (the authors' 1e-300); absent: none.
-    #[serde(default)]
-    pub weight_floor: Option<f64>,
-    /// Process model mean `mu_w`, metres per frame.
-    pub process_mean_m: [f64; 2],
-    /// Process model covariance `Sigma_w`, m^2.
-    pub process_cov_m2: [[f64; 2]; 2],
-    /// Estimate fed to the controller.
-    #[serde(default)]
-    pub estimate: EstimateKind,
-    /// Visual likelihood (scenarios may override).
-    #[serde(default)]
-    pub visual_likelihood: VisualLikelihoodKind,
-}
-
-impl FilterSection {
-    /// The filter's own parameters.
-    pub fn core(&self) -> FilterConfig {
-        FilterConfig {
-            particles: self.particles,
-            resample_threshold: self.resample_threshold,
-            weight_floor: self.weight_floor,
-        }
-    }
 }
 
 /// When an episode ends.
@@ -309,22 +253,6 @@ impl Strategy {
     }
 }
 
-/// Every problem found in a configuration, each with its field path.
-#[derive(Debug, Clone, PartialEq)]
-pub struct ConfigErrors(pub Vec<String>);
-
-impl fmt::Display for ConfigErrors {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        writeln!(f, "invalid experiment configuration:")?;
-        for e in &self.0 {
-            writeln!(f, "  - {e}")?;
-        }
-        Ok(())
-    }
-}
-
-impl std::error::Error for ConfigErrors {}
-
 /// A validated row: a scenario and one of its strategies.
 #[derive(Debug, Clone)]
 pub struct Row {
@@ -341,188 +269,30 @@ impl ExperimentConfig {
     /// `extends = "other.toml"` (relative to its own directory): its tables are merged key by
     /// key over the base, and arrays (such as `[[scenario]]`) replace the base's.
     pub fn load(path: &Path) -> anyhow::Result<Self> {
+        let origin = path.display().to_string();
         let value = load_value(path, 0)?;
-        let cfg: Self = value
-            .try_into()
-            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-        cfg.validate()
-            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        let cfg: Self = value.try_into().map_err(|e: toml::de::Error| ConfigError {
+            origin: origin.clone(),
+            problems: vec![e.message().trim().to_string()],
+        })?;
+        let mut p = Problems::new();
+        Validate::validate(&cfg, &mut p);
+        p.into_result(&origin)?;
         Ok(cfg)
     }
 
     /// Parse and validate TOML text.
     pub fn from_toml(text: &str) -> anyhow::Result<Self> {
-        let cfg: Self = toml::from_str(text)?;
-        cfg.validate()?;
+        let cfg: Self = radiovis::config::parse_toml(text, "(text)")?;
+        ExperimentConfig::validate(&cfg)?;
         Ok(cfg)
     }
 
     /// Check every field; report all problems at once.
-    pub fn validate(&self) -> Result<(), ConfigErrors> {
-        let mut errs = Vec::new();
-        let mut need = |ok: bool, msg: String| {
-            if !ok {
-                errs.push(msg);
-            }
-        };
-        need(
-            self.tests >= 1,
-            format!("tests = {}: must be >= 1", self.tests),
-        );
-        need(
-            self.frames >= 1,
-            format!("frames = {}: must be >= 1", self.frames),
-        );
-        let e = &self.e2e;
-        for (field, v) in [
-            ("e2e.frame_period_s", e.frame_period_s),
-            ("e2e.max_speed_mps", e.max_speed_mps),
-            ("e2e.max_accel_mps2", e.max_accel_mps2),
-            ("e2e.position_gain_per_s", e.position_gain_per_s),
-            ("e2e.gimbal_rate_rps", e.gimbal_rate_rps),
-            ("e2e.climb_rate_mps", e.climb_rate_mps),
-        ] {
-            need(
-                v.is_finite() && v > 0.0,
-                format!("{field} = {v}: must be > 0"),
-            );
-        }
-        need(
-            (10.0..=1000.0).contains(&e.physics_rate_hz),
-            format!(
-                "e2e.physics_rate_hz = {}: must be in [10, 1000]",
-                e.physics_rate_hz
-            ),
-        );
-        let w = &self.world;
-        need(
-            w.altitude_m.is_finite() && w.altitude_m > 0.0,
-            format!("world.altitude_m = {}: must be > 0", w.altitude_m),
-        );
-        for (name, b) in [
-            ("world.uav_start_box_m", w.uav_start_box_m),
-            ("world.target_start_box_m", w.target_start_box_m),
-            ("world.prior_mean_box_m", w.prior_mean_box_m),
-        ] {
-            need(
-                b.iter().all(|x| x.is_finite()) && b[0] <= b[1],
-                format!("{name} = {b:?}: need finite lo <= hi"),
-            );
-        }
-        need(
-            w.target_drift_m.iter().all(|x| x.is_finite()),
-            "world.target_drift_m: must be finite".into(),
-        );
-        for (name, m) in [
-            ("world.target_step_cov_m2", w.target_step_cov_m2),
-            ("world.prior_cov_m2", w.prior_cov_m2),
-            ("filter.process_cov_m2", self.filter.process_cov_m2),
-        ] {
-            if let Err(e) = Gaussian2::from_rows(Vector2::zeros(), m) {
-                need(false, format!("{name}: {e}"));
-            }
-        }
-        let r = &self.radio;
-        need(
-            r.sigma_db > 0.0,
-            format!("radio.sigma_db = {}: must be > 0", r.sigma_db),
-        );
-        need(
-            r.d0_m > 0.0,
-            format!("radio.d0_m = {}: must be > 0", r.d0_m),
-        );
-        need(
-            r.kappa_dbm.is_finite() && r.exponent.is_finite(),
-            "radio.kappa_dbm and radio.exponent: must be finite".into(),
-        );
-        need(
-            r.period_frames >= 1,
-            format!("radio.period_frames = {}: must be >= 1", r.period_frames),
-        );
-        need(
-            r.calibration_sigma >= 0.0,
-            format!(
-                "radio.calibration_sigma = {}: must be >= 0",
-                r.calibration_sigma
-            ),
-        );
-        let c = &self.camera;
-        need(
-            c.width_px > 0.0 && c.height_px > 0.0,
-            "camera.width_px/height_px: must be > 0".into(),
-        );
-        need(
-            c.pixel_pitch_m > 0.0,
-            format!("camera.pixel_pitch_m = {}: must be > 0", c.pixel_pitch_m),
-        );
-        need(
-            c.focal_m_range[0] > 0.0 && c.focal_m_range[0] <= c.focal_m_range[1],
-            format!(
-                "camera.focal_m_range = {:?}: need 0 < lo <= hi",
-                c.focal_m_range
-            ),
-        );
-        need(
-            c.pixel_sigma_px > 0.0,
-            format!("camera.pixel_sigma_px = {}: must be > 0", c.pixel_sigma_px),
-        );
-        need(
-            self.detection.gamma > 0.0 && self.detection.eps > 0.0,
-            "detection.gamma and detection.eps: must be > 0".into(),
-        );
-        let f = &self.filter;
-        need(f.particles >= 1, "filter.particles: must be >= 1".into());
-        need(
-            (0.0..=1.0).contains(&f.resample_threshold),
-            format!(
-                "filter.resample_threshold = {}: must be in [0, 1]",
-                f.resample_threshold
-            ),
-        );
-        if let Some(fl) = f.weight_floor {
-            need(
-                fl > 0.0 && fl.is_finite(),
-                format!("filter.weight_floor = {fl}: must be > 0"),
-            );
-        }
-        let k = &self.controller;
-        need(
-            k.gain_position >= 0.0,
-            "controller.gain_position: must be >= 0".into(),
-        );
-        need(
-            k.gain_gimbal >= 0.0,
-            "controller.gain_gimbal: must be >= 0".into(),
-        );
-        if let Err(e) = k.search.check() {
-            need(false, format!("controller.{e}"));
-        }
-        need(
-            !self.scenarios.is_empty(),
-            "scenario: at least one [[scenario]] is needed".into(),
-        );
-        for (i, s) in self.scenarios.iter().enumerate() {
-            if let Some(e) = s.energy_m {
-                need(
-                    e >= 0.0,
-                    format!("scenario[{i}].energy_m = {e}: must be >= 0"),
-                );
-            }
-            need(
-                !s.strategies.is_empty(),
-                format!("scenario[{i}].strategies: empty"),
-            );
-            for (j, label) in s.strategies.iter().enumerate() {
-                if let Err(e) = Strategy::parse(label) {
-                    need(false, format!("scenario[{i}].strategies[{j}]: {e}"));
-                }
-            }
-        }
-        if errs.is_empty() {
-            Ok(())
-        } else {
-            Err(ConfigErrors(errs))
-        }
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let mut p = Problems::new();
+        Validate::validate(self, &mut p);
+        p.into_result(&self.name)
     }
 
     /// The rows in file order.
@@ -551,14 +321,98 @@ impl ExperimentConfig {
 
     /// The visual mode a scenario fuses with.
     pub fn visual_mode(&self, scenario: &Scenario) -> VisualMode {
-        match scenario
+        scenario
             .visual_likelihood
             .unwrap_or(self.filter.visual_likelihood)
-        {
-            VisualLikelihoodKind::Binary => VisualMode::Binary,
-            VisualLikelihoodKind::Pixel => VisualMode::Pixel {
-                sigma_px: self.camera.pixel_sigma_px,
-            },
+            .mode(self.filter.pixel_sigma_px)
+    }
+}
+
+impl Validate for ExperimentConfig {
+    fn validate(&self, p: &mut Problems) {
+        p.at_least("tests", self.tests, 1);
+        p.at_least("frames", self.frames, 1);
+        p.section("e2e", &self.e2e);
+        p.section("world", &self.world);
+        p.section("radio", &self.radio);
+        p.section("camera", &self.camera);
+        p.section("detection", &self.detection);
+        p.section("filter", &self.filter);
+        p.at("filter", |p| {
+            p.require(
+                self.filter.prior_mean_m == [0.0; 2],
+                "prior_mean_m",
+                self.filter.prior_mean_m,
+                "experiments draw the prior mean per test from world.prior_mean_box_m",
+            );
+        });
+        p.section("controller", &self.controller);
+        if self.scenarios.is_empty() {
+            p.push("scenario", "at least one [[scenario]] is needed");
+        }
+        for (i, s) in self.scenarios.iter().enumerate() {
+            p.at(format_args!("scenario[{i}]"), |p| s.validate(p));
+        }
+    }
+}
+
+impl Validate for E2eSection {
+    fn validate(&self, p: &mut Problems) {
+        p.positive("frame_period_s", self.frame_period_s);
+        p.positive("max_speed_mps", self.max_speed_mps);
+        p.positive("max_accel_mps2", self.max_accel_mps2);
+        p.positive("position_gain_per_s", self.position_gain_per_s);
+        p.positive("gimbal_rate_rps", self.gimbal_rate_rps);
+        p.positive("climb_rate_mps", self.climb_rate_mps);
+        p.in_range("physics_rate_hz", self.physics_rate_hz, 10.0..=1000.0);
+    }
+}
+
+impl Validate for WorldConfig {
+    fn validate(&self, p: &mut Problems) {
+        p.positive("altitude_m", self.altitude_m);
+        p.interval("uav_start_box_m", self.uav_start_box_m, false);
+        p.interval("target_start_box_m", self.target_start_box_m, false);
+        p.interval("prior_mean_box_m", self.prior_mean_box_m, false);
+        p.gaussian(
+            "target_step_cov_m2",
+            self.target_drift_m,
+            self.target_step_cov_m2,
+        );
+    }
+}
+
+impl Validate for RadioConfig {
+    fn validate(&self, p: &mut Problems) {
+        self.truth().validate(p);
+        p.at_least("period_frames", self.period_frames, 1);
+        p.non_negative("calibration_sigma", self.calibration_sigma);
+    }
+}
+
+impl Validate for CameraConfig {
+    fn validate(&self, p: &mut Problems) {
+        validate_intrinsics(p, self.width_px, self.height_px, self.pixel_pitch_m);
+        p.require(
+            self.focal_m_range[0] > 0.0 && self.focal_m_range[0] <= self.focal_m_range[1],
+            "focal_m_range",
+            self.focal_m_range,
+            "needs 0 < lo <= hi",
+        );
+        p.positive("pixel_sigma_px", self.pixel_sigma_px);
+    }
+}
+
+impl Validate for Scenario {
+    fn validate(&self, p: &mut Problems) {
+        p.optional("energy_m", self.energy_m, Problems::non_negative);
+        if self.strategies.is_empty() {
+            p.push("strategies", "empty");
+        }
+        for (j, label) in self.strategies.iter().enumerate() {
+            if let Err(e) = Strategy::parse(label) {
+                p.push(&format!("strategies[{j}]"), e);
+            }
         }
     }
 }

@@ -26,8 +26,7 @@ use serde::Serialize;
 
 use crate::demo::{plot_frames, MapFrame};
 use crate::e2e::FrameEstimate;
-use crate::experiment::EstimateKind;
-use radiovis::config::{Config, EstimateChoice};
+use radiovis::config::Config;
 use radiovis::mavlink::tlog::{core_log_path, is_core_log, read_core_log, CoreRecord, TlogError};
 use radiovis::mavlink::{
     apm, decode, deframe, gimbal_q_to_pan_tilt, radiovis as rv, read_tlog,
@@ -1051,11 +1050,14 @@ pub fn write_outputs(
     let mut files = Vec::new();
     let (frames, t_d) = map_frames(r);
     if !frames.is_empty() {
-        let kind = match cfg.filter.estimate {
-            EstimateChoice::Map => EstimateKind::Map,
-            EstimateChoice::Mean => EstimateKind::Mean,
-        };
-        plot_frames(&out.join("map.svg"), title, &frames, t_d, cfg.camera, kind)?;
+        plot_frames(
+            &out.join("map.svg"),
+            title,
+            &frames,
+            t_d,
+            cfg.camera,
+            cfg.filter.estimate,
+        )?;
         files.push("map.svg".to_string());
     }
     std::fs::write(out.join("frames.csv"), frames_csv(r)).context("cannot write frames.csv")?;

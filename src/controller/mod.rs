@@ -52,25 +52,23 @@ pub enum ConstraintMode {
 #[serde(rename_all = "kebab-case")]
 pub enum ControllerKind {
     /// The paper's gradient controller: the optical axis chases the estimate.
-    #[default]
     Gradient,
     /// The search planner ([`crate::planner`]): the pose of largest detection probability
-    /// over the whole belief, within the same limits.
+    /// over the whole belief, within the same limits. The default.
+    #[default]
     Search,
 }
 
-/// Controller parameters.
+/// Controller parameters (the `[controller]` section of every configuration file; a missing
+/// field takes its value from [`ControllerConfig::default`]).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct ControllerConfig {
-    /// Which controller runs (default `gradient`).
-    #[serde(default)]
+    /// Which controller runs. Default `search`.
     pub kind: ControllerKind,
     /// The search planner's parameters (used by `kind = "search"`).
-    #[serde(default)]
     pub search: crate::planner::SearchConfig,
-    /// Gradient kind.
-    #[serde(default)]
+    /// Gradient kind. Default normalized.
     pub gradient: Gradient,
     /// Position gain `G_c` (normalised: metres per iteration; raw: per iteration). >= 0;
     /// 0 is a static platform.
@@ -80,8 +78,7 @@ pub struct ControllerConfig {
     pub gain_gimbal: f64,
     /// Last inner iteration index `tau_max` (the loop runs `tau_max + 1` times), e.g. 200.
     pub tau_max: u32,
-    /// Constraint handling.
-    #[serde(default)]
+    /// Constraint handling. Default projection.
     pub constraints: ConstraintMode,
     /// Pan/tilt box margin `m_psi`: `|alpha|, |beta| <= pi/2 - m_psi theta` (e.g. 1.5).
     pub pan_tilt_margin: f64,
@@ -90,12 +87,31 @@ pub struct ControllerConfig {
     pub diagonal_margin: f64,
     /// Optional planar displacement limit per frame, metres (a speed limit times the frame
     /// period). `None`: only the energy budget limits it.
-    #[serde(default)]
     pub max_step_m: Option<f64>,
     /// Optional pan/tilt change limit per frame and axis, radians (gimbal rate limit times the
     /// frame period).
-    #[serde(default)]
     pub max_gimbal_step_rad: Option<f64>,
+}
+
+impl Default for ControllerConfig {
+    /// The search planner with the paper's gains and limits: `G_c = 0.1`, `G_psi = 5e-4`,
+    /// `tau_max = 200` (a per-frame step of 20.1 m), margins 1.5 and 1.2, projected
+    /// constraints, no step limits.
+    fn default() -> Self {
+        Self {
+            kind: ControllerKind::Search,
+            search: crate::planner::SearchConfig::default(),
+            gradient: Gradient::Normalized,
+            gain_position: 0.1,
+            gain_gimbal: 5e-4,
+            tau_max: 200,
+            constraints: ConstraintMode::Projection,
+            pan_tilt_margin: 1.5,
+            diagonal_margin: 1.2,
+            max_step_m: None,
+            max_gimbal_step_rad: None,
+        }
+    }
 }
 
 /// A controller configuration that cannot run.

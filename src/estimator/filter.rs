@@ -51,6 +51,27 @@ pub struct Estimate {
     pub n_eff: f64,
 }
 
+/// Which point of an [`Estimate`] the controller follows (`estimate = "map" | "mean"`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum EstimateKind {
+    /// The highest-weight particle (the authors' choice).
+    #[default]
+    Map,
+    /// The weighted mean.
+    Mean,
+}
+
+impl Estimate {
+    /// The point `kind` selects.
+    pub fn point(&self, kind: EstimateKind) -> Vector2<f64> {
+        match kind {
+            EstimateKind::Map => self.map_ne_m,
+            EstimateKind::Mean => self.mean_ne_m,
+        }
+    }
+}
+
 /// What one update did.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum UpdateOutcome {

@@ -318,6 +318,28 @@ fn log10_normal(x: f64) -> f64 {
     val_lo + sum
 }
 
+/// Which visual likelihood a configuration selects (`visual_likelihood = "binary" | "pixel"`);
+/// [`VisualLikelihoodKind::mode`] gives the [`VisualMode`] with its pixel noise.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum VisualLikelihoodKind {
+    /// Detection probability only (the authors' code).
+    #[default]
+    Binary,
+    /// Pixel Gaussian times detection probability (eq. likelihood_V).
+    Pixel,
+}
+
+impl VisualLikelihoodKind {
+    /// The likelihood to fuse, with the detector's pixel noise `sigma_px` for `Pixel`.
+    pub fn mode(self, sigma_px: f64) -> VisualMode {
+        match self {
+            Self::Binary => VisualMode::Binary,
+            Self::Pixel => VisualMode::Pixel { sigma_px },
+        }
+    }
+}
+
 /// Which visual likelihood to fuse for a detection.
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case", deny_unknown_fields)]

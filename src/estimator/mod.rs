@@ -11,6 +11,10 @@ mod filter;
 mod likelihood;
 mod resample;
 
-pub use filter::{Estimate, FilterConfig, FilterError, FilterStats, ParticleFilter, UpdateOutcome};
-pub use likelihood::{Likelihood, RfLikelihood, VisualLikelihood, VisualMode, VisualObservation};
+pub use filter::{
+    Estimate, EstimateKind, FilterConfig, FilterError, FilterStats, ParticleFilter, UpdateOutcome,
+};
+pub use likelihood::{
+    Likelihood, RfLikelihood, VisualLikelihood, VisualLikelihoodKind, VisualMode, VisualObservation,
+};
 pub use resample::systematic_resample;

@@ -9,9 +9,9 @@ use nalgebra::{UnitQuaternion, Vector2, Vector3};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use crate::config::{Config, EstimateChoice};
+use crate::config::Config;
 use crate::estimator::{
-    Estimate, FilterConfig, FilterError, ParticleFilter, RfLikelihood, VisualLikelihood,
+    Estimate, EstimateKind, FilterError, ParticleFilter, RfLikelihood, VisualLikelihood,
     VisualMode, VisualObservation,
 };
 use crate::mavlink::gimbal::gimbal_q_to_pan_tilt;
@@ -154,7 +154,7 @@ pub struct Tracker {
     path_loss: PathLoss,
     sigma_db: f64,
     visual_mode: VisualMode,
-    estimate_choice: EstimateChoice,
+    estimate_choice: EstimateKind,
     altitude_m: f64,
     filter: ParticleFilter,
     steering: Steering,
@@ -184,16 +184,7 @@ impl Tracker {
     /// predictions and the resampling).
     pub fn with_rng(cfg: &Config, mut rng: ChaCha8Rng) -> Result<Self, FilterError> {
         let (prior, process) = cfg.filter_models();
-        let filter = ParticleFilter::new(
-            FilterConfig {
-                particles: cfg.filter.particles,
-                resample_threshold: cfg.filter.resample_threshold,
-                weight_floor: None,
-            },
-            prior,
-            process,
-            &mut rng,
-        )?;
+        let filter = ParticleFilter::new(cfg.filter.core(), prior, process, &mut rng)?;
         let steering = Steering::new(
             &cfg.controller_config(),
             &cfg.camera,
@@ -410,10 +401,7 @@ impl Tracker {
         if detection.is_some() && self.first_detection_seq.is_none() {
             self.first_detection_seq = frame_seq.or(Some(0));
         }
-        let followed = match self.estimate_choice {
-            EstimateChoice::Map => estimate.map_ne_m,
-            EstimateChoice::Mean => estimate.mean_ne_m,
-        };
+        let followed = estimate.point(self.estimate_choice);
         let now_c = self.positions.latest()?;
         let (pan, tilt) = match self.gimbal.latest() {
             Some(q) => gimbal_q_to_pan_tilt(&q),

@@ -6,8 +6,8 @@
 use std::path::{Path, PathBuf};
 
 use nalgebra::Vector2;
-use radiovis::config::{parse_toml, read_toml_file, ConfigError};
-use radiovis::mavlink::link::Endpoint;
+use radiovis::config::sections::{validate_intrinsics, validate_path_loss};
+use radiovis::config::{parse_toml, read_toml_file, ConfigError, Problems, Validate};
 use radiovis::models::{Camera, DetectionModel, Gaussian2, PathLoss, RadioModel};
 use serde::{Deserialize, Serialize};
 
@@ -546,300 +546,9 @@ impl SitlConfig {
 
     /// [`SitlConfig::validate`] naming where the configuration came from.
     pub fn validate_as(&self, origin: &str) -> Result<(), SitlConfigError> {
-        let mut p: Vec<String> = Vec::new();
-        let mut need = |ok: bool, msg: String| {
-            if !ok {
-                p.push(msg);
-            }
-        };
-        let pos = |x: f64| x.is_finite() && x > 0.0;
-        let nonneg = |x: f64| x.is_finite() && x >= 0.0;
-
-        need(
-            pos(self.speedup) && self.speedup <= 1000.0,
-            format!("speedup = {}: must be in (0, 1000]", self.speedup),
-        );
-        if let Some(m) = self.max_sim_s {
-            need(
-                pos(m),
-                format!("max_sim_s = {m}: must be > 0 (omit it for no limit)"),
-            );
-        }
-        if let Some(m) = self.max_frames {
-            need(
-                m >= 1,
-                format!("max_frames = {m}: must be >= 1 (omit it for no limit)"),
-            );
-        }
-        need(
-            self.physics_rate_hz.is_finite() && (10.0..=1000.0).contains(&self.physics_rate_hz),
-            format!(
-                "physics_rate_hz = {}: must be in [10, 1000]",
-                self.physics_rate_hz
-            ),
-        );
-
-        // Links.
-        let l = &self.links;
-        match l.autopilot_link.parse::<Endpoint>() {
-            Ok(_) => {}
-            Err(e) => need(
-                false,
-                format!("links.autopilot_link = {:?}: {e}", l.autopilot_link),
-            ),
-        }
-        for (name, spec) in [
-            ("links.sensors_link", &l.sensors_link),
-            ("links.gcs_link", &l.gcs_link),
-        ] {
-            if !spec.trim().is_empty() {
-                if let Err(e) = spec.parse::<Endpoint>() {
-                    need(false, format!("{name} = {spec:?}: {e} (empty disables it)"));
-                }
-            }
-        }
-
-        // Ids.
-        let ids = &self.ids;
-        need(ids.system_id >= 1, "ids.system_id: must be 1..=255".into());
-        let comps = [
-            ("ids.autopilot_component_id", ids.autopilot_component_id),
-            ("ids.gimbal_component_id", ids.gimbal_component_id),
-            ("ids.radio_component_id", ids.radio_component_id),
-            ("ids.camera_component_id", ids.camera_component_id),
-        ];
-        for (i, (name, c)) in comps.iter().enumerate() {
-            need(*c >= 1, format!("{name}: must be 1..=255"));
-            for (other, d) in &comps[..i] {
-                need(c != d, format!("{name} = {c}: the same as {other}"));
-            }
-        }
-
-        // Home.
-        let h = &self.home;
-        need(
-            h.lat_deg.is_finite() && h.lat_deg.abs() < 89.0,
-            format!("home.lat_deg = {}: must be in (-89, 89)", h.lat_deg),
-        );
-        need(
-            h.lon_deg.is_finite() && h.lon_deg.abs() <= 180.0,
-            format!("home.lon_deg = {}: must be in [-180, 180]", h.lon_deg),
-        );
-        need(
-            h.alt_m.is_finite() && h.alt_m.abs() < 10_000.0,
-            format!("home.alt_m = {}: must be finite, |alt| < 10000", h.alt_m),
-        );
-
-        // Vehicle.
-        let v = &self.vehicle;
-        need(
-            v.start_ne_m.iter().all(|x| x.is_finite()),
-            format!("vehicle.start_ne_m = {:?}: must be finite", v.start_ne_m),
-        );
-        for (name, x) in [
-            ("vehicle.max_speed_mps", v.max_speed_mps),
-            ("vehicle.max_accel_mps2", v.max_accel_mps2),
-            ("vehicle.climb_rate_mps", v.climb_rate_mps),
-            ("vehicle.descent_rate_mps", v.descent_rate_mps),
-            ("vehicle.land_speed_mps", v.land_speed_mps),
-            ("vehicle.max_yaw_rate_rps", v.max_yaw_rate_rps),
-            ("vehicle.position_gain_per_s", v.position_gain_per_s),
-        ] {
-            need(pos(x), format!("{name} = {x}: must be > 0"));
-        }
-        for (name, x) in [
-            ("vehicle.rtl_altitude_m", v.rtl_altitude_m),
-            ("vehicle.disarm_delay_s", v.disarm_delay_s),
-            ("vehicle.takeoff_spool_s", v.takeoff_spool_s),
-            ("vehicle.boot_mode_change_s", v.boot_mode_change_s),
-            ("vehicle.gps_fix_s", v.gps_fix_s),
-        ] {
-            need(nonneg(x), format!("{name} = {x}: must be >= 0"));
-        }
-        if let Some(x) = v.arm_delay_s {
-            need(
-                nonneg(x),
-                format!("vehicle.arm_delay_s = {x}: must be >= 0 (omit it for the firmware's)"),
-            );
-        }
-
-        // Gimbal.
-        let g = &self.gimbal;
-        need(
-            pos(g.max_rate_rps),
-            format!("gimbal.max_rate_rps = {}: must be > 0", g.max_rate_rps),
-        );
-        need(
-            g.pitch_min_deg.is_finite()
-                && g.pitch_max_deg.is_finite()
-                && -90.0 <= g.pitch_min_deg
-                && g.pitch_min_deg < g.pitch_max_deg
-                && g.pitch_max_deg <= 90.0,
-            format!(
-                "gimbal.pitch_min_deg/pitch_max_deg = {}/{}: need -90 <= min < max <= 90",
-                g.pitch_min_deg, g.pitch_max_deg
-            ),
-        );
-        need(
-            g.yaw_min_deg.is_finite()
-                && g.yaw_max_deg.is_finite()
-                && -180.0 <= g.yaw_min_deg
-                && g.yaw_min_deg <= 0.0
-                && 0.0 <= g.yaw_max_deg
-                && g.yaw_max_deg <= 180.0
-                && g.yaw_min_deg < g.yaw_max_deg,
-            format!(
-                "gimbal.yaw_min_deg/yaw_max_deg = {}/{}: need -180 <= min <= 0 <= max <= 180, \
-                 min < max",
-                g.yaw_min_deg, g.yaw_max_deg
-            ),
-        );
-        need(
-            g.initial_pitch_deg.is_finite()
-                && (g.pitch_min_deg..=g.pitch_max_deg).contains(&g.initial_pitch_deg),
-            format!(
-                "gimbal.initial_pitch_deg = {}: must lie within the pitch limits",
-                g.initial_pitch_deg
-            ),
-        );
-
-        // World.
-        let w = &self.world;
-        need(
-            w.target_start_ne_m.iter().all(|x| x.is_finite()),
-            format!(
-                "world.target_start_ne_m = {:?}: must be finite",
-                w.target_start_ne_m
-            ),
-        );
-        if let Some(a) = w.start_altitude_m {
-            need(
-                a > 0.0 && a.is_finite(),
-                format!("world.start_altitude_m = {a}: must be > 0"),
-            );
-        }
-        if let Err(e) = Gaussian2::from_rows(Vector2::from(w.target_drift_m), w.target_step_cov_m2)
-        {
-            need(
-                false,
-                format!("world.target_drift_m/target_step_cov_m2: {e}"),
-            );
-        }
-
-        // Radio.
-        let r = &self.radio;
-        need(
-            r.kappa_dbm.is_finite() && r.exponent.is_finite(),
-            format!(
-                "radio.kappa_dbm/exponent = {}/{}: must be finite",
-                r.kappa_dbm, r.exponent
-            ),
-        );
-        need(pos(r.d0_m), format!("radio.d0_m = {}: must be > 0", r.d0_m));
-        need(
-            nonneg(r.sigma_db),
-            format!("radio.sigma_db = {}: must be >= 0", r.sigma_db),
-        );
-        need(
-            r.rf_period_frames >= 1,
-            "radio.rf_period_frames = 0: must be >= 1".into(),
-        );
-        need(
-            (1..=8).contains(&r.receivers),
-            format!("radio.receivers = {}: must be 1..=8", r.receivers),
-        );
-
-        // Camera.
-        let c = &self.camera;
-        for (name, x) in [
-            ("camera.width_px", c.width_px),
-            ("camera.height_px", c.height_px),
-            ("camera.pixel_pitch_m", c.pixel_pitch_m),
-            ("camera.focal_m", c.focal_m),
-        ] {
-            need(pos(x), format!("{name} = {x}: must be > 0"));
-        }
-        let min_period = if self.physics_rate_hz > 0.0 {
-            1.0 / self.physics_rate_hz
-        } else {
-            0.0
-        };
-        need(
-            pos(c.frame_period_s) && c.frame_period_s >= min_period - 1e-12,
-            format!(
-                "camera.frame_period_s = {}: must be > 0 and >= one physics step ({min_period} s)",
-                c.frame_period_s
-            ),
-        );
-        need(
-            nonneg(c.pixel_sigma_px),
-            format!("camera.pixel_sigma_px = {}: must be >= 0", c.pixel_sigma_px),
-        );
-
-        // Detection.
-        need(
-            pos(self.detection.gamma),
-            format!("detection.gamma = {}: must be > 0", self.detection.gamma),
-        );
-        need(
-            pos(self.detection.eps),
-            format!("detection.eps = {}: must be > 0", self.detection.eps),
-        );
-
-        // Battery.
-        let b = &self.battery;
-        for (name, x) in [
-            ("battery.armed_endurance_s", b.armed_endurance_s),
-            ("battery.idle_endurance_s", b.idle_endurance_s),
-            ("battery.full_voltage_v", b.full_voltage_v),
-        ] {
-            need(pos(x), format!("{name} = {x}: must be > 0"));
-        }
-        need(
-            nonneg(b.empty_voltage_v) && b.empty_voltage_v < b.full_voltage_v,
-            format!(
-                "battery.empty_voltage_v = {}: must be >= 0 and below full_voltage_v",
-                b.empty_voltage_v
-            ),
-        );
-        need(
-            nonneg(b.armed_current_a) && b.armed_current_a < 327.0,
-            format!(
-                "battery.armed_current_a = {}: must be in [0, 327)",
-                b.armed_current_a
-            ),
-        );
-
-        // PX4.
-        let x = &self.px4;
-        for (name, val) in [
-            ("px4.offboard_loss_timeout_s", x.offboard_loss_timeout_s),
-            ("px4.offboard_min_rate_hz", x.offboard_min_rate_hz),
-            ("px4.link_loss_timeout_s", x.link_loss_timeout_s),
-            ("px4.takeoff_altitude_m", x.takeoff_altitude_m),
-        ] {
-            need(pos(val), format!("{name} = {val}: must be > 0"));
-        }
-        need(
-            nonneg(x.rtl_altitude_m),
-            format!("px4.rtl_altitude_m = {}: must be >= 0", x.rtl_altitude_m),
-        );
-        need(
-            pos(self.external_pose_timeout_s),
-            format!(
-                "external_pose_timeout_s = {}: must be > 0",
-                self.external_pose_timeout_s
-            ),
-        );
-
-        if p.is_empty() {
-            Ok(())
-        } else {
-            Err(SitlConfigError {
-                origin: origin.to_string(),
-                problems: p,
-            })
-        }
+        let mut p = Problems::new();
+        Validate::validate(self, &mut p);
+        p.into_result(origin)
     }
 
     /// The arming delay, seconds: `vehicle.arm_delay_s`, or the firmware's when absent (40 s for
@@ -864,11 +573,7 @@ impl SitlConfig {
     /// The true radio model.
     pub fn radio_model(&self) -> RadioModel {
         RadioModel {
-            path_loss: PathLoss {
-                kappa_dbm: self.radio.kappa_dbm,
-                exponent: self.radio.exponent,
-                d0_m: self.radio.d0_m,
-            },
+            path_loss: self.radio.path_loss(),
             sigma_db: self.radio.sigma_db,
         }
     }
@@ -900,6 +605,217 @@ impl SitlConfig {
     /// Camera frame period, microseconds of simulation time.
     pub fn frame_period_us(&self) -> u64 {
         (self.camera.frame_period_s * 1e6).round().max(1.0) as u64
+    }
+}
+
+impl Validate for SitlConfig {
+    fn validate(&self, p: &mut Problems) {
+        p.require(
+            self.speedup > 0.0 && self.speedup <= 1000.0,
+            "speedup",
+            self.speedup,
+            "must be in (0, 1000]",
+        );
+        p.optional("max_sim_s", self.max_sim_s, Problems::positive);
+        p.optional("max_frames", self.max_frames, |p, f, x| p.at_least(f, x, 1));
+        p.in_range("physics_rate_hz", self.physics_rate_hz, 10.0..=1000.0);
+        p.positive("external_pose_timeout_s", self.external_pose_timeout_s);
+        p.section("links", &self.links);
+        p.section("ids", &self.ids);
+        p.section("home", &self.home);
+        p.section("vehicle", &self.vehicle);
+        p.section("gimbal", &self.gimbal);
+        p.section("world", &self.world);
+        p.section("radio", &self.radio);
+        p.section("camera", &self.camera);
+        p.at("camera", |p| {
+            let (period_s, step_s) = (self.camera.frame_period_s, 1.0 / self.physics_rate_hz);
+            p.require(
+                period_s.is_nan() || period_s <= 0.0 || period_s >= step_s - 1e-12,
+                "frame_period_s",
+                self.camera.frame_period_s,
+                "must be at least one physics step (1 / physics_rate_hz)",
+            );
+        });
+        p.section("detection", &self.detection);
+        p.section("battery", &self.battery);
+        p.section("px4", &self.px4);
+    }
+}
+
+impl Validate for LinksSection {
+    fn validate(&self, p: &mut Problems) {
+        p.endpoint("autopilot_link", &self.autopilot_link);
+        for (name, spec) in [
+            ("sensors_link", &self.sensors_link),
+            ("gcs_link", &self.gcs_link),
+        ] {
+            if !spec.trim().is_empty() {
+                p.endpoint(name, spec);
+            }
+        }
+    }
+}
+
+impl Validate for IdsSection {
+    fn validate(&self, p: &mut Problems) {
+        p.at_least("system_id", self.system_id, 1);
+        let comps = [
+            ("autopilot_component_id", self.autopilot_component_id),
+            ("gimbal_component_id", self.gimbal_component_id),
+            ("radio_component_id", self.radio_component_id),
+            ("camera_component_id", self.camera_component_id),
+        ];
+        for (i, (name, c)) in comps.iter().enumerate() {
+            p.at_least(name, *c, 1);
+            for (other, d) in &comps[..i] {
+                if c == d {
+                    p.push(name, format_args!("{c}: the same as ids.{other}"));
+                }
+            }
+        }
+    }
+}
+
+impl Validate for HomeSection {
+    fn validate(&self, p: &mut Problems) {
+        p.require(
+            self.lat_deg.abs() < 89.0,
+            "lat_deg",
+            self.lat_deg,
+            "must be in (-89, 89)",
+        );
+        p.in_range("lon_deg", self.lon_deg, -180.0..=180.0);
+        p.require(
+            self.alt_m.abs() < 10_000.0,
+            "alt_m",
+            self.alt_m,
+            "must be finite, |alt| < 10000",
+        );
+    }
+}
+
+impl Validate for VehicleSection {
+    fn validate(&self, p: &mut Problems) {
+        p.finite_vector("start_ne_m", self.start_ne_m);
+        p.positive("max_speed_mps", self.max_speed_mps);
+        p.positive("max_accel_mps2", self.max_accel_mps2);
+        p.positive("climb_rate_mps", self.climb_rate_mps);
+        p.positive("descent_rate_mps", self.descent_rate_mps);
+        p.positive("land_speed_mps", self.land_speed_mps);
+        p.positive("max_yaw_rate_rps", self.max_yaw_rate_rps);
+        p.positive("position_gain_per_s", self.position_gain_per_s);
+        p.non_negative("rtl_altitude_m", self.rtl_altitude_m);
+        p.non_negative("disarm_delay_s", self.disarm_delay_s);
+        p.non_negative("takeoff_spool_s", self.takeoff_spool_s);
+        p.non_negative("boot_mode_change_s", self.boot_mode_change_s);
+        p.non_negative("gps_fix_s", self.gps_fix_s);
+        p.optional("arm_delay_s", self.arm_delay_s, Problems::non_negative);
+    }
+}
+
+impl Validate for GimbalSection {
+    fn validate(&self, p: &mut Problems) {
+        p.positive("max_rate_rps", self.max_rate_rps);
+        p.require(
+            -90.0 <= self.pitch_min_deg
+                && self.pitch_min_deg < self.pitch_max_deg
+                && self.pitch_max_deg <= 90.0,
+            "pitch_min_deg/pitch_max_deg",
+            [self.pitch_min_deg, self.pitch_max_deg],
+            "need -90 <= min < max <= 90",
+        );
+        p.require(
+            -180.0 <= self.yaw_min_deg
+                && self.yaw_min_deg <= 0.0
+                && 0.0 <= self.yaw_max_deg
+                && self.yaw_max_deg <= 180.0
+                && self.yaw_min_deg < self.yaw_max_deg,
+            "yaw_min_deg/yaw_max_deg",
+            [self.yaw_min_deg, self.yaw_max_deg],
+            "need -180 <= min <= 0 <= max <= 180, min < max",
+        );
+        p.require(
+            (self.pitch_min_deg..=self.pitch_max_deg).contains(&self.initial_pitch_deg),
+            "initial_pitch_deg",
+            self.initial_pitch_deg,
+            "must lie within the pitch limits",
+        );
+    }
+}
+
+impl Validate for WorldSection {
+    fn validate(&self, p: &mut Problems) {
+        p.finite_vector("target_start_ne_m", self.target_start_ne_m);
+        p.optional(
+            "start_altitude_m",
+            self.start_altitude_m,
+            Problems::positive,
+        );
+        p.gaussian(
+            "target_drift_m/target_step_cov_m2",
+            self.target_drift_m,
+            self.target_step_cov_m2,
+        );
+    }
+}
+
+impl Validate for RadioSection {
+    fn validate(&self, p: &mut Problems) {
+        validate_path_loss(p, &self.path_loss());
+        p.non_negative("sigma_db", self.sigma_db);
+        p.at_least("rf_period_frames", self.rf_period_frames, 1);
+        p.in_range("receivers", self.receivers, 1..=8);
+    }
+}
+
+impl RadioSection {
+    /// The true path loss.
+    pub fn path_loss(&self) -> PathLoss {
+        PathLoss {
+            kappa_dbm: self.kappa_dbm,
+            exponent: self.exponent,
+            d0_m: self.d0_m,
+        }
+    }
+}
+
+impl Validate for CameraSection {
+    fn validate(&self, p: &mut Problems) {
+        validate_intrinsics(p, self.width_px, self.height_px, self.pixel_pitch_m);
+        p.positive("focal_m", self.focal_m);
+        p.positive("frame_period_s", self.frame_period_s);
+        p.non_negative("pixel_sigma_px", self.pixel_sigma_px);
+    }
+}
+
+impl Validate for BatterySection {
+    fn validate(&self, p: &mut Problems) {
+        p.positive("armed_endurance_s", self.armed_endurance_s);
+        p.positive("idle_endurance_s", self.idle_endurance_s);
+        p.positive("full_voltage_v", self.full_voltage_v);
+        p.require(
+            self.empty_voltage_v >= 0.0 && self.empty_voltage_v < self.full_voltage_v,
+            "empty_voltage_v",
+            self.empty_voltage_v,
+            "must be >= 0 and below full_voltage_v",
+        );
+        p.require(
+            (0.0..327.0).contains(&self.armed_current_a),
+            "armed_current_a",
+            self.armed_current_a,
+            "must be in [0, 327)",
+        );
+    }
+}
+
+impl Validate for Px4Section {
+    fn validate(&self, p: &mut Problems) {
+        p.positive("offboard_loss_timeout_s", self.offboard_loss_timeout_s);
+        p.positive("offboard_min_rate_hz", self.offboard_min_rate_hz);
+        p.positive("link_loss_timeout_s", self.link_loss_timeout_s);
+        p.positive("takeoff_altitude_m", self.takeoff_altitude_m);
+        p.non_negative("rtl_altitude_m", self.rtl_altitude_m);
     }
 }
 
