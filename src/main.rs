@@ -1,12 +1,15 @@
 //! `radiovis`: the companion-computer service. Parses the CLI, loads and validates the
 //! configuration (every problem is listed before any socket opens), sets up logging and runs
-//! the service until SIGINT or SIGTERM.
+//! the service until SIGINT or SIGTERM. A start that fails (an unreadable or invalid
+//! configuration, a missing signing key, a port in use, a missing serial device) prints one
+//! `radiovis: ...` line per problem, naming the setting and what to do, and exits non-zero
+//! (2 for the configuration, 1 otherwise).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use clap::Parser;
-use radiovis::config::Config;
+use radiovis::config::{Config, ConfigError};
 use radiovis::service::{self, RunOptions};
 
 /// Radio-visual search and tracking of a radio-emitting ground target, beside a MAVLink
@@ -52,12 +55,9 @@ struct Cli {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    let mut cfg = match Config::load(&cli.config) {
+    let mut cfg = match load_config(&cli.config) {
         Ok(c) => c,
-        Err(e) => {
-            eprint!("{e}");
-            return ExitCode::from(2);
-        }
+        Err(lines) => return fail(&lines, ExitCode::from(2)),
     };
     if let Some(a) = cli.autopilot {
         cfg.links.autopilot = a;
@@ -78,8 +78,7 @@ fn main() -> ExitCode {
         "{} (with command-line overrides)",
         cli.config.display()
     )) {
-        eprint!("{e}");
-        return ExitCode::from(2);
+        return fail(&problem_lines(&e), ExitCode::from(2));
     }
     if cli.check {
         println!("{}: ok", cli.config.display());
@@ -102,8 +101,10 @@ fn main() -> ExitCode {
     {
         Ok(r) => r,
         Err(e) => {
-            eprintln!("cannot start the runtime: {e}");
-            return ExitCode::FAILURE;
+            return fail(
+                &[format!("cannot start the runtime: {e}")],
+                ExitCode::FAILURE,
+            )
         }
     };
     let opts = RunOptions {
@@ -123,11 +124,37 @@ fn main() -> ExitCode {
             );
             ExitCode::SUCCESS
         }
-        Err(e) => {
-            eprintln!("radiovis: {e:#}");
-            ExitCode::FAILURE
-        }
+        Err(e) => fail(&[e.to_string()], ExitCode::FAILURE),
     }
+}
+
+/// Print each of `lines` as `radiovis: LINE` on stderr and return `code`: a start that fails
+/// says what and what to do in one line per problem, without a backtrace.
+fn fail(lines: &[String], code: ExitCode) -> ExitCode {
+    for line in lines {
+        eprintln!("radiovis: {line}");
+    }
+    code
+}
+
+/// The configuration file at `path`, parsed and validated, or one line per problem.
+fn load_config(path: &Path) -> Result<Config, Vec<String>> {
+    let origin = path.display().to_string();
+    let text = std::fs::read_to_string(path).map_err(|e| {
+        vec![format!(
+            "cannot read the configuration {origin}: {e} — give an existing file with --config \
+             (config/default.toml lists every field)"
+        )]
+    })?;
+    Config::from_toml(&text, &origin).map_err(|e| problem_lines(&e))
+}
+
+/// One line per problem of a configuration, each naming the file.
+fn problem_lines(e: &ConfigError) -> Vec<String> {
+    e.problems
+        .iter()
+        .map(|p| format!("invalid configuration {}: {p}", e.origin))
+        .collect()
 }
 
 /// `--tlog-max-mib` in bytes; 0 is no cap.

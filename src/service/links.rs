@@ -10,6 +10,7 @@
 //! after sending what is queued (bounded; then aborted).
 
 use std::collections::HashSet;
+use std::io;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -54,6 +55,15 @@ impl LinkRole {
             LinkRole::Autopilot => 0,
             LinkRole::Sensors => 1,
             LinkRole::Gcs => 2,
+        }
+    }
+
+    /// The configuration key of the role's endpoint, e.g. `links.autopilot`.
+    pub fn config_key(self) -> &'static str {
+        match self {
+            LinkRole::Autopilot => "links.autopilot",
+            LinkRole::Sensors => "links.sensors",
+            LinkRole::Gcs => "links.gcs",
         }
     }
 
@@ -194,7 +204,9 @@ async fn stopped(stop: &mut watch::Receiver<bool>) {
     let _ = stop.wait_for(|s| *s).await;
 }
 
-/// Open every configured link and start its task.
+/// Open every configured link and start its task. UDP and serial endpoints are opened here,
+/// so that a port in use or a missing device fails the start ([`ServiceError::LinkOpen`]);
+/// `tcpout` connects inside its task, retrying until the peer listens.
 pub(crate) async fn start(
     cfg: &Config,
     opts: &RunOptions,
@@ -219,58 +231,36 @@ pub(crate) async fn start(
         ),
         None => None,
     };
+    let autopilot = open_at_start(LinkRole::Autopilot, &cfg.links.autopilot, &options).await?;
+    let sensors = match &cfg.links.sensors {
+        Some(spec) => Some(open_at_start(LinkRole::Sensors, spec, &options).await?),
+        None => None,
+    };
+    let gcs = match &cfg.links.gcs {
+        Some(spec) => Some(open_at_start(LinkRole::Gcs, spec, &options).await?),
+        None => None,
+    };
     let (stop, stop_rx) = watch::channel(false);
     let mut tasks = Vec::new();
-    let mut open = |role: LinkRole, spec: &str| -> Result<Queue, ServiceError> {
-        let endpoint: Endpoint = spec.parse().map_err(|source| ServiceError::Endpoint {
-            spec: spec.to_string(),
-            source,
-        })?;
+    let mut spawn = |opening: Opening| -> Queue {
         let (tx, rx) = mpsc::channel(256);
-        let options = options.clone();
-        let counters = counters.clone();
-        let inbound = inbound.clone();
-        let tlog = tlog.clone();
-        let spec = spec.to_string();
-        let trust = trust_options(cfg, role);
-        let mut stop = stop_rx.clone();
-        // Opening is synchronous for UDP; TCP connects inside the task with retries.
-        tasks.push(tokio::spawn(async move {
-            let mut rx = rx;
-            // A stream link (TCP, serial) whose peer closes is reopened.
-            loop {
-                let opened = tokio::select! {
-                    link = open_with_retry(&endpoint, &options, &spec) => link,
-                    () = stopped(&mut stop) => None,
-                };
-                let Some(mut link) = opened else {
-                    return;
-                };
-                link.set_trust(trust.clone());
-                if let Some(t) = &tlog {
-                    link.set_raw_sink(Arc::new(t.clone()));
-                }
-                match run_link(role, link, &mut rx, &counters, &inbound).await {
-                    LinkEnd::Finished => return,
-                    LinkEnd::Closed => warn!(link = %spec, "link closed by the peer, reopening"),
-                }
-            }
-        }));
-        Ok(tx)
+        let task = LinkTask {
+            role: opening.role,
+            spec: opening.spec,
+            endpoint: opening.endpoint,
+            options: options.clone(),
+            trust: trust_options(cfg, opening.role),
+            tlog: tlog.clone(),
+            counters: counters.clone(),
+            inbound: inbound.clone(),
+            stop: stop_rx.clone(),
+        };
+        tasks.push(tokio::spawn(task.run(opening.link, rx)));
+        tx
     };
-    let autopilot = open(LinkRole::Autopilot, &cfg.links.autopilot)?;
-    let sensors = cfg
-        .links
-        .sensors
-        .as_deref()
-        .map(|s| open(LinkRole::Sensors, s))
-        .transpose()?;
-    let gcs = cfg
-        .links
-        .gcs
-        .as_deref()
-        .map(|s| open(LinkRole::Gcs, s))
-        .transpose()?;
+    let autopilot = spawn(autopilot);
+    let sensors = sensors.map(&mut spawn);
+    let gcs = gcs.map(&mut spawn);
     Ok(Links {
         outbound: Outbound {
             autopilot,
@@ -284,14 +274,136 @@ pub(crate) async fn start(
     })
 }
 
+/// A configured link at start: its endpoint, and the link unless it is `tcpout`.
+struct Opening {
+    role: LinkRole,
+    /// The endpoint as configured (the task's name for it in logs).
+    spec: String,
+    endpoint: Endpoint,
+    /// `None` for `tcpout`: its task connects.
+    link: Option<Link>,
+}
+
+/// Parse the endpoint `spec` of `role` and open it now unless it is `tcpout`.
+async fn open_at_start(
+    role: LinkRole,
+    spec: &str,
+    options: &LinkOptions,
+) -> Result<Opening, ServiceError> {
+    let endpoint: Endpoint = spec.parse().map_err(|source| ServiceError::Endpoint {
+        role,
+        spec: spec.to_string(),
+        source,
+    })?;
+    let link = match endpoint {
+        Endpoint::TcpOut(_) => None,
+        _ => match Link::open(&endpoint, options).await {
+            Ok(link) => Some(link),
+            Err(source) => {
+                return Err(ServiceError::LinkOpen {
+                    role,
+                    endpoint,
+                    source,
+                })
+            }
+        },
+    };
+    Ok(Opening {
+        role,
+        spec: spec.to_string(),
+        endpoint,
+        link,
+    })
+}
+
+/// Why opening `endpoint` failed and what to do, for the one line the service prints: the
+/// OS's words (without the error number), then a hint by the kind of error.
+pub(crate) fn open_failure(endpoint: &Endpoint, error: &LinkError) -> String {
+    let LinkError::Io { source, .. } = error else {
+        return error.to_string();
+    };
+    let os_text = source.to_string();
+    let text = lower_first(os_text.split(" (os error ").next().unwrap_or(&os_text));
+    let serial = matches!(endpoint, Endpoint::Serial { .. });
+    let hint = match source.kind() {
+        io::ErrorKind::AddrInUse => {
+            "another process holds the port; stop it or choose another address in [links]"
+        }
+        io::ErrorKind::AddrNotAvailable => {
+            "no interface of this machine has that address; use one of its addresses (or \
+             0.0.0.0) in [links]"
+        }
+        io::ErrorKind::NotFound if serial => {
+            "check the device path and that the device is plugged in, or correct it in [links]"
+        }
+        io::ErrorKind::PermissionDenied if serial => {
+            "give this user access to the device (e.g. the dialout group) or choose another \
+             in [links]"
+        }
+        io::ErrorKind::PermissionDenied => {
+            "ports below 1024 need privileges; choose another port in [links]"
+        }
+        _ => "check the endpoint in [links]",
+    };
+    format!("{text} — {hint}")
+}
+
+/// `text` with its first character in lower case ("Address already in use" -> "address ...").
+fn lower_first(text: &str) -> String {
+    let mut chars = text.chars();
+    chars
+        .next()
+        .map(|c| c.to_lowercase().chain(chars).collect())
+        .unwrap_or_default()
+}
+
+/// What one link task needs besides its link and its queue.
+struct LinkTask {
+    role: LinkRole,
+    endpoint: Endpoint,
+    spec: String,
+    options: LinkOptions,
+    trust: TrustOptions,
+    tlog: Option<Tlog>,
+    counters: Counters,
+    inbound: mpsc::Sender<Arrival>,
+    stop: watch::Receiver<bool>,
+}
+
+impl LinkTask {
+    /// Run the link (`first`, if opened at start; else opened here) until the core is gone;
+    /// a stream link (TCP, serial) whose peer closes is reopened.
+    async fn run(mut self, mut first: Option<Link>, mut rx: mpsc::Receiver<(MavHeader, Msg)>) {
+        loop {
+            let opened = match first.take() {
+                Some(link) => Some(link),
+                None => tokio::select! {
+                    link = open_with_retry(&self.endpoint, &self.options, &self.spec) => link,
+                    () = stopped(&mut self.stop) => None,
+                },
+            };
+            let Some(mut link) = opened else {
+                return;
+            };
+            info!(link = self.spec.as_str(), local = ?link.local_addr(), "link open");
+            link.set_trust(self.trust.clone());
+            if let Some(t) = &self.tlog {
+                link.set_raw_sink(Arc::new(t.clone()));
+            }
+            match run_link(self.role, link, &mut rx, &self.counters, &self.inbound).await {
+                LinkEnd::Finished => return,
+                LinkEnd::Closed => warn!(link = %self.spec, "link closed by the peer, reopening"),
+            }
+        }
+    }
+}
+
+/// Open `endpoint`, retrying with a growing delay (up to 5 s) until it opens.
 async fn open_with_retry(endpoint: &Endpoint, options: &LinkOptions, spec: &str) -> Option<Link> {
     let mut delay = Duration::from_millis(200);
     loop {
         match tokio::time::timeout(Duration::from_secs(5), Link::open(endpoint, options)).await {
-            Ok(Ok(link)) => {
-                info!(link = spec, local = ?link.local_addr(), "link open");
-                return Some(link);
-            }
+            Ok(Ok(link)) => return Some(link),
             Ok(Err(e @ LinkError::Unsupported(_))) => {
                 warn!(error = %e, "link unavailable");
                 return None;
@@ -567,6 +679,43 @@ mod tests {
         assert_eq!(s.dropped(DropReason::CoreBusy), 3);
         assert_eq!(s.send_failures, 0, "a busy core is not a send failure");
         assert!(rx.try_recv().is_ok());
+    }
+
+    #[test]
+    fn open_failures_say_what_to_do() {
+        let udp: Endpoint = "udpin:127.0.0.1:14550".parse().unwrap();
+        let serial: Endpoint = "serial:/dev/ttyX:57600".parse().unwrap();
+        let io_err = |kind: io::ErrorKind| LinkError::Io {
+            link: "x".into(),
+            source: io::Error::new(kind, "Some OS words"),
+        };
+        for (endpoint, kind, hint) in [
+            (
+                &udp,
+                io::ErrorKind::AddrInUse,
+                "another process holds the port",
+            ),
+            (
+                &udp,
+                io::ErrorKind::AddrNotAvailable,
+                "no interface of this machine",
+            ),
+            (&udp, io::ErrorKind::PermissionDenied, "ports below 1024"),
+            (&serial, io::ErrorKind::PermissionDenied, "dialout"),
+            (&serial, io::ErrorKind::NotFound, "plugged in"),
+            (&udp, io::ErrorKind::Other, "check the endpoint"),
+        ] {
+            let text = open_failure(endpoint, &io_err(kind));
+            assert!(text.starts_with("some OS words — "), "{text}");
+            assert!(text.contains(hint), "{kind:?}: {text}");
+        }
+        let closed = LinkError::Closed("tcpout:1.2.3.4:5".into());
+        assert_eq!(open_failure(&udp, &closed), closed.to_string());
+        let os = LinkError::Io {
+            link: "x".into(),
+            source: io::Error::from_raw_os_error(98),
+        };
+        assert!(!open_failure(&udp, &os).contains("os error"));
     }
 
     #[tokio::test]

@@ -37,6 +37,7 @@ use tracing::info;
 pub use self::core::{Core, Inbound, Outbox, Outgoing};
 use crate::config::Config;
 use crate::mavlink::encode::encode;
+use crate::mavlink::link::{Endpoint, EndpointError, LinkError};
 use crate::mavlink::tlog::{self, core_log_path, CoreLog};
 use crate::mavlink::types::Source;
 use counters::{CounterSnapshot, Counters};
@@ -48,16 +49,36 @@ use supervisor::Phase;
 #[derive(Debug, thiserror::Error)]
 pub enum ServiceError {
     /// The signing key file could not be read or parsed.
-    #[error("signing key: {0}")]
-    SigningKey(#[source] crate::mavlink::link::LinkError),
+    #[error(
+        "cannot load signing.key_file: {0} — create the key as config/default.toml [signing] \
+         says, or correct signing.key_file"
+    )]
+    SigningKey(#[source] LinkError),
     /// A link endpoint does not parse.
-    #[error("bad endpoint {spec:?}: {source}")]
+    #[error("bad endpoint {} = {spec:?}: {source}", .role.config_key())]
     Endpoint {
+        /// The link.
+        role: LinkRole,
         /// The endpoint as configured.
         spec: String,
         /// What is wrong with it.
         #[source]
-        source: crate::mavlink::link::EndpointError,
+        source: EndpointError,
+    },
+    /// A link could not be opened at start (a UDP port, a serial device).
+    #[error(
+        "cannot open {} {endpoint}: {}",
+        .role.config_key(),
+        links::open_failure(.endpoint, .source)
+    )]
+    LinkOpen {
+        /// The link.
+        role: LinkRole,
+        /// Its endpoint.
+        endpoint: Endpoint,
+        /// Why it did not open.
+        #[source]
+        source: LinkError,
     },
     /// The tlog file could not be created.
     #[error("cannot create the tlog {}: {source}", path.display())]
@@ -196,6 +217,11 @@ pub async fn run_with_status(
     shutdown: impl Future<Output = ()>,
     status: watch::Sender<Status>,
 ) -> Result<Status, ServiceError> {
+    let counters = Counters::default();
+    let (in_tx, mut in_rx) = mpsc::channel(1024);
+    let journal = Journal::create(&opts)?;
+    let links = links::start(&cfg, &opts, counters.clone(), in_tx).await?;
+    // After the links opened: a start that fails says one thing only.
     if cfg.signing.key_file.is_none() {
         tracing::warn!(
             "MAVLink signing is off (no signing.key_file): any sender that can reach the links \
@@ -203,10 +229,6 @@ pub async fn run_with_status(
              how to create a key and set signing.require_signed"
         );
     }
-    let counters = Counters::default();
-    let (in_tx, mut in_rx) = mpsc::channel(1024);
-    let journal = Journal::create(&opts)?;
-    let links = links::start(&cfg, &opts, counters.clone(), in_tx).await?;
     let mut core = Core::new(&cfg, counters.clone())?;
     let own = Source {
         system: cfg.service.system_id,
