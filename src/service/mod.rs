@@ -6,8 +6,9 @@
 //!   gcs link      ──┘  (decode,   Inbound   │     └─> gcs link (status, estimates)
 //!                       count drops)         └─ watch<Status> (latest state, for tests and status)
 //! ```
-//! - link tasks (`links.rs`): one per endpoint; parse frames, verify signatures, record the
-//!   tlog, decode to [`Event`]s and send what the core queues for them.
+//! - link tasks (`links.rs`): one per endpoint (UDP and serial opened before the run starts,
+//!   so that a port in use fails it); parse frames, verify signatures, record the tlog, decode
+//!   to [`Event`](crate::mavlink::types::Event)s and send what the core queues for them.
 //! - core (`Core` below): the input gate, the autopilot [`supervisor::Supervisor`], the
 //!   [`tracker::Tracker`] (filter + controller per camera frame), streaming and failsafes. It
 //!   selects on inbound events, a 20 ms tick and the shutdown future; nothing in it blocks.

@@ -44,7 +44,7 @@ pub struct Frame {
     pub peer: Option<SocketAddr>,
 }
 
-/// What [`Link::recv`] yields.
+/// What [`Link::recv`](super::Link::recv) yields.
 #[derive(Debug, Clone, PartialEq)]
 #[allow(clippy::large_enum_variant)] // Nearly every item is a frame; boxing = one more alloc.
 pub enum Received {
