@@ -71,7 +71,7 @@ pub fn fly(
     let mut cfg = setup.service;
     // The core needs only to know that a sensors link exists; nothing is opened.
     cfg.links.sensors = Some("udpin:127.0.0.1:0".into());
-    let frame_us = (exp.e2e.frame_period_s * 1e6).round() as u64;
+    let frame_us = radiovis::config::micros(exp.e2e.frame_period_s);
     let mut core = Core::with_rng(&cfg, Counters::default(), rng)?;
     let ids = |component| Source {
         system: cfg.sensors.system_id,

@@ -374,7 +374,52 @@ impl Default for RadioSection {
     }
 }
 
+/// The service's durations and rates as service-time microseconds, converted once from the
+/// (validated) configuration by [`Config::periods`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Periods {
+    /// Setpoint stream period (`1 / mission.setpoint_rate_hz`).
+    pub setpoint_us: u64,
+    /// Gimbal stream period (`1 / mission.gimbal_rate_hz`).
+    pub gimbal_us: u64,
+    /// Expected camera frame period (`sensors.frame_period_s`).
+    pub frame_us: u64,
+    /// Camera failsafe (`sensors.camera_timeout_s`).
+    pub camera_timeout_us: u64,
+    /// Sensor failsafe (`sensors.data_timeout_s`).
+    pub data_timeout_us: u64,
+    /// Command retry (`autopilot.command_timeout_s`).
+    pub command_timeout_us: u64,
+    /// Status line period (`service.status_period_s`).
+    pub status_us: u64,
+    /// Exposure to arrival of a tracking camera's message (`sensors.tracking_latency_s`).
+    pub tracking_latency_us: u64,
+    /// Attitude and position history kept for projecting at exposure (`sensors.history_s`).
+    pub history_us: u64,
+}
+
+/// `seconds` as whole microseconds, rounded (negative and NaN give 0): the one conversion of
+/// a configured duration.
+pub fn micros(seconds: f64) -> u64 {
+    (seconds * 1e6).round().max(0.0) as u64
+}
+
 impl Config {
+    /// The durations and rates, in microseconds.
+    pub fn periods(&self) -> Periods {
+        Periods {
+            setpoint_us: micros(1.0 / self.mission.setpoint_rate_hz),
+            gimbal_us: micros(1.0 / self.mission.gimbal_rate_hz),
+            frame_us: micros(self.sensors.frame_period_s),
+            camera_timeout_us: micros(self.sensors.camera_timeout_s),
+            data_timeout_us: micros(self.sensors.data_timeout_s),
+            command_timeout_us: micros(self.autopilot.command_timeout_s),
+            status_us: micros(self.service.status_period_s),
+            tracking_latency_us: micros(self.sensors.tracking_latency_s),
+            history_us: micros(self.sensors.history_s),
+        }
+    }
+
     /// Read, parse and validate a TOML file.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
         Self::from_toml(&read_toml_file(path)?, &path.display().to_string())

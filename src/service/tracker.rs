@@ -193,7 +193,7 @@ impl Tracker {
             &process,
         )
         .expect("validated controller configuration");
-        let horizon_us = (cfg.sensors.history_s * 1e6) as u64;
+        let horizon_us = cfg.periods().history_us;
         Ok(Self {
             camera: cfg.camera,
             detection: cfg.detection,

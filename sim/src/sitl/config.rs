@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 
 use nalgebra::Vector2;
 use radiovis::config::sections::{validate_intrinsics, validate_path_loss};
-use radiovis::config::{parse_toml, read_toml_file, ConfigError, Problems, Validate};
+use radiovis::config::{micros, parse_toml, read_toml_file, ConfigError, Problems, Validate};
 use radiovis::models::{Camera, DetectionModel, Gaussian2, PathLoss, RadioModel};
 use serde::{Deserialize, Serialize};
 
@@ -597,14 +597,14 @@ impl SitlConfig {
         Some(self.links.gcs_link.trim()).filter(|s| !s.is_empty())
     }
 
-    /// Simulation time of one physics step, microseconds.
+    /// Simulation time of one physics step, microseconds (at least 1).
     pub fn physics_step_us(&self) -> u64 {
-        (1e6 / self.physics_rate_hz).round().max(1.0) as u64
+        micros(1.0 / self.physics_rate_hz).max(1)
     }
 
-    /// Camera frame period, microseconds of simulation time.
+    /// Camera frame period, microseconds of simulation time (at least 1).
     pub fn frame_period_us(&self) -> u64 {
-        (self.camera.frame_period_s * 1e6).round().max(1.0) as u64
+        micros(self.camera.frame_period_s).max(1)
     }
 }
 

@@ -5,7 +5,7 @@
 use std::collections::{BTreeMap, HashSet};
 
 use nalgebra::{Quaternion, UnitQuaternion, Vector2, Vector3};
-use radiovis::config::CameraSource;
+use radiovis::config::{micros, CameraSource};
 use radiovis::mavlink::dialect::{apm, Msg};
 use radiovis::mavlink::gimbal::yaw_in_earth_frame;
 use radiovis::mavlink::link::Received;
@@ -335,7 +335,7 @@ impl Engine {
             battery_current_a: cfg.battery.armed_current_a,
             dt_us: cfg.physics_step_us(),
             frame_period_us: cfg.frame_period_us(),
-            max_sim_us: cfg.max_sim_s.map(|s| (s * 1e6) as u64),
+            max_sim_us: cfg.max_sim_s.map(micros),
             t_us: 0,
             started: false,
             finished: false,
@@ -350,7 +350,7 @@ impl Engine {
             control_configured: false,
             landings_seen: 0,
             gimbal_neutral_due_us: None,
-            pose_timeout_us: (cfg.external_pose_timeout_s * 1e6).round() as u64,
+            pose_timeout_us: micros(cfg.external_pose_timeout_s),
             failure: None,
             truth: Truth::new(cfg),
             next_frame_us: None,

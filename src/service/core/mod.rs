@@ -19,7 +19,7 @@ use super::links::LinkRole;
 use super::supervisor::{Action, Phase, Supervisor, SupervisorConfig};
 use super::tracker::{ClockMap, FrameInput, Tracker};
 use super::{GimbalControl, Status, STATUS_PARTICLES};
-use crate::config::Config;
+use crate::config::{micros, Config, Periods};
 use crate::estimator::FilterError;
 use crate::mavlink::consts::{command, result, severity};
 use crate::mavlink::gimbal::{axis_yaw_pitch, pan_tilt_axis_ned};
@@ -71,39 +71,6 @@ pub struct Outgoing {
 
 /// What the core wants sent, in order.
 pub type Outbox = Vec<Outgoing>;
-
-/// The configuration's durations and rates, converted once to service-time microseconds.
-#[derive(Debug, Clone, Copy)]
-struct Periods {
-    setpoint_us: u64,
-    gimbal_us: u64,
-    frame_us: u64,
-    camera_timeout_us: u64,
-    data_timeout_us: u64,
-    command_timeout_us: u64,
-    status_us: u64,
-    tracking_latency_us: u64,
-}
-
-/// Seconds to microseconds (the configuration is validated: finite and positive).
-fn us(seconds: f64) -> u64 {
-    (seconds * 1e6) as u64
-}
-
-impl Periods {
-    fn new(cfg: &Config) -> Self {
-        Self {
-            setpoint_us: us(1.0 / cfg.mission.setpoint_rate_hz),
-            gimbal_us: us(1.0 / cfg.mission.gimbal_rate_hz),
-            frame_us: us(cfg.sensors.frame_period_s),
-            camera_timeout_us: us(cfg.sensors.camera_timeout_s),
-            data_timeout_us: us(cfg.sensors.data_timeout_s),
-            command_timeout_us: us(cfg.autopilot.command_timeout_s),
-            status_us: us(cfg.service.status_period_s),
-            tracking_latency_us: us(cfg.sensors.tracking_latency_s),
-        }
-    }
-}
 
 const BROADCAST: Source = Source {
     system: 0,
@@ -210,14 +177,14 @@ impl Core {
         let a = &cfg.autopilot;
         Ok(Self {
             cfg: cfg.clone(),
-            periods: Periods::new(cfg),
+            periods: cfg.periods(),
             now_us: 0,
             outbox: Vec::new(),
             status_dirty: true,
             gate: InputGate::new(GateConfig {
                 sources,
                 sensors_link: cfg.links.sensors.is_some(),
-                max_future_us: us(s.max_future_s),
+                max_future_us: micros(s.max_future_s),
                 plausibility: Plausibility {
                     fence_north_m: cfg.mission.geofence_north_m,
                     fence_east_m: cfg.mission.geofence_east_m,
@@ -232,12 +199,12 @@ impl Core {
             supervisor: Supervisor::new(SupervisorConfig {
                 kind: a.kind,
                 auto_start: a.auto_start,
-                link_timeout_us: us(a.link_timeout_s),
-                command_timeout_us: us(a.command_timeout_s),
+                link_timeout_us: micros(a.link_timeout_s),
+                command_timeout_us: micros(a.command_timeout_s),
                 command_attempts: a.command_attempts,
                 altitude_m: cfg.mission.altitude_m,
                 altitude_tolerance_m: cfg.mission.altitude_tolerance_m,
-                ready_timeout_us: us(a.ready_timeout_s),
+                ready_timeout_us: micros(a.ready_timeout_s),
                 on_energy_exhausted: a.on_energy_exhausted,
             }),
             tracker: Tracker::with_rng(cfg, rng)?,
