@@ -20,10 +20,10 @@ use std::time::Duration;
 
 use nalgebra::Vector3;
 use radiovis::mavlink::{
-    apm, decode, encode, gimbal, link, radiovis as rv, AutopilotKind, Command, EstimateReport,
-    Event, Link, LinkOptions, MavHeader, MavlinkVersion, Msg, Received, Signing, SigningOptions,
-    Source,
+    apm, decode, encode, link, radiovis as rv, AutopilotKind, Command, EstimateReport, Event, Link,
+    LinkOptions, MavHeader, MavlinkVersion, Msg, Received, Signing, SigningOptions, Source,
 };
+use radiovis::models::gimbal::pan_tilt_to_gimbal_q;
 
 const OWN: MavHeader = MavHeader {
     system_id: 1,
@@ -92,7 +92,7 @@ fn commands() -> Vec<Command> {
             position_ned_m: Vector3::new(10.5, -3.25, -10.0),
         },
         Command::GimbalAttitude {
-            q: gimbal::pan_tilt_to_gimbal_q(0.0, 0.0, 0.0).0,
+            q: pan_tilt_to_gimbal_q(0.0, 0.0, 0.0).0,
             gimbal_device_id: 0,
         },
         Command::GimbalConfigure {

@@ -11,9 +11,9 @@
 
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use radiovis::mavlink::consts::{command, result};
-use radiovis::mavlink::gimbal::gimbal_q_to_pan_tilt;
 use radiovis::mavlink::types::{AutopilotKind, Command, Event, LandedState, Source};
 use radiovis::models::camera::pan_tilt_rotation;
+use radiovis::models::gimbal::gimbal_q_to_pan_tilt;
 use radiovis::models::CameraView;
 use radiovis::service::counters::Counters;
 use radiovis::service::supervisor::Phase;

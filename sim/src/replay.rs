@@ -30,9 +30,10 @@ use crate::experiment::EstimateKind;
 use radiovis::config::{Config, EstimateChoice};
 use radiovis::mavlink::tlog::{core_log_path, is_core_log, read_core_log, CoreRecord, TlogError};
 use radiovis::mavlink::{
-    apm, decode, deframe, gimbal_q_to_pan_tilt, radiovis as rv, read_tlog,
-    vehicle_relative_to_earth, Command, DropReason, Event, Msg, Received, TlogRecord,
+    apm, decode, deframe, radiovis as rv, read_tlog, Command, DropReason, Event, Msg, Received,
+    TlogRecord,
 };
+use radiovis::models::gimbal::{gimbal_q_to_pan_tilt, vehicle_relative_to_earth};
 use radiovis::service::counters::{CounterSnapshot, Counters};
 use radiovis::service::{Core, Inbound, LinkRole, Outbox, Status};
 

@@ -9,7 +9,8 @@
 //! - [`decode`](mod@decode) (pure): `(MavHeader, Msg) -> Result<Event, DropReason>`, with range
 //!   and finiteness checks.
 //! - [`encode`](mod@encode) (pure): `(Command, target) -> Msg`.
-//! - [`gimbal`] (pure): pan/tilt <-> gimbal attitude quaternions.
+//! - [`gimbal`] (pure): which gimbal flag bits put a quaternion's yaw in the earth frame (the
+//!   pan/tilt <-> quaternion geometry is in [`crate::models::gimbal`]).
 //! - [`link`]: [`Endpoint`]s and [`Link`]: tokio UDP/TCP sockets, own framing so every dropped
 //!   byte run is counted, MAVLink 2 signing, sequence numbers, a raw-frame hook.
 //! - [`tlog`]: [`Tlog`], pymavlink-compatible telemetry logs of every frame in and out.
@@ -36,7 +37,6 @@ pub mod types;
 pub use decode::decode;
 pub use dialect::{apm, radiovis, Msg};
 pub use encode::encode;
-pub use gimbal::{gimbal_q_to_pan_tilt, pan_tilt_to_gimbal_q, vehicle_relative_to_earth};
 pub use link::{
     deframe, load_key, to_frame, Direction, Endpoint, EndpointError, Frame, Link, LinkError,
     LinkOptions, RawSink, Received, Signing, SigningOptions,

@@ -1,5 +1,5 @@
-//! Pure world and sensor models (`docs/models.md`): frames, camera geometry, RF path loss, detection
-//! probability, motion and energy.
+//! Pure world and sensor models (`docs/models.md`): frames, camera geometry, gimbal attitudes, RF
+//! path loss, detection probability, motion and energy.
 //!
 //! Frames: local NED (x north, y east, z down), metres; the ground is the plane z = 0 and the UAV
 //! flies at z = -h. Nothing in here does IO, reads a clock or owns a random generator: randomness
@@ -10,6 +10,7 @@ pub mod camera;
 pub mod detection;
 pub mod energy;
 pub mod geodesy;
+pub mod gimbal;
 pub mod motion;
 pub mod radio;
 
@@ -19,5 +20,6 @@ pub use camera::{
 };
 pub use detection::{DetectionModel, Upsilon};
 pub use energy::EnergyBudget;
+pub use gimbal::{gimbal_q_to_pan_tilt, pan_tilt_to_gimbal_q, vehicle_relative_to_earth};
 pub use motion::{Gaussian2, ModelError};
 pub use radio::{PathLoss, RadioModel};

@@ -14,7 +14,7 @@ use crate::estimator::{
     Estimate, FilterConfig, FilterError, ParticleFilter, RfLikelihood, VisualLikelihood,
     VisualMode, VisualObservation,
 };
-use crate::mavlink::gimbal::gimbal_q_to_pan_tilt;
+use crate::models::gimbal::gimbal_q_to_pan_tilt;
 use crate::models::{Camera, CameraView, DetectionModel, EnergyBudget, PathLoss, Pose};
 use crate::planner::{Belief, Situation, Steering};
 
@@ -272,7 +272,7 @@ impl Tracker {
         let q_earth = if earth_frame {
             q
         } else {
-            crate::mavlink::gimbal::vehicle_relative_to_earth(&q, self.vehicle_yaw_rad)
+            crate::models::gimbal::vehicle_relative_to_earth(&q, self.vehicle_yaw_rad)
         };
         self.gimbal.push(t_us, q_earth);
     }

@@ -6,12 +6,9 @@
 use std::f64::consts::{PI, TAU};
 
 use nalgebra::{UnitQuaternion, Vector3};
+use radiovis::models::gimbal::NADIR_EPS;
 
 use super::config::GimbalSection;
-
-/// Horizontal component of a commanded optical axis below which its yaw is undefined (nadir):
-/// the current yaw target is kept.
-const NADIR_EPS: f64 = 1e-6;
 
 /// Limits of the device, radians.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -132,8 +129,8 @@ impl Gimbal {
     }
 
     /// Command the attitude `q` of the gimbal body (x = optical axis): its yaw relative to
-    /// north when `earth_frame`, else relative to the vehicle. Roll is ignored; at nadir the
-    /// current yaw target is kept.
+    /// north when `earth_frame`, else relative to the vehicle. Roll is ignored; within
+    /// [`NADIR_EPS`] of the vertical (yaw undefined) the current yaw target is kept.
     pub fn command_q(&mut self, q: &UnitQuaternion<f64>, earth_frame: bool) {
         let axis = q * Vector3::x();
         let pitch = (-axis.z).clamp(-1.0, 1.0).asin();

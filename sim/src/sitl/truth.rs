@@ -13,7 +13,7 @@ use super::config::SitlConfig;
 use crate::world::FrameDraws;
 use nalgebra::{UnitQuaternion, Vector2, Vector3};
 use radiovis::mavlink::decode::RSSI_RANGE_DBM;
-use radiovis::mavlink::gimbal_q_to_pan_tilt;
+use radiovis::models::gimbal::gimbal_q_to_pan_tilt;
 use radiovis::models::{Camera, CameraView, DetectionModel, RadioModel};
 
 /// One row of ground truth per camera frame.

@@ -22,9 +22,9 @@ use super::{GimbalControl, Status, STATUS_PARTICLES};
 use crate::config::Config;
 use crate::estimator::FilterError;
 use crate::mavlink::consts::{command, result, severity};
-use crate::mavlink::gimbal::{axis_yaw_pitch, pan_tilt_axis_ned};
 use crate::mavlink::types::{AutopilotKind, Command, EstimateReport, Event, Source};
 use crate::models::geodesy;
+use crate::models::gimbal::{axis_yaw_pitch, pan_tilt_axis_ned};
 
 mod gimbal;
 mod report;
