@@ -20,6 +20,5 @@ pub use camera::{
 };
 pub use detection::{DetectionModel, Upsilon};
 pub use energy::EnergyBudget;
-pub use gimbal::{gimbal_q_to_pan_tilt, pan_tilt_to_gimbal_q, vehicle_relative_to_earth};
 pub use motion::{Gaussian2, ModelError};
 pub use radio::{PathLoss, RadioModel};
