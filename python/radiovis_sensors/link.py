@@ -23,7 +23,7 @@ MAVLINK_VERSION = 3
 
 def load_key(path: Union[str, os.PathLike]) -> bytes:
     """A 32-byte signing key from a file, in the formats the service accepts
-    (src/mavlink/link.rs `load_key`): exactly 32 raw bytes, or 64 hexadecimal characters
+    (src/mavlink/link/signing.rs `load_key`): exactly 32 raw bytes, or 64 hexadecimal characters
     (surrounding whitespace, such as a final newline, ignored)."""
     path = Path(path)
     data = path.read_bytes()

@@ -61,7 +61,7 @@ pub struct E2eSection {
     /// Vehicle position-loop gain, 1/s (> 0; the SITL's `vehicle.position_gain_per_s`).
     /// Default 2: a 20 m step settles within ~0.1 m of a 3 s frame, like a tuned ArduPilot
     /// (its gain 0.5 x PSC_JERK_XY / WPNAV_ACCEL is 1.5 /s with PSC_JERK_XY 30 and WPNAV_ACCEL
-    /// 1000, `../shared/ardupilot-sitl.md`); the stock ArduPilot's 0.77 /s trails by 1.3 s.
+    /// 1000, measured on ArduPilot Copter 4.7 SITL); the stock ArduPilot's 0.77 /s trails by 1.3 s.
     pub position_gain_per_s: f64,
     /// Gimbal rate limit per axis, rad/s (> 0); the service is given the same. Default 2.
     pub gimbal_rate_rps: f64,

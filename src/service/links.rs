@@ -404,10 +404,6 @@ async fn open_with_retry(endpoint: &Endpoint, options: &LinkOptions, spec: &str)
     loop {
         match tokio::time::timeout(Duration::from_secs(5), Link::open(endpoint, options)).await {
             Ok(Ok(link)) => return Some(link),
-            Ok(Err(e @ LinkError::Unsupported(_))) => {
-                warn!(error = %e, "link unavailable");
-                return None;
-            }
             Ok(Err(e)) => warn!(link = spec, error = %e, "cannot open link, retrying"),
             Err(_) => warn!(link = spec, "opening the link timed out, retrying"),
         }

@@ -12,7 +12,7 @@ use radiovis::models::{Camera, DetectionModel, Gaussian2, PathLoss, RadioModel};
 use serde::{Deserialize, Serialize};
 
 /// ArduPilot's default arming delay, seconds (its EKF uses GPS about 40 s after boot at
-/// speed-up 1, `../shared/ardupilot-sitl.md`).
+/// speed-up 1, measured on ArduPilot Copter 4.7 SITL).
 pub const ARDUPILOT_ARM_DELAY_S: f64 = 40.0;
 /// PX4's default arming delay, seconds ("Resolve system health failures first" for a few
 /// seconds after boot).
@@ -317,7 +317,7 @@ pub enum LinkLossAction {
 ///
 /// PX4's own rule is COM_OBL_RC_ACT (default 0: Position mode); without RC, Position mode
 /// cannot run and the RC-loss action NAV_RCL_ACT (default 2: Return) takes over, which is what
-/// a PX4 SIH companion link measures (`../shared/px4-sitl.md`: RTL, climbing to 30 m, about
+/// a PX4 SIH companion link shows (RTL, climbing to 30 m, about
 /// 1 s after the stream stops).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]

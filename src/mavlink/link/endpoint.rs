@@ -10,7 +10,7 @@ use std::str::FromStr;
 /// `tcpout:HOST:PORT` or `serial:PATH:BAUD` (the `Display` form parses back).
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Endpoint {
-    /// Bind this address and reply to the last peer heard from.
+    /// Bind this address and answer the first accepted peer (until the link times out).
     UdpIn(SocketAddr),
     /// Send to this address from an ephemeral port; replies arrive on that port.
     UdpOut(SocketAddr),

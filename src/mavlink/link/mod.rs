@@ -79,9 +79,6 @@ pub enum LinkError {
     /// The stream peer closed or reset the connection (reopen the link to reconnect).
     #[error("{0}: connection closed by the peer")]
     Closed(String),
-    /// The endpoint kind is not available in this build.
-    #[error("{0}")]
-    Unsupported(String),
     /// The signing key file is unreadable or malformed.
     #[error("signing key {}: {reason}", path.display())]
     Key {
