@@ -267,12 +267,7 @@ impl Default for Config {
             autopilot: AutopilotSection::default(),
             sensors: SensorsSection::default(),
             mission: MissionSection::default(),
-            camera: Camera {
-                width_px: 300.0,
-                height_px: 300.0,
-                pixel_pitch_m: 0.25e-3,
-                focal_m: 0.05,
-            },
+            camera: Camera::paper(0.05),
             detection: DetectionModel {
                 gamma: 1e-3,
                 eps: 625.0,

@@ -1,6 +1,5 @@
 use super::*;
 use crate::models::axis_ground_point;
-use crate::planner::SearchConfig;
 use approx::assert_relative_eq;
 use proptest::prelude::*;
 use rand::SeedableRng;
@@ -9,27 +8,16 @@ use rand_chacha::ChaCha8Rng;
 const H: f64 = 10.0;
 
 fn camera(focal_m: f64) -> Camera {
-    Camera {
-        width_px: 300.0,
-        height_px: 300.0,
-        pixel_pitch_m: 0.25e-3,
-        focal_m,
-    }
+    Camera::paper(focal_m)
 }
 
+/// The paper's gradient controller (20.1 m per frame, margins 1.5 / 1.2), projected.
 fn config(gain_position: f64, gain_gimbal: f64) -> ControllerConfig {
     ControllerConfig {
         kind: ControllerKind::Gradient,
-        search: SearchConfig::default(),
-        gradient: Gradient::Normalized,
         gain_position,
         gain_gimbal,
-        tau_max: 200,
-        constraints: ConstraintMode::Projection,
-        pan_tilt_margin: 1.5,
-        diagonal_margin: 1.2,
-        max_step_m: None,
-        max_gimbal_step_rad: None,
+        ..ControllerConfig::default()
     }
 }
 

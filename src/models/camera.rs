@@ -24,6 +24,17 @@ pub struct Camera {
 }
 
 impl Camera {
+    /// The paper's camera: a 300 x 300 pixel sensor with 0.25 mm pixels, at focal length
+    /// `focal_m` (the paper draws it in 20..100 mm).
+    pub const fn paper(focal_m: f64) -> Self {
+        Self {
+            width_px: 300.0,
+            height_px: 300.0,
+            pixel_pitch_m: 0.25e-3,
+            focal_m,
+        }
+    }
+
     /// Focal length in pixels, `f_m / px_m`.
     pub fn focal_px(&self) -> f64 {
         self.focal_m / self.pixel_pitch_m

@@ -1,5 +1,5 @@
 use super::*;
-use crate::controller::{ConstraintMode, Controller, ControllerKind, Gradient};
+use crate::controller::{Controller, ControllerKind};
 use approx::assert_relative_eq;
 use proptest::prelude::*;
 use rand::SeedableRng;
@@ -8,12 +8,7 @@ use rand_chacha::ChaCha8Rng;
 const H: f64 = 10.0;
 
 fn camera(focal_m: f64) -> Camera {
-    Camera {
-        width_px: 300.0,
-        height_px: 300.0,
-        pixel_pitch_m: 0.25e-3,
-        focal_m,
-    }
+    Camera::paper(focal_m)
 }
 
 const DETECTION: DetectionModel = DetectionModel {
@@ -23,19 +18,9 @@ const DETECTION: DetectionModel = DetectionModel {
 
 /// The paper's controller limits (20.1 m per frame, margins 1.5 / 1.2) with the planner on.
 fn config() -> ControllerConfig {
-    ControllerConfig {
-        kind: ControllerKind::Search,
-        search: SearchConfig::default(),
-        gradient: Gradient::Normalized,
-        gain_position: 0.1,
-        gain_gimbal: 5e-4,
-        tau_max: 200,
-        constraints: ConstraintMode::Projection,
-        pan_tilt_margin: 1.5,
-        diagonal_margin: 1.2,
-        max_step_m: None,
-        max_gimbal_step_rad: None,
-    }
+    let config = ControllerConfig::default();
+    assert_eq!(config.kind, ControllerKind::Search);
+    config
 }
 
 fn still() -> Gaussian2 {
