@@ -21,7 +21,11 @@
 //!   probability over the whole belief (receding horizon, the same limits), and
 //!   [`planner::Steering`], which runs whichever of the two `[controller] kind` selects.
 //! - [`config`]: the service's typed TOML configuration ([`config::Config`]), with defaults and
-//!   a validation pass that lists every problem by field path before any socket opens.
+//!   a validation pass that lists every problem by field path before any socket opens;
+//!   [`config::sections`] the pure core's sections the experiment and SITL files share with it
+//!   (`[filter]`, `[controller]`, the camera, detection and radio checks), and
+//!   [`config::problems`] the [`Problems`](config::Problems) collector every file validates
+//!   with and TOML errors at their line and column.
 //! - [`mavlink`]: the wire. [`mavlink::dialect`] (`ardupilotmega` + the radiovis messages),
 //!   [`mavlink::types`] ([`Event`](mavlink::Event) in, [`Command`](mavlink::Command) out,
 //!   [`DropReason`](mavlink::DropReason)), [`mavlink::consts`], pure [`mavlink::decode()`] and

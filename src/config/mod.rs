@@ -3,6 +3,7 @@
 //! [`problems`] the validation every file uses, which reports every problem with its field
 //! path before any socket opens.
 
+pub mod file;
 pub mod problems;
 pub mod sections;
 
@@ -10,7 +11,8 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-pub use problems::{parse_toml, read_toml_file, ConfigError, Problems, Validate};
+pub use file::{parse_toml, read_toml_file};
+pub use problems::{ConfigError, Problems, Validate};
 pub use sections::FilterSection;
 
 use crate::controller::{ConstraintMode, ControllerConfig};
@@ -510,13 +512,20 @@ impl Validate for ServiceSection {
 
 impl Validate for LinksSection {
     fn validate(&self, p: &mut Problems) {
-        p.endpoint("autopilot", &self.autopilot);
+        validate_endpoint(p, "autopilot", &self.autopilot);
         if let Some(ep) = &self.sensors {
-            p.endpoint("sensors", ep);
+            validate_endpoint(p, "sensors", ep);
         }
         if let Some(ep) = &self.gcs {
-            p.endpoint("gcs", ep);
+            validate_endpoint(p, "gcs", ep);
         }
+    }
+}
+
+/// A link endpoint (`udpin:HOST:PORT`, ...) at `field`.
+pub fn validate_endpoint(p: &mut Problems, field: &str, spec: &str) {
+    if let Err(e) = spec.parse::<crate::mavlink::link::Endpoint>() {
+        p.push(field, format_args!("{spec:?}: {e}"));
     }
 }
 

@@ -1,15 +1,13 @@
 //! Validation shared by every configuration file (the service's, the experiments', the
-//! SITL's): a [`Problems`] collector that records every problem with its field path, the
-//! [`Validate`] trait the shared sections implement, and TOML errors with file, line and
-//! column.
+//! SITL's): a [`Problems`] collector that records every problem with its field path, and the
+//! [`Validate`] trait every section implements (pure: the core's own configuration types
+//! implement it beside their code).
 
 use std::fmt;
 use std::ops::RangeInclusive;
-use std::path::Path;
 
 use nalgebra::Vector2;
 
-use crate::mavlink::link::Endpoint;
 use crate::models::Gaussian2;
 
 /// A configuration section that can check itself. `p` is positioned at the section's path
@@ -158,13 +156,6 @@ impl Problems {
         }
     }
 
-    /// A link endpoint (`udpin:HOST:PORT`, ...).
-    pub fn endpoint(&mut self, field: &str, spec: &str) {
-        if let Err(e) = spec.parse::<Endpoint>() {
-            self.push(field, format_args!("{spec:?}: {e}"));
-        }
-    }
-
     /// Whether nothing was found.
     pub fn is_empty(&self) -> bool {
         self.found.is_empty()
@@ -194,7 +185,8 @@ pub struct ConfigError {
 }
 
 impl ConfigError {
-    fn one(origin: &str, problem: String) -> Self {
+    /// A single problem from `origin`.
+    pub fn one(origin: &str, problem: String) -> Self {
         Self {
             origin: origin.to_string(),
             problems: vec![problem],
@@ -217,57 +209,6 @@ impl fmt::Display for ConfigError {
 }
 
 impl std::error::Error for ConfigError {}
-
-/// The text of the configuration file `path`, with the path as the error's origin.
-pub fn read_toml_file(path: &Path) -> Result<String, ConfigError> {
-    std::fs::read_to_string(path).map_err(|e| {
-        ConfigError::one(
-            &path.display().to_string(),
-            format!("cannot read the file: {e}"),
-        )
-    })
-}
-
-/// `text` parsed as a `T`. A syntax error, an unknown key or a wrong type is reported as
-/// `origin:LINE:COLUMN: message` followed by the offending line and a caret under it.
-pub fn parse_toml<T: serde::de::DeserializeOwned>(
-    text: &str,
-    origin: &str,
-) -> Result<T, ConfigError> {
-    toml::from_str(text).map_err(|e| toml_error(text, origin, &e))
-}
-
-/// `text` parsed as a TOML table (syntax only), errors as [`parse_toml`]'s.
-pub fn parse_toml_table(text: &str, origin: &str) -> Result<toml::Table, ConfigError> {
-    parse_toml(text, origin)
-}
-
-/// A TOML error at its line and column of `text`.
-pub fn toml_error(text: &str, origin: &str, e: &toml::de::Error) -> ConfigError {
-    let message = e.message().trim();
-    let Some(span) = e.span() else {
-        return ConfigError::one(origin, message.to_string());
-    };
-    let start = span.start.min(text.len());
-    let line_start = text[..start].rfind('\n').map_or(0, |i| i + 1);
-    let line_end = text[start..].find('\n').map_or(text.len(), |i| start + i);
-    let line_no = text[..start].matches('\n').count() + 1;
-    let column = text[line_start..start].chars().count() + 1;
-    let source = &text[line_start..line_end];
-    let width = text[start..span.end.min(line_end).max(start)]
-        .chars()
-        .count()
-        .max(1);
-    let gutter = " ".repeat(line_no.to_string().len());
-    ConfigError::one(
-        origin,
-        format!(
-            "line {line_no}, column {column}: {message}\n{line_no} | {source}\n{gutter} | {}{}",
-            " ".repeat(column - 1),
-            "^".repeat(width)
-        ),
-    )
-}
 
 #[cfg(test)]
 mod tests {
@@ -294,27 +235,5 @@ mod tests {
                 "scenario[2].energy_m = NaN: must be >= 0",
             ]
         );
-    }
-
-    #[test]
-    fn toml_errors_name_line_and_column() {
-        #[derive(Debug, serde::Deserialize)]
-        #[serde(deny_unknown_fields)]
-        #[allow(dead_code)]
-        struct T {
-            a: f64,
-        }
-        let text = "a = 1.0\nbee = 2\n";
-        let err = parse_toml::<T>(text, "x.toml").unwrap_err();
-        let shown = err.to_string();
-        assert!(
-            shown.starts_with(
-                "invalid configuration x.toml:\n  - line 2, column 1: unknown field `bee`"
-            ),
-            "{shown}"
-        );
-        assert!(shown.ends_with("    2 | bee = 2\n      | ^^^"), "{shown}");
-        let err = parse_toml::<T>("a = [1.0\n", "y.toml").unwrap_err();
-        assert!(err.problems[0].starts_with("line 1, column"), "{err}");
     }
 }

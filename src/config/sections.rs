@@ -7,7 +7,6 @@
 use serde::{Deserialize, Serialize};
 
 use super::problems::{Problems, Validate};
-use crate::controller::ControllerConfig;
 use crate::estimator::{EstimateKind, FilterConfig, VisualLikelihoodKind, VisualMode};
 use crate::models::{Camera, DetectionModel, Gaussian2, PathLoss, RadioModel};
 
@@ -127,24 +126,5 @@ impl FilterSection {
     /// The process model `N(process_mean_m, process_cov_m2)` per frame.
     pub fn process(&self) -> Option<Gaussian2> {
         Gaussian2::from_rows(self.process_mean_m.into(), self.process_cov_m2).ok()
-    }
-}
-
-impl Validate for ControllerConfig {
-    fn validate(&self, p: &mut Problems) {
-        p.non_negative("gain_position", self.gain_position);
-        p.non_negative("gain_gimbal", self.gain_gimbal);
-        p.in_range("tau_max", self.tau_max, 0..=100_000);
-        p.non_negative("pan_tilt_margin", self.pan_tilt_margin);
-        p.non_negative("diagonal_margin", self.diagonal_margin);
-        p.optional("max_step_m", self.max_step_m, Problems::non_negative);
-        p.optional(
-            "max_gimbal_step_rad",
-            self.max_gimbal_step_rad,
-            Problems::non_negative,
-        );
-        if let Err(e) = self.search.check() {
-            p.nested(e);
-        }
     }
 }

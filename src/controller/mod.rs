@@ -20,6 +20,7 @@ use rand::Rng;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
+use crate::config::{Problems, Validate};
 use crate::models::{axis_ground_point_formula, axis_ground_point_jacobian, Camera, Pose};
 
 /// Which gradient the inner iterations follow.
@@ -114,38 +115,36 @@ impl Default for ControllerConfig {
     }
 }
 
-/// A controller configuration that cannot run.
+/// A controller configuration that cannot run: every problem, each with its field path.
 #[derive(Debug, Clone, PartialEq, Error)]
-pub enum ControllerError {
-    /// A parameter outside its range.
-    #[error("{field} = {value} is out of range ({range})")]
-    OutOfRange {
-        /// Field name.
-        field: &'static str,
-        /// The offending value.
-        value: f64,
-        /// What is allowed.
-        range: &'static str,
-    },
+#[error("invalid controller configuration: {}", .0.join("; "))]
+pub struct ControllerError(pub Vec<String>);
+
+impl Validate for ControllerConfig {
+    fn validate(&self, p: &mut Problems) {
+        p.non_negative("gain_position", self.gain_position);
+        p.non_negative("gain_gimbal", self.gain_gimbal);
+        p.in_range("tau_max", self.tau_max, 0..=100_000);
+        p.non_negative("pan_tilt_margin", self.pan_tilt_margin);
+        p.non_negative("diagonal_margin", self.diagonal_margin);
+        p.optional("max_step_m", self.max_step_m, Problems::non_negative);
+        p.optional(
+            "max_gimbal_step_rad",
+            self.max_gimbal_step_rad,
+            Problems::non_negative,
+        );
+        p.section("search", &self.search);
+    }
 }
 
-impl ControllerError {
-    /// `Ok` if `ok`, else the out-of-range error for `field`.
-    pub(crate) fn require(
-        field: &'static str,
-        value: f64,
-        ok: bool,
-        range: &'static str,
-    ) -> Result<(), Self> {
-        if ok {
-            Ok(())
-        } else {
-            Err(Self::OutOfRange {
-                field,
-                value,
-                range,
-            })
-        }
+impl ControllerConfig {
+    /// `Ok` if every field is in range (see [`Validate`]), with the flying altitude.
+    pub fn check(&self, altitude_m: f64) -> Result<(), ControllerError> {
+        let mut p = Problems::new();
+        self.validate(&mut p);
+        p.positive("altitude_m", altitude_m);
+        p.into_result("controller")
+            .map_err(|e| ControllerError(e.problems))
     }
 }
 
@@ -230,44 +229,7 @@ impl Controller {
         camera: &Camera,
         altitude_m: f64,
     ) -> Result<Self, ControllerError> {
-        let check = ControllerError::require;
-        let c = &config;
-        check(
-            "gain_position",
-            c.gain_position,
-            c.gain_position >= 0.0 && c.gain_position.is_finite(),
-            ">= 0",
-        )?;
-        check(
-            "gain_gimbal",
-            c.gain_gimbal,
-            c.gain_gimbal >= 0.0 && c.gain_gimbal.is_finite(),
-            ">= 0",
-        )?;
-        check(
-            "pan_tilt_margin",
-            c.pan_tilt_margin,
-            c.pan_tilt_margin >= 0.0,
-            ">= 0",
-        )?;
-        check(
-            "diagonal_margin",
-            c.diagonal_margin,
-            c.diagonal_margin >= 0.0,
-            ">= 0",
-        )?;
-        check(
-            "altitude_m",
-            altitude_m,
-            altitude_m > 0.0 && altitude_m.is_finite(),
-            "> 0",
-        )?;
-        if let Some(s) = c.max_step_m {
-            check("max_step_m", s, s >= 0.0, ">= 0")?;
-        }
-        if let Some(s) = c.max_gimbal_step_rad {
-            check("max_gimbal_step_rad", s, s >= 0.0, ">= 0")?;
-        }
+        config.check(altitude_m)?;
         Ok(Self {
             config,
             limits: GimbalLimits::new(camera, config.pan_tilt_margin, config.diagonal_margin),

@@ -34,6 +34,7 @@ use nalgebra::Vector2;
 use rand::Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::config::{Problems, Validate};
 use crate::controller::{ControlOutput, ControllerConfig, ControllerError, GimbalLimits};
 use crate::models::{aim_at, Camera, CameraView, DetectionModel, Gaussian2, Pose};
 
@@ -115,77 +116,20 @@ impl Default for SearchConfig {
     }
 }
 
-impl SearchConfig {
-    /// The first out-of-range field, if any.
-    pub fn check(&self) -> Result<(), ControllerError> {
-        let check = ControllerError::require;
-        check(
-            "search.horizon",
-            self.horizon as f64,
-            (1..=16).contains(&self.horizon),
-            "1..=16",
-        )?;
-        check(
-            "search.tracking_horizon",
-            self.tracking_horizon as f64,
-            (1..=16).contains(&self.tracking_horizon),
-            "1..=16",
-        )?;
-        check(
-            "search.rings",
-            self.rings as f64,
-            (1..=16).contains(&self.rings),
-            "1..=16",
-        )?;
-        check(
-            "search.directions",
-            self.directions as f64,
-            (1..=64).contains(&self.directions),
-            "1..=64",
-        )?;
-        check("search.aims", self.aims as f64, self.aims <= 256, "0..=256")?;
-        check(
-            "search.beam",
-            self.beam as f64,
-            (1..=64).contains(&self.beam),
-            "1..=64",
-        )?;
-        check(
-            "search.refine_rounds",
-            self.refine_rounds as f64,
-            self.refine_rounds <= 64,
-            "0..=64",
-        )?;
-        check(
-            "search.energy_price",
-            self.energy_price,
-            self.energy_price.is_finite() && self.energy_price >= 0.0,
-            ">= 0",
-        )?;
-        check(
-            "search.lookahead_weight",
-            self.lookahead_weight,
-            self.lookahead_weight.is_finite() && self.lookahead_weight >= 0.0,
-            ">= 0",
-        )?;
-        check(
-            "search.energy_reserve_m",
-            self.energy_reserve_m,
-            self.energy_reserve_m.is_finite() && self.energy_reserve_m >= 0.0,
-            ">= 0",
-        )?;
-        check(
-            "search.max_particles",
-            self.max_particles as f64,
-            self.max_particles >= 1,
-            ">= 1",
-        )?;
-        check(
-            "search.energy_frames",
-            self.energy_frames as f64,
-            self.energy_frames >= 1,
-            ">= 1",
-        )
+impl Validate for SearchConfig {
+    fn validate(&self, p: &mut Problems) {
+        p.in_range("horizon", self.horizon, 1..=16);
+        p.in_range("tracking_horizon", self.tracking_horizon, 1..=16);
+        p.in_range("rings", self.rings, 1..=16);
+        p.in_range("directions", self.directions, 1..=64);
+        p.in_range("aims", self.aims, 0..=256);
+        p.in_range("beam", self.beam, 1..=64);
+        p.in_range("refine_rounds", self.refine_rounds, 0..=64);
+        p.non_negative("energy_price", self.energy_price);
+        p.non_negative("lookahead_weight", self.lookahead_weight);
+        p.non_negative("energy_reserve_m", self.energy_reserve_m);
+        p.at_least("max_particles", self.max_particles, 1);
+        p.at_least("energy_frames", self.energy_frames, 1);
     }
 }
 
@@ -331,9 +275,7 @@ impl Planner {
             spread(Vector2::new(0.0, r2)),
             spread(Vector2::new(0.0, -r2)),
         ];
-        // The gradient controller's checks cover the shared fields.
-        crate::controller::Controller::new(*controller, camera, altitude_m)?;
-        controller.search.check()?;
+        controller.check(altitude_m)?;
         let limits = GimbalLimits::new(
             camera,
             controller.pan_tilt_margin,

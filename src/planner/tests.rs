@@ -345,13 +345,11 @@ fn steering_gradient_is_the_gradient_controller() {
 fn bad_parameters_are_refused() {
     let mut cfg = config();
     cfg.search.horizon = 0;
-    assert!(matches!(
-        Planner::new(&cfg, &camera(0.05), DETECTION, H, &still()),
-        Err(ControllerError::OutOfRange {
-            field: "search.horizon",
-            ..
-        })
-    ));
+    let Err(ControllerError(problems)) = Planner::new(&cfg, &camera(0.05), DETECTION, H, &still())
+    else {
+        panic!("horizon 0 accepted");
+    };
+    assert_eq!(problems, ["search.horizon = 0: must be in [1, 16]"]);
     let mut cfg = config();
     cfg.search.energy_price = f64::NAN;
     assert!(Planner::new(&cfg, &camera(0.05), DETECTION, H, &still()).is_err());

@@ -7,7 +7,9 @@ use std::path::{Path, PathBuf};
 
 use nalgebra::Vector2;
 use radiovis::config::sections::{validate_intrinsics, validate_path_loss};
-use radiovis::config::{micros, parse_toml, read_toml_file, ConfigError, Problems, Validate};
+use radiovis::config::{
+    micros, parse_toml, read_toml_file, validate_endpoint, ConfigError, Problems, Validate,
+};
 use radiovis::models::{Camera, DetectionModel, Gaussian2, PathLoss, RadioModel};
 use serde::{Deserialize, Serialize};
 
@@ -645,13 +647,13 @@ impl Validate for SitlConfig {
 
 impl Validate for LinksSection {
     fn validate(&self, p: &mut Problems) {
-        p.endpoint("autopilot_link", &self.autopilot_link);
+        validate_endpoint(p, "autopilot_link", &self.autopilot_link);
         for (name, spec) in [
             ("sensors_link", &self.sensors_link),
             ("gcs_link", &self.gcs_link),
         ] {
             if !spec.trim().is_empty() {
-                p.endpoint(name, spec);
+                validate_endpoint(p, name, spec);
             }
         }
     }
