@@ -500,4 +500,141 @@ mod tests {
             );
         }
     }
+
+    #[test]
+    fn history_keeps_the_horizon_and_finds_the_nearest_sample() {
+        let mut h = History::new(1_000);
+        assert_eq!((h.nearest(0), h.latest()), (None, None));
+        for (t, v) in [(0, 'a'), (400, 'b'), (1_000, 'c')] {
+            h.push(t, v);
+        }
+        // 1 000 - 0 is not more than the horizon: all three are kept.
+        assert_eq!(h.samples.len(), 3);
+        assert_eq!(h.nearest(150), Some('a'));
+        assert_eq!(h.nearest(250), Some('b'));
+        // 700 is 300 from both 400 and 1 000: the older one wins the tie.
+        assert_eq!(h.nearest(700), Some('b'));
+        assert_eq!(h.nearest(5_000), Some('c'));
+        // At 1 401, 0 and 400 are 1 401 and 1 001 old: both beyond 1 000, both trimmed.
+        h.push(1_401, 'd');
+        let kept: Vec<(u64, char)> = h.samples.iter().copied().collect();
+        assert_eq!(kept, vec![(1_000, 'c'), (1_401, 'd')]);
+        assert_eq!(h.latest(), Some('d'));
+        h.clear();
+        assert_eq!(h.latest(), None);
+    }
+
+    #[test]
+    fn clock_map_uses_the_smallest_arrival_minus_stamp() {
+        let mut c = ClockMap::default();
+        // Nothing observed: a stamp is taken as service time.
+        assert_eq!(c.to_local(1_234), 1_234);
+        // Offsets 10 000 - 5 000 = 5 000, then 12 000 - 6 500 = 5 500 (more latency), then
+        // 13 000 - 8 800 = 4 200 (least latency so far).
+        c.observe(5_000, 10_000);
+        assert_eq!(c.to_local(7_000), 12_000);
+        c.observe(6_500, 12_000);
+        assert_eq!(
+            c.to_local(7_000),
+            12_000,
+            "a slower sample does not move the map"
+        );
+        c.observe(8_800, 13_000);
+        assert_eq!(c.to_local(7_000), 11_200);
+        c.reset();
+        assert_eq!(c.to_local(7_000), 7_000);
+    }
+
+    #[test]
+    fn clock_map_of_a_sender_ahead_of_service_time_clamps_at_zero() {
+        let mut c = ClockMap::default();
+        // The sender booted long before the service: offset 1 000 - 60 000 000 < 0.
+        c.observe(60_000_000, 1_000);
+        assert_eq!(c.to_local(60_500_000), 501_000);
+        assert_eq!(c.to_local(10_000), 0, "a stamp from before service time 0");
+    }
+
+    /// A tracker with the settings these tests compute with (not the defaults, which may move).
+    fn test_tracker() -> Tracker {
+        let mut cfg = Config::default();
+        cfg.sensors.history_s = 3.0;
+        cfg.sensors.frame_period_s = 0.5;
+        cfg.mission.max_speed_mps = 5.0;
+        cfg.mission.energy_budget_m = Some(100.0);
+        cfg.filter.particles = 200;
+        Tracker::new(&cfg).unwrap()
+    }
+
+    #[test]
+    fn engaged_flight_spends_energy_and_a_disengaged_or_reset_jump_does_not() {
+        let mut t = test_tracker();
+        t.on_position(0, Vector3::new(0.0, 0.0, -10.0), true);
+        t.on_position(100_000, Vector3::new(3.0, 4.0, -12.0), true);
+        // Planar distance only: 5 m (the 2 m climb is not counted).
+        assert!((t.energy().residual_m() - 95.0).abs() < 1e-12);
+        // Not engaged: 10 m flown for free, and the next engaged sample starts a new segment.
+        t.on_position(200_000, Vector3::new(13.0, 4.0, -12.0), false);
+        t.on_position(300_000, Vector3::new(13.0, 6.0, -12.0), true);
+        assert!((t.energy().residual_m() - 95.0).abs() < 1e-12);
+        t.on_position(400_000, Vector3::new(13.0, 7.0, -12.0), true);
+        assert!((t.energy().residual_m() - 94.0).abs() < 1e-12);
+        // An EKF reset's 100 m jump is not flown.
+        t.position_reset();
+        t.on_position(500_000, Vector3::new(113.0, 7.0, -12.0), true);
+        assert!((t.energy().residual_m() - 94.0).abs() < 1e-12);
+        assert_eq!(t.position(), Some(Vector3::new(113.0, 7.0, -12.0)));
+    }
+
+    #[test]
+    fn the_vehicle_speed_limit_caps_only_below_the_configured_speed() {
+        let mut t = test_tracker();
+        assert_eq!(t.set_vehicle_speed_mps(2.5), 2.5);
+        assert_eq!(t.set_vehicle_speed_mps(12.0), 5.0);
+    }
+
+    #[test]
+    fn rssi_waits_for_a_position_and_is_fused_once_with_the_next_step() {
+        let mut t = test_tracker();
+        t.on_rssi(0, -60.0);
+        assert_eq!(t.rssi_pending(), 0, "no receiver position to fuse it at");
+        assert!(t.step(FrameInput::RfOnly { at_us: 10_000 }).is_none());
+        t.on_position(20_000, Vector3::new(0.0, 0.0, -10.0), true);
+        t.on_rssi(30_000, -60.0);
+        t.on_rssi(40_000, -62.0);
+        assert_eq!(t.rssi_pending(), 2);
+        let out = t.step(FrameInput::RfOnly { at_us: 50_000 }).unwrap();
+        assert_eq!(out.rssi_fused, 2);
+        assert_eq!(t.rssi_pending(), 0);
+        let out = t.step(FrameInput::RfOnly { at_us: 550_000 }).unwrap();
+        assert_eq!(out.rssi_fused, 0);
+    }
+
+    #[test]
+    fn the_first_detection_is_remembered_and_a_vehicle_reset_forgets_the_vehicle() {
+        let mut t = test_tracker();
+        t.on_position(0, Vector3::new(0.0, 0.0, -10.0), true);
+        let frame = |seq: u32, hit| FrameInput::Camera {
+            exposure_us: 1_000 * u64::from(seq + 1),
+            seq,
+            hit,
+        };
+        t.step(frame(7, None)).unwrap();
+        assert_eq!(t.first_detection_seq(), None);
+        t.step(frame(8, Some((0.5, 0.5)))).unwrap();
+        t.step(frame(9, Some((0.4, 0.5)))).unwrap();
+        assert_eq!(t.first_detection_seq(), Some(8));
+        assert!(t.last().is_some());
+        t.reset_vehicle();
+        assert!(!t.has_position());
+        assert!(t.last().is_none());
+        assert!(
+            t.step(frame(10, None)).is_none(),
+            "no position after the reset"
+        );
+        assert_eq!(
+            t.first_detection_seq(),
+            Some(8),
+            "the target's history is kept"
+        );
+    }
 }

@@ -795,3 +795,38 @@ impl Core {
         self.send_gcs(cmd);
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_periodic_deadline_keeps_its_grid_through_jitter_and_resets_after_a_stall() {
+        let mut next = 0;
+        // (now, due?, next deadline after the call), period 100.
+        let script = [
+            (0, true, 100),
+            (50, false, 100),
+            (100, true, 200),
+            // A late tick (20 behind): the grid is kept, not shifted to 120 + 100.
+            (220, true, 300),
+            (299, false, 300),
+            (300, true, 400),
+            // A stall of more than one period: the next one is a period after now.
+            (650, true, 750),
+            (749, false, 750),
+            (750, true, 850),
+        ];
+        for (now, want_due, want_next) in script {
+            assert_eq!(due(&mut next, now, 100), want_due, "at {now}");
+            assert_eq!(next, want_next, "next deadline after {now}");
+        }
+    }
+
+    #[test]
+    fn seconds_convert_to_whole_microseconds() {
+        assert_eq!(us(0.25), 250_000);
+        assert_eq!(us(1.0 / 4.0), 250_000);
+        assert_eq!(us(0.000_000_9), 0, "truncated, not rounded");
+    }
+}

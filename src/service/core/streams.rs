@@ -177,3 +177,113 @@ impl Core {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A core with the periods these tests compute with, and a sensors link (no GCS link).
+    fn core() -> Core {
+        let mut cfg = Config::default();
+        cfg.autopilot.command_timeout_s = 0.25;
+        cfg.mission.max_speed_mps = 5.0;
+        cfg.mission.geofence_north_m = [-20.0, 30.0];
+        cfg.mission.geofence_east_m = [-10.0, 10.0];
+        cfg.sensors.frame_period_s = 0.5;
+        cfg.links.sensors = Some("udpin:127.0.0.1:14560".into());
+        cfg.links.gcs = None;
+        Core::new(&cfg, Counters::default()).unwrap()
+    }
+
+    fn heartbeats(core: &mut Core) -> Vec<LinkRole> {
+        core.drain()
+            .into_iter()
+            .filter(|o| matches!(o.command, Command::Heartbeat { .. }))
+            .map(|o| o.role)
+            .collect()
+    }
+
+    #[test]
+    fn heartbeats_go_to_every_link_one_second_after_the_last() {
+        let mut c = core();
+        c.heartbeat_if_due(0);
+        assert_eq!(heartbeats(&mut c), [LinkRole::Autopilot, LinkRole::Sensors]);
+        c.heartbeat_if_due(999_999);
+        assert!(heartbeats(&mut c).is_empty());
+        c.heartbeat_if_due(1_000_000);
+        assert_eq!(heartbeats(&mut c).len(), 2);
+        // Counted from the last one sent (2.5 s), not from a 1 s grid: none at 3 s.
+        c.heartbeat_if_due(2_500_000);
+        c.heartbeat_if_due(3_000_000);
+        assert_eq!(heartbeats(&mut c).len(), 2);
+        c.heartbeat_if_due(3_500_000);
+        assert_eq!(heartbeats(&mut c).len(), 2);
+    }
+
+    fn param_requests(core: &mut Core) -> usize {
+        core.drain()
+            .into_iter()
+            .filter(|o| {
+                o.role == LinkRole::Autopilot
+                    && o.command
+                        == Command::ParamRequestRead {
+                            name: "WPNAV_SPEED",
+                        }
+            })
+            .count()
+    }
+
+    #[test]
+    fn the_speed_parameter_is_asked_every_command_timeout_at_most_five_times() {
+        let mut c = core();
+        c.speed_param = SpeedParam::for_autopilot(AutopilotKind::ArduPilot);
+        let mut asked_at = Vec::new();
+        for now in (0..3_000_000).step_by(50_000) {
+            c.drive_speed_param(now);
+            if param_requests(&mut c) == 1 {
+                asked_at.push(now);
+            }
+        }
+        assert_eq!(
+            asked_at,
+            [0, 250_000, 500_000, 750_000, 1_000_000],
+            "every 0.25 s, SPEED_PARAM_ATTEMPTS times"
+        );
+    }
+
+    #[test]
+    fn an_answer_stops_the_requests_and_caps_the_speed_in_the_parameters_unit() {
+        let mut c = core();
+        c.speed_param = SpeedParam::for_autopilot(AutopilotKind::ArduPilot);
+        c.drive_speed_param(0);
+        assert_eq!(param_requests(&mut c), 1);
+        // Another parameter's value is not the answer.
+        c.on_param("WPNAV_ACCEL", 100.0);
+        c.drive_speed_param(250_000);
+        assert_eq!(param_requests(&mut c), 1);
+        // WPNAV_SPEED is in cm/s: 250 -> 2.5 m/s, below the configured 5 m/s.
+        c.on_param("WPNAV_SPEED", 250.0);
+        assert_eq!(c.speed_limit_mps, 2.5);
+        c.drive_speed_param(500_000);
+        assert_eq!(param_requests(&mut c), 0);
+    }
+
+    #[test]
+    fn an_unusable_speed_answer_keeps_the_configured_limit() {
+        let mut c = core();
+        c.speed_param = SpeedParam::for_autopilot(AutopilotKind::Px4);
+        c.on_param("MPC_XY_VEL_MAX", -1.0);
+        assert_eq!(c.speed_limit_mps, 5.0);
+        c.on_param("MPC_XY_VEL_MAX", 3.0);
+        assert_eq!(c.speed_limit_mps, 3.0, "PX4's parameter is in m/s");
+    }
+
+    #[test]
+    fn setpoints_are_clamped_into_the_geofence_per_axis() {
+        let c = core();
+        let p = c.fenced(Vector2::new(45.0, -3.0), -10.0);
+        assert_eq!(p, Vector3::new(30.0, -3.0, -10.0));
+        let p = c.fenced(Vector2::new(-25.0, 12.5), -7.0);
+        assert_eq!(p, Vector3::new(-20.0, 10.0, -7.0));
+    }
+}
