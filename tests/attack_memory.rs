@@ -9,7 +9,6 @@ mod common;
 
 use common::*;
 use radiovis::mavlink::{apm, DropReason, Msg};
-use radiovis::service::RunOptions;
 
 /// Resident set size of this process, KiB (Linux).
 fn rss_kib() -> u64 {
@@ -88,15 +87,29 @@ async fn attack_round(h: &Harness, k: u32) {
         .await;
 }
 
+/// Lies and junk frames in one [`attack_round`].
+const LIES_PER_ROUND: u64 = 12;
+/// Frames in the huge datagram.
+const HUGE_FRAMES: u64 = 5000;
+/// Lies sent in the measured attack: 3000 rounds and the huge datagram.
+const SENT: u64 = 3000 * LIES_PER_ROUND + HUGE_FRAMES;
+
+/// Every drop counted so far, of every reason.
+fn counted(c: &radiovis::service::counters::CounterSnapshot) -> u64 {
+    DropReason::ALL.iter().map(|r| c.dropped(*r)).sum()
+}
+
+/// Wait until the service has counted 99 % of `sent` lies on top of `before` (a few may be
+/// lost in the kernel's socket buffer, which no one can count): it has drained the attack.
+async fn wait_counted(h: &mut Harness, sent: u64, before: u64) {
+    let want = before + sent * 99 / 100;
+    h.wait_status(5.0, "the lies counted", |s| counted(&s.counters) >= want)
+        .await;
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_flood_of_lies_and_junk_does_not_grow_memory() {
-    let mut h = Harness::start(
-        base_config(),
-        ApOptions::ardupilot_flying(),
-        SensorOptions::default(),
-        RunOptions::default(),
-    )
-    .await;
+    let mut h = Harness::builder().start().await;
     h.wait_phase(5.0, radiovis::service::supervisor::Phase::Engaged)
         .await;
     // Warm up: every path allocates what it keeps once.
@@ -112,7 +125,8 @@ async fn a_flood_of_lies_and_junk_does_not_grow_memory() {
     for chunk in huge.chunks(60_000) {
         h.ap.peer.send_raw(chunk).await;
     }
-    sleep(0.5).await;
+    let warm_up = 1000 * LIES_PER_ROUND + HUGE_FRAMES;
+    wait_counted(&mut h, warm_up, 0).await;
     // The control: the same flight for as long without an attack (the fakes record every
     // frame the service sends, in this process).
     let t_attack = std::time::Instant::now();
@@ -129,17 +143,18 @@ async fn a_flood_of_lies_and_junk_does_not_grow_memory() {
     for chunk in huge.chunks(60_000) {
         h.ap.peer.send_raw(chunk).await;
     }
-    sleep(0.5).await;
+    wait_counted(&mut h, SENT, counted(&counted_before)).await;
     let after_kib = rss_kib();
     let attack_s = t_attack.elapsed().as_secs_f64();
     let quiet_kib = rss_kib();
-    sleep(attack_s).await;
+    // The control is a stretch of time as long as the attack: nothing to wait for but time.
+    tokio::time::sleep(std::time::Duration::from_secs_f64(attack_s)).await;
     let quiet_growth = rss_kib().saturating_sub(quiet_kib);
     let s = h.status();
     let (_, fin) = h.stop().await;
 
     assert_eq!(s.phase, radiovis::service::supervisor::Phase::Engaged);
-    let counted = |r: DropReason| fin.counters.dropped(r) - counted_before.dropped(r);
+    let counted_of = |r: DropReason| fin.counters.dropped(r) - counted_before.dropped(r);
     let growth = after_kib.saturating_sub(before_kib);
     eprintln!(
         "RSS {before_kib} -> {after_kib} KiB under 3000 rounds of 12 lies and a 5000-frame \
@@ -159,13 +174,12 @@ async fn a_flood_of_lies_and_junk_does_not_grow_memory() {
     ] {
         // (The link's rate limit, 4000 frames/s, takes a share of the accepted sources'
         // frames first: `rate_limited`.)
-        assert!(counted(r) >= 1000, "{}: {}", r.name(), counted(r));
+        assert!(counted_of(r) >= 1000, "{}: {}", r.name(), counted_of(r));
     }
-    let total: u64 = DropReason::ALL.iter().map(|r| counted(*r)).sum();
-    let sent = 3000 * 12 + 5000;
+    let total = counted(&fin.counters) - counted(&counted_before);
     assert!(
-        total as f64 >= 0.99 * sent as f64,
-        "{total} of {sent} counted"
+        total as f64 >= 0.99 * SENT as f64,
+        "{total} of {SENT} counted"
     );
     assert!(
         growth < quiet_growth + 1024,

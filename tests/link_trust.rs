@@ -9,14 +9,14 @@ mod common;
 
 use std::net::SocketAddr;
 
-use common::{base_config, hdr, read, temp_path, within, TempPath};
+use common::{base_config, hdr, read, temp_path, within, Harness, TempPath};
 use radiovis::mavlink::link::FRAMES_PER_DATAGRAM;
 use radiovis::mavlink::{
     apm, deframe, radiovis as rv, read_tlog, to_frame, DropReason, Link, LinkOptions, Msg, Received,
 };
 use radiovis::service::{run_with_status, RunOptions};
 use tokio::net::UdpSocket;
-use tokio::sync::{oneshot, watch};
+use tokio::sync::watch;
 
 const AUTOPILOT_SYS: u8 = 1;
 const STRANGER_SYS: u8 = 9;
@@ -195,28 +195,17 @@ async fn service_udpin_keeps_its_autopilot_under_a_flood_and_logs_none_of_it() {
     let path = dir.0.join("flood.tlog");
     let port = free_udp_port();
     let service: SocketAddr = ([127, 0, 0, 1], port).into();
-    let mut cfg = base_config();
-    cfg.links.autopilot = format!("udpin:{service}");
-    cfg.links.sensors = None;
-    cfg.links.gcs = None;
-    // A long link timeout (the peer lock holds through the test); a status every tick.
-    cfg.autopilot.link_timeout_s = 10.0;
-    cfg.service.status_period_s = 0.02;
-    cfg.validate("link trust test").unwrap();
-    let opts = RunOptions {
-        tlog: Some(path.clone()),
-        ..RunOptions::default()
-    };
-    let (status_tx, mut status) = watch::channel(common::initial_status());
-    let (stop_tx, stop_rx) = oneshot::channel::<()>();
-    let run = tokio::spawn(run_with_status(
-        cfg,
-        opts,
-        async {
-            let _ = stop_rx.await;
-        },
-        status_tx,
-    ));
+    let mut run = Harness::builder()
+        .config(|c| {
+            c.links.autopilot = format!("udpin:{service}");
+            c.links.sensors = None;
+            c.links.gcs = None;
+            // A long link timeout (the peer lock holds through the test); a status every tick.
+            c.autopilot.link_timeout_s = 10.0;
+            c.service.status_period_s = 0.02;
+        })
+        .tlog(path.clone())
+        .start_service();
 
     // The autopilot says HEARTBEAT until the service answers (the link binds in its task).
     let autopilot = bind().await;
@@ -255,17 +244,13 @@ async fn service_udpin_keeps_its_autopilot_under_a_flood_and_logs_none_of_it() {
     for _ in 0..5 {
         send(&autopilot, &foreign, service).await;
     }
-    let counted = within(5.0, "the flood counted", async {
-        status
-            .wait_for(|s| {
-                s.counters.dropped(DropReason::UnknownPeer) >= 1000
-                    && s.counters.dropped(DropReason::UnknownSource) >= 5
-            })
-            .await
-            .map(|s| s.counters)
-            .expect("status channel open")
-    })
-    .await;
+    let counted = run
+        .wait_status(5.0, "the flood counted", |s| {
+            s.counters.dropped(DropReason::UnknownPeer) >= 1000
+                && s.counters.dropped(DropReason::UnknownSource) >= 5
+        })
+        .await
+        .counters;
     assert_eq!(counted.dropped(DropReason::UnknownPeer), 1000);
     assert_eq!(counted.dropped(DropReason::UnknownSource), 5);
 
@@ -279,11 +264,7 @@ async fn service_udpin_keeps_its_autopilot_under_a_flood_and_logs_none_of_it() {
         "the flooder got a frame"
     );
 
-    let _ = stop_tx.send(());
-    let fin = within(5.0, "service shutdown", run)
-        .await
-        .expect("service task")
-        .expect("service run");
+    let (_, fin) = run.stop().await;
     assert_eq!(fin.counters.dropped(DropReason::UnknownPeer), 1000);
     assert_eq!(fin.counters.dropped(DropReason::UnknownSource), 5);
 

@@ -1,11 +1,14 @@
 //! The whole service on loopback UDP against a scripted autopilot (ArduPilot- and PX4-like, with
 //! a gimbal device) and scripted sensors (radio receiver, camera detector): the autopilot state
 //! machine, mode yield, every failsafe, bad input of each class, signing, the tlog and clean
-//! shutdown. Real time throughout (the service uses real sockets); every await is bounded.
+//! shutdown. Real time throughout (the service uses real sockets); every await is bounded, and
+//! the tests wait for what they check (frames, statuses) rather than for fixed times: only the
+//! windows in which something must not happen are observed for a set time
+//! ([`Harness::observe`]).
 
 mod common;
 
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use mavlink::Message;
 use nalgebra::{Quaternion, UnitQuaternion};
@@ -13,7 +16,7 @@ use radiovis::mavlink::{
     apm, deframe, radiovis as rv, read_tlog, to_frame, DropReason, Msg, Received, Signing,
 };
 use radiovis::service::supervisor::Phase;
-use radiovis::service::{RunOptions, Status};
+use radiovis::service::Status;
 
 use common::*;
 
@@ -64,17 +67,34 @@ fn elapsed(what: &str, t0: Instant) {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn ardupilot_auto_start_sets_guided_arms_takes_off_then_tracks() {
     let t_test = Instant::now();
-    let mut cfg = base_config();
-    cfg.autopilot.auto_start = true;
-    let ap = ApOptions {
-        deny_arms: 1,
-        gimbal_pitch_limits_rad: Some((-1.2, 0.3)),
-        ..ApOptions::ardupilot_ground()
-    };
-    let mut h = Harness::start(cfg, ap, SensorOptions::default(), RunOptions::default()).await;
+    let mut h = Harness::builder()
+        .auto_start()
+        .autopilot(ApOptions {
+            deny_arms: 1,
+            gimbal_pitch_limits_rad: Some((-1.2, 0.3)),
+            ..ApOptions::ardupilot_ground()
+        })
+        .start()
+        .await;
     h.wait_phase(8.0, Phase::Engaged).await;
     let t_engaged = Instant::now();
-    sleep(1.0).await;
+    h.ap.rec.wait_setpoints(3.0, 4, t_engaged).await;
+    h.ap.rec.wait_gimbal_sets(3.0, 5, t_engaged).await;
+    h.ap.rec
+        .wait_select(
+            3.0,
+            "an ACTIVE HEARTBEAT once engaged",
+            1,
+            |r| match std_msg(r)? {
+                apm::MavMessage::HEARTBEAT(d)
+                    if r.at > t_engaged && d.system_status == apm::MavState::MAV_STATE_ACTIVE =>
+                {
+                    Some(())
+                }
+                _ => None,
+            },
+        )
+        .await;
     assert_eq!(h.status().phase, Phase::Engaged);
     let (_, final_status) = h.stop().await;
     assert!(final_status.frames > 0);
@@ -132,7 +152,7 @@ async fn ardupilot_auto_start_sets_guided_arms_takes_off_then_tracks() {
         .map(|s| s.0)
         .filter(|t| *t >= t_engaged)
         .collect();
-    assert!(after.len() >= 4, "{} setpoints in 1 s", after.len());
+    assert!(after.len() >= 4, "{} setpoints once engaged", after.len());
     assert!(
         max_gap(&after) <= 0.5,
         "setpoint gap {:.3} s",
@@ -180,7 +200,7 @@ async fn ardupilot_auto_start_sets_guided_arms_takes_off_then_tracks() {
         max_gap(&times)
     );
     assert!(rec
-        .frames()
+        .all()
         .iter()
         .all(|r| (r.header.system_id, r.header.component_id) == (1, 191)));
     assert!(
@@ -200,25 +220,30 @@ async fn ardupilot_auto_start_sets_guided_arms_takes_off_then_tracks() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn px4_auto_start_primes_setpoints_before_offboard_and_yields() {
     let t_test = Instant::now();
-    let mut cfg = base_config();
-    cfg.autopilot.auto_start = true;
-    let mut h = Harness::start(
-        cfg,
-        ApOptions::px4_ground(),
-        SensorOptions::default(),
-        RunOptions::default(),
-    )
-    .await;
+    let mut h = Harness::builder()
+        .auto_start()
+        .autopilot(ApOptions::px4_ground())
+        .start()
+        .await;
     h.wait_phase(15.0, Phase::Engaged).await;
-    sleep(0.8).await;
+    let engaged_at = Instant::now();
+    h.ap.rec.wait_gimbal_sets(3.0, 1, engaged_at).await;
+    h.ap.rec
+        .wait_select(3.0, "the climb setpoint", 1, |r| {
+            as_setpoint(r).filter(|d| (d.z + 10.0).abs() < 1e-4)
+        })
+        .await;
     let t_yield = Instant::now();
     h.ap.set_mode(PX4_POSCTL);
     h.wait_phase(1.0, Phase::Standby).await;
-    sleep(1.5).await;
+    // The hold stream in POSCTL, from 1 s after the switch on.
+    h.ap.rec
+        .wait_setpoints(4.0, 3, t_yield + Duration::from_secs(1))
+        .await;
     let t_back = Instant::now();
     h.ap.set_mode(PX4_OFFBOARD);
     h.wait_phase(1.5, Phase::Engaged).await;
-    sleep(0.6).await;
+    h.ap.rec.wait_gimbal_sets(3.0, 1, t_back).await;
     h.stop().await;
 
     let rec = &h.ap.rec;
@@ -322,25 +347,19 @@ async fn px4_auto_start_primes_setpoints_before_offboard_and_yields() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn ardupilot_mode_change_yields_within_one_second() {
     let t_test = Instant::now();
-    let mut cfg = base_config();
-    cfg.autopilot.auto_start = true;
-    let mut h = Harness::start(
-        cfg,
-        ApOptions::ardupilot_flying(),
-        SensorOptions::default(),
-        RunOptions::default(),
-    )
-    .await;
+    let mut h = Harness::builder().auto_start().start().await;
     h.wait_phase(5.0, Phase::Engaged).await;
-    sleep(0.7).await;
+    h.ap.rec.wait_setpoints(3.0, 3, h.started).await;
     let t_switch = Instant::now();
     h.ap.set_mode(AP_LOITER);
-    sleep(1.5).await;
+    h.wait_phase(1.5, Phase::Standby).await;
+    h.observe_until(t_switch + Duration::from_millis(1500))
+        .await;
     assert_eq!(h.status().phase, Phase::Standby);
     let t_back = Instant::now();
     h.ap.set_mode(AP_GUIDED);
     h.wait_phase(1.5, Phase::Engaged).await;
-    sleep(0.5).await;
+    h.ap.rec.wait_setpoints(2.0, 1, t_back).await;
     h.stop().await;
 
     let rec = &h.ap.rec;
@@ -392,25 +411,28 @@ async fn ardupilot_mode_change_yields_within_one_second() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn auto_start_stops_when_the_pilot_changes_mode_mid_sequence() {
     let t_test = Instant::now();
-    let mut cfg = base_config();
-    cfg.autopilot.auto_start = true;
-    let ap = ApOptions {
-        deny_arms: 4,
-        ..ApOptions::ardupilot_ground()
-    };
-    let mut h = Harness::start(cfg, ap, SensorOptions::default(), RunOptions::default()).await;
-    h.ap.rec
-        .wait_until(5.0, "first ARM command", |f| {
-            f.iter().any(|r| {
-                matches!(&r.msg, Msg::Std(apm::MavMessage::COMMAND_LONG(d)) if d.command as u16 == CMD_ARM)
+    let mut h = Harness::builder()
+        .auto_start()
+        .autopilot(ApOptions {
+            deny_arms: 4,
+            ..ApOptions::ardupilot_ground()
+        })
+        .start()
+        .await;
+    let (t_arm, _) = h.ap.rec.wait_command(5.0, CMD_ARM, h.started).await;
+    // The fake switched to GUIDED on the ack, before the ARM: its next HEARTBEAT shows it.
+    h.ap
+        .sent
+        .wait_for(1.0, "a GUIDED HEARTBEAT from the fake", |sent| {
+            sent.iter().any(|s| {
+                s.at > t_arm
+                    && matches!(&s.1, Msg::Std(apm::MavMessage::HEARTBEAT(d)) if d.custom_mode == AP_GUIDED)
             })
         })
         .await;
-    // By now the fake's HEARTBEAT has shown GUIDED (it switched on the ack, before the ARM).
-    sleep(0.25).await;
     let t_switch = Instant::now();
     h.ap.set_mode(AP_LOITER);
-    sleep(1.2).await;
+    h.observe(1.2).await;
     let phase = h.status().phase;
     h.stop().await;
     // The fake reports the mode in its next HEARTBEAT (<= 0.2 s later).
@@ -443,29 +465,32 @@ async fn auto_start_stops_when_the_pilot_changes_mode_mid_sequence() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn autopilot_link_loss_stops_commanding_and_rechecks_before_resuming() {
     let t_test = Instant::now();
-    let mut h = Harness::start(
-        base_config(),
-        ApOptions::ardupilot_flying(),
-        SensorOptions::default(),
-        RunOptions::default(),
-    )
-    .await;
+    let mut h = Harness::builder().start().await;
     h.wait_phase(5.0, Phase::Engaged).await;
-    sleep(0.5).await;
+    h.ap.rec.wait_setpoints(2.0, 2, h.started).await;
     let t0 = Instant::now();
     h.ap.set_silent(true);
     let lost = h.wait_phase(1.5, Phase::LinkLost).await;
     let t_lost = Instant::now();
-    sleep(1.1).await;
-    assert!(
-        h.status().frames > lost.frames,
-        "estimation continues while the autopilot is silent"
-    );
+    h.wait_status(3.0, "estimation while the autopilot is silent", |s| {
+        s.frames > lost.frames
+    })
+    .await;
+    h.ap.rec
+        .wait_select(3.0, "a CRITICAL HEARTBEAT", 1, |r| match std_msg(r)? {
+            apm::MavMessage::HEARTBEAT(d)
+                if r.at > t_lost && d.system_status == apm::MavState::MAV_STATE_CRITICAL =>
+            {
+                Some(())
+            }
+            _ => None,
+        })
+        .await;
     h.ap.set_heartbeats(false);
     let t1 = Instant::now();
     h.ap.set_silent(false);
     h.wait_phase(1.5, Phase::Recheck).await;
-    sleep(0.6).await;
+    h.observe(0.6).await;
     assert_eq!(
         h.status().phase,
         Phase::Recheck,
@@ -474,11 +499,12 @@ async fn autopilot_link_loss_stops_commanding_and_rechecks_before_resuming() {
     h.ap.set_armed(false);
     h.ap.set_heartbeats(true);
     h.wait_phase(1.5, Phase::Standby).await;
-    sleep(0.5).await;
+    h.observe(0.5).await;
+    assert_eq!(h.status().phase, Phase::Standby, "disarmed: standby");
     let t3 = Instant::now();
     h.ap.set_armed(true);
     h.wait_phase(1.5, Phase::Engaged).await;
-    sleep(0.5).await;
+    h.ap.rec.wait_setpoints(2.0, 1, t3).await;
     h.stop().await;
 
     let detect = secs(t0, t_lost);
@@ -541,13 +567,7 @@ async fn autopilot_link_loss_stops_commanding_and_rechecks_before_resuming() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn camera_silence_runs_rf_only_steps_at_the_frame_period() {
     let t_test = Instant::now();
-    let mut h = Harness::start(
-        base_config(),
-        ApOptions::ardupilot_flying(),
-        SensorOptions::default(),
-        RunOptions::default(),
-    )
-    .await;
+    let mut h = Harness::builder().start().await;
     let s = h
         .wait_status(5.0, "engaged with frames", |s| {
             s.phase == Phase::Engaged && s.frames >= 5
@@ -561,16 +581,30 @@ async fn camera_silence_runs_rf_only_steps_at_the_frame_period() {
         .await;
     let t_first = Instant::now();
     let frames_paused = first.frames;
-    sleep(2.0 - secs(t0, Instant::now())).await;
+    // RF-only steps (one estimate each) and tracking setpoints, from 0.7 s after the last frame.
+    let steady = t0 + Duration::from_millis(700);
+    h.sensors
+        .rec
+        .wait_select(5.0, "12 RF-only estimates", 12, |r| {
+            as_estimate(r).filter(|_| r.at > steady)
+        })
+        .await;
+    h.ap.rec.wait_setpoints(3.0, 3, steady).await;
     let paused = h.status();
     let t1 = Instant::now();
     h.sensors.set_detections(true);
-    h.wait_status(1.0, "camera frames again", |s| s.frames > frames_paused)
+    let back = h
+        .wait_status(1.0, "camera frames again", |s| s.frames > frames_paused)
         .await;
-    sleep(0.3).await;
-    let rf_a = h.status().rf_only_steps;
-    sleep(0.5).await;
-    let rf_b = h.status().rf_only_steps;
+    // Three frames on, RF-only steps have stopped: none in the next five frames.
+    let rf_a = h
+        .wait_status(2.0, "3 camera frames", |s| s.frames >= back.frames + 3)
+        .await
+        .rf_only_steps;
+    let rf_b = h
+        .wait_status(2.0, "5 more camera frames", |s| s.frames >= back.frames + 8)
+        .await
+        .rf_only_steps;
     h.stop().await;
 
     let onset = secs(t0, t_first);
@@ -640,20 +674,20 @@ async fn camera_silence_runs_rf_only_steps_at_the_frame_period() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn rf_only_steps_keep_the_configured_frame_period_on_average() {
     let t_test = Instant::now();
-    let mut h = Harness::start(
-        base_config(),
-        ApOptions::ardupilot_flying(),
-        SensorOptions::default(),
-        RunOptions::default(),
-    )
-    .await;
+    let mut h = Harness::builder().start().await;
     h.wait_status(5.0, "engaged with frames", |s| {
         s.phase == Phase::Engaged && s.frames >= 3
     })
     .await;
     let t0 = Instant::now();
     h.sensors.set_detections(false);
-    sleep(3.0).await;
+    let steady = t0 + Duration::from_millis(800);
+    h.sensors
+        .rec
+        .wait_select(8.0, "22 RF-only estimates", 22, |r| {
+            as_estimate(r).filter(|_| r.at > steady)
+        })
+        .await;
     h.stop().await;
     let est: Vec<Instant> = h
         .sensors
@@ -678,21 +712,26 @@ async fn rf_only_steps_keep_the_configured_frame_period_on_average() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn energy_exhausted_holds_position() {
     let t_test = Instant::now();
-    let mut cfg = base_config();
-    cfg.mission.energy_budget_m = Some(4.0);
-    cfg.filter.prior_mean_m = [60.0, 0.0];
-    cfg.filter.prior_cov_m2 = [[25.0, 0.0], [0.0, 25.0]];
-    let ap = ApOptions {
-        drift_mps: [0.0, 0.2],
-        ..ApOptions::ardupilot_flying()
-    };
-    let mut h = Harness::start(cfg, ap, SensorOptions::default(), RunOptions::default()).await;
+    let mut h = Harness::builder()
+        .config(|c| {
+            c.mission.energy_budget_m = Some(4.0);
+            c.filter.prior_mean_m = [60.0, 0.0];
+            c.filter.prior_cov_m2 = [[25.0, 0.0], [0.0, 25.0]];
+        })
+        .autopilot(ApOptions {
+            drift_mps: [0.0, 0.2],
+            ..ApOptions::ardupilot_flying()
+        })
+        .start()
+        .await;
     h.wait_phase(5.0, Phase::Engaged).await;
     let ex = h.wait_phase(6.0, Phase::Exhausted).await;
     let t_ex = Instant::now();
     let p_ex = h.ap.position();
     assert!(ex.energy_used_m >= 4.0 - 1e-6, "{ex:?}");
-    sleep(1.5).await;
+    h.ap.rec
+        .wait_setpoints(4.0, 5, t_ex + Duration::from_millis(150))
+        .await;
     let (_, fin) = h.stop().await;
 
     let rec = &h.ap.rec;
@@ -749,24 +788,23 @@ async fn energy_exhausted_holds_position() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn energy_exhausted_rtl_commands_return_to_launch() {
     let t_test = Instant::now();
-    let mut cfg = base_config();
-    cfg.mission.energy_budget_m = Some(3.0);
-    cfg.autopilot.on_energy_exhausted = radiovis::config::EnergyAction::Rtl;
-    cfg.filter.prior_mean_m = [60.0, 0.0];
-    cfg.filter.prior_cov_m2 = [[25.0, 0.0], [0.0, 25.0]];
-    let ap = ApOptions {
-        drift_mps: [0.0, 0.2],
-        ..ApOptions::ardupilot_flying()
-    };
-    let mut h = Harness::start(cfg, ap, SensorOptions::default(), RunOptions::default()).await;
+    let mut h = Harness::builder()
+        .config(|c| {
+            c.mission.energy_budget_m = Some(3.0);
+            c.autopilot.on_energy_exhausted = radiovis::config::EnergyAction::Rtl;
+            c.filter.prior_mean_m = [60.0, 0.0];
+            c.filter.prior_cov_m2 = [[25.0, 0.0], [0.0, 25.0]];
+        })
+        .autopilot(ApOptions {
+            drift_mps: [0.0, 0.2],
+            ..ApOptions::ardupilot_flying()
+        })
+        .start()
+        .await;
     h.wait_phase(6.0, Phase::Exhausted).await;
     let t_ex = Instant::now();
-    h.ap.rec
-        .wait_until(1.0, "RTL command", |f| {
-            f.iter().any(|r| matches!(&r.msg, Msg::Std(apm::MavMessage::COMMAND_LONG(d)) if d.command as u16 == CMD_RTL))
-        })
-        .await;
-    sleep(0.8).await;
+    h.ap.rec.wait_command(1.0, CMD_RTL, h.started).await;
+    h.observe(0.8).await;
     h.stop().await;
     let rec = &h.ap.rec;
     assert_eq!(rec.commands_of(CMD_RTL).len(), 1);
@@ -791,18 +829,29 @@ async fn energy_exhausted_rtl_commands_return_to_launch() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn setpoints_always_inside_the_geofence() {
     let t_test = Instant::now();
-    let mut cfg = base_config();
-    cfg.mission.geofence_north_m = [-3.0, 3.0];
-    cfg.mission.geofence_east_m = [-3.0, 3.0];
-    cfg.filter.prior_mean_m = [40.0, -40.0];
-    cfg.filter.prior_cov_m2 = [[25.0, 0.0], [0.0, 25.0]];
-    let ap = ApOptions {
-        position_ned_m: [8.0, -8.0, -10.0],
-        ..ApOptions::ardupilot_flying()
-    };
-    let mut h = Harness::start(cfg, ap, SensorOptions::default(), RunOptions::default()).await;
+    let mut h = Harness::builder()
+        .config(|c| {
+            c.mission.geofence_north_m = [-3.0, 3.0];
+            c.mission.geofence_east_m = [-3.0, 3.0];
+            c.filter.prior_mean_m = [40.0, -40.0];
+            c.filter.prior_cov_m2 = [[25.0, 0.0], [0.0, 25.0]];
+        })
+        .autopilot(ApOptions {
+            position_ned_m: [8.0, -8.0, -10.0],
+            ..ApOptions::ardupilot_flying()
+        })
+        .start()
+        .await;
     h.wait_phase(5.0, Phase::Engaged).await;
-    sleep(2.5).await;
+    let clamped = |d: &apm::SET_POSITION_TARGET_LOCAL_NED_DATA| {
+        (d.x - 3.0).abs() < 1e-3 || (d.y + 3.0).abs() < 1e-3
+    };
+    h.ap.rec
+        .wait_for(6.0, "10 setpoints, one clamped by the fence", |f| {
+            let sps: Vec<_> = f.iter().filter_map(as_setpoint).collect();
+            sps.len() >= 10 && sps.iter().any(clamped)
+        })
+        .await;
     h.stop().await;
     let sps = h.ap.rec.setpoints();
     assert!(sps.len() >= 10, "{} setpoints", sps.len());
@@ -815,8 +864,7 @@ async fn setpoints_always_inside_the_geofence() {
         );
     }
     assert!(
-        sps.iter()
-            .any(|(_, d)| (d.x - 3.0).abs() < 1e-3 || (d.y + 3.0).abs() < 1e-3),
+        sps.iter().any(|(_, d)| clamped(d)),
         "the fence never clamped (test is not exercising it)"
     );
     elapsed("geofence", t_test);
@@ -828,25 +876,15 @@ async fn setpoints_always_inside_the_geofence() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn autopilot_reboot_resets_vehicle_state() {
     let t_test = Instant::now();
-    let mut h = Harness::start(
-        base_config(),
-        ApOptions::ardupilot_flying(),
-        SensorOptions::default(),
-        RunOptions::default(),
-    )
-    .await;
+    let mut h = Harness::builder().start().await;
     h.wait_phase(5.0, Phase::Engaged).await;
-    sleep(0.5).await;
+    h.ap.rec.wait_setpoints(2.0, 2, h.started).await;
     let before = h.status().counters;
     let t0 = Instant::now();
     h.ap.reboot(800, [0.0, 0.0, 0.0], false);
-    h.ap.rec
-        .wait_until(1.0, "reboot STATUSTEXT", |f| {
-            f.iter().any(|r| matches!(&r.msg, Msg::Std(apm::MavMessage::STATUSTEXT(d)) if String::from_utf8_lossy(&d.text[..]).contains("reboot")))
-        })
-        .await;
+    h.ap.rec.wait_text(1.0, "reboot", t0).await;
     h.wait_phase(1.0, Phase::Standby).await;
-    sleep(0.5).await;
+    h.observe(0.5).await;
     h.ap.with(|s| {
         s.position_ned_m = [2.0, 1.0, -10.0];
         s.custom_mode = AP_GUIDED;
@@ -854,7 +892,10 @@ async fn autopilot_reboot_resets_vehicle_state() {
     });
     let t1 = Instant::now();
     h.wait_phase(1.5, Phase::Engaged).await;
-    sleep(0.6).await;
+    h.ap.rec.wait_command(3.0, CMD_GIMBAL_CONFIGURE, t1).await;
+    h.ap.rec
+        .wait_setpoints(3.0, 1, t1 + Duration::from_millis(300))
+        .await;
     let (_, fin) = h.stop().await;
 
     let rec = &h.ap.rec;
@@ -922,33 +963,79 @@ async fn autopilot_reboot_resets_vehicle_state() {
 }
 
 /// A vehicle power cycle reboots the gimbal device with the autopilot: its boot clock restarts
-/// too. Its attitude must be accepted again (the service projects every detection with it), not
-/// dropped as "reordered" until the new clock passes the old one.
+/// too. Its attitude must be accepted again (the service projects every detection with it, and
+/// ramps its first gimbal command after an engage from it), not dropped as "reordered" until
+/// the new clock passes the old one. After the power cycle the gimbal looks where the service
+/// never pointed it; the first command after re-engaging must start from there.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn power_cycle_gimbal_clock_reset_is_accepted() {
     let t_test = Instant::now();
-    let mut h = Harness::start(
-        base_config(),
-        ApOptions::ardupilot_flying(),
-        SensorOptions::default(),
-        RunOptions::default(),
-    )
-    .await;
+    let rate_rps = 0.5;
+    let mut h = Harness::builder()
+        .config(|c| c.mission.max_gimbal_rate_rps = rate_rps)
+        .start()
+        .await;
     h.wait_phase(5.0, Phase::Engaged).await;
-    sleep(0.3).await;
+    h.ap.rec.wait_gimbal_sets(3.0, 3, h.started).await;
     let before = h.status().counters.dropped(DropReason::Reordered);
     h.ap.reboot(800, [0.0, 0.0, -10.0], true);
-    sleep(1.0).await;
+    h.wait_phase(1.5, Phase::Standby).await;
+    // Disarmed, the service sends no gimbal commands: the gimbal now looks where the service
+    // never pointed it, and keeps looking there.
+    let look_pitch = -0.2;
+    let look = UnitQuaternion::from_euler_angles(0.0, look_pitch, 0.0);
+    let t_look = Instant::now();
+    h.ap.with(|s| s.gimbal_q = [look.w as f32, look.i as f32, look.j as f32, look.k as f32]);
+    // Ten attitudes on the gimbal's new clock (RESTART_STRIKES of them re-anchor it).
+    h.ap.sent
+        .wait_for(3.0, "10 gimbal attitudes after the power cycle", |sent| {
+            let attitudes = sent.iter().filter(|s| {
+                s.at > t_look
+                    && s.0 == 154
+                    && matches!(
+                        &s.1,
+                        Msg::Std(apm::MavMessage::GIMBAL_DEVICE_ATTITUDE_STATUS(_))
+                    )
+            });
+            attitudes.count() >= 10
+        })
+        .await;
+    let t1 = Instant::now();
+    h.ap.with(|s| {
+        s.custom_mode = AP_GUIDED;
+        s.armed = true;
+    });
+    h.wait_phase(1.5, Phase::Engaged).await;
+    let (_, first) = h.ap.rec.wait_gimbal_sets(3.0, 1, t1).await[0].clone();
+    let pointed: Vec<f64> =
+        h.ap.rec
+            .gimbal_sets()
+            .iter()
+            .filter(|(t, _)| *t > t_look && *t < t1)
+            .map(|(t, _)| secs(t_look, *t))
+            .collect();
+    assert!(
+        pointed.is_empty(),
+        "gimbal commands {pointed:?} s after the attitude was set (the test needs none)"
+    );
     let after = h.status().counters.dropped(DropReason::Reordered);
     h.stop().await;
+    // The first command ramps from the gimbal's reported attitude: one rate-limited step
+    // (max_gimbal_rate_rps / gimbal_rate_hz) from its pitch at most.
+    let step = rate_rps / h.cfg.mission.gimbal_rate_hz;
+    let pitch = pitch_of(first.q);
+    assert!(
+        (pitch - look_pitch).abs() <= step + 1e-3,
+        "first gimbal command after the power cycle at pitch {pitch:.3} rad, not within \
+         {step:.3} rad of the attitude {look_pitch} rad the gimbal reported on its new clock"
+    );
     // The new clocks are believed after RESTART_STRIKES samples each (gimbal and the
     // autopilot's position, attitude and global position streams); no more are dropped.
     let strikes = u64::from(radiovis::service::gate::RESTART_STRIKES);
     assert!(
         after - before <= 4 * strikes,
-        "{} samples dropped as reordered in the second after a power cycle (the gimbal \
-         device's clock restarted with the autopilot's); the service keeps projecting with the \
-         pre-reboot attitude",
+        "{} samples dropped as reordered after a power cycle (the gimbal device's clock \
+         restarted with the autopilot's)",
         after - before
     );
     elapsed("gimbal power cycle", t_test);
@@ -960,31 +1047,27 @@ async fn power_cycle_gimbal_clock_reset_is_accepted() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn camera_restart_with_clock_reset_is_accepted() {
     let t_test = Instant::now();
-    let mut h = Harness::start(
-        base_config(),
-        ApOptions::ardupilot_flying(),
-        SensorOptions::default(),
-        RunOptions::default(),
-    )
-    .await;
-    h.wait_status(5.0, "engaged with frames", |s| {
-        s.phase == Phase::Engaged && s.frames >= 3
-    })
-    .await;
-    // The sensors' clock is at about 7 s; it restarts at 1 s.
-    sleep(0.5).await;
-    let before = h.status();
+    let mut h = Harness::builder().start().await;
+    let before = h
+        .wait_status(5.0, "engaged with frames", |s| {
+            s.phase == Phase::Engaged && s.frames >= 5
+        })
+        .await;
+    // The sensors' clock is at more than 5 s; it restarts at 1 s: dropped until it passed the
+    // old one, its frames would be unused for 4 s and more.
     h.sensors.restart(1_000_000);
-    sleep(1.5).await;
-    let after = h.status();
+    let after = h
+        .wait_status(3.0, "5 camera frames after the restart", |s| {
+            s.frames >= before.frames + 5
+        })
+        .await;
     h.stop().await;
-    let used = after.frames - before.frames;
     let reordered = after.counters.dropped(DropReason::Reordered)
         - before.counters.dropped(DropReason::Reordered);
+    let strikes = u64::from(radiovis::service::gate::RESTART_STRIKES);
     assert!(
-        used >= 5,
-        "{used} camera frames used in the 1.5 s after the camera restarted ({reordered} dropped \
-         as reordered)"
+        reordered <= 2 * strikes,
+        "{reordered} camera and RSSI samples dropped as reordered after the restart"
     );
     elapsed("camera restart", t_test);
 }
@@ -1299,22 +1382,23 @@ fn bad_frames(h: &Harness, k: u32) -> Vec<Bad> {
 }
 
 async fn bad_input_harness() -> Harness {
-    let mut cfg = base_config();
-    // Frames are sent by hand: no camera failsafe, no link failsafe, a status every tick.
-    cfg.sensors.camera_timeout_s = 60.0;
-    cfg.autopilot.link_timeout_s = 10.0;
-    cfg.service.status_period_s = 0.02;
-    // Armed in LOITER, hovering still: no commanding, so the estimate depends only on inputs.
-    let ap = ApOptions {
-        custom_mode: AP_LOITER,
-        gimbal: false,
-        ..ApOptions::ardupilot_flying()
-    };
-    let sensors = SensorOptions {
-        periodic: false,
-        ..SensorOptions::default()
-    };
-    Harness::start(cfg, ap, sensors, RunOptions::default()).await
+    Harness::builder()
+        // Frames are sent by hand: no camera failsafe, no link failsafe, a status every tick.
+        .config(|c| {
+            c.sensors.camera_timeout_s = 60.0;
+            c.autopilot.link_timeout_s = 10.0;
+            c.service.status_period_s = 0.02;
+        })
+        // Armed in LOITER, hovering still: no commanding, so the estimate depends only on
+        // inputs.
+        .autopilot(ApOptions {
+            custom_mode: AP_LOITER,
+            gimbal: false,
+            ..ApOptions::ardupilot_flying()
+        })
+        .sensors(|s| s.periodic = false)
+        .start()
+        .await
 }
 
 type Estimate = ([f64; 2], [f64; 2]);
@@ -1360,10 +1444,9 @@ async fn drive(h: &mut Harness, dirty: bool) -> (Vec<Estimate>, Vec<(DropReason,
         if !dirty {
             continue;
         }
-        // Let a status tick publish the counters first.
-        sleep(0.05).await;
         for bad in bad_frames(h, k) {
-            let s0 = h.status();
+            // A status published after everything so far was counted.
+            let s0 = h.next_statuses(1.0, 1).await;
             match bad.via {
                 Via::Sensors => h.sensors.peer.send_raw(&bad.bytes).await,
                 Via::Autopilot => h.ap.peer.send_raw(&bad.bytes).await,
@@ -1373,9 +1456,9 @@ async fn drive(h: &mut Harness, dirty: bool) -> (Vec<Estimate>, Vec<(DropReason,
             let s = h
                 .wait_status(1.0, &what, |s| s.counters.dropped(bad.reason) > n0)
                 .await;
-            sleep(0.03).await;
+            // Two more statuses (two core ticks): a second count would show by then.
             let s = Status {
-                counters: h.status().counters,
+                counters: h.next_statuses(1.0, 2).await.counters,
                 ..s
             };
             assert_eq!(
@@ -1431,8 +1514,13 @@ async fn bad_input_is_dropped_counted_and_leaves_the_estimate_unchanged() {
         tokio::join!(drive(&mut clean, false), drive(&mut dirty, true))
     })
     .await;
-    sleep(0.2).await;
-    let s = dirty.status();
+    let s = dirty
+        .wait_status(2.0, "every drop counted", |s| {
+            expected
+                .iter()
+                .all(|(r, n)| *r == DropReason::Unused || s.counters.dropped(*r) >= *n)
+        })
+        .await;
     for (r, n) in &expected {
         if *r != DropReason::Unused {
             assert_eq!(s.counters.dropped(*r), *n, "total drops for {r:?}");
@@ -1477,21 +1565,7 @@ async fn bad_input_is_dropped_counted_and_leaves_the_estimate_unchanged() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn signing_accepts_signed_and_rejects_everything_else() {
     let t_test = Instant::now();
-    let key_file = TempPath(temp_path("key"));
-    std::fs::write(&key_file.0, KEY).unwrap();
-    let mut cfg = base_config();
-    cfg.signing.key_file = Some(key_file.0.clone());
-    cfg.signing.require_signed = true;
-    cfg.signing.link_id = 7;
-    let ap = ApOptions {
-        signing: Some(peer_signing(KEY, 1)),
-        ..ApOptions::ardupilot_flying()
-    };
-    let sensors = SensorOptions {
-        signing: Some(peer_signing(KEY, 2)),
-        ..SensorOptions::default()
-    };
-    let mut h = Harness::start(cfg, ap, sensors, RunOptions::default()).await;
+    let mut h = Harness::builder().signed(7).start().await;
     let s0 = h
         .wait_status(5.0, "engaged on signed frames", |s| {
             s.phase == Phase::Engaged && s.frames >= 3
@@ -1578,8 +1652,12 @@ async fn signing_accepts_signed_and_rejects_everything_else() {
         assert_eq!(s.counters.dropped(DropReason::Unsigned), want, "{what}");
         assert_eq!(s.phase, Phase::Engaged, "{what}");
     }
-    sleep(0.6).await;
-    let s = h.status();
+    let injected = h.status().frames;
+    let s = h
+        .wait_status(3.0, "3 more signed camera frames", |s| {
+            s.frames >= injected + 3
+        })
+        .await;
     assert_eq!(
         s.counters.dropped(DropReason::Unsigned),
         injections.len() as u64
@@ -1609,13 +1687,13 @@ async fn signing_accepts_signed_and_rejects_everything_else() {
             secs(h.started, *t)
         );
     }
-    for rec in [&h.ap.rec, &h.sensors.rec] {
-        let frames = rec.frames();
+    for peer in [&h.ap.peer, &h.sensors.peer] {
+        let frames = peer.frames.all();
         assert!(frames.len() > 5);
         assert!(
-            rec.drops().is_empty(),
+            peer.drops.all().is_empty(),
             "service frames that failed verification: {:?}",
-            rec.drops()
+            peer.drops.all()
         );
         for f in &frames {
             assert!(
@@ -1643,21 +1721,18 @@ async fn tlog_records_both_directions_and_reads_back() {
         .as_micros() as u64;
     let dir = TempPath(temp_path("tlog"));
     let path = dir.0.join("flight.tlog");
-    let opts = RunOptions {
-        tlog: Some(path.clone()),
-        ..RunOptions::default()
-    };
-    let mut h = Harness::start(
-        base_config(),
-        ApOptions::ardupilot_flying(),
-        SensorOptions::default(),
-        opts,
-    )
-    .await;
+    let mut h = Harness::builder().tlog(path.clone()).start().await;
     h.wait_phase(5.0, Phase::Engaged).await;
-    sleep(1.0).await;
+    // Every message the check below names has been sent both ways once the gimbal (configured
+    // and acknowledged) and the estimates stream.
+    h.ap.rec.wait_gimbal_sets(3.0, 1, h.started).await;
+    h.ap.rec.wait_setpoints(3.0, 1, h.started).await;
+    h.sensors
+        .rec
+        .wait_select(3.0, "an estimate", 1, as_estimate)
+        .await;
     let (_, fin) = h.stop().await;
-    sleep(0.1).await;
+    h.sync().await;
     let wall1 = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .unwrap()
@@ -1703,7 +1778,7 @@ async fn tlog_records_both_directions_and_reads_back() {
     ] {
         assert!(in_names.contains(&name), "no incoming {name} in the tlog");
     }
-    let sent = h.ap.rec.frames().len() + h.sensors.rec.frames().len();
+    let sent = h.ap.rec.len() + h.sensors.rec.len();
     assert_eq!(
         out_names.len(),
         sent,
@@ -1723,30 +1798,18 @@ async fn tlog_records_both_directions_and_reads_back() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn clean_shutdown_holds_and_releases_the_gimbal() {
     let t_test = Instant::now();
-    let mut cfg = base_config();
-    cfg.autopilot.on_stop = radiovis::config::StopAction::HoldMode;
-    let mut h = Harness::start(
-        cfg,
-        ApOptions::ardupilot_flying(),
-        SensorOptions::default(),
-        RunOptions::default(),
-    )
-    .await;
-    h.wait_phase(5.0, Phase::Engaged).await;
-    h.ap.rec
-        .wait_until(2.0, "gimbal attitudes", |f| {
-            f.iter()
-                .filter(|r| r.msg.message_name() == "GIMBAL_MANAGER_SET_ATTITUDE")
-                .count()
-                >= 3
-        })
+    let mut h = Harness::builder()
+        .config(|c| c.autopilot.on_stop = radiovis::config::StopAction::HoldMode)
+        .start()
         .await;
+    h.wait_phase(5.0, Phase::Engaged).await;
+    h.ap.rec.wait_gimbal_sets(2.0, 3, h.started).await;
     assert_eq!(
         h.ap.snapshot().gimbal_owner,
         Some((1, 191)),
         "gimbal control taken"
     );
-    sleep(0.3).await;
+    h.ap.rec.wait_setpoints(2.0, 1, Instant::now()).await;
     let p = h.ap.position();
     let (t_stop, fin) = h.stop().await;
     let t_ret = Instant::now();
@@ -1765,17 +1828,15 @@ async fn clean_shutdown_holds_and_releases_the_gimbal() {
             .map(|(_, d)| d.param2)
             .collect();
     assert_eq!(brake, vec![17.0], "one DO_SET_MODE BRAKE on the stop");
-    sleep(0.4).await;
+    // Nothing to wait for: a link task left behind would still be sending in this window.
+    tokio::time::sleep(Duration::from_millis(400)).await;
+    h.sync().await;
 
     let rec = &h.ap.rec;
-    let frames = rec.frames();
+    let frames = rec.all();
     assert!(
         frames.iter().all(|r| secs(t_ret, r.at) < 0.05)
-            && h.sensors
-                .rec
-                .frames()
-                .iter()
-                .all(|r| secs(t_ret, r.at) < 0.05),
+            && h.sensors.rec.all().iter().all(|r| secs(t_ret, r.at) < 0.05),
         "frames arrived after run returned"
     );
     let last_sp = frames
@@ -1839,25 +1900,33 @@ async fn clean_shutdown_holds_and_releases_the_gimbal() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_vehicles_speed_parameter_caps_the_per_frame_step() {
     let t_test = Instant::now();
-    let mut cfg = base_config();
-    cfg.sensors.frame_period_s = 0.5;
-    cfg.sensors.camera_timeout_s = 2.0;
-    let frame_period_s = cfg.sensors.frame_period_s;
-    let ap = ApOptions {
-        wpnav_speed_cms: Some(250.0),
-        ..ApOptions::ardupilot_flying()
-    };
-    let sensors = SensorOptions {
-        period_s: 0.5,
-        ..SensorOptions::default()
-    };
-    let mut h = Harness::start(cfg, ap, sensors, RunOptions::default()).await;
+    let frame_period_s = 0.5;
+    let mut h = Harness::builder()
+        .frame_period_s(frame_period_s)
+        .config(|c| c.sensors.camera_timeout_s = 2.0)
+        .autopilot(ApOptions {
+            wpnav_speed_cms: Some(250.0),
+            ..ApOptions::ardupilot_flying()
+        })
+        .start()
+        .await;
     h.wait_status(5.0, "speed limit read", |s| {
         (s.speed_limit_mps - 2.5).abs() < 1e-9
     })
     .await;
     h.wait_phase(5.0, Phase::Engaged).await;
-    sleep(3.0).await;
+    // A dozen setpoints (3 s at 4 Hz), one of them a full step ahead of the vehicle.
+    let step_of = |r: &Rec| {
+        as_setpoint(r).map(|d| {
+            (f64::from(d.x) - r.vehicle_ned_m[0]).hypot(f64::from(d.y) - r.vehicle_ned_m[1])
+        })
+    };
+    h.ap.rec
+        .wait_for(8.0, "12 setpoints, one a full step ahead", |f| {
+            let steps: Vec<f64> = f.iter().filter_map(step_of).collect();
+            steps.len() >= 12 && steps.iter().any(|d| *d > 0.8)
+        })
+        .await;
     h.stop().await;
     let requests = h.ap.snapshot().param_requests;
     assert_eq!(
@@ -1910,18 +1979,12 @@ async fn gimbal_control_taken_by_a_gcs_is_noticed_yielded_and_retaken_when_relea
         manager_status: true,
         ..ApOptions::ardupilot_flying()
     };
-    let mut h = Harness::start(
-        base_config(),
-        ap,
-        SensorOptions::default(),
-        RunOptions::default(),
-    )
-    .await;
+    let mut h = Harness::builder().autopilot(ap).start().await;
     h.wait_status(6.0, "gimbal control ours", |s| {
         s.gimbal_control == GimbalControl::InControl
     })
     .await;
-    sleep(1.2).await;
+    h.ap.rec.wait_gimbal_sets(3.0, 3, Instant::now()).await;
     let t_taken = Instant::now();
     h.ap.with(|s| s.gimbal_owner = Some((255, 190)));
     h.wait_status(2.5, "gimbal control taken", |s| {
@@ -1933,10 +1996,12 @@ async fn gimbal_control_taken_by_a_gcs_is_noticed_yielded_and_retaken_when_relea
     })
     .await;
     let t_noticed = Instant::now();
-    sleep(1.0).await;
+    h.observe(1.0).await;
     let frames_while_taken = h.status().frames;
-    sleep(1.0).await;
-    assert!(h.status().frames > frames_while_taken, "the search goes on");
+    h.wait_status(3.0, "the search goes on", |s| {
+        s.frames > frames_while_taken + 5
+    })
+    .await;
     assert_eq!(h.status().phase, Phase::Engaged);
     let t_released = Instant::now();
     h.ap.with(|s| s.gimbal_owner = None);
@@ -1944,7 +2009,7 @@ async fn gimbal_control_taken_by_a_gcs_is_noticed_yielded_and_retaken_when_relea
         s.gimbal_control == GimbalControl::InControl
     })
     .await;
-    sleep(1.0).await;
+    h.ap.rec.wait_gimbal_sets(3.0, 1, t_released).await;
     h.stop().await;
     let rec = &h.ap.rec;
     let during: Vec<f64> = rec
@@ -1985,17 +2050,13 @@ async fn gimbal_control_taken_by_a_gcs_is_noticed_yielded_and_retaken_when_relea
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn gimbal_commands_ramp_at_the_rate_limit() {
     let t_test = Instant::now();
-    let mut cfg = base_config();
-    cfg.mission.max_gimbal_rate_rps = 0.5;
-    let mut h = Harness::start(
-        cfg,
-        ApOptions::ardupilot_flying(),
-        SensorOptions::default(),
-        RunOptions::default(),
-    )
-    .await;
+    let mut h = Harness::builder()
+        .config(|c| c.mission.max_gimbal_rate_rps = 0.5)
+        .start()
+        .await;
     h.wait_phase(5.0, Phase::Engaged).await;
-    sleep(4.0).await;
+    // 4 s of commands at gimbal_rate_hz (10 Hz).
+    h.ap.rec.wait_gimbal_sets(8.0, 40, h.started).await;
     h.stop().await;
     let sets = h.ap.rec.gimbal_sets();
     assert!(sets.len() >= 20, "{} gimbal commands", sets.len());
@@ -2011,29 +2072,37 @@ async fn gimbal_commands_ramp_at_the_rate_limit() {
         let yaw = (axis.x.hypot(axis.y) > 1e-3).then(|| axis.y.atan2(axis.x));
         (yaw, -axis.z.clamp(-1.0, 1.0).asin())
     };
-    let (mut max_pitch_rate, mut max_yaw_rate): (f64, f64) = (0.0, 0.0);
+    // The service limits each step by the time between its commands in its own clock; the
+    // fake sees arrival times, which delivery jitter stretches or squeezes: each step may use
+    // up to JITTER_S more than the time between the arrivals.
+    const JITTER_S: f64 = 0.15;
+    let rate = 0.5;
     let mut moved = 0.0;
+    let mut worst: (f64, f64) = (0.0, 0.0);
     for w in sets.windows(2) {
         let (t0, a) = &w[0];
         let (t1, b) = &w[1];
         let (ya, pa) = yaw_pitch(a.q);
         let (yb, pb) = yaw_pitch(b.q);
-        let dt = secs(*t0, *t1).max(0.05);
-        max_pitch_rate = max_pitch_rate.max((pb - pa).abs() / dt);
+        let allowed = rate * (secs(*t0, *t1) + JITTER_S) + 1e-3;
+        worst.0 = worst.0.max((pb - pa).abs() / allowed);
         moved += (pb - pa).abs();
         if let (Some(ya), Some(yb)) = (ya, yb) {
             let d = (yb - ya + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
                 - std::f64::consts::PI;
-            max_yaw_rate = max_yaw_rate.max(d.abs() / dt);
+            worst.1 = worst.1.max(d.abs() / allowed);
         }
     }
-    eprintln!("gimbal: pitch {max_pitch_rate:.3} rad/s, yaw {max_yaw_rate:.3} rad/s, moved {moved:.3} rad");
+    eprintln!(
+        "gimbal: steps up to {:.2} (pitch) and {:.2} (yaw) of the allowed, moved {moved:.3} rad",
+        worst.0, worst.1
+    );
     assert!(moved > 0.05, "the gimbal was never moved");
-    // 1.5: jitter of the command times against the service's own clock.
     assert!(
-        max_pitch_rate <= 0.5 * 1.5 && max_yaw_rate <= 0.5 * 1.5,
-        "gimbal command rates pitch {max_pitch_rate:.2}, yaw {max_yaw_rate:.2} rad/s with a \
-         0.5 rad/s limit"
+        worst.0 <= 1.0 && worst.1 <= 1.0,
+        "gimbal steps up to {:.2} (pitch) and {:.2} (yaw) times what a 0.5 rad/s limit allows",
+        worst.0,
+        worst.1
     );
     elapsed("gimbal ramp", t_test);
 }
@@ -2046,18 +2115,19 @@ async fn px4_stop_hands_over_to_hold_or_leaves_a_setpoint_as_configured() {
     use radiovis::config::StopAction;
     let t_test = Instant::now();
     for action in [StopAction::HoldMode, StopAction::Setpoint] {
-        let mut cfg = base_config();
-        cfg.autopilot.on_stop = action;
-        let ap = ApOptions {
-            firmware: Firmware::Px4,
-            custom_mode: PX4_OFFBOARD,
-            ..ApOptions::ardupilot_flying()
-        };
-        let mut h = Harness::start(cfg, ap, SensorOptions::default(), RunOptions::default()).await;
+        let mut h = Harness::builder()
+            .config(|c| c.autopilot.on_stop = action)
+            .autopilot(ApOptions {
+                firmware: Firmware::Px4,
+                custom_mode: PX4_OFFBOARD,
+                ..ApOptions::ardupilot_flying()
+            })
+            .start()
+            .await;
         h.wait_phase(5.0, Phase::Engaged).await;
-        sleep(0.5).await;
+        h.ap.rec.wait_setpoints(2.0, 2, h.started).await;
         let (t_stop, _) = h.stop().await;
-        sleep(0.3).await; // the last frames are still on their way to the fake
+        h.sync().await;
         let modes: Vec<(f32, f32, f32)> =
             h.ap.rec
                 .commands_of(CMD_DO_SET_MODE)
@@ -2092,33 +2162,40 @@ async fn px4_stop_hands_over_to_hold_or_leaves_a_setpoint_as_configured() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn re_engaging_starts_from_the_vehicles_pose_not_a_stale_one() {
     let t_test = Instant::now();
-    let sensors = SensorOptions {
-        period_s: 0.5,
-        ..SensorOptions::default()
-    };
-    let mut cfg = base_config();
-    cfg.sensors.frame_period_s = 0.5;
-    cfg.sensors.camera_timeout_s = 5.0;
-    let mut h = Harness::start(
-        cfg,
-        ApOptions::ardupilot_flying(),
-        sensors,
-        RunOptions::default(),
-    )
-    .await;
+    let mut h = Harness::builder()
+        .frame_period_s(0.5)
+        .config(|c| c.sensors.camera_timeout_s = 5.0)
+        .start()
+        .await;
     h.wait_phase(5.0, Phase::Engaged).await;
-    sleep(1.2).await;
+    // The controller has a pose of its own to go stale.
+    let engaged = h.status().frames;
+    h.wait_status(3.0, "two frames stepped", |s| s.frames >= engaged + 2)
+        .await;
     h.ap.set_mode(AP_LOITER);
     h.wait_phase(1.5, Phase::Standby).await;
+    let t_moved = Instant::now();
     h.ap.with(|s| {
         s.position_ned_m = [40.0, -30.0, -10.0];
         s.target_ned_m = None;
     });
-    sleep(0.3).await;
+    // The service has the new position before the pilot switches back: a jump is believed
+    // after RESTART_STRIKES consistent samples; twice as many are sent.
+    let samples = 2 * radiovis::service::gate::RESTART_STRIKES as usize;
+    h.ap
+        .sent
+        .wait_for(2.0, "the new position sent", |sent| {
+            let at_new = sent.iter().filter(|s| {
+                s.at > t_moved
+                    && matches!(&s.1, Msg::Std(apm::MavMessage::LOCAL_POSITION_NED(d)) if d.x == 40.0)
+            });
+            at_new.count() >= samples
+        })
+        .await;
     let t_back = Instant::now();
     h.ap.set_mode(AP_GUIDED);
     h.wait_phase(1.5, Phase::Engaged).await;
-    sleep(0.2).await;
+    h.ap.rec.wait_setpoints(2.0, 1, t_back).await;
     h.stop().await;
     let first =
         h.ap.rec
@@ -2142,15 +2219,10 @@ async fn re_engaging_starts_from_the_vehicles_pose_not_a_stale_one() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sensor_silence_holds_position_and_resumes_when_data_returns() {
     let t_test = Instant::now();
-    let mut cfg = base_config();
-    cfg.sensors.data_timeout_s = 1.0;
-    let mut h = Harness::start(
-        cfg,
-        ApOptions::ardupilot_flying(),
-        SensorOptions::default(),
-        RunOptions::default(),
-    )
-    .await;
+    let mut h = Harness::builder()
+        .config(|c| c.sensors.data_timeout_s = 1.0)
+        .start()
+        .await;
     h.wait_status(5.0, "engaged with frames", |s| {
         s.phase == Phase::Engaged && s.frames >= 3
     })
@@ -2161,7 +2233,8 @@ async fn sensor_silence_holds_position_and_resumes_when_data_returns() {
     let silent = h.status();
     let held = h.wait_status(3.0, "sensor hold", |s| s.sensor_hold).await;
     let t_hold = Instant::now();
-    sleep(1.0).await;
+    // Holding: the hold setpoint streams (4 Hz), and no step is run meanwhile.
+    h.ap.rec.wait_setpoints(3.0, 4, t_hold).await;
     let still = h.status();
     let t_resume = Instant::now();
     h.sensors.set_detections(true);

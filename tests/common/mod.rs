@@ -9,6 +9,10 @@
 
 #![allow(dead_code)]
 
+mod recorder;
+
+pub use recorder::{Recorder, Stamped};
+
 use std::collections::VecDeque;
 use std::future::Future;
 use std::net::SocketAddr;
@@ -58,11 +62,6 @@ pub async fn within<F: Future>(secs: f64, what: &str, f: F) -> F::Output {
         Ok(v) => v,
         Err(_) => panic!("timed out after {secs} s: {what}"),
     }
-}
-
-/// Sleep (real time).
-pub async fn sleep(secs: f64) {
-    tokio::time::sleep(Duration::from_secs_f64(secs)).await;
 }
 
 /// Seconds from `a` to `b` (negative if `b` is earlier).
@@ -153,13 +152,11 @@ pub fn fix_v2_crc(frame: &mut [u8], crc_extra: u8) {
 }
 
 // ---------------------------------------------------------------------------------------------
-// Recorder
+// What the fakes record
 
 /// One frame the service sent to a fake peer.
 #[derive(Debug, Clone)]
-pub struct Rec {
-    /// Arrival time.
-    pub at: Instant,
+pub struct Frame {
     /// Sender header.
     pub header: MavHeader,
     /// The message.
@@ -172,121 +169,57 @@ pub struct Rec {
     pub vehicle_ned_m: [f64; 3],
 }
 
-#[derive(Default)]
-struct RecInner {
-    frames: Vec<Rec>,
-    drops: Vec<(Instant, DropReason)>,
+/// A frame with its arrival time.
+pub type Rec = Stamped<Frame>;
+
+/// The message of a frame, if it is one of the standard dialect.
+pub fn std_msg(r: &Rec) -> Option<&apm::MavMessage> {
+    match &r.msg {
+        Msg::Std(m) => Some(m),
+        Msg::Rv(_) => None,
+    }
 }
 
-/// Every frame (and every undecodable byte run) the service sent to one fake peer.
-#[derive(Clone, Default)]
-pub struct Recorder {
-    inner: Arc<Mutex<RecInner>>,
-}
-
-impl Recorder {
-    fn push(&self, r: Rec) {
-        self.inner.lock().unwrap().frames.push(r);
-    }
-
-    fn push_drop(&self, reason: DropReason) {
-        self.inner
-            .lock()
-            .unwrap()
-            .drops
-            .push((Instant::now(), reason));
-    }
-
-    /// Every frame so far.
-    pub fn frames(&self) -> Vec<Rec> {
-        self.inner.lock().unwrap().frames.clone()
-    }
-
-    /// Byte runs / frames that did not deframe (or did not verify).
-    pub fn drops(&self) -> Vec<(Instant, DropReason)> {
-        self.inner.lock().unwrap().drops.clone()
-    }
-
+impl Recorder<Frame> {
     /// Frames of message `name`.
     pub fn named(&self, name: &str) -> Vec<Rec> {
-        self.inner
-            .lock()
-            .unwrap()
-            .frames
-            .iter()
+        self.all()
+            .into_iter()
             .filter(|r| r.msg.message_name() == name)
-            .cloned()
             .collect()
     }
 
     /// SET_POSITION_TARGET_LOCAL_NED frames.
     pub fn setpoints(&self) -> Vec<(Instant, apm::SET_POSITION_TARGET_LOCAL_NED_DATA)> {
-        self.frames()
-            .into_iter()
-            .filter_map(|r| match r.msg {
-                Msg::Std(apm::MavMessage::SET_POSITION_TARGET_LOCAL_NED(d)) => Some((r.at, d)),
-                _ => None,
-            })
-            .collect()
+        self.select(as_setpoint)
     }
 
     /// SET_POSITION_TARGET_LOCAL_NED frames with the vehicle position at arrival.
     pub fn setpoints_with_vehicle(&self) -> Vec<(Instant, [f32; 3], [f64; 3])> {
-        self.frames()
+        self.select(|r| as_setpoint(r).map(|d| ([d.x, d.y, d.z], r.vehicle_ned_m)))
             .into_iter()
-            .filter_map(|r| match r.msg {
-                Msg::Std(apm::MavMessage::SET_POSITION_TARGET_LOCAL_NED(d)) => {
-                    Some((r.at, [d.x, d.y, d.z], r.vehicle_ned_m))
-                }
-                _ => None,
-            })
+            .map(|(t, (sp, v))| (t, sp, v))
             .collect()
     }
 
     /// COMMAND_LONG frames.
     pub fn commands(&self) -> Vec<(Instant, apm::COMMAND_LONG_DATA)> {
-        self.frames()
-            .into_iter()
-            .filter_map(|r| match r.msg {
-                Msg::Std(apm::MavMessage::COMMAND_LONG(d)) => Some((r.at, d)),
-                _ => None,
-            })
-            .collect()
+        self.select(|r| as_command(r, None))
     }
 
     /// COMMAND_LONG frames of one MAV_CMD.
     pub fn commands_of(&self, cmd: u16) -> Vec<(Instant, apm::COMMAND_LONG_DATA)> {
-        self.commands()
-            .into_iter()
-            .filter(|(_, d)| d.command as u16 == cmd)
-            .collect()
+        self.select(|r| as_command(r, Some(cmd)))
     }
 
     /// GIMBAL_MANAGER_SET_ATTITUDE frames.
     pub fn gimbal_sets(&self) -> Vec<(Instant, apm::GIMBAL_MANAGER_SET_ATTITUDE_DATA)> {
-        self.frames()
-            .into_iter()
-            .filter_map(|r| match r.msg {
-                Msg::Std(apm::MavMessage::GIMBAL_MANAGER_SET_ATTITUDE(d)) => Some((r.at, d)),
-                _ => None,
-            })
-            .collect()
+        self.select(as_gimbal_set)
     }
 
     /// STATUSTEXT texts.
     pub fn texts(&self) -> Vec<(Instant, String)> {
-        self.frames()
-            .into_iter()
-            .filter_map(|r| match r.msg {
-                Msg::Std(apm::MavMessage::STATUSTEXT(d)) => Some((
-                    r.at,
-                    String::from_utf8_lossy(&d.text[..])
-                        .trim_end_matches('\0')
-                        .to_string(),
-                )),
-                _ => None,
-            })
-            .collect()
+        self.select(as_text)
     }
 
     /// The first STATUSTEXT containing `needle` at or after `after`.
@@ -299,37 +232,114 @@ impl Recorder {
 
     /// HEARTBEAT frames from the service: (arrival, system_status).
     pub fn heartbeats(&self) -> Vec<(Instant, apm::HEARTBEAT_DATA)> {
-        self.frames()
-            .into_iter()
-            .filter_map(|r| match r.msg {
-                Msg::Std(apm::MavMessage::HEARTBEAT(d)) => Some((r.at, d)),
-                _ => None,
-            })
-            .collect()
+        self.select(|r| match std_msg(r)? {
+            apm::MavMessage::HEARTBEAT(d) => Some(d.clone()),
+            _ => None,
+        })
     }
 
     /// RADIOVIS_ESTIMATE frames.
     pub fn estimates(&self) -> Vec<(Instant, rv::RADIOVIS_ESTIMATE_DATA)> {
-        self.frames()
-            .into_iter()
-            .filter_map(|r| match r.msg {
-                Msg::Rv(rv::MavMessage::RADIOVIS_ESTIMATE(d)) => Some((r.at, d)),
-                _ => None,
-            })
-            .collect()
+        self.select(as_estimate)
     }
 
-    /// Wait until `pred` holds for the recorded frames.
-    pub async fn wait_until(&self, secs: f64, what: &str, pred: impl Fn(&[Rec]) -> bool) {
-        within(secs, what, async {
-            loop {
-                if pred(&self.inner.lock().unwrap().frames) {
-                    return;
-                }
-                sleep(0.01).await;
-            }
+    /// Wait at most `secs` for `n` setpoints that arrived after `after`; returns them.
+    pub async fn wait_setpoints(
+        &self,
+        secs: f64,
+        n: usize,
+        after: Instant,
+    ) -> Vec<(Instant, apm::SET_POSITION_TARGET_LOCAL_NED_DATA)> {
+        let what = format!("{n} setpoints");
+        self.wait_select(secs, &what, n, |r| as_setpoint(r).filter(|_| r.at > after))
+            .await
+    }
+
+    /// Wait at most `secs` for `n` gimbal attitude commands that arrived after `after`.
+    pub async fn wait_gimbal_sets(
+        &self,
+        secs: f64,
+        n: usize,
+        after: Instant,
+    ) -> Vec<(Instant, apm::GIMBAL_MANAGER_SET_ATTITUDE_DATA)> {
+        let what = format!("{n} gimbal attitude commands");
+        self.wait_select(secs, &what, n, |r| {
+            as_gimbal_set(r).filter(|_| r.at > after)
         })
         .await
+    }
+
+    /// Wait at most `secs` for a COMMAND_LONG of `cmd` that arrived after `after`.
+    pub async fn wait_command(
+        &self,
+        secs: f64,
+        cmd: u16,
+        after: Instant,
+    ) -> (Instant, apm::COMMAND_LONG_DATA) {
+        let what = format!("MAV_CMD {cmd}");
+        let found = self
+            .wait_select(secs, &what, 1, |r| {
+                as_command(r, Some(cmd)).filter(|_| r.at > after)
+            })
+            .await;
+        found[0].clone()
+    }
+
+    /// Wait at most `secs` for a STATUSTEXT containing `needle` that arrived after `after`.
+    pub async fn wait_text(&self, secs: f64, needle: &str, after: Instant) -> Instant {
+        let what = format!("STATUSTEXT {needle:?}");
+        let found = self
+            .wait_select(secs, &what, 1, |r| {
+                as_text(r).filter(|s| r.at >= after && s.contains(needle))
+            })
+            .await;
+        found[0].0
+    }
+}
+
+/// The setpoint a frame carries, if it is a SET_POSITION_TARGET_LOCAL_NED.
+pub fn as_setpoint(r: &Rec) -> Option<apm::SET_POSITION_TARGET_LOCAL_NED_DATA> {
+    match std_msg(r)? {
+        apm::MavMessage::SET_POSITION_TARGET_LOCAL_NED(d) => Some(d.clone()),
+        _ => None,
+    }
+}
+
+/// The COMMAND_LONG a frame carries (of `cmd`, if given).
+pub fn as_command(r: &Rec, cmd: Option<u16>) -> Option<apm::COMMAND_LONG_DATA> {
+    match std_msg(r)? {
+        apm::MavMessage::COMMAND_LONG(d) if cmd.is_none_or(|c| d.command as u16 == c) => {
+            Some(d.clone())
+        }
+        _ => None,
+    }
+}
+
+/// The GIMBAL_MANAGER_SET_ATTITUDE a frame carries.
+pub fn as_gimbal_set(r: &Rec) -> Option<apm::GIMBAL_MANAGER_SET_ATTITUDE_DATA> {
+    match std_msg(r)? {
+        apm::MavMessage::GIMBAL_MANAGER_SET_ATTITUDE(d) => Some(d.clone()),
+        _ => None,
+    }
+}
+
+/// The RADIOVIS_ESTIMATE a frame carries.
+pub fn as_estimate(r: &Rec) -> Option<rv::RADIOVIS_ESTIMATE_DATA> {
+    match &r.msg {
+        Msg::Rv(rv::MavMessage::RADIOVIS_ESTIMATE(d)) => Some(d.clone()),
+        _ => None,
+    }
+}
+
+/// The text of a STATUSTEXT frame.
+pub fn as_text(r: &Rec) -> Option<String> {
+    match std_msg(r)? {
+        apm::MavMessage::STATUSTEXT(d) => Some(
+            String::from_utf8_lossy(&d.text[..])
+                .trim_end_matches('\0')
+                .to_string(),
+        ),
+        _ => None,
     }
 }
 
@@ -337,12 +347,18 @@ impl Recorder {
 // Peer socket
 
 /// A bound UDP socket that replies to the service's address, with a sequence counter and
-/// optional signing.
+/// optional signing; it records what the service sends it and what it sends.
 pub struct Peer {
     socket: Arc<UdpSocket>,
-    service: Arc<Mutex<Option<SocketAddr>>>,
+    service: watch::Sender<Option<SocketAddr>>,
     signing: Option<Arc<Signing>>,
     seq: AtomicU8,
+    /// Every frame the service sent here.
+    pub frames: Recorder<Frame>,
+    /// Byte runs / frames from the service that did not deframe (or did not verify).
+    pub drops: Recorder<DropReason>,
+    /// Markers of [`Peer::sync`] received back.
+    synced: Recorder<()>,
 }
 
 impl Peer {
@@ -352,9 +368,12 @@ impl Peer {
             .unwrap();
         Arc::new(Self {
             socket: Arc::new(socket),
-            service: Arc::new(Mutex::new(None)),
+            service: watch::channel(None).0,
             signing: signing.map(|o| Arc::new(Signing::new(o))),
             seq: AtomicU8::new(0),
+            frames: Recorder::default(),
+            drops: Recorder::default(),
+            synced: Recorder::default(),
         })
     }
 
@@ -365,7 +384,7 @@ impl Peer {
 
     /// The service's socket, once heard.
     pub fn service_addr(&self) -> Option<SocketAddr> {
-        *self.service.lock().unwrap()
+        *self.service.borrow()
     }
 
     /// `msg` from `sys`/`comp` as a frame, signed if the peer signs.
@@ -400,20 +419,34 @@ impl Peer {
         self.send_raw(&f).await;
     }
 
+    /// Wait until this peer has recorded every datagram that reached its socket before now: a
+    /// marker it sends itself queues behind them.
+    pub async fn sync(&self) {
+        let n = self.synced.len();
+        let own = self.socket.local_addr().unwrap();
+        within(1.0, "sync marker", self.socket.send_to(b"sync", own))
+            .await
+            .unwrap();
+        self.synced
+            .wait_for(3.0, "the sync marker back", |m| m.len() > n)
+            .await;
+    }
+
     /// Wait until the service has been heard.
     pub async fn wait_service(&self) {
-        within(3.0, "first frame from the service", async {
-            while self.service_addr().is_none() {
-                sleep(0.005).await;
-            }
-        })
+        let mut heard = self.service.subscribe();
+        within(
+            3.0,
+            "first frame from the service",
+            heard.wait_for(Option::is_some),
+        )
         .await
+        .expect("the peer outlives its waits");
     }
 
     /// Receive loop: records every frame; `on_frame` sees each accepted one.
     fn spawn_recv(
         self: &Arc<Self>,
-        rec: Recorder,
         vehicle: impl Fn() -> [f64; 3] + Send + 'static,
         mut on_frame: impl FnMut(&Rec) + Send + 'static,
     ) -> JoinHandle<()> {
@@ -421,27 +454,34 @@ impl Peer {
         tokio::spawn(async move {
             let mut buf = vec![0u8; 65536];
             loop {
+                // A receive error (an ICMP report of an earlier send) loses nothing: go on.
                 let Ok((n, from)) = me.socket.recv_from(&mut buf).await else {
-                    sleep(0.01).await;
+                    tokio::task::yield_now().await;
                     continue;
                 };
-                *me.service.lock().unwrap() = Some(from);
+                if Some(from) == me.socket.local_addr().ok() {
+                    me.synced.push(());
+                    continue;
+                }
+                me.service.send_replace(Some(from));
                 let at = Instant::now();
                 for r in deframe(&buf[..n], me.signing.as_deref()) {
                     match r {
                         Received::Frame(f) => {
-                            let rec_item = Rec {
+                            let frame = Rec {
                                 at,
-                                header: f.header,
-                                msg: f.msg,
-                                raw: f.raw,
-                                signed: f.signed,
-                                vehicle_ned_m: vehicle(),
+                                item: Frame {
+                                    header: f.header,
+                                    msg: f.msg,
+                                    raw: f.raw,
+                                    signed: f.signed,
+                                    vehicle_ned_m: vehicle(),
+                                },
                             };
-                            on_frame(&rec_item);
-                            rec.push(rec_item);
+                            on_frame(&frame);
+                            me.frames.push_at(at, frame.item);
                         }
-                        Received::Dropped(reason) => rec.push_drop(reason),
+                        Received::Dropped(reason) => me.drops.push_at(at, reason),
                     }
                 }
             }
@@ -594,7 +634,10 @@ fn nadir_q() -> [f32; 4] {
 /// A scripted autopilot (system 1, component 1) with a gimbal device (1/154).
 pub struct FakeAutopilot {
     pub peer: Arc<Peer>,
-    pub rec: Recorder,
+    /// Every frame the service sent to the autopilot link (the peer's recorder).
+    pub rec: Recorder<Frame>,
+    /// The telemetry it sent (not the acks): (component, message).
+    pub sent: Recorder<(u8, Msg)>,
     pub state: Arc<Mutex<ApState>>,
     tasks: Vec<JoinHandle<()>>,
 }
@@ -640,13 +683,12 @@ impl FakeAutopilot {
             manager_status: opts.manager_status,
             param_requests: Vec::new(),
         }));
-        let rec = Recorder::default();
+        let rec = peer.frames.clone();
         // Replies (COMMAND_ACK) go through this channel to a sender task.
         let (ack_tx, mut ack_rx) = tokio::sync::mpsc::unbounded_channel::<Msg>();
         let st = state.clone();
         let st2 = state.clone();
         let recv = peer.spawn_recv(
-            rec.clone(),
             move || st2.lock().unwrap().position_ned_m,
             move |r| {
                 let mut s = st.lock().unwrap();
@@ -667,9 +709,14 @@ impl FakeAutopilot {
         });
         let p = peer.clone();
         let st = state.clone();
+        let sent = Recorder::default();
+        let record = sent.clone();
         let sim = tokio::spawn(async move {
             let dt = 0.05;
             let mut tick = tokio::time::interval(Duration::from_secs_f64(dt));
+            // After a stall, no burst of ticks: their positions would share a time_boot_ms
+            // (and be dropped as duplicates).
+            tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
             let mut n: u64 = 0;
             loop {
                 tick.tick().await;
@@ -683,7 +730,8 @@ impl FakeAutopilot {
                     }
                 };
                 for (comp, m) in msgs {
-                    p.send(1, comp, m).await;
+                    p.send(1, comp, m.clone()).await;
+                    record.push((comp, m));
                 }
                 n += 1;
             }
@@ -691,6 +739,7 @@ impl FakeAutopilot {
         Self {
             peer,
             rec,
+            sent,
             state,
             tasks: vec![recv, acks, sim],
         }
@@ -1098,7 +1147,8 @@ impl SensorState {
 /// The radio receiver (1/25) and camera detector (1/100) on their own link.
 pub struct FakeSensors {
     pub peer: Arc<Peer>,
-    pub rec: Recorder,
+    /// Every frame the service sent to the sensors link (the peer's recorder).
+    pub rec: Recorder<Frame>,
     pub state: Arc<Mutex<SensorState>>,
     tasks: Vec<JoinHandle<()>>,
 }
@@ -1166,8 +1216,8 @@ pub fn rssi_msg(time_usec: u64, rssi_dbm: f32) -> Msg {
 impl FakeSensors {
     pub async fn start(opts: SensorOptions) -> Self {
         let peer = Peer::bind(opts.signing.as_ref()).await;
-        let rec = Recorder::default();
-        let recv = peer.spawn_recv(rec.clone(), || [0.0; 3], |_| {});
+        let rec = peer.frames.clone();
+        let recv = peer.spawn_recv(|| [0.0; 3], |_| {});
         let state = Arc::new(Mutex::new(SensorState {
             detections: true,
             rssi: true,
@@ -1262,29 +1312,20 @@ pub fn initial_status() -> Status {
     Status::initial()
 }
 
-/// The service running against a fake autopilot and fake sensors.
-pub struct Harness {
-    pub ap: FakeAutopilot,
-    pub sensors: FakeSensors,
+/// The service running in this process (`run_with_status` on its own task), with its status.
+pub struct Service {
     pub status: watch::Receiver<Status>,
+    /// When `run` was spawned.
     pub started: Instant,
+    /// The configuration it runs with.
     pub cfg: Config,
     shutdown: Option<oneshot::Sender<()>>,
     handle: Option<JoinHandle<Result<Status, radiovis::service::ServiceError>>>,
 }
 
-impl Harness {
-    /// Start the fakes, then the service with `cfg` (links filled in here).
-    pub async fn start(
-        mut cfg: Config,
-        ap: ApOptions,
-        sensors: SensorOptions,
-        opts: RunOptions,
-    ) -> Self {
-        let ap = FakeAutopilot::start(ap).await;
-        let sensors = FakeSensors::start(sensors).await;
-        cfg.links.autopilot = format!("udpout:127.0.0.1:{}", ap.peer.port());
-        cfg.links.sensors = Some(format!("udpout:127.0.0.1:{}", sensors.peer.port()));
+impl Service {
+    /// Validate `cfg` and spawn the service.
+    fn spawn(cfg: Config, opts: RunOptions) -> Self {
         cfg.validate("loopback test").expect("valid test config");
         let (status_tx, status) = watch::channel(initial_status());
         let (tx, rx) = oneshot::channel::<()>();
@@ -1301,11 +1342,7 @@ impl Harness {
             )
             .await
         });
-        ap.peer.wait_service().await;
-        sensors.peer.wait_service().await;
         Self {
-            ap,
-            sensors,
             status,
             started,
             cfg,
@@ -1337,6 +1374,20 @@ impl Harness {
         last.await
     }
 
+    /// Wait at most `secs` for the next `n` statuses the service publishes (it publishes
+    /// every `service.status_period_s`): everything counted before this call is in the last.
+    pub async fn next_statuses(&mut self, secs: f64, n: usize) -> Status {
+        let rx = &mut self.status;
+        rx.borrow_and_update();
+        within(secs, "the next statuses", async {
+            for _ in 0..n {
+                rx.changed().await.expect("service status channel closed");
+            }
+        })
+        .await;
+        self.status()
+    }
+
     /// Wait for a phase.
     pub async fn wait_phase(&mut self, secs: f64, phase: Phase) -> Status {
         let what = format!("phase {phase:?}");
@@ -1363,10 +1414,158 @@ impl Harness {
     }
 }
 
-impl Drop for Harness {
+impl Drop for Service {
     fn drop(&mut self) {
         if let Some(h) = &self.handle {
             h.abort();
+        }
+    }
+}
+
+/// The service running against a fake autopilot and fake sensors; the service's own
+/// methods and fields ([`Service`]) are reached through it.
+pub struct Harness {
+    pub ap: FakeAutopilot,
+    pub sensors: FakeSensors,
+    pub service: Service,
+    /// The signing key file, removed with the harness.
+    _key_file: Option<TempPath>,
+}
+
+impl std::ops::Deref for Harness {
+    type Target = Service;
+
+    fn deref(&self) -> &Service {
+        &self.service
+    }
+}
+
+impl std::ops::DerefMut for Harness {
+    fn deref_mut(&mut self) -> &mut Service {
+        &mut self.service
+    }
+}
+
+impl Harness {
+    /// A harness with [`base_config`], an ArduPilot flying in GUIDED, periodic sensors and no
+    /// tlog, each changed by the builder's methods.
+    pub fn builder() -> HarnessBuilder {
+        HarnessBuilder {
+            cfg: base_config(),
+            ap: ApOptions::ardupilot_flying(),
+            sensors: SensorOptions::default(),
+            opts: RunOptions::default(),
+            signing_link_id: None,
+        }
+    }
+
+    /// Wait until both fakes have recorded every frame that reached them before now.
+    pub async fn sync(&self) {
+        self.ap.peer.sync().await;
+        self.sensors.peer.sync().await;
+    }
+
+    /// Let the service run for `secs` while the fakes record: returns once a fake has
+    /// received a frame the service sent after that (so the window was really served, even
+    /// on a loaded machine), at most 5 s later.
+    pub async fn observe(&self, secs: f64) {
+        self.observe_until(Instant::now() + Duration::from_secs_f64(secs))
+            .await
+    }
+
+    /// [`Harness::observe`] until `end`.
+    pub async fn observe_until(&self, end: Instant) {
+        let secs = secs(Instant::now(), end).max(0.0) + 5.0;
+        let what = "the service's frames past the observed window";
+        tokio::select! {
+            _ = self.ap.rec.wait_past(end, secs, what) => {}
+            _ = self.sensors.rec.wait_past(end, secs, what) => {}
+        }
+    }
+}
+
+/// How a [`Harness`] starts: every option a test varies.
+pub struct HarnessBuilder {
+    cfg: Config,
+    ap: ApOptions,
+    sensors: SensorOptions,
+    opts: RunOptions,
+    signing_link_id: Option<u8>,
+}
+
+impl HarnessBuilder {
+    /// Change the service's configuration (the links are filled in at the start).
+    pub fn config(mut self, edit: impl FnOnce(&mut Config)) -> Self {
+        edit(&mut self.cfg);
+        self
+    }
+
+    /// The service starts the vehicle itself (`autopilot.auto_start`).
+    pub fn auto_start(self) -> Self {
+        self.config(|c| c.autopilot.auto_start = true)
+    }
+
+    /// The fake autopilot's options.
+    pub fn autopilot(mut self, ap: ApOptions) -> Self {
+        self.ap = ap;
+        self
+    }
+
+    /// Change the fake sensors' options.
+    pub fn sensors(mut self, edit: impl FnOnce(&mut SensorOptions)) -> Self {
+        edit(&mut self.sensors);
+        self
+    }
+
+    /// Camera frames every `secs`: the sensors send at that period and the service expects it.
+    pub fn frame_period_s(self, secs: f64) -> Self {
+        self.config(|c| c.sensors.frame_period_s = secs)
+            .sensors(|s| s.period_s = secs)
+    }
+
+    /// Record a tlog (and its core log) at `path`.
+    pub fn tlog(mut self, path: PathBuf) -> Self {
+        self.opts.tlog = Some(path);
+        self
+    }
+
+    /// MAVLink 2 signing with [`KEY`] (from a key file) and `require_signed`: the service
+    /// signs as link `link_id`, the fake autopilot as link 1, the fake sensors as link 2.
+    pub fn signed(mut self, link_id: u8) -> Self {
+        self.signing_link_id = Some(link_id);
+        self
+    }
+
+    /// Start the service alone, with the links as configured (no fakes).
+    pub fn start_service(self) -> Service {
+        Service::spawn(self.cfg, self.opts)
+    }
+
+    /// Start the fakes, then the service with its links pointed at them; returns once both
+    /// fakes have heard the service.
+    pub async fn start(mut self) -> Harness {
+        let key_file = self.signing_link_id.map(|link_id| {
+            let key_file = TempPath(temp_path("key"));
+            std::fs::write(&key_file.0, KEY).unwrap();
+            self.cfg.signing.key_file = Some(key_file.0.clone());
+            self.cfg.signing.require_signed = true;
+            self.cfg.signing.link_id = link_id;
+            self.ap.signing = Some(peer_signing(KEY, 1));
+            self.sensors.signing = Some(peer_signing(KEY, 2));
+            key_file
+        });
+        let ap = FakeAutopilot::start(self.ap).await;
+        let sensors = FakeSensors::start(self.sensors).await;
+        self.cfg.links.autopilot = format!("udpout:127.0.0.1:{}", ap.peer.port());
+        self.cfg.links.sensors = Some(format!("udpout:127.0.0.1:{}", sensors.peer.port()));
+        let service = Service::spawn(self.cfg, self.opts);
+        ap.peer.wait_service().await;
+        sensors.peer.wait_service().await;
+        Harness {
+            ap,
+            sensors,
+            service,
+            _key_file: key_file,
         }
     }
 }
