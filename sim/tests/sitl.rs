@@ -2,7 +2,8 @@
 //! plays the service/GCS (or, in external mode, the autopilot) and checks what the SITL says
 //! and does; the last test runs the real service in-process beside it.
 //!
-//! Every await is under a timeout; every test stays well under 10 s of real time.
+//! Every await is under a timeout; every test stays well under 10 s of real time. Tests pace
+//! themselves by the SITL's simulation time (the stamps of what it streams), not by sleeping.
 
 use std::collections::VecDeque;
 use std::net::SocketAddr;
@@ -84,6 +85,47 @@ impl Peer {
             }
         }
         panic!("timed out waiting for {what}");
+    }
+
+    /// Forget every frame received so far, queued or still in the socket: what comes next
+    /// was sent after this call.
+    fn drain(&mut self) {
+        self.queue.clear();
+        let mut buf = vec![0u8; 65_536];
+        while let Ok((_, from)) = self.sock.try_recv_from(&mut buf) {
+            self.sitl = Some(from);
+        }
+    }
+
+    /// The simulation time of the next LOCAL_POSITION_NED sent after this call, ms.
+    async fn sim_time_ms(&mut self) -> u32 {
+        self.drain();
+        self.wait(T, "a LOCAL_POSITION_NED", |_, m| {
+            local_position(m).map(|p| p.0)
+        })
+        .await
+    }
+
+    /// Wait until the SITL's LOCAL_POSITION_NED stamps show `ms` of simulation time passed.
+    async fn wait_sim_ms(&mut self, ms: u32) {
+        let from = self.sim_time_ms().await;
+        self.wait(T, &format!("{ms} ms of simulation time"), |_, m| {
+            local_position(m).filter(|p| p.0 >= from + ms).map(|_| ())
+        })
+        .await
+    }
+
+    /// Send `msg` as 1/191 `n` times, one per LOCAL_POSITION_NED the SITL streams (10 Hz of
+    /// simulation time): a stream paced by the simulation's clock.
+    async fn stream(&mut self, n: usize, msg: &Msg) {
+        self.drain();
+        for _ in 0..n {
+            self.send(191, msg.clone()).await;
+            self.wait(T, "the next LOCAL_POSITION_NED", |_, m| {
+                local_position(m).map(|_| ())
+            })
+            .await;
+        }
     }
 
     async fn send_raw(&mut self, bytes: &[u8]) {
@@ -584,11 +626,8 @@ async fn px4_offboard_needs_a_setpoint_stream() {
         R::MAV_RESULT_DENIED
     );
 
-    // Stream setpoints at 10 Hz of simulation time (every 50 ms at speed-up 2).
-    for _ in 0..12 {
-        ap.send(191, position_target(0.0, 0.0, -5.0)).await;
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    // Stream setpoints at 10 Hz of simulation time.
+    ap.stream(12, &position_target(0.0, 0.0, -5.0)).await;
     assert_eq!(
         ap.command(1, C::MAV_CMD_DO_SET_MODE, offboard).await,
         R::MAV_RESULT_ACCEPTED
@@ -644,10 +683,7 @@ async fn px4_hold_before_the_stream_stops_keeps_holding() {
         heartbeat(m).filter(|_| h.component_id == 1).map(|_| ())
     })
     .await;
-    for _ in 0..12 {
-        ap.send(191, position_target(0.0, 0.0, -5.0)).await;
-        tokio::time::sleep(Duration::from_millis(50)).await;
-    }
+    ap.stream(12, &position_target(0.0, 0.0, -5.0)).await;
     let offboard = [1.0, 6.0, 0.0, 0.0, 0.0, 0.0, 0.0];
     assert_eq!(
         ap.command(1, C::MAV_CMD_DO_SET_MODE, offboard).await,
@@ -676,7 +712,8 @@ async fn px4_hold_before_the_stream_stops_keeps_holding() {
         ap.command(1, C::MAV_CMD_DO_SET_MODE, loiter).await,
         R::MAV_RESULT_ACCEPTED
     );
-    tokio::time::sleep(Duration::from_millis(1500)).await; // 3 s of simulation time
+    // Past COM_OF_LOSS_T (1 s) with no setpoints: 3 s of simulation time.
+    ap.wait_sim_ms(3000).await;
     let report = sitl.stop().await;
     let v = report.vehicle.unwrap();
     assert_eq!(v.custom_mode, (3u32 << 24) | (4 << 16), "AUTO.LOITER");
@@ -832,7 +869,7 @@ async fn truth_csv_is_written_and_max_sim_s_stops_the_run() {
 async fn external_autopilot_gimbal_device() {
     use apm::{MavCmd as C, MavResult as R};
     let mut ap = Peer::bind().await; // plays a real ArduPilot
-    let sensors = Peer::bind().await; // radiovis messages never travel through ArduPilot
+    let mut sensors = Peer::bind().await; // radiovis messages never travel through ArduPilot
     let mut cfg = config(&ap, Some(&sensors), 2.0);
     cfg.autopilot = SitlAutopilot::External;
     let sitl = start(cfg);
@@ -940,7 +977,20 @@ async fn external_autopilot_gimbal_device() {
     for m in pose(2000) {
         ap.send(1, m).await;
     }
-    tokio::time::sleep(Duration::from_millis(600)).await;
+    // Two camera frames on (the second made after the pose arrived), in simulation time.
+    sensors.drain();
+    for k in 0..2 {
+        sensors
+            .wait(
+                T,
+                &format!("camera frame {k} after the pose"),
+                |_, m| match m {
+                    Msg::Rv(rv::MavMessage::RADIOVIS_DETECTION(_)) => Some(()),
+                    _ => None,
+                },
+            )
+            .await;
+    }
     let report = sitl.stop().await;
     assert!(report.vehicle.is_none());
     let last = report.frames.last().unwrap();
@@ -1089,7 +1139,19 @@ async fn end_to_end_with_the_service() {
     })
     .await
     .expect("the service engages");
-    tokio::time::sleep(Duration::from_millis(1500)).await;
+    // Camera frames fused and the vehicle moved under the service's setpoints (the distance
+    // flown while engaged is the status's energy).
+    timeout(Duration::from_secs(10), async {
+        loop {
+            let s = service_status_rx.borrow().clone();
+            if s.frames > 5 && s.energy_used_m > 0.6 {
+                break;
+            }
+            service_status_rx.changed().await.unwrap();
+        }
+    })
+    .await
+    .expect("the service fuses frames and flies");
     let report = sitl.stop().await;
     let _ = svc_stop.send(());
     let status = timeout(T, service).await.unwrap().unwrap().unwrap();
