@@ -585,9 +585,7 @@ async fn camera_silence_runs_rf_only_steps_at_the_frame_period() {
     let steady = t0 + Duration::from_millis(700);
     h.sensors
         .rec
-        .wait_select(5.0, "12 RF-only estimates", 12, |r| {
-            as_estimate(r).filter(|_| r.at > steady)
-        })
+        .wait_after(5.0, "RF-only estimate", 12, steady, as_estimate)
         .await;
     h.ap.rec.wait_setpoints(3.0, 3, steady).await;
     let paused = h.status();
@@ -684,9 +682,7 @@ async fn rf_only_steps_keep_the_configured_frame_period_on_average() {
     let steady = t0 + Duration::from_millis(800);
     h.sensors
         .rec
-        .wait_select(8.0, "22 RF-only estimates", 22, |r| {
-            as_estimate(r).filter(|_| r.at > steady)
-        })
+        .wait_after(8.0, "RF-only estimate", 22, steady, as_estimate)
         .await;
     h.stop().await;
     let est: Vec<Instant> = h
@@ -707,14 +703,12 @@ async fn rf_only_steps_keep_the_configured_frame_period_on_average() {
     elapsed("rf-only rate", t_test);
 }
 
-/// Energy budget spent: tracking stops, the service holds position (constant setpoint where the
-/// vehicle was, still streamed) and sends no gimbal commands; the budget is not spent further.
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn energy_exhausted_holds_position() {
-    let t_test = Instant::now();
-    let mut h = Harness::builder()
+/// A flight that spends an energy budget of `budget_m`: the target believed far away (the
+/// search flies toward it) and a wind drift.
+fn energy_flight(budget_m: f64) -> HarnessBuilder {
+    Harness::builder()
         .config(|c| {
-            c.mission.energy_budget_m = Some(4.0);
+            c.mission.energy_budget_m = Some(budget_m);
             c.filter.prior_mean_m = [60.0, 0.0];
             c.filter.prior_cov_m2 = [[25.0, 0.0], [0.0, 25.0]];
         })
@@ -722,8 +716,14 @@ async fn energy_exhausted_holds_position() {
             drift_mps: [0.0, 0.2],
             ..ApOptions::ardupilot_flying()
         })
-        .start()
-        .await;
+}
+
+/// Energy budget spent: tracking stops, the service holds position (constant setpoint where the
+/// vehicle was, still streamed) and sends no gimbal commands; the budget is not spent further.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn energy_exhausted_holds_position() {
+    let t_test = Instant::now();
+    let mut h = energy_flight(4.0).start().await;
     h.wait_phase(5.0, Phase::Engaged).await;
     let ex = h.wait_phase(6.0, Phase::Exhausted).await;
     let t_ex = Instant::now();
@@ -788,17 +788,8 @@ async fn energy_exhausted_holds_position() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn energy_exhausted_rtl_commands_return_to_launch() {
     let t_test = Instant::now();
-    let mut h = Harness::builder()
-        .config(|c| {
-            c.mission.energy_budget_m = Some(3.0);
-            c.autopilot.on_energy_exhausted = radiovis::config::EnergyAction::Rtl;
-            c.filter.prior_mean_m = [60.0, 0.0];
-            c.filter.prior_cov_m2 = [[25.0, 0.0], [0.0, 25.0]];
-        })
-        .autopilot(ApOptions {
-            drift_mps: [0.0, 0.2],
-            ..ApOptions::ardupilot_flying()
-        })
+    let mut h = energy_flight(3.0)
+        .config(|c| c.autopilot.on_energy_exhausted = radiovis::config::EnergyAction::Rtl)
         .start()
         .await;
     h.wait_phase(6.0, Phase::Exhausted).await;

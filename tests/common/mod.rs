@@ -243,6 +243,21 @@ impl Recorder<Frame> {
         self.select(as_estimate)
     }
 
+    /// Wait at most `secs` for `n` frames that arrived after `after` and that `f` maps to
+    /// `Some` (`what` names them); returns every such frame's value.
+    pub async fn wait_after<R>(
+        &self,
+        secs: f64,
+        what: &str,
+        n: usize,
+        after: Instant,
+        f: impl Fn(&Rec) -> Option<R>,
+    ) -> Vec<(Instant, R)> {
+        let what = format!("{n} x {what}");
+        self.wait_select(secs, &what, n, |r| f(r).filter(|_| r.at > after))
+            .await
+    }
+
     /// Wait at most `secs` for `n` setpoints that arrived after `after`; returns them.
     pub async fn wait_setpoints(
         &self,
@@ -250,8 +265,7 @@ impl Recorder<Frame> {
         n: usize,
         after: Instant,
     ) -> Vec<(Instant, apm::SET_POSITION_TARGET_LOCAL_NED_DATA)> {
-        let what = format!("{n} setpoints");
-        self.wait_select(secs, &what, n, |r| as_setpoint(r).filter(|_| r.at > after))
+        self.wait_after(secs, "setpoint", n, after, as_setpoint)
             .await
     }
 
@@ -262,11 +276,8 @@ impl Recorder<Frame> {
         n: usize,
         after: Instant,
     ) -> Vec<(Instant, apm::GIMBAL_MANAGER_SET_ATTITUDE_DATA)> {
-        let what = format!("{n} gimbal attitude commands");
-        self.wait_select(secs, &what, n, |r| {
-            as_gimbal_set(r).filter(|_| r.at > after)
-        })
-        .await
+        self.wait_after(secs, "gimbal attitude command", n, after, as_gimbal_set)
+            .await
     }
 
     /// Wait at most `secs` for a COMMAND_LONG of `cmd` that arrived after `after`.
@@ -278,9 +289,7 @@ impl Recorder<Frame> {
     ) -> (Instant, apm::COMMAND_LONG_DATA) {
         let what = format!("MAV_CMD {cmd}");
         let found = self
-            .wait_select(secs, &what, 1, |r| {
-                as_command(r, Some(cmd)).filter(|_| r.at > after)
-            })
+            .wait_after(secs, &what, 1, after, |r| as_command(r, Some(cmd)))
             .await;
         found[0].clone()
     }
@@ -289,8 +298,8 @@ impl Recorder<Frame> {
     pub async fn wait_text(&self, secs: f64, needle: &str, after: Instant) -> Instant {
         let what = format!("STATUSTEXT {needle:?}");
         let found = self
-            .wait_select(secs, &what, 1, |r| {
-                as_text(r).filter(|s| r.at >= after && s.contains(needle))
+            .wait_after(secs, &what, 1, after, |r| {
+                as_text(r).filter(|s| s.contains(needle))
             })
             .await;
         found[0].0
