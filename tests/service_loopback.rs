@@ -969,10 +969,13 @@ async fn power_cycle_gimbal_clock_reset_is_accepted() {
     h.wait_phase(5.0, Phase::Engaged).await;
     h.ap.rec.wait_gimbal_sets(3.0, 3, h.started).await;
     let before = h.status().counters.dropped(DropReason::Reordered);
+    let t0 = Instant::now();
     h.ap.reboot(800, [0.0, 0.0, -10.0], true);
+    // The reboot notice follows the last gimbal command on the link; disarmed, the service
+    // sends no more: the gimbal now looks where the service never pointed it, and keeps
+    // looking there.
+    h.ap.rec.wait_text(1.5, "reboot", t0).await;
     h.wait_phase(1.5, Phase::Standby).await;
-    // Disarmed, the service sends no gimbal commands: the gimbal now looks where the service
-    // never pointed it, and keeps looking there.
     let look_pitch = -0.2;
     let look = UnitQuaternion::from_euler_angles(0.0, look_pitch, 0.0);
     let t_look = Instant::now();
@@ -2064,34 +2067,44 @@ async fn gimbal_commands_ramp_at_the_rate_limit() {
         (yaw, -axis.z.clamp(-1.0, 1.0).asin())
     };
     // The service limits each step by the time between its commands in its own clock; the
-    // fake sees arrival times, which delivery jitter stretches or squeezes: each step may use
-    // up to JITTER_S more than the time between the arrivals.
-    const JITTER_S: f64 = 0.15;
+    // fake sees arrival times, which delivery jitter stretches or squeezes. Over every run of
+    // WINDOW steps (about half a second), the gimbal may turn by the limit times the time
+    // between the run's first and last arrival, plus JITTER_S for the delays at its ends.
+    const WINDOW: usize = 5;
+    const JITTER_S: f64 = 0.2;
     let rate = 0.5;
-    let mut moved = 0.0;
+    let steps: Vec<(f64, f64, f64)> = sets
+        .windows(2)
+        .map(|w| {
+            let ((t0, a), (t1, b)) = (&w[0], &w[1]);
+            let ((ya, pa), (yb, pb)) = (yaw_pitch(a.q), yaw_pitch(b.q));
+            let yaw = match (ya, yb) {
+                (Some(ya), Some(yb)) => ((yb - ya + std::f64::consts::PI)
+                    .rem_euclid(std::f64::consts::TAU)
+                    - std::f64::consts::PI)
+                    .abs(),
+                _ => 0.0,
+            };
+            (secs(*t0, *t1), (pb - pa).abs(), yaw)
+        })
+        .collect();
+    let moved: f64 = steps.iter().map(|s| s.1).sum();
     let mut worst: (f64, f64) = (0.0, 0.0);
-    for w in sets.windows(2) {
-        let (t0, a) = &w[0];
-        let (t1, b) = &w[1];
-        let (ya, pa) = yaw_pitch(a.q);
-        let (yb, pb) = yaw_pitch(b.q);
-        let allowed = rate * (secs(*t0, *t1) + JITTER_S) + 1e-3;
-        worst.0 = worst.0.max((pb - pa).abs() / allowed);
-        moved += (pb - pa).abs();
-        if let (Some(ya), Some(yb)) = (ya, yb) {
-            let d = (yb - ya + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
-                - std::f64::consts::PI;
-            worst.1 = worst.1.max(d.abs() / allowed);
-        }
+    for w in steps.windows(WINDOW) {
+        let span: f64 = w.iter().map(|s| s.0).sum();
+        let allowed = rate * (span + JITTER_S) + 1e-3;
+        let pitch: f64 = w.iter().map(|s| s.1).sum();
+        let yaw: f64 = w.iter().map(|s| s.2).sum();
+        worst = (worst.0.max(pitch / allowed), worst.1.max(yaw / allowed));
     }
     eprintln!(
-        "gimbal: steps up to {:.2} (pitch) and {:.2} (yaw) of the allowed, moved {moved:.3} rad",
+        "gimbal: turns up to {:.2} (pitch) and {:.2} (yaw) of the allowed, moved {moved:.3} rad",
         worst.0, worst.1
     );
     assert!(moved > 0.05, "the gimbal was never moved");
     assert!(
         worst.0 <= 1.0 && worst.1 <= 1.0,
-        "gimbal steps up to {:.2} (pitch) and {:.2} (yaw) times what a 0.5 rad/s limit allows",
+        "gimbal turns up to {:.2} (pitch) and {:.2} (yaw) times what a 0.5 rad/s limit allows",
         worst.0,
         worst.1
     );

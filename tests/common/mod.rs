@@ -1,11 +1,13 @@
 //! Scripted peers for the service loopback tests: a fake autopilot (ArduPilot- or PX4-like,
 //! with a gimbal device as component 154), fake sensors (radio receiver 1/25 and camera
-//! detector 1/100), a recorder of every frame the service sends, and a harness that runs
-//! `radiovis::service::run_with_status` against them on 127.0.0.1.
+//! detector 1/100), each recording every frame the service sends it ([`Recorder`]), and a
+//! harness that runs `radiovis::service::run_with_status` against them on 127.0.0.1, set up
+//! with [`Harness::builder`].
 //!
 //! The service is configured with `udpout:` endpoints pointing at sockets bound here; the fakes
 //! learn the service's own socket from the first frame it sends (its 1 Hz HEARTBEAT goes out at
-//! start) and reply to that address. Every wait is bounded by a timeout.
+//! start) and reply to that address. Every wait is bounded by a timeout and waits for a
+//! condition (a recorded frame, a status); none sleeps for a fixed time.
 
 #![allow(dead_code)]
 
