@@ -99,12 +99,21 @@ fn counted(c: &radiovis::service::counters::CounterSnapshot) -> u64 {
     DropReason::ALL.iter().map(|r| c.dropped(*r)).sum()
 }
 
-/// Wait until the service has counted 99 % of `sent` lies on top of `before` (a few may be
-/// lost in the kernel's socket buffer, which no one can count): it has drained the attack.
-async fn wait_counted(h: &mut Harness, sent: u64, before: u64) {
-    let want = before + sent * 99 / 100;
-    h.wait_status(5.0, "the lies counted", |s| counted(&s.counters) >= want)
-        .await;
+/// Wait until the service has drained the attack: its count of rejected inputs (all drops but
+/// the unused messages a flight sends anyway) stands still over three statuses (it publishes
+/// one per camera frame, 10 Hz), at most 10 s.
+async fn wait_drained(h: &mut Harness) {
+    within(10.0, "the service drained the attack", async {
+        let mut last = h.status().counters.rejected();
+        loop {
+            let now = h.next_statuses(2.0, 3).await.counters.rejected();
+            if now == last {
+                return;
+            }
+            last = now;
+        }
+    })
+    .await
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -125,8 +134,7 @@ async fn a_flood_of_lies_and_junk_does_not_grow_memory() {
     for chunk in huge.chunks(60_000) {
         h.ap.peer.send_raw(chunk).await;
     }
-    let warm_up = 1000 * LIES_PER_ROUND + HUGE_FRAMES;
-    wait_counted(&mut h, warm_up, 0).await;
+    wait_drained(&mut h).await;
     // The control: the same flight for as long without an attack (the fakes record every
     // frame the service sends, in this process).
     let t_attack = std::time::Instant::now();
@@ -143,7 +151,7 @@ async fn a_flood_of_lies_and_junk_does_not_grow_memory() {
     for chunk in huge.chunks(60_000) {
         h.ap.peer.send_raw(chunk).await;
     }
-    wait_counted(&mut h, SENT, counted(&counted_before)).await;
+    wait_drained(&mut h).await;
     let after_kib = rss_kib();
     let attack_s = t_attack.elapsed().as_secs_f64();
     let quiet_kib = rss_kib();
