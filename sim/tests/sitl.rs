@@ -119,13 +119,28 @@ impl Peer {
     /// simulation time): a stream paced by the simulation's clock.
     async fn stream(&mut self, n: usize, msg: &Msg) {
         self.drain();
+        self.stream_until(n, msg, |_| false).await;
+    }
+
+    /// [`Peer::stream`] until `done` holds for a position the SITL reports; whether it did.
+    async fn stream_until(
+        &mut self,
+        n: usize,
+        msg: &Msg,
+        done: impl Fn(&Vector3<f64>) -> bool,
+    ) -> bool {
         for _ in 0..n {
             self.send(191, msg.clone()).await;
-            self.wait(T, "the next LOCAL_POSITION_NED", |_, m| {
-                local_position(m).map(|_| ())
-            })
-            .await;
+            let p = self
+                .wait(T, "the next LOCAL_POSITION_NED", |_, m| {
+                    local_position(m).map(|p| p.1)
+                })
+                .await;
+            if done(&p) {
+                return true;
+            }
         }
+        false
     }
 
     async fn send_raw(&mut self, bytes: &[u8]) {
@@ -606,6 +621,31 @@ async fn detections_every_frame_and_rssi_every_t_rf_frames_in_sim_time() {
     );
 }
 
+/// DO_SET_MODE OFFBOARD (PX4 main mode 6).
+const OFFBOARD: [f32; 7] = [1.0, 6.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+
+/// PX4 on the ground: a setpoint stream 5 m up (10 Hz of simulation time), OFFBOARD and ARM
+/// accepted, and the climb to the setpoint while the stream goes on (10 s of simulation time
+/// at most).
+async fn offboard_climb(ap: &mut Peer) {
+    use apm::{MavCmd as C, MavResult as R};
+    let target = position_target(0.0, 0.0, -5.0);
+    ap.stream(12, &target).await;
+    assert_eq!(
+        ap.command(1, C::MAV_CMD_DO_SET_MODE, OFFBOARD).await,
+        R::MAV_RESULT_ACCEPTED
+    );
+    let arm = [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+    assert_eq!(
+        ap.command(1, C::MAV_CMD_COMPONENT_ARM_DISARM, arm).await,
+        R::MAV_RESULT_ACCEPTED
+    );
+    assert!(
+        ap.stream_until(100, &target, |p| p.z < -4.8).await,
+        "climbed to 5 m in OFFBOARD"
+    );
+}
+
 #[tokio::test]
 async fn px4_offboard_needs_a_setpoint_stream() {
     use apm::{MavCmd as C, MavResult as R};
@@ -620,40 +660,12 @@ async fn px4_offboard_needs_a_setpoint_stream() {
         .await;
     assert_eq!(hb.autopilot, apm::MavAutopilot::MAV_AUTOPILOT_PX4);
     assert_eq!(hb.custom_mode, 1 << 16, "MANUAL");
-    let offboard = [1.0, 6.0, 0.0, 0.0, 0.0, 0.0, 0.0];
     assert_eq!(
-        ap.command(1, C::MAV_CMD_DO_SET_MODE, offboard).await,
+        ap.command(1, C::MAV_CMD_DO_SET_MODE, OFFBOARD).await,
         R::MAV_RESULT_DENIED
     );
 
-    // Stream setpoints at 10 Hz of simulation time.
-    ap.stream(12, &position_target(0.0, 0.0, -5.0)).await;
-    assert_eq!(
-        ap.command(1, C::MAV_CMD_DO_SET_MODE, offboard).await,
-        R::MAV_RESULT_ACCEPTED
-    );
-    assert_eq!(
-        ap.command(
-            1,
-            C::MAV_CMD_COMPONENT_ARM_DISARM,
-            [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
-        )
-        .await,
-        R::MAV_RESULT_ACCEPTED
-    );
-    // Keep streaming: OFFBOARD climbs from the ground to the setpoint.
-    let deadline = Instant::now() + Duration::from_secs(5);
-    let mut climbed = false;
-    while Instant::now() < deadline && !climbed {
-        ap.send(191, position_target(0.0, 0.0, -5.0)).await;
-        let until = Instant::now() + Duration::from_millis(50);
-        while let Some((_, m)) = ap.next(until).await {
-            if let Some((_, p, _)) = local_position(&m) {
-                climbed |= p.z < -4.8;
-            }
-        }
-    }
-    assert!(climbed, "climbed to 5 m in OFFBOARD");
+    offboard_climb(&mut ap).await;
     // Stop streaming: after COM_OF_LOSS_T (1 s) PX4 without RC returns (AUTO.RTL) and climbs
     // towards RTL_RETURN_ALT (30 m), as measured on PX4 SIH.
     let rtl = (5u32 << 24) | (4 << 16);
@@ -683,29 +695,7 @@ async fn px4_hold_before_the_stream_stops_keeps_holding() {
         heartbeat(m).filter(|_| h.component_id == 1).map(|_| ())
     })
     .await;
-    ap.stream(12, &position_target(0.0, 0.0, -5.0)).await;
-    let offboard = [1.0, 6.0, 0.0, 0.0, 0.0, 0.0, 0.0];
-    assert_eq!(
-        ap.command(1, C::MAV_CMD_DO_SET_MODE, offboard).await,
-        R::MAV_RESULT_ACCEPTED
-    );
-    let arm = [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
-    assert_eq!(
-        ap.command(1, C::MAV_CMD_COMPONENT_ARM_DISARM, arm).await,
-        R::MAV_RESULT_ACCEPTED
-    );
-    let deadline = Instant::now() + Duration::from_secs(5);
-    let mut climbed = false;
-    while Instant::now() < deadline && !climbed {
-        ap.send(191, position_target(0.0, 0.0, -5.0)).await;
-        let until = Instant::now() + Duration::from_millis(50);
-        while let Some((_, m)) = ap.next(until).await {
-            if let Some((_, p, _)) = local_position(&m) {
-                climbed |= p.z < -4.8;
-            }
-        }
-    }
-    assert!(climbed, "climbed to 5 m in OFFBOARD");
+    offboard_climb(&mut ap).await;
     // The companion hands over to Hold, then stops: AUTO.LOITER stays, no RTL.
     let loiter = [1.0, 4.0, 3.0, 0.0, 0.0, 0.0, 0.0];
     assert_eq!(
