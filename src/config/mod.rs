@@ -684,6 +684,21 @@ mod tests {
     }
 
     #[test]
+    fn seconds_convert_to_whole_microseconds() {
+        assert_eq!(micros(0.25), 250_000);
+        assert_eq!(micros(1.0 / 3.0), 333_333);
+        assert_eq!(micros(0.000_000_9), 1, "rounded, not truncated");
+        assert_eq!(micros(-1.0), 0);
+        assert_eq!(micros(f64::NAN), 0);
+        let p = Config::default().periods();
+        assert_eq!(
+            (p.setpoint_us, p.gimbal_us, p.frame_us),
+            (250_000, 100_000, 500_000)
+        );
+        assert_eq!(p.history_us, 3_000_000);
+    }
+
+    #[test]
     fn unknown_fields_are_rejected() {
         let err = Config::from_toml("[mission]\naltitude_ft = 30\n", "test").unwrap_err();
         assert!(err.to_string().contains("altitude_ft"), "{err}");

@@ -789,11 +789,4 @@ mod tests {
             assert_eq!(next, want_next, "next deadline after {now}");
         }
     }
-
-    #[test]
-    fn seconds_convert_to_whole_microseconds() {
-        assert_eq!(us(0.25), 250_000);
-        assert_eq!(us(1.0 / 4.0), 250_000);
-        assert_eq!(us(0.000_000_9), 0, "truncated, not rounded");
-    }
 }
