@@ -10,6 +10,7 @@ use std::process::ExitCode;
 
 use clap::Parser;
 use radiovis::config::{Config, ConfigError};
+use radiovis::mavlink::link::Endpoint;
 use radiovis::service::{self, RunOptions};
 
 /// Radio-visual search and tracking of a radio-emitting ground target, beside a MAVLink
@@ -59,14 +60,24 @@ fn main() -> ExitCode {
         Ok(c) => c,
         Err(lines) => return fail(&lines, ExitCode::from(2)),
     };
-    if let Some(a) = cli.autopilot {
+    let mut bad_links = Vec::new();
+    let mut endpoint = |key: &str, spec: Option<String>| -> Option<Endpoint> {
+        let spec = spec?;
+        spec.parse()
+            .map_err(|e| bad_links.push(format!("{key} = {spec:?} (command line): {e}")))
+            .ok()
+    };
+    if let Some(a) = endpoint("links.autopilot", cli.autopilot) {
         cfg.links.autopilot = a;
     }
-    if let Some(s) = cli.sensors {
+    if let Some(s) = endpoint("links.sensors", cli.sensors) {
         cfg.links.sensors = Some(s);
     }
-    if let Some(g) = cli.gcs {
+    if let Some(g) = endpoint("links.gcs", cli.gcs) {
         cfg.links.gcs = Some(g);
+    }
+    if !bad_links.is_empty() {
+        return fail(&bad_links, ExitCode::from(2));
     }
     if let Some(l) = cli.log_level {
         cfg.service.log_level = l;
@@ -149,11 +160,18 @@ fn load_config(path: &Path) -> Result<Config, Vec<String>> {
     Config::from_toml(&text, &origin).map_err(|e| problem_lines(&e))
 }
 
-/// One line per problem of a configuration, each naming the file.
+/// One line per problem of a configuration, each naming the file (a TOML error's source line
+/// and caret follow it, indented).
 fn problem_lines(e: &ConfigError) -> Vec<String> {
     e.problems
         .iter()
-        .map(|p| format!("invalid configuration {}: {p}", e.origin))
+        .map(|p| {
+            format!(
+                "invalid configuration {}: {}",
+                e.origin,
+                p.replace('\n', "\n    ")
+            )
+        })
         .collect()
 }
 

@@ -32,8 +32,8 @@ const TICK_US: u64 = 20_000;
 
 fn config() -> Config {
     let mut cfg = Config::default();
-    cfg.links.sensors = Some("udpin:127.0.0.1:0".into());
-    cfg.links.gcs = Some("udpout:127.0.0.1:9".into());
+    cfg.links.sensors = Some("udpin:127.0.0.1:0".parse().unwrap());
+    cfg.links.gcs = Some("udpout:127.0.0.1:9".parse().unwrap());
     cfg.filter.particles = 400;
     cfg.sensors.frame_period_s = 0.5;
     cfg.sensors.data_timeout_s = 3.0;

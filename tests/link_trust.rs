@@ -197,7 +197,7 @@ async fn service_udpin_keeps_its_autopilot_under_a_flood_and_logs_none_of_it() {
     let service: SocketAddr = ([127, 0, 0, 1], port).into();
     let mut run = Harness::builder()
         .config(|c| {
-            c.links.autopilot = format!("udpin:{service}");
+            c.links.autopilot = format!("udpin:{service}").parse().unwrap();
             c.links.sensors = None;
             c.links.gcs = None;
             // A long link timeout (the peer lock holds through the test); a status every tick.
@@ -300,7 +300,7 @@ async fn shutdown_ends_a_link_that_never_connects() {
         .map(|a| a.port())
         .unwrap();
     let mut cfg = base_config();
-    cfg.links.autopilot = format!("tcpout:127.0.0.1:{closed}");
+    cfg.links.autopilot = format!("tcpout:127.0.0.1:{closed}").parse().unwrap();
     cfg.links.sensors = None;
     cfg.links.gcs = None;
     cfg.validate("link trust test").unwrap();

@@ -26,6 +26,7 @@ use crate::sitl::{Sitl, SitlAutopilot, SitlConfig, SitlReport, TruthRow};
 use crate::world::World;
 use radiovis::config::{AutopilotChoice, Config, FilterSection};
 use radiovis::controller::{ConstraintMode, ControllerConfig};
+use radiovis::mavlink::link::Endpoint;
 use radiovis::models::EnergyBudget;
 use radiovis::planner::SearchConfig;
 use radiovis::service::{self, supervisor::Phase, RunOptions, Status};
@@ -332,8 +333,8 @@ pub async fn run(
         addrs.autopilot.context("SITL autopilot socket")?,
         addrs.sensors.context("SITL sensors socket")?,
     );
-    service.links.autopilot = format!("udpout:{ap}");
-    service.links.sensors = Some(format!("udpout:{sensors}"));
+    service.links.autopilot = Endpoint::UdpOut(ap);
+    service.links.sensors = Some(Endpoint::UdpOut(sensors));
     service.links.gcs = None;
     service
         .validate("end-to-end episode")

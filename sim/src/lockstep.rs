@@ -11,6 +11,7 @@
 
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use radiovis::mavlink::consts::{command, result};
+use radiovis::mavlink::link::Endpoint;
 use radiovis::mavlink::types::{AutopilotKind, Command, Event, LandedState, Source};
 use radiovis::models::camera::pan_tilt_rotation;
 use radiovis::models::gimbal::gimbal_q_to_pan_tilt;
@@ -70,7 +71,7 @@ pub fn fly(
     let setup = e2e::setup(exp, scenario, strategy, world, 1.0)?;
     let mut cfg = setup.service;
     // The core needs only to know that a sensors link exists; nothing is opened.
-    cfg.links.sensors = Some("udpin:127.0.0.1:0".into());
+    cfg.links.sensors = Some(Endpoint::UdpIn(([127, 0, 0, 1], 0).into()));
     let frame_us = radiovis::config::micros(exp.e2e.frame_period_s);
     let mut core = Core::with_rng(&cfg, Counters::default(), rng)?;
     let ids = |component| Source {

@@ -1116,14 +1116,14 @@ mod tests {
         let mut cfg = Config::default();
         cfg.autopilot.system_id = 1;
         cfg.sensors.system_id = 2;
-        cfg.links.sensors = Some("udpin:127.0.0.1:14560".into());
+        cfg.links.sensors = Some("udpin:127.0.0.1:14560".parse().unwrap());
         cfg.links.gcs = None;
         let cam = cfg.sensors.camera_component_id;
         assert_eq!(infer_role(&cfg, 1, 1), Some(LinkRole::Autopilot));
         assert_eq!(infer_role(&cfg, 2, cam), Some(LinkRole::Sensors));
         assert_eq!(infer_role(&cfg, 2, 250), Some(LinkRole::Sensors));
         assert_eq!(infer_role(&cfg, 255, 190), None, "no GCS link");
-        cfg.links.gcs = Some("udpout:127.0.0.1:14570".into());
+        cfg.links.gcs = Some("udpout:127.0.0.1:14570".parse().unwrap());
         assert_eq!(infer_role(&cfg, 255, 190), Some(LinkRole::Gcs));
         // Shared system: the sensor components on the sensors link, the rest the autopilot's.
         cfg.sensors.system_id = 1;

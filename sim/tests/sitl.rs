@@ -1086,8 +1086,8 @@ async fn end_to_end_with_the_service() {
     use radiovis::service::supervisor::Phase;
     let (ap_port, sensors_port) = (free_port(), free_port());
     let mut service_cfg = radiovis::config::Config::default();
-    service_cfg.links.autopilot = format!("udpin:127.0.0.1:{ap_port}");
-    service_cfg.links.sensors = Some(format!("udpin:127.0.0.1:{sensors_port}"));
+    service_cfg.links.autopilot = format!("udpin:127.0.0.1:{ap_port}").parse().unwrap();
+    service_cfg.links.sensors = Some(format!("udpin:127.0.0.1:{sensors_port}").parse().unwrap());
     service_cfg.autopilot.auto_start = true;
     service_cfg.autopilot.kind = radiovis::config::AutopilotChoice::Ardupilot;
     service_cfg.filter.particles = 1000;

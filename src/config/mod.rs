@@ -7,6 +7,7 @@ pub mod file;
 pub mod problems;
 pub mod sections;
 
+use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
@@ -17,6 +18,7 @@ pub use sections::FilterSection;
 
 use crate::controller::{ConstraintMode, ControllerConfig};
 use crate::estimator::VisualMode;
+use crate::mavlink::link::Endpoint;
 use crate::models::{Camera, DetectionModel, Gaussian2, PathLoss};
 
 /// The whole service configuration.
@@ -68,17 +70,17 @@ pub struct ServiceSection {
 }
 
 /// MAVLink endpoints: `udpin:HOST:PORT`, `udpout:HOST:PORT`, `tcpout:HOST:PORT`,
-/// `serial:PATH:BAUD`.
+/// `serial:PATH:BAUD`, parsed when the file is read (a bad one is reported at its line).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LinksSection {
     /// The autopilot's link. Default "udpin:127.0.0.1:14550".
-    pub autopilot: String,
+    pub autopilot: Endpoint,
     /// The radio receiver and camera detector link; absent: they share the autopilot link.
     /// Default "udpin:127.0.0.1:14560" (ArduPilot drops radiovis ids, so they need their own).
-    pub sensors: Option<String>,
+    pub sensors: Option<Endpoint>,
     /// Optional GCS link that receives the service's status and estimates.
-    pub gcs: Option<String>,
+    pub gcs: Option<Endpoint>,
 }
 
 /// Which autopilot to expect.
@@ -298,8 +300,8 @@ impl Default for ServiceSection {
 impl Default for LinksSection {
     fn default() -> Self {
         Self {
-            autopilot: "udpin:127.0.0.1:14550".into(),
-            sensors: Some("udpin:127.0.0.1:14560".into()),
+            autopilot: Endpoint::UdpIn(SocketAddr::from(([127, 0, 0, 1], 14550))),
+            sensors: Some(Endpoint::UdpIn(SocketAddr::from(([127, 0, 0, 1], 14560)))),
             gcs: None,
         }
     }
@@ -479,7 +481,6 @@ impl Config {
 impl Validate for Config {
     fn validate(&self, p: &mut Problems) {
         p.section("service", &self.service);
-        p.section("links", &self.links);
         p.section("autopilot", &self.autopilot);
         p.section("sensors", &self.sensors);
         p.section("mission", &self.mission);
@@ -510,21 +511,10 @@ impl Validate for ServiceSection {
     }
 }
 
-impl Validate for LinksSection {
-    fn validate(&self, p: &mut Problems) {
-        validate_endpoint(p, "autopilot", &self.autopilot);
-        if let Some(ep) = &self.sensors {
-            validate_endpoint(p, "sensors", ep);
-        }
-        if let Some(ep) = &self.gcs {
-            validate_endpoint(p, "gcs", ep);
-        }
-    }
-}
-
-/// A link endpoint (`udpin:HOST:PORT`, ...) at `field`.
+/// A link endpoint written as text (`udpin:HOST:PORT`, ...) at `field`: for files that keep
+/// endpoints as strings (the SITL's, where an empty one disables a link).
 pub fn validate_endpoint(p: &mut Problems, field: &str, spec: &str) {
-    if let Err(e) = spec.parse::<crate::mavlink::link::Endpoint>() {
+    if let Err(e) = spec.parse::<Endpoint>() {
         p.push(field, format_args!("{spec:?}: {e}"));
     }
 }
@@ -635,8 +625,6 @@ mod tests {
     #[test]
     fn every_problem_is_listed_with_its_path() {
         let text = r#"
-            [links]
-            autopilot = "udpx:1.2.3.4:5"
             [mission]
             altitude_m = -3
             setpoint_rate_hz = 1
@@ -649,7 +637,6 @@ mod tests {
         let err = Config::from_toml(text, "test").unwrap_err();
         let all = err.to_string();
         for path in [
-            "links.autopilot",
             "mission.altitude_m",
             "mission.setpoint_rate_hz",
             "filter.particles",
@@ -658,7 +645,21 @@ mod tests {
         ] {
             assert!(all.contains(path), "{path} missing from\n{all}");
         }
-        assert_eq!(err.problems.len(), 6, "{all}");
+        assert_eq!(err.problems.len(), 5, "{all}");
+    }
+
+    #[test]
+    fn endpoints_are_parsed_when_the_file_is_read() {
+        let err = Config::from_toml("[links]\nautopilot = \"udpx:1.2.3.4:5\"\n", "t.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("line 2, column 13"), "{err}");
+        assert!(err.contains("unknown scheme `udpx`"), "{err}");
+        let cfg = Config::from_toml("[links]\ngcs = \"udpout:10.0.0.2:14570\"\n", "t").unwrap();
+        assert_eq!(
+            cfg.links.gcs,
+            Some(Endpoint::UdpOut("10.0.0.2:14570".parse().unwrap()))
+        );
     }
 
     #[test]

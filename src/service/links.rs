@@ -284,17 +284,14 @@ struct Opening {
     link: Option<Link>,
 }
 
-/// Parse the endpoint `spec` of `role` and open it now unless it is `tcpout`.
+/// Open the endpoint of `role` now unless it is `tcpout`.
 async fn open_at_start(
     role: LinkRole,
-    spec: &str,
+    endpoint: &Endpoint,
     options: &LinkOptions,
 ) -> Result<Opening, ServiceError> {
-    let endpoint: Endpoint = spec.parse().map_err(|source| ServiceError::Endpoint {
-        role,
-        spec: spec.to_string(),
-        source,
-    })?;
+    let endpoint = endpoint.clone();
+    let spec = endpoint.to_string();
     let link = match endpoint {
         Endpoint::TcpOut(_) => None,
         _ => match Link::open(&endpoint, options).await {
@@ -310,7 +307,7 @@ async fn open_at_start(
     };
     Ok(Opening {
         role,
-        spec: spec.to_string(),
+        spec,
         endpoint,
         link,
     })
@@ -618,7 +615,7 @@ mod tests {
         };
         // Sensors on the autopilot link: both systems there.
         assert_eq!(systems(&cfg, LinkRole::Autopilot), Some((vec![1, 2], true)));
-        cfg.links.sensors = Some("udpin:127.0.0.1:14560".into());
+        cfg.links.sensors = Some("udpin:127.0.0.1:14560".parse().unwrap());
         assert_eq!(systems(&cfg, LinkRole::Autopilot), Some((vec![1], true)));
         assert_eq!(systems(&cfg, LinkRole::Sensors), Some((vec![2], false)));
         assert_eq!(systems(&cfg, LinkRole::Gcs), None);
@@ -722,7 +719,7 @@ mod tests {
             .map(|a| a.port())
             .unwrap();
         let mut cfg = Config::default();
-        cfg.links.autopilot = format!("tcpout:127.0.0.1:{port}");
+        cfg.links.autopilot = format!("tcpout:127.0.0.1:{port}").parse().unwrap();
         cfg.links.sensors = None;
         cfg.links.gcs = None;
         let (tx, _rx) = mpsc::channel(8);

@@ -38,7 +38,7 @@ use tracing::info;
 pub use self::core::{Core, Inbound, Outbox, Outgoing};
 use crate::config::Config;
 use crate::mavlink::encode::encode;
-use crate::mavlink::link::{Endpoint, EndpointError, LinkError};
+use crate::mavlink::link::{Endpoint, LinkError};
 use crate::mavlink::tlog::{self, core_log_path, CoreLog};
 use crate::mavlink::types::Source;
 use counters::{CounterSnapshot, Counters};
@@ -55,17 +55,6 @@ pub enum ServiceError {
          says, or correct signing.key_file"
     )]
     SigningKey(#[source] LinkError),
-    /// A link endpoint does not parse.
-    #[error("bad endpoint {} = {spec:?}: {source}", .role.config_key())]
-    Endpoint {
-        /// The link.
-        role: LinkRole,
-        /// The endpoint as configured.
-        spec: String,
-        /// What is wrong with it.
-        #[source]
-        source: EndpointError,
-    },
     /// A link could not be opened at start (a UDP port, a serial device).
     #[error(
         "cannot open {} {endpoint}: {}",

@@ -1567,8 +1567,14 @@ impl HarnessBuilder {
         });
         let ap = FakeAutopilot::start(self.ap).await;
         let sensors = FakeSensors::start(self.sensors).await;
-        self.cfg.links.autopilot = format!("udpout:127.0.0.1:{}", ap.peer.port());
-        self.cfg.links.sensors = Some(format!("udpout:127.0.0.1:{}", sensors.peer.port()));
+        self.cfg.links.autopilot = format!("udpout:127.0.0.1:{}", ap.peer.port())
+            .parse()
+            .unwrap();
+        self.cfg.links.sensors = Some(
+            format!("udpout:127.0.0.1:{}", sensors.peer.port())
+                .parse()
+                .unwrap(),
+        );
         let service = Service::spawn(self.cfg, self.opts);
         ap.peer.wait_service().await;
         sensors.peer.wait_service().await;

@@ -190,7 +190,7 @@ mod tests {
         cfg.mission.geofence_north_m = [-20.0, 30.0];
         cfg.mission.geofence_east_m = [-10.0, 10.0];
         cfg.sensors.frame_period_s = 0.5;
-        cfg.links.sensors = Some("udpin:127.0.0.1:14560".into());
+        cfg.links.sensors = Some("udpin:127.0.0.1:14560".parse().unwrap());
         cfg.links.gcs = None;
         Core::new(&cfg, Counters::default()).unwrap()
     }
