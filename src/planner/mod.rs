@@ -74,6 +74,9 @@ pub struct SearchConfig {
     pub beam: u32,
     /// Coordinate-ascent rounds refining the executed pose (0: none). Default 3.
     pub refine_rounds: u32,
+    /// First pan/tilt step of the refinement, radians (> 0; halved after a round that finds
+    /// nothing). Default 0.1.
+    pub refine_gimbal_step_rad: f64,
     /// Energy price `lambda_E` (>= 0): under a budget that cannot fly every remaining frame
     /// at full step, a move of `d` metres costs `lambda_E d / E_t` of detection probability
     /// (`E_t` the residual energy). Default 1.
@@ -106,6 +109,7 @@ impl Default for SearchConfig {
             aims: 6,
             beam: 2,
             refine_rounds: 3,
+            refine_gimbal_step_rad: 0.1,
             energy_price: 1.0,
             lookahead_weight: 0.05,
             energy_reserve_m: 0.0,
@@ -125,6 +129,7 @@ impl Validate for SearchConfig {
         p.in_range("aims", self.aims, 0..=256);
         p.in_range("beam", self.beam, 1..=64);
         p.in_range("refine_rounds", self.refine_rounds, 0..=64);
+        p.positive("refine_gimbal_step_rad", self.refine_gimbal_step_rad);
         p.non_negative("energy_price", self.energy_price);
         p.non_negative("lookahead_weight", self.lookahead_weight);
         p.non_negative("energy_reserve_m", self.energy_reserve_m);
@@ -898,7 +903,7 @@ impl Planner {
         let (mut best_score, _) = score_of(self, &best, &rw, &mut cache);
         evaluations += 1;
         let mut dc = radius1 / 4.0;
-        let mut dpsi = 0.1;
+        let mut dpsi = self.config.refine_gimbal_step_rad;
         for _ in 0..cfg.refine_rounds {
             let mut improved = false;
             let probes = [
