@@ -3,8 +3,11 @@
 
 use std::path::Path;
 
+use radiovis::config::file::toml_error_at;
 use radiovis::config::sections::validate_intrinsics;
-use radiovis::config::{ConfigError, FilterSection, Problems, Validate};
+use radiovis::config::{
+    parse_toml, read_toml_file, ConfigError, FilterSection, Problems, Validate,
+};
 use radiovis::controller::ControllerConfig;
 use radiovis::estimator::VisualMode;
 pub use radiovis::estimator::{EstimateKind, VisualLikelihoodKind};
@@ -270,11 +273,11 @@ impl ExperimentConfig {
     /// key over the base, and arrays (such as `[[scenario]]`) replace the base's.
     pub fn load(path: &Path) -> anyhow::Result<Self> {
         let origin = path.display().to_string();
-        let value = load_value(path, 0)?;
-        let cfg: Self = value.try_into().map_err(|e: toml::de::Error| ConfigError {
-            origin: origin.clone(),
-            problems: vec![e.message().trim().to_string()],
-        })?;
+        let mut chain = Vec::new();
+        let value = load_value(path, 0, &mut chain)?;
+        let cfg: Self = value
+            .try_into()
+            .map_err(|e: toml::de::Error| locate_in_chain(&chain, &origin, &e))?;
         let mut p = Problems::new();
         Validate::validate(&cfg, &mut p);
         p.into_result(&origin)?;
@@ -417,12 +420,18 @@ impl Validate for Scenario {
     }
 }
 
-fn load_value(path: &Path, depth: usize) -> anyhow::Result<toml::Value> {
+/// The file at `path` merged over the files it `extends`; `chain` collects every file's path
+/// and text (leaf first) so that an error found after merging can be placed in its file.
+fn load_value(
+    path: &Path,
+    depth: usize,
+    chain: &mut Vec<(String, String)>,
+) -> anyhow::Result<toml::Value> {
     anyhow::ensure!(depth < 8, "{}: `extends` nests too deeply", path.display());
-    let text = std::fs::read_to_string(path)
-        .map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))?;
-    let mut value: toml::Value =
-        toml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let origin = path.display().to_string();
+    let text = read_toml_file(path)?;
+    let mut value: toml::Value = parse_toml(&text, &origin)?;
+    chain.push((origin, text));
     let base = match value.as_table_mut().and_then(|t| t.remove("extends")) {
         None => return Ok(value),
         Some(toml::Value::String(b)) => b,
@@ -432,9 +441,38 @@ fn load_value(path: &Path, depth: usize) -> anyhow::Result<toml::Value> {
         ),
     };
     let base_path = path.parent().unwrap_or(Path::new(".")).join(base);
-    let mut merged = load_value(&base_path, depth + 1)?;
+    let mut merged = load_value(&base_path, depth + 1, chain)?;
     merge(&mut merged, value);
     Ok(merged)
+}
+
+/// A deserialisation error of the merged files, placed at its line and column in the first
+/// file of `chain` (leaf first) that has the offending key, when the error names one (an
+/// unknown field); otherwise reported for the whole chain, from `origin`.
+fn locate_in_chain(chain: &[(String, String)], origin: &str, e: &toml::de::Error) -> ConfigError {
+    let message = e.message().trim();
+    let key = message
+        .strip_prefix("unknown field `")
+        .and_then(|rest| rest.split('`').next());
+    let found = key.and_then(|key| {
+        chain.iter().find_map(|(file, text)| {
+            let mut offset = 0;
+            for line in text.split_inclusive('\n') {
+                let trimmed = line.trim_start();
+                let after = trimmed.strip_prefix(key).map(str::trim_start);
+                if after.is_some_and(|a| a.starts_with('=')) {
+                    let start = offset + (line.len() - trimmed.len());
+                    return Some((file, text, start..start + key.len()));
+                }
+                offset += line.len();
+            }
+            None
+        })
+    });
+    match found {
+        Some((file, text, span)) => toml_error_at(text, file, message, span),
+        None => ConfigError::one(origin, message.to_string()),
+    }
 }
 
 /// Merge `over` into `base`: tables key by key, everything else replaced.
@@ -457,6 +495,31 @@ fn merge(base: &mut toml::Value, over: toml::Value) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_unknown_key_is_placed_in_the_file_of_an_extends_chain_that_has_it() {
+        let dir = std::env::temp_dir().join(format!("radiovis-extends-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let paper = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../config/experiments/paper.toml"
+        );
+        std::fs::copy(paper, dir.join("paper.toml")).unwrap();
+        let leaf = dir.join("leaf.toml");
+        std::fs::write(
+            &leaf,
+            "extends = \"paper.toml\"\n\n[world]\naltitude_ft = 33\n",
+        )
+        .unwrap();
+        let err = ExperimentConfig::load(&leaf).unwrap_err().to_string();
+        std::fs::remove_dir_all(&dir).unwrap();
+        assert!(err.contains("leaf.toml"), "{err}");
+        assert!(
+            err.contains("line 4, column 1: unknown field `altitude_ft`"),
+            "{err}"
+        );
+        assert!(err.contains("4 | altitude_ft = 33"), "{err}");
+    }
 
     #[test]
     fn strategy_labels() {

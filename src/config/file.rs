@@ -32,9 +32,20 @@ pub fn parse_toml_table(text: &str, origin: &str) -> Result<toml::Table, ConfigE
 /// A TOML error at its line and column of `text`.
 pub fn toml_error(text: &str, origin: &str, e: &toml::de::Error) -> ConfigError {
     let message = e.message().trim();
-    let Some(span) = e.span() else {
-        return ConfigError::one(origin, message.to_string());
-    };
+    match e.span() {
+        Some(span) => toml_error_at(text, origin, message, span),
+        None => ConfigError::one(origin, message.to_string()),
+    }
+}
+
+/// `message` about the bytes `span` of `text` (from `origin`): `line L, column C: message`,
+/// then the line and a caret under the span.
+pub fn toml_error_at(
+    text: &str,
+    origin: &str,
+    message: &str,
+    span: std::ops::Range<usize>,
+) -> ConfigError {
     let start = span.start.min(text.len());
     let line_start = text[..start].rfind('\n').map_or(0, |i| i + 1);
     let line_end = text[start..].find('\n').map_or(text.len(), |i| start + i);
