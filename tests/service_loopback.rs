@@ -2247,6 +2247,9 @@ async fn sensor_silence_holds_position_and_resumes_when_data_returns() {
         !s.sensor_hold && s.frames > still.frames
     })
     .await;
+    // The status says "resumed" as the core queues the notice; the STATUSTEXT itself may
+    // still be on its way through the link task and the socket.
+    h.ap.rec.wait_text(2.0, "sensor data back", t_hold).await;
     h.stop().await;
 
     let onset = secs(t0, t_hold);
@@ -2278,6 +2281,5 @@ async fn sensor_silence_holds_position_and_resumes_when_data_returns() {
         "the hold setpoint moved: {during:?}"
     );
     assert!(h.ap.rec.text_after("no sensor data", t0).is_some());
-    assert!(h.ap.rec.text_after("sensor data back", t_hold).is_some());
     elapsed("sensor failsafe", t_test);
 }
