@@ -10,24 +10,12 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use radiovis::mavlink::link::{deframe, to_frame};
-use radiovis::mavlink::{apm, radiovis as rv, MavHeader, Msg, Received};
+use radiovis::mavlink::{apm, header, radiovis as rv, MavHeader, Msg, Received};
 use tokio::net::UdpSocket;
 
-const AUTOPILOT: MavHeader = MavHeader {
-    system_id: 1,
-    component_id: 1,
-    sequence: 0,
-};
-const CAMERA: MavHeader = MavHeader {
-    system_id: 1,
-    component_id: 100,
-    sequence: 0,
-};
-const GIMBAL: MavHeader = MavHeader {
-    system_id: 1,
-    component_id: 154,
-    sequence: 0,
-};
+const AUTOPILOT: MavHeader = header(1, 1);
+const CAMERA: MavHeader = header(1, 100);
+const GIMBAL: MavHeader = header(1, 154);
 
 struct Service(Child);
 

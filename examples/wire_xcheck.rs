@@ -20,20 +20,14 @@ use std::time::Duration;
 
 use nalgebra::Vector3;
 use radiovis::mavlink::{
-    apm, decode, encode, link, radiovis as rv, AutopilotKind, Command, EstimateReport, Event, Link,
-    LinkOptions, MavHeader, MavlinkVersion, Msg, Received, Signing, SigningOptions, Source,
+    apm, decode, encode, header, link, radiovis as rv, AutopilotKind, Command, EstimateReport,
+    Event, Link, LinkOptions, MavHeader, MavlinkVersion, Msg, Received, Signing, SigningOptions,
+    Source,
 };
 use radiovis::models::gimbal::pan_tilt_to_gimbal_q;
 
-const OWN: MavHeader = MavHeader {
-    system_id: 1,
-    component_id: 191,
-    sequence: 0,
-};
-const AUTOPILOT: Source = Source {
-    system: 1,
-    component: 1,
-};
+const OWN: MavHeader = header(1, 191);
+const AUTOPILOT: Source = Source::new(1, 1);
 const SIGNED_LINK_ID: u8 = 5;
 
 fn rssi() -> Msg {

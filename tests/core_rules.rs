@@ -13,18 +13,9 @@ use radiovis::service::counters::Counters;
 use radiovis::service::supervisor::Phase;
 use radiovis::service::{Core, Inbound, LinkRole, Outgoing};
 
-const AP: Source = Source {
-    system: 1,
-    component: 1,
-};
-const CAMERA: Source = Source {
-    system: 1,
-    component: 100,
-};
-const RADIO: Source = Source {
-    system: 1,
-    component: 25,
-};
+const AP: Source = Source::new(1, 1);
+const CAMERA: Source = Source::new(1, 100);
+const RADIO: Source = Source::new(1, 25);
 /// ArduPilot Copter GUIDED.
 const GUIDED: u32 = 4;
 const LOITER: u32 = 5;

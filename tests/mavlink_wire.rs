@@ -9,27 +9,16 @@ use std::time::Duration;
 use mavlink::{MavHeader, MavlinkReader, MavlinkVersion};
 use nalgebra::{UnitQuaternion, Vector3};
 use radiovis::mavlink::{
-    apm, decode, encode, link, radiovis as rv, read_tlog, AutopilotKind, Command, Direction,
-    DropReason, Endpoint, EstimateReport, Event, Link, LinkError, LinkOptions, Msg, RawSink,
-    Received, Signing, SigningOptions, Source, Tlog,
+    apm, decode, encode, header, link, radiovis as rv, read_tlog, AutopilotKind, Command,
+    Direction, DropReason, Endpoint, EstimateReport, Event, Link, LinkError, LinkOptions, Msg,
+    RawSink, Received, Signing, SigningOptions, Source, Tlog,
 };
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::{TcpListener, UdpSocket};
 
-const OWN: MavHeader = MavHeader {
-    system_id: 1,
-    component_id: 191,
-    sequence: 0,
-};
-const RADIO: MavHeader = MavHeader {
-    system_id: 1,
-    component_id: 158,
-    sequence: 0,
-};
-const AUTOPILOT: Source = Source {
-    system: 1,
-    component: 1,
-};
+const OWN: MavHeader = header(1, 191);
+const RADIO: MavHeader = header(1, 158);
+const AUTOPILOT: Source = Source::new(1, 1);
 const KEY: [u8; 32] = *b"radiovis-test-key-32-bytes-long!";
 
 async fn within<F: Future>(f: F) -> F::Output {

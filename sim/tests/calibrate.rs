@@ -11,7 +11,7 @@ use rand_chacha::ChaCha8Rng;
 
 use radiovis::config::Config;
 use radiovis::estimator::calibration::{fit, CalibrationSample, FitOptions, RadioFit};
-use radiovis::mavlink::{apm, radiovis as rv, to_frame, MavHeader, Msg, Tlog};
+use radiovis::mavlink::{apm, header, radiovis as rv, to_frame, MavHeader, Msg, Tlog};
 use radiovis::models::{PathLoss, RadioModel};
 
 /// Master seed of the synthetic walks; repetition `k` uses ChaCha8 stream `k`.
@@ -481,16 +481,8 @@ fn bad_csv_lines_are_named() {
 // ---------------------------------------------------------------------------------------------
 // tlog round trip
 
-const AUTOPILOT: MavHeader = MavHeader {
-    system_id: 1,
-    component_id: 1,
-    sequence: 0,
-};
-const RADIO: MavHeader = MavHeader {
-    system_id: 1,
-    component_id: 25,
-    sequence: 0,
-};
+const AUTOPILOT: MavHeader = header(1, 1);
+const RADIO: MavHeader = header(1, 25);
 
 /// A walk away from a beacon logged as the service would: LOCAL_POSITION_NED at 10 Hz stamped
 /// on arrival, RADIOVIS_RSSI at 4 Hz between the position samples, stamped by the receiver's

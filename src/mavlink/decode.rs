@@ -339,10 +339,7 @@ mod tests {
         component_id: 1,
         sequence: 9,
     };
-    const SRC: Source = Source {
-        system: 1,
-        component: 1,
-    };
+    const SRC: Source = Source::new(1, 1);
 
     fn std(m: apm::MavMessage) -> Result<Event, DropReason> {
         decode(&HDR, &Msg::Std(m))

@@ -277,14 +277,8 @@ mod tests {
     use super::*;
     use nalgebra::{UnitQuaternion, Vector3};
 
-    const AP: Source = Source {
-        system: 1,
-        component: 1,
-    };
-    const OWN: Source = Source {
-        system: 1,
-        component: 191,
-    };
+    const AP: Source = Source::new(1, 1);
+    const OWN: Source = Source::new(1, 191);
 
     fn command_long_of(msg: Msg) -> apm::COMMAND_LONG_DATA {
         match msg {

@@ -13,6 +13,13 @@ pub struct Source {
     pub component: u8,
 }
 
+impl Source {
+    /// The sender `system`/`component`.
+    pub const fn new(system: u8, component: u8) -> Self {
+        Self { system, component }
+    }
+}
+
 /// Autopilot firmware family, from `HEARTBEAT.autopilot`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]

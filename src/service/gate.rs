@@ -444,18 +444,9 @@ mod tests {
     use nalgebra::Vector3;
     use LinkRole::{Autopilot as AP_LINK, Gcs as GCS_LINK, Sensors as SENSORS_LINK};
 
-    const AP: Source = Source {
-        system: 1,
-        component: 1,
-    };
-    const CAM: Source = Source {
-        system: 1,
-        component: 100,
-    };
-    const RADIO: Source = Source {
-        system: 1,
-        component: 25,
-    };
+    const AP: Source = Source::new(1, 1);
+    const CAM: Source = Source::new(1, 100);
+    const RADIO: Source = Source::new(1, 25);
 
     fn config() -> GateConfig {
         GateConfig {

@@ -1635,18 +1635,9 @@ mod tests {
     use radiovis::mavlink::encode::command_long;
     use radiovis::mavlink::link::{deframe, to_frame};
 
-    const GCS: Source = Source {
-        system: 255,
-        component: 190,
-    };
-    const COMPANION: Source = Source {
-        system: 1,
-        component: 191,
-    };
-    const AP: Source = Source {
-        system: 1,
-        component: 1,
-    };
+    const GCS: Source = Source::new(255, 190);
+    const COMPANION: Source = Source::new(1, 191);
+    const AP: Source = Source::new(1, 1);
 
     fn engine(autopilot: SitlAutopilot) -> Engine {
         let mut cfg = SitlConfig {

@@ -117,14 +117,8 @@ pub fn never_forwarded(msg: &Msg) -> bool {
 mod tests {
     use super::*;
 
-    const GCS: Source = Source {
-        system: 255,
-        component: 190,
-    };
-    const COMPANION: Source = Source {
-        system: 1,
-        component: 191,
-    };
+    const GCS: Source = Source::new(255, 190);
+    const COMPANION: Source = Source::new(1, 191);
     const OURS: [u8; 4] = [1, 154, 25, 100];
 
     fn routes(r: &[Source]) -> HashSet<Source> {

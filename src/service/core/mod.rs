@@ -72,10 +72,7 @@ pub struct Outgoing {
 /// What the core wants sent, in order.
 pub type Outbox = Vec<Outgoing>;
 
-const BROADCAST: Source = Source {
-    system: 0,
-    component: 0,
-};
+const BROADCAST: Source = Source::new(0, 0);
 
 /// The local origin is refined from GLOBAL_POSITION_INT only below this horizontal speed, m/s.
 const ORIGIN_MAX_SPEED_MPS: f64 = 1.0;

@@ -2,10 +2,7 @@ use super::*;
 use crate::mavlink::types::{LandedState, Source};
 use nalgebra::Vector3;
 
-const AP: Source = Source {
-    system: 1,
-    component: 1,
-};
+const AP: Source = Source::new(1, 1);
 const S: u64 = 1_000_000;
 
 fn cfg(kind: AutopilotChoice, auto_start: bool) -> SupervisorConfig {
