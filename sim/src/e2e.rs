@@ -174,8 +174,8 @@ pub fn setup(
     sitl.radio.exponent = truth.path_loss.exponent;
     sitl.radio.d0_m = truth.path_loss.d0_m;
     sitl.radio.sigma_db = truth.sigma_db;
-    sitl.radio.rf_period_frames = exp.radio.period_frames;
-    sitl.radio.receivers = 1;
+    sitl.receiver.rf_period_frames = exp.radio.period_frames;
+    sitl.receiver.receivers = 1;
     sitl.camera.width_px = exp.camera.width_px;
     sitl.camera.height_px = exp.camera.height_px;
     sitl.camera.pixel_pitch_m = exp.camera.pixel_pitch_m;

@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 
 pub use file::{parse_toml, read_toml_file};
 pub use problems::{ConfigError, Problems, Validate};
-pub use sections::FilterSection;
+pub use sections::{FilterSection, RadioSection};
 
 use crate::controller::{ConstraintMode, ControllerConfig};
 use crate::estimator::VisualMode;
@@ -234,23 +234,6 @@ pub struct MissionSection {
     pub plausible_speed_mps: f64,
 }
 
-/// The filter's calibrated radio model.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct RadioSection {
-    /// `kappa_hat`, dBm at `d0_m`. Default -35.
-    pub kappa_dbm: f64,
-    /// `n_hat`. Default 2.
-    pub exponent: f64,
-    /// Reference distance, metres (> 0). Default 1.
-    pub d0_m: f64,
-    /// `sigma_hat`, dB (> 0). Default 3.5.
-    pub sigma_db: f64,
-    /// The target's beacon (RADIOVIS_RSSI `beacon_id`): RSSI of other beacons is counted
-    /// (`other_beacon`) and ignored. Absent: the first beacon heard is the target's.
-    pub beacon_id: Option<u32>,
-}
-
 /// MAVLink 2 signing.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -357,18 +340,6 @@ impl Default for MissionSection {
             max_gimbal_rate_rps: 1.0,
             fence_margin_m: 50.0,
             plausible_speed_mps: 40.0,
-        }
-    }
-}
-
-impl Default for RadioSection {
-    fn default() -> Self {
-        Self {
-            kappa_dbm: -35.0,
-            exponent: 2.0,
-            d0_m: 1.0,
-            sigma_db: 3.5,
-            beacon_id: None,
         }
     }
 }
@@ -487,6 +458,15 @@ impl Validate for Config {
         p.section("camera", &self.camera);
         p.section("detection", &self.detection);
         p.section("radio", &self.radio);
+        p.at("radio", |p| {
+            let sigma = self.radio.sigma_db;
+            p.require(
+                sigma != 0.0,
+                "sigma_db",
+                sigma,
+                "the filter needs sigma_db > 0",
+            );
+        });
         p.section("filter", &self.filter);
         p.section("controller", &self.controller);
         p.at("controller", |p| {
@@ -575,24 +555,6 @@ impl Validate for MissionSection {
             "must be >= mission.max_speed_mps",
         );
         p.positive("max_gimbal_rate_rps", self.max_gimbal_rate_rps);
-    }
-}
-
-impl Validate for RadioSection {
-    fn validate(&self, p: &mut Problems) {
-        sections::validate_path_loss(p, &self.path_loss());
-        p.positive("sigma_db", self.sigma_db);
-    }
-}
-
-impl RadioSection {
-    /// The calibrated path loss.
-    pub fn path_loss(&self) -> PathLoss {
-        PathLoss {
-            kappa_dbm: self.kappa_dbm,
-            exponent: self.exponent,
-            d0_m: self.d0_m,
-        }
     }
 }
 

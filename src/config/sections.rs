@@ -38,6 +38,63 @@ impl Validate for RadioModel {
     }
 }
 
+/// `[radio]`: the log-distance path loss `z = kappa - 10 n log10(d / d0) + N(0, sigma^2)` of
+/// the target's beacon: the filter's calibrated model in the service, the truth in the SITL.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RadioSection {
+    /// `kappa`: RSSI at `d0_m`, dBm (finite). Default -35.
+    pub kappa_dbm: f64,
+    /// `n`: path-loss exponent (finite). Default 2.
+    pub exponent: f64,
+    /// `d0`: reference distance, metres (> 0). Default 1.
+    pub d0_m: f64,
+    /// `sigma`: RSSI noise, dB (>= 0; the service's filter needs > 0). Default 3.5.
+    pub sigma_db: f64,
+    /// The beacon (RADIOVIS_RSSI `beacon_id`). The service tracks only it and counts others
+    /// (`other_beacon`); absent, the first beacon heard is the target's. The SITL's radio
+    /// reports it; absent, 1.
+    pub beacon_id: Option<u32>,
+}
+
+impl Default for RadioSection {
+    fn default() -> Self {
+        Self {
+            kappa_dbm: -35.0,
+            exponent: 2.0,
+            d0_m: 1.0,
+            sigma_db: 3.5,
+            beacon_id: None,
+        }
+    }
+}
+
+impl Validate for RadioSection {
+    fn validate(&self, p: &mut Problems) {
+        validate_path_loss(p, &self.path_loss());
+        p.non_negative("sigma_db", self.sigma_db);
+    }
+}
+
+impl RadioSection {
+    /// The path loss.
+    pub fn path_loss(&self) -> PathLoss {
+        PathLoss {
+            kappa_dbm: self.kappa_dbm,
+            exponent: self.exponent,
+            d0_m: self.d0_m,
+        }
+    }
+
+    /// The path loss with its noise.
+    pub fn model(&self) -> RadioModel {
+        RadioModel {
+            path_loss: self.path_loss(),
+            sigma_db: self.sigma_db,
+        }
+    }
+}
+
 /// `kappa_dbm` and `exponent` finite, `d0_m > 0`.
 pub fn validate_path_loss(p: &mut Problems, m: &PathLoss) {
     p.finite("kappa_dbm", m.kappa_dbm);

@@ -6,11 +6,12 @@
 use std::path::{Path, PathBuf};
 
 use nalgebra::Vector2;
-use radiovis::config::sections::{validate_intrinsics, validate_path_loss};
+use radiovis::config::sections::validate_intrinsics;
 use radiovis::config::{
-    micros, parse_toml, read_toml_file, validate_endpoint, ConfigError, Problems, Validate,
+    micros, parse_toml, read_toml_file, validate_endpoint, ConfigError, Problems, RadioSection,
+    Validate,
 };
-use radiovis::models::{Camera, DetectionModel, Gaussian2, PathLoss, RadioModel};
+use radiovis::models::{Camera, DetectionModel, Gaussian2, RadioModel};
 use serde::{Deserialize, Serialize};
 
 /// ArduPilot's default arming delay, seconds (its EKF uses GPS about 40 s after boot at
@@ -81,8 +82,10 @@ pub struct SitlConfig {
     pub gimbal: GimbalSection,
     /// The hidden target.
     pub world: WorldSection,
-    /// The radio truth and receiver.
+    /// The radio truth: the beacon's path loss and noise.
     pub radio: RadioSection,
+    /// The receiver at the UAV.
+    pub receiver: ReceiverSection,
     /// The camera truth and detector.
     pub camera: CameraSection,
     /// Detection probability `Upsilon` (truth).
@@ -239,24 +242,14 @@ pub struct WorldSection {
     pub start_altitude_m: Option<f64>,
 }
 
-/// Radio truth `z = kappa - 10 n log10(d / d0) + N(0, sigma^2)` and the receiver.
+/// The radio receiver at the UAV: when and how many RSSI samples it takes.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
-pub struct RadioSection {
-    /// `kappa`, dBm at `d0_m`. Default -35.
-    pub kappa_dbm: f64,
-    /// `n`. Default 2.
-    pub exponent: f64,
-    /// `d0`, metres (> 0). Default 1.
-    pub d0_m: f64,
-    /// `sigma`, dB (>= 0). Default 3.5.
-    pub sigma_db: f64,
+pub struct ReceiverSection {
     /// RSSI every `T_RF` camera frames, frame 0 included (>= 1). Default 10.
     pub rf_period_frames: u32,
     /// Independent receivers (receiver_id 0..receivers) at the UAV (1..=8). Default 1.
     pub receivers: u8,
-    /// Beacon id in RADIOVIS_RSSI. Default 1.
-    pub beacon_id: u32,
 }
 
 /// Camera truth and detector.
@@ -377,7 +370,11 @@ impl Default for SitlConfig {
             vehicle: VehicleSection::default(),
             gimbal: GimbalSection::default(),
             world: WorldSection::default(),
-            radio: RadioSection::default(),
+            radio: RadioSection {
+                beacon_id: Some(1),
+                ..RadioSection::default()
+            },
+            receiver: ReceiverSection::default(),
             camera: CameraSection::default(),
             detection: DetectionModel {
                 gamma: 1e-3,
@@ -468,16 +465,11 @@ impl Default for WorldSection {
     }
 }
 
-impl Default for RadioSection {
+impl Default for ReceiverSection {
     fn default() -> Self {
         Self {
-            kappa_dbm: -35.0,
-            exponent: 2.0,
-            d0_m: 1.0,
-            sigma_db: 3.5,
             rf_period_frames: 10,
             receivers: 1,
-            beacon_id: 1,
         }
     }
 }
@@ -574,10 +566,7 @@ impl SitlConfig {
 
     /// The true radio model.
     pub fn radio_model(&self) -> RadioModel {
-        RadioModel {
-            path_loss: self.radio.path_loss(),
-            sigma_db: self.radio.sigma_db,
-        }
+        self.radio.model()
     }
 
     /// The target's step distribution (validated).
@@ -629,6 +618,7 @@ impl Validate for SitlConfig {
         p.section("gimbal", &self.gimbal);
         p.section("world", &self.world);
         p.section("radio", &self.radio);
+        p.section("receiver", &self.receiver);
         p.section("camera", &self.camera);
         p.at("camera", |p| {
             let (period_s, step_s) = (self.camera.frame_period_s, 1.0 / self.physics_rate_hz);
@@ -762,23 +752,10 @@ impl Validate for WorldSection {
     }
 }
 
-impl Validate for RadioSection {
+impl Validate for ReceiverSection {
     fn validate(&self, p: &mut Problems) {
-        validate_path_loss(p, &self.path_loss());
-        p.non_negative("sigma_db", self.sigma_db);
         p.at_least("rf_period_frames", self.rf_period_frames, 1);
         p.in_range("receivers", self.receivers, 1..=8);
-    }
-}
-
-impl RadioSection {
-    /// The true path loss.
-    pub fn path_loss(&self) -> PathLoss {
-        PathLoss {
-            kappa_dbm: self.kappa_dbm,
-            exponent: self.exponent,
-            d0_m: self.d0_m,
-        }
     }
 }
 
@@ -849,7 +826,7 @@ mod tests {
             pitch_max_deg = 0
             [world]
             target_step_cov_m2 = [[1.0, 3.0], [3.0, 1.0]]
-            [radio]
+            [receiver]
             rf_period_frames = 0
             [camera]
             frame_period_s = -1
@@ -863,7 +840,7 @@ mod tests {
             "gimbal.pitch_min_deg",
             "gimbal.initial_pitch_deg",
             "world.target_drift_m",
-            "radio.rf_period_frames",
+            "receiver.rf_period_frames",
             "camera.frame_period_s",
         ] {
             assert!(all.contains(path), "{path} missing from\n{all}");

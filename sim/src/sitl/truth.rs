@@ -107,12 +107,12 @@ pub struct Truth {
 impl Truth {
     /// The world of `cfg` before frame 0.
     pub fn new(cfg: &SitlConfig) -> Self {
-        let receivers = usize::from(cfg.radio.receivers);
+        let receivers = usize::from(cfg.receiver.receivers);
         Self {
             draws: FrameDraws::new(cfg.seed, cfg.world.test, cfg.target_step(), receivers),
             target_ne_m: Vector2::from(cfg.world.target_start_ne_m),
             radio: cfg.radio_model(),
-            rf_period_frames: cfg.radio.rf_period_frames,
+            rf_period_frames: cfg.receiver.rf_period_frames,
             camera: cfg.camera_model(),
             detection: cfg.detection,
             pixel_sigma_px: cfg.camera.pixel_sigma_px,
