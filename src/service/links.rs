@@ -246,7 +246,6 @@ pub(crate) async fn start(
         let (tx, rx) = mpsc::channel(256);
         let task = LinkTask {
             role: opening.role,
-            spec: opening.spec,
             endpoint: opening.endpoint,
             options: options.clone(),
             trust: trust_options(cfg, opening.role),
@@ -277,8 +276,6 @@ pub(crate) async fn start(
 /// A configured link at start: its endpoint, and the link unless it is `tcpout`.
 struct Opening {
     role: LinkRole,
-    /// The endpoint as configured (the task's name for it in logs).
-    spec: String,
     endpoint: Endpoint,
     /// `None` for `tcpout`: its task connects.
     link: Option<Link>,
@@ -291,7 +288,6 @@ async fn open_at_start(
     options: &LinkOptions,
 ) -> Result<Opening, ServiceError> {
     let endpoint = endpoint.clone();
-    let spec = endpoint.to_string();
     let link = match endpoint {
         Endpoint::TcpOut(_) => None,
         _ => match Link::open(&endpoint, options).await {
@@ -307,7 +303,6 @@ async fn open_at_start(
     };
     Ok(Opening {
         role,
-        spec,
         endpoint,
         link,
     })
@@ -358,7 +353,6 @@ fn lower_first(text: &str) -> String {
 struct LinkTask {
     role: LinkRole,
     endpoint: Endpoint,
-    spec: String,
     options: LinkOptions,
     trust: TrustOptions,
     tlog: Option<Tlog>,
@@ -375,34 +369,36 @@ impl LinkTask {
             let opened = match first.take() {
                 Some(link) => Some(link),
                 None => tokio::select! {
-                    link = open_with_retry(&self.endpoint, &self.options, &self.spec) => link,
+                    link = open_with_retry(&self.endpoint, &self.options) => link,
                     () = stopped(&mut self.stop) => None,
                 },
             };
             let Some(mut link) = opened else {
                 return;
             };
-            info!(link = self.spec.as_str(), local = ?link.local_addr(), "link open");
+            info!(link = %self.endpoint, local = ?link.local_addr(), "link open");
             link.set_trust(self.trust.clone());
             if let Some(t) = &self.tlog {
                 link.set_raw_sink(Arc::new(t.clone()));
             }
             match run_link(self.role, link, &mut rx, &self.counters, &self.inbound).await {
                 LinkEnd::Finished => return,
-                LinkEnd::Closed => warn!(link = %self.spec, "link closed by the peer, reopening"),
+                LinkEnd::Closed => {
+                    warn!(link = %self.endpoint, "link closed by the peer, reopening")
+                }
             }
         }
     }
 }
 
 /// Open `endpoint`, retrying with a growing delay (up to 5 s) until it opens.
-async fn open_with_retry(endpoint: &Endpoint, options: &LinkOptions, spec: &str) -> Option<Link> {
+async fn open_with_retry(endpoint: &Endpoint, options: &LinkOptions) -> Option<Link> {
     let mut delay = Duration::from_millis(200);
     loop {
         match tokio::time::timeout(Duration::from_secs(5), Link::open(endpoint, options)).await {
             Ok(Ok(link)) => return Some(link),
-            Ok(Err(e)) => warn!(link = spec, error = %e, "cannot open link, retrying"),
-            Err(_) => warn!(link = spec, "opening the link timed out, retrying"),
+            Ok(Err(e)) => warn!(link = %endpoint, error = %e, "cannot open link, retrying"),
+            Err(_) => warn!(link = %endpoint, "opening the link timed out, retrying"),
         }
         tokio::time::sleep(delay).await;
         delay = (delay * 2).min(Duration::from_secs(5));
