@@ -366,6 +366,12 @@ pub struct Periods {
     pub tracking_latency_us: u64,
     /// Attitude and position history kept for projecting at exposure (`sensors.history_s`).
     pub history_us: u64,
+    /// Sensor stamps further ahead than this are dropped (`sensors.max_future_s`).
+    pub max_future_us: u64,
+    /// Autopilot link failsafe (`autopilot.link_timeout_s`).
+    pub link_timeout_us: u64,
+    /// Auto start's wait for the autopilot to be ready (`autopilot.ready_timeout_s`).
+    pub ready_timeout_us: u64,
 }
 
 /// `seconds` as whole microseconds, rounded (negative and NaN give 0): the one conversion of
@@ -387,6 +393,9 @@ impl Config {
             status_us: micros(self.service.status_period_s),
             tracking_latency_us: micros(self.sensors.tracking_latency_s),
             history_us: micros(self.sensors.history_s),
+            max_future_us: micros(self.sensors.max_future_s),
+            link_timeout_us: micros(self.autopilot.link_timeout_s),
+            ready_timeout_us: micros(self.autopilot.ready_timeout_s),
         }
     }
 

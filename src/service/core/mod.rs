@@ -19,7 +19,7 @@ use super::links::LinkRole;
 use super::supervisor::{Action, Phase, Supervisor, SupervisorConfig};
 use super::tracker::{ClockMap, FrameInput, Tracker};
 use super::{GimbalControl, Status, STATUS_PARTICLES};
-use crate::config::{micros, Config, Periods};
+use crate::config::{Config, Periods};
 use crate::estimator::FilterError;
 use crate::mavlink::consts::{command, result, severity};
 use crate::mavlink::types::{AutopilotKind, Command, EstimateReport, Event, Source};
@@ -172,16 +172,17 @@ impl Core {
             camera: src(s.camera_component_id),
         };
         let a = &cfg.autopilot;
+        let periods = cfg.periods();
         Ok(Self {
             cfg: cfg.clone(),
-            periods: cfg.periods(),
+            periods,
             now_us: 0,
             outbox: Vec::new(),
             status_dirty: true,
             gate: InputGate::new(GateConfig {
                 sources,
                 sensors_link: cfg.links.sensors.is_some(),
-                max_future_us: micros(s.max_future_s),
+                max_future_us: periods.max_future_us,
                 plausibility: Plausibility {
                     fence_north_m: cfg.mission.geofence_north_m,
                     fence_east_m: cfg.mission.geofence_east_m,
@@ -196,12 +197,12 @@ impl Core {
             supervisor: Supervisor::new(SupervisorConfig {
                 kind: a.kind,
                 auto_start: a.auto_start,
-                link_timeout_us: micros(a.link_timeout_s),
-                command_timeout_us: micros(a.command_timeout_s),
+                link_timeout_us: periods.link_timeout_us,
+                command_timeout_us: periods.command_timeout_us,
                 command_attempts: a.command_attempts,
                 altitude_m: cfg.mission.altitude_m,
                 altitude_tolerance_m: cfg.mission.altitude_tolerance_m,
-                ready_timeout_us: micros(a.ready_timeout_s),
+                ready_timeout_us: periods.ready_timeout_us,
                 on_energy_exhausted: a.on_energy_exhausted,
             }),
             tracker: Tracker::with_rng(cfg, rng)?,
