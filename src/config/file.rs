@@ -24,11 +24,6 @@ pub fn parse_toml<T: serde::de::DeserializeOwned>(
     toml::from_str(text).map_err(|e| toml_error(text, origin, &e))
 }
 
-/// `text` parsed as a TOML table (syntax only), errors as [`parse_toml`]'s.
-pub fn parse_toml_table(text: &str, origin: &str) -> Result<toml::Table, ConfigError> {
-    parse_toml(text, origin)
-}
-
 /// A TOML error at its line and column of `text`.
 pub fn toml_error(text: &str, origin: &str, e: &toml::de::Error) -> ConfigError {
     let message = e.message().trim();

@@ -66,17 +66,6 @@ impl Problems {
         self.found.push(line);
     }
 
-    /// Record `message`, which starts with a field path of its own, inside the current section
-    /// (section `controller`, message `search.horizon = 0 ...`).
-    pub fn nested(&mut self, message: impl fmt::Display) {
-        let prefix = self.path_of("");
-        self.found.push(if prefix.is_empty() {
-            message.to_string()
-        } else {
-            format!("{prefix}.{message}")
-        });
-    }
-
     /// Record `field = value: rule` unless `ok`.
     pub fn require(&mut self, ok: bool, field: &str, value: impl fmt::Debug, rule: &str) {
         if !ok {
@@ -154,11 +143,6 @@ impl Problems {
         if let Err(e) = Gaussian2::from_rows(Vector2::from(mean), cov_m2) {
             self.push(field, e);
         }
-    }
-
-    /// Whether nothing was found.
-    pub fn is_empty(&self) -> bool {
-        self.found.is_empty()
     }
 
     /// `Ok` if nothing was found, else every problem, from `origin`.
