@@ -786,9 +786,16 @@ impl Planner {
         let mut cache = std::mem::take(&mut self.scratch.cache);
         let mut rw = std::mem::take(&mut self.scratch.rw);
         rw.copy_from_slice(&self.scratch.w);
-        for cand in first.iter_mut() {
-            cand.score = self.gain(&cand.pose, 1, &rw, None, &mut cache) - price * cand.step_m;
-            evaluations += 1;
+        for i in 0..first.len() {
+            // A pose equal to an earlier one (same position, so the same step) scores the same.
+            first[i].score = match same_pose_before(&first[..i], &first[i].pose) {
+                Some(j) => first[j].score,
+                None => {
+                    evaluations += 1;
+                    let cand = &first[i];
+                    self.gain(&cand.pose, 1, &rw, None, &mut cache) - price * cand.step_m
+                }
+            };
         }
         if cfg.lookahead_weight > 0.0 {
             // The look-ahead depends on the position only: candidates of a position are
@@ -836,7 +843,11 @@ impl Planner {
                 let later = std::mem::take(&mut self.scratch.later);
                 let mut pick = later[0];
                 pick.score = f64::NEG_INFINITY;
-                for cand in &later {
+                for (i, cand) in later.iter().enumerate() {
+                    // A pose equal to an earlier one scores the same and cannot win.
+                    if same_pose_before(&later[..i], &cand.pose).is_some() {
+                        continue;
+                    }
                     let g = self.gain(&cand.pose, k, &rw, None, &mut cache) - price * cand.step_m;
                     evaluations += 1;
                     if g > pick.score {
@@ -983,6 +994,18 @@ impl Planner {
         self.fill_candidates(&situation.pose, radius1, 1, true);
         self.scratch.first.iter().map(|c| c.pose).collect()
     }
+}
+
+/// The index of a candidate among `earlier` of the same position with the same pose. The
+/// candidates of one position are contiguous, so the search stops at the first other one.
+fn same_pose_before(earlier: &[Candidate], pose: &Pose) -> Option<usize> {
+    earlier
+        .iter()
+        .enumerate()
+        .rev()
+        .take_while(|(_, o)| o.pose.c_ne_m == pose.c_ne_m)
+        .find(|(_, o)| o.pose == *pose)
+        .map(|(j, _)| j)
 }
 
 /// The point of the closed disk of `radius` around `centre` nearest to `p`.
