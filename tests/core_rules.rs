@@ -196,7 +196,7 @@ impl Flight {
                     LinkRole::Autopilot,
                     Event::Heartbeat {
                         src: AP,
-                        autopilot: AutopilotKind::ArduPilot,
+                        autopilot: Some(AutopilotKind::ArduPilot),
                         mav_type: 2,
                         custom_mode: mode,
                         armed: true,
@@ -473,7 +473,7 @@ fn lying_senders_cannot_steer_the_vehicle() {
                 LinkRole::Autopilot,
                 Event::Heartbeat {
                     src: stranger,
-                    autopilot: AutopilotKind::ArduPilot,
+                    autopilot: Some(AutopilotKind::ArduPilot),
                     mav_type: 2,
                     custom_mode: LOITER,
                     armed: false,

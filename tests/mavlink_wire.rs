@@ -301,7 +301,7 @@ async fn mavlink1_heartbeat_is_accepted() {
         decode(&f.header, &f.msg),
         Ok(Event::Heartbeat {
             src: AUTOPILOT,
-            autopilot: AutopilotKind::ArduPilot,
+            autopilot: Some(AutopilotKind::ArduPilot),
             mav_type: 2,
             custom_mode: 4,
             armed: true,

@@ -2122,7 +2122,7 @@ async fn px4_stop_hands_over_to_hold_or_leaves_a_setpoint_as_configured() {
         let mut h = Harness::builder()
             .config(|c| c.autopilot.on_stop = action)
             .autopilot(ApOptions {
-                firmware: Firmware::Px4,
+                firmware: AutopilotKind::Px4,
                 custom_mode: PX4_OFFBOARD,
                 ..ApOptions::ardupilot_flying()
             })

@@ -24,9 +24,10 @@ use crate::episode::EpisodeResult;
 use crate::experiment::{EpisodeEnd, EstimateKind, ExperimentConfig, Scenario, Strategy};
 use crate::sitl::{Sitl, SitlAutopilot, SitlConfig, SitlReport, TruthRow};
 use crate::world::World;
-use radiovis::config::{AutopilotChoice, Config, FilterSection};
+use radiovis::config::{Config, FilterSection};
 use radiovis::controller::{ConstraintMode, ControllerConfig};
 use radiovis::mavlink::link::Endpoint;
+use radiovis::mavlink::AutopilotKind;
 use radiovis::models::EnergyBudget;
 use radiovis::planner::SearchConfig;
 use radiovis::service::{self, supervisor::Phase, RunOptions, Status};
@@ -149,7 +150,7 @@ pub fn setup(
     let h = exp.world.altitude_m;
 
     let mut sitl = SitlConfig {
-        autopilot: SitlAutopilot::Ardupilot,
+        autopilot: SitlAutopilot::Simulated(AutopilotKind::ArduPilot),
         speedup,
         seed: exp.seed,
         max_frames: Some(exp.frames),
@@ -187,7 +188,7 @@ pub fn setup(
     let mut service = Config::default();
     service.service.seed = service_seed(exp.seed, world.test, 0);
     service.service.status_period_s = 3600.0;
-    service.autopilot.kind = AutopilotChoice::Ardupilot;
+    service.autopilot.kind = Some(AutopilotKind::ArduPilot);
     service.autopilot.auto_start = true;
     service.sensors.frame_period_s = e2e.frame_period_s;
     // The sensors' clocks are simulation time, `speedup` times faster than the service's: an

@@ -115,7 +115,7 @@ pub fn fly(
         if now % 1_000_000 == 0 {
             inbound.push(autopilot(Event::Heartbeat {
                 src: ap_src,
-                autopilot: AutopilotKind::ArduPilot,
+                autopilot: Some(AutopilotKind::ArduPilot),
                 mav_type: 2,
                 custom_mode: GUIDED,
                 armed: true,

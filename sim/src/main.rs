@@ -163,8 +163,8 @@ struct SitlArgs {
     truth: Option<PathBuf>,
     /// Which autopilot to play: ardupilot, px4, or external (only the sensors and the
     /// gimbal device, beside a real autopilot).
-    #[arg(long, value_parser = ["ardupilot", "px4", "external"])]
-    autopilot: Option<String>,
+    #[arg(long)]
+    autopilot: Option<radiovis_sim::sitl::SitlAutopilot>,
     /// Override `links.autopilot_link` (e.g. udpout:127.0.0.1:14550).
     #[arg(long, value_name = "ENDPOINT")]
     autopilot_link: Option<String>,
@@ -179,7 +179,6 @@ struct SitlArgs {
 impl SitlArgs {
     /// Apply the command-line overrides to the configuration file's `cfg`.
     fn apply(self, cfg: &mut radiovis_sim::sitl::SitlConfig) {
-        use radiovis_sim::sitl::SitlAutopilot;
         if let Some(k) = self.speedup {
             cfg.speedup = k;
         }
@@ -190,11 +189,7 @@ impl SitlArgs {
             cfg.truth_path = self.truth;
         }
         if let Some(a) = self.autopilot {
-            cfg.autopilot = match a.as_str() {
-                "px4" => SitlAutopilot::Px4,
-                "external" => SitlAutopilot::External,
-                _ => SitlAutopilot::Ardupilot,
-            };
+            cfg.autopilot = a;
         }
         if let Some(l) = self.autopilot_link {
             cfg.links.autopilot_link = l;

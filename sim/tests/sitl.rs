@@ -651,7 +651,7 @@ async fn px4_offboard_needs_a_setpoint_stream() {
     use apm::{MavCmd as C, MavResult as R};
     let mut ap = Peer::bind().await;
     let mut cfg = config(&ap, None, 2.0);
-    cfg.autopilot = SitlAutopilot::Px4;
+    cfg.autopilot = SitlAutopilot::Simulated(radiovis::mavlink::AutopilotKind::Px4);
     let sitl = start(cfg);
     let hb = ap
         .wait(T, "PX4 heartbeat", |h, m| {
@@ -689,7 +689,7 @@ async fn px4_hold_before_the_stream_stops_keeps_holding() {
     use apm::{MavCmd as C, MavResult as R};
     let mut ap = Peer::bind().await;
     let mut cfg = config(&ap, None, 2.0);
-    cfg.autopilot = SitlAutopilot::Px4;
+    cfg.autopilot = SitlAutopilot::Simulated(radiovis::mavlink::AutopilotKind::Px4);
     let sitl = start(cfg);
     ap.wait(T, "PX4 heartbeat", |h, m| {
         heartbeat(m).filter(|_| h.component_id == 1).map(|_| ())
@@ -1089,7 +1089,7 @@ async fn end_to_end_with_the_service() {
     service_cfg.links.autopilot = format!("udpin:127.0.0.1:{ap_port}").parse().unwrap();
     service_cfg.links.sensors = Some(format!("udpin:127.0.0.1:{sensors_port}").parse().unwrap());
     service_cfg.autopilot.auto_start = true;
-    service_cfg.autopilot.kind = radiovis::config::AutopilotChoice::Ardupilot;
+    service_cfg.autopilot.kind = Some(radiovis::mavlink::AutopilotKind::ArduPilot);
     service_cfg.filter.particles = 1000;
     service_cfg.service.status_period_s = 1.0;
     service_cfg.validate("test").unwrap();

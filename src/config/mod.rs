@@ -19,6 +19,7 @@ pub use sections::{FilterSection, RadioSection};
 use crate::controller::{ConstraintMode, ControllerConfig};
 use crate::estimator::VisualMode;
 use crate::mavlink::link::Endpoint;
+use crate::mavlink::AutopilotKind;
 use crate::models::{Camera, DetectionModel, Gaussian2, PathLoss};
 
 /// The whole service configuration.
@@ -83,16 +84,25 @@ pub struct LinksSection {
     pub gcs: Option<Endpoint>,
 }
 
-/// Which autopilot to expect.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum AutopilotChoice {
-    /// Detect from HEARTBEAT.autopilot.
-    Auto,
-    /// ArduPilot Copter (GUIDED, custom_mode 4).
-    Ardupilot,
-    /// PX4 (OFFBOARD, custom_mode 6 << 16).
-    Px4,
+/// `kind = "auto" | "ardupilot" | "px4"` as an `Option<AutopilotKind>`: "auto" (`None`)
+/// detects the kind from HEARTBEAT.autopilot.
+mod auto_kind {
+    use serde::de::Error as _;
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    use crate::mavlink::AutopilotKind;
+
+    const AUTO: &str = "auto";
+
+    /// Writes the kind's name, or "auto".
+    pub fn serialize<S: Serializer>(kind: &Option<AutopilotKind>, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(kind.map_or(AUTO, AutopilotKind::name))
+    }
+
+    /// Reads a kind's name, or "auto" as `None`.
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Option<AutopilotKind>, D::Error> {
+        AutopilotKind::parse_or(&String::deserialize(d)?, AUTO).map_err(D::Error::custom)
+    }
 }
 
 /// What the camera sends as its detections.
@@ -135,8 +145,9 @@ pub enum StopAction {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct AutopilotSection {
-    /// Firmware: auto, ardupilot or px4. Default auto.
-    pub kind: AutopilotChoice,
+    /// Firmware: "ardupilot", "px4", or "auto" (`None`: detect from HEARTBEAT). Default auto.
+    #[serde(with = "auto_kind")]
+    pub kind: Option<AutopilotKind>,
     /// The autopilot's system id; telemetry and acks are accepted only from it. Default 1.
     pub system_id: u8,
     /// The autopilot's component id. Default 1.
@@ -293,7 +304,7 @@ impl Default for LinksSection {
 impl Default for AutopilotSection {
     fn default() -> Self {
         Self {
-            kind: AutopilotChoice::Auto,
+            kind: None,
             system_id: 1,
             component_id: 1,
             auto_start: false,
@@ -630,6 +641,29 @@ mod tests {
         assert_eq!(
             cfg.links.gcs,
             Some(Endpoint::UdpOut("10.0.0.2:14570".parse().unwrap()))
+        );
+    }
+
+    #[test]
+    fn the_autopilot_kind_is_auto_ardupilot_or_px4() {
+        for (word, kind) in [
+            ("auto", None),
+            ("ardupilot", Some(AutopilotKind::ArduPilot)),
+            ("px4", Some(AutopilotKind::Px4)),
+        ] {
+            let text = format!("[autopilot]\nkind = \"{word}\"\n");
+            let cfg = Config::from_toml(&text, "t").unwrap();
+            assert_eq!(cfg.autopilot.kind, kind, "{word}");
+            let again = toml::to_string(&cfg).unwrap();
+            assert!(again.contains(&format!("kind = \"{word}\"")), "{again}");
+        }
+        let err = Config::from_toml("[autopilot]\nkind = \"apm\"\n", "t.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("line 2"), "{err}");
+        assert!(
+            err.contains("unknown autopilot `apm`, expected `auto`, `ardupilot` or `px4`"),
+            "{err}"
         );
     }
 

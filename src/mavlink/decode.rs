@@ -43,11 +43,7 @@ fn decode_std(src: Source, msg: &apm::MavMessage) -> Result<Event, DropReason> {
     match msg {
         M::HEARTBEAT(d) => Ok(Event::Heartbeat {
             src,
-            autopilot: match d.autopilot {
-                apm::MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA => AutopilotKind::ArduPilot,
-                apm::MavAutopilot::MAV_AUTOPILOT_PX4 => AutopilotKind::Px4,
-                _ => AutopilotKind::Other,
-            },
+            autopilot: AutopilotKind::from_mav(d.autopilot),
             mav_type: d.mavtype as u8,
             custom_mode: d.custom_mode,
             armed: d
@@ -396,7 +392,7 @@ mod tests {
             std(apm::MavMessage::HEARTBEAT(hb.clone())),
             Ok(Event::Heartbeat {
                 src: SRC,
-                autopilot: AutopilotKind::ArduPilot,
+                autopilot: Some(AutopilotKind::ArduPilot),
                 mav_type: 2,
                 custom_mode: 4,
                 armed: true,
@@ -411,7 +407,7 @@ mod tests {
         };
         match std(apm::MavMessage::HEARTBEAT(px4)) {
             Ok(Event::Heartbeat {
-                autopilot: AutopilotKind::Px4,
+                autopilot: Some(AutopilotKind::Px4),
                 armed: false,
                 custom_mode,
                 ..
@@ -425,7 +421,7 @@ mod tests {
         };
         match std(apm::MavMessage::HEARTBEAT(gimbal)) {
             Ok(Event::Heartbeat {
-                autopilot: AutopilotKind::Other,
+                autopilot: None,
                 mav_type: 26,
                 ..
             }) => {}

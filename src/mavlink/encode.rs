@@ -112,7 +112,7 @@ pub fn encode(cmd: &Command, target: Source) -> Msg {
                     ((custom_mode >> 16) & 0xff) as f32,
                     ((custom_mode >> 24) & 0xff) as f32,
                 ),
-                AutopilotKind::ArduPilot | AutopilotKind::Other => (*custom_mode as f32, 0.0),
+                AutopilotKind::ArduPilot => (*custom_mode as f32, 0.0),
             };
             command_long(
                 target,

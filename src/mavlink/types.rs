@@ -4,6 +4,8 @@
 
 use nalgebra::{UnitQuaternion, Vector3};
 
+use super::apm::MavAutopilot;
+
 /// Who sent a frame.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct Source {
@@ -20,16 +22,59 @@ impl Source {
     }
 }
 
-/// Autopilot firmware family, from `HEARTBEAT.autopilot`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "kebab-case")]
+/// Autopilot firmware family: what HEARTBEAT.autopilot says, what the service is configured to
+/// expect, what the SITL plays. Another or a generic autopilot is `None` where one may appear.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum AutopilotKind {
-    /// MAV_AUTOPILOT_ARDUPILOTMEGA (3).
+    /// ArduPilot Copter: MAV_AUTOPILOT_ARDUPILOTMEGA (3), GUIDED = custom mode 4.
     ArduPilot,
-    /// MAV_AUTOPILOT_PX4 (12).
+    /// PX4: MAV_AUTOPILOT_PX4 (12), OFFBOARD = main mode 6 in bits 16..24 of the custom mode.
     Px4,
-    /// Anything else (including MAV_AUTOPILOT_INVALID for non-autopilot components).
-    Other,
+}
+
+impl AutopilotKind {
+    /// Every kind.
+    pub const ALL: [AutopilotKind; 2] = [AutopilotKind::ArduPilot, AutopilotKind::Px4];
+
+    /// The kind's name in configuration files and on command lines: "ardupilot" or "px4".
+    pub const fn name(self) -> &'static str {
+        match self {
+            AutopilotKind::ArduPilot => "ardupilot",
+            AutopilotKind::Px4 => "px4",
+        }
+    }
+
+    /// The kind a HEARTBEAT.autopilot names; `None` for another or a generic autopilot.
+    pub fn from_mav(autopilot: MavAutopilot) -> Option<Self> {
+        match autopilot {
+            MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA => Some(AutopilotKind::ArduPilot),
+            MavAutopilot::MAV_AUTOPILOT_PX4 => Some(AutopilotKind::Px4),
+            _ => None,
+        }
+    }
+
+    /// The HEARTBEAT.autopilot of this kind.
+    pub const fn mav(self) -> MavAutopilot {
+        match self {
+            AutopilotKind::ArduPilot => MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
+            AutopilotKind::Px4 => MavAutopilot::MAV_AUTOPILOT_PX4,
+        }
+    }
+
+    /// The configuration word `word`: a kind's name, or `other` (`None`, e.g. "auto"); an
+    /// error naming the accepted words otherwise.
+    pub fn parse_or(word: &str, other: &str) -> Result<Option<AutopilotKind>, String> {
+        if word == other {
+            return Ok(None);
+        }
+        Self::ALL
+            .into_iter()
+            .find(|k| k.name() == word)
+            .map(Some)
+            .ok_or_else(|| {
+                format!("unknown autopilot `{word}`, expected `{other}`, `ardupilot` or `px4`")
+            })
+    }
 }
 
 /// Where the vehicle is with respect to the ground (EXTENDED_SYS_STATE.landed_state).
@@ -55,8 +100,9 @@ pub enum Event {
     Heartbeat {
         /// Sender.
         src: Source,
-        /// Firmware family.
-        autopilot: AutopilotKind,
+        /// Firmware family; `None` for another or a generic autopilot, and for a component that
+        /// is no autopilot (MAV_AUTOPILOT_INVALID).
+        autopilot: Option<AutopilotKind>,
         /// MAV_TYPE.
         mav_type: u8,
         /// Custom (firmware) mode: ArduPilot Copter GUIDED = 4; PX4 main mode in bits 16..24

@@ -543,7 +543,7 @@ mod tests {
         // system's HEARTBEAT is a stranger's.
         let hb = |src: Source, mav_type: u8| Event::Heartbeat {
             src,
-            autopilot: crate::mavlink::types::AutopilotKind::Other,
+            autopilot: None,
             mav_type,
             custom_mode: 0,
             armed: false,

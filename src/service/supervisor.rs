@@ -17,7 +17,7 @@
 //!   PX4: AUTO.LOITER, arm, NAV_TAKEOFF (MIS_TAKEOFF_ALT), then one second of hold setpoints at
 //!   the vehicle's pose and OFFBOARD, then the climb to the search altitude.
 
-use crate::config::{AutopilotChoice, EnergyAction};
+use crate::config::EnergyAction;
 use crate::mavlink::types::{AutopilotKind, Command, Event, LandedState};
 
 /// Without EXTENDED_SYS_STATE, a vehicle this high above the local origin counts as airborne,
@@ -134,8 +134,8 @@ enum StartStep {
 /// Parameters of the state machine.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SupervisorConfig {
-    /// Configured firmware (or auto).
-    pub kind: AutopilotChoice,
+    /// Configured firmware; `None`: detect it from HEARTBEAT.autopilot.
+    pub kind: Option<AutopilotKind>,
     /// Run the auto start sequence.
     pub auto_start: bool,
     /// Link failsafe timeout, us.
@@ -224,9 +224,15 @@ impl Supervisor {
         self.phase
     }
 
-    /// The autopilot family, once known.
+    /// The autopilot family, once a HEARTBEAT came (the configured one, else the one it names;
+    /// `None` for another or a generic autopilot, which the service commands no mode of).
     pub fn autopilot(&self) -> Option<AutopilotKind> {
         self.kind
+    }
+
+    /// Whether the autopilot sent a HEARTBEAT yet.
+    pub fn heard_autopilot(&self) -> bool {
+        self.first_heartbeat_us.is_some()
     }
 
     /// The custom mode of the last HEARTBEAT.
@@ -240,7 +246,6 @@ impl Supervisor {
         match self.kind? {
             AutopilotKind::ArduPilot => Some(ardupilot::BRAKE),
             AutopilotKind::Px4 => Some(px4::mode(px4::AUTO, px4::SUB_LOITER)),
-            AutopilotKind::Other => None,
         }
     }
 
@@ -329,7 +334,6 @@ impl Supervisor {
         match self.kind? {
             AutopilotKind::ArduPilot => Some(ardupilot::GUIDED),
             AutopilotKind::Px4 => Some(px4::mode(px4::AUTO, px4::SUB_LOITER)),
-            AutopilotKind::Other => None,
         }
     }
 
@@ -352,7 +356,6 @@ impl Supervisor {
         match self.kind? {
             AutopilotKind::ArduPilot => Some(ardupilot::GUIDED),
             AutopilotKind::Px4 => Some(px4::OFFBOARD_MODE),
-            AutopilotKind::Other => None,
         }
     }
 
@@ -397,12 +400,7 @@ impl Supervisor {
             } if from_autopilot => {
                 self.first_heartbeat_us.get_or_insert(now_us);
                 self.system_status = *system_status;
-                let kind = match self.cfg.kind {
-                    AutopilotChoice::Ardupilot => AutopilotKind::ArduPilot,
-                    AutopilotChoice::Px4 => AutopilotKind::Px4,
-                    AutopilotChoice::Auto => *autopilot,
-                };
-                self.kind = Some(kind);
+                self.kind = self.cfg.kind.or(*autopilot);
                 let was_guided = self.in_guided_mode();
                 let was_start_mode = self.in_start_mode();
                 self.custom_mode = *custom_mode;
@@ -702,7 +700,7 @@ impl Supervisor {
             && self
                 .last_autopilot_us
                 .is_some_and(|l| now_us.saturating_sub(l) <= self.cfg.link_timeout_us);
-        let next = if self.kind.is_none() {
+        let next = if !self.heard_autopilot() {
             Phase::WaitingForAutopilot
         } else if self.link_lost && traffic_back {
             Phase::Recheck

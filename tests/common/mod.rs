@@ -503,17 +503,13 @@ impl Peer {
 // ---------------------------------------------------------------------------------------------
 // Fake autopilot
 
-/// Firmware the fake autopilot imitates.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Firmware {
-    ArduPilot,
-    Px4,
-}
+/// What the fake autopilot imitates.
+pub use radiovis::mavlink::AutopilotKind;
 
 /// How the fake autopilot starts.
 #[derive(Debug, Clone)]
 pub struct ApOptions {
-    pub firmware: Firmware,
+    pub firmware: AutopilotKind,
     pub custom_mode: u32,
     pub armed: bool,
     pub position_ned_m: [f64; 3],
@@ -545,7 +541,7 @@ impl ApOptions {
     /// ArduPilot Copter hovering at 10 m, armed, in GUIDED.
     pub fn ardupilot_flying() -> Self {
         Self {
-            firmware: Firmware::ArduPilot,
+            firmware: AutopilotKind::ArduPilot,
             custom_mode: AP_GUIDED,
             armed: true,
             position_ned_m: [0.0, 0.0, -10.0],
@@ -576,7 +572,7 @@ impl ApOptions {
     /// PX4 on the ground, disarmed, in POSCTL.
     pub fn px4_ground() -> Self {
         Self {
-            firmware: Firmware::Px4,
+            firmware: AutopilotKind::Px4,
             custom_mode: PX4_POSCTL,
             ..Self::ardupilot_ground()
         }
@@ -586,7 +582,7 @@ impl ApOptions {
 /// The fake autopilot's mutable state.
 #[derive(Debug, Clone)]
 pub struct ApState {
-    pub firmware: Firmware,
+    pub firmware: AutopilotKind,
     pub custom_mode: u32,
     pub armed: bool,
     pub position_ned_m: [f64; 3],
@@ -631,8 +627,8 @@ impl ApState {
 
     fn in_guided(&self) -> bool {
         match self.firmware {
-            Firmware::ArduPilot => self.custom_mode == AP_GUIDED,
-            Firmware::Px4 => self.custom_mode & 0x00ff_0000 == PX4_OFFBOARD,
+            AutopilotKind::ArduPilot => self.custom_mode == AP_GUIDED,
+            AutopilotKind::Px4 => self.custom_mode & 0x00ff_0000 == PX4_OFFBOARD,
         }
     }
 }
@@ -807,8 +803,8 @@ impl FakeAutopilot {
             s.boot_ms0 = boot_ms;
             s.armed = false;
             s.custom_mode = match s.firmware {
-                Firmware::ArduPilot => AP_STABILIZE,
-                Firmware::Px4 => PX4_POSCTL,
+                AutopilotKind::ArduPilot => AP_STABILIZE,
+                AutopilotKind::Px4 => PX4_POSCTL,
             };
             s.target_ned_m = None;
             s.position_ned_m = position_ned_m;
@@ -869,10 +865,7 @@ fn telemetry(s: &mut ApState, n: u64) -> Vec<(u8, Msg)> {
             Msg::Std(apm::MavMessage::HEARTBEAT(apm::HEARTBEAT_DATA {
                 custom_mode: s.custom_mode,
                 mavtype: apm::MavType::MAV_TYPE_QUADROTOR,
-                autopilot: match s.firmware {
-                    Firmware::ArduPilot => apm::MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
-                    Firmware::Px4 => apm::MavAutopilot::MAV_AUTOPILOT_PX4,
-                },
+                autopilot: s.firmware.mav(),
                 base_mode: base,
                 system_status: if s.armed {
                     apm::MavState::MAV_STATE_ACTIVE
@@ -1037,15 +1030,15 @@ fn handle_incoming(s: &mut ApState, r: &Rec) -> Option<Msg> {
             match id {
                 CMD_DO_SET_MODE => {
                     let mode = match s.firmware {
-                        Firmware::ArduPilot => d.param2 as u32,
-                        Firmware::Px4 => ((d.param2 as u32) << 16) | ((d.param3 as u32) << 24),
+                        AutopilotKind::ArduPilot => d.param2 as u32,
+                        AutopilotKind::Px4 => ((d.param2 as u32) << 16) | ((d.param3 as u32) << 24),
                     };
                     let recent = s
                         .setpoint_times
                         .iter()
                         .filter(|t| t.elapsed() < Duration::from_secs(1))
                         .count();
-                    if s.firmware == Firmware::Px4
+                    if s.firmware == AutopilotKind::Px4
                         && mode & 0x00ff_0000 == PX4_OFFBOARD
                         && s.px4_needs_setpoint_stream
                         && recent < 2
@@ -1082,8 +1075,8 @@ fn handle_incoming(s: &mut ApState, r: &Rec) -> Option<Msg> {
                 }
                 CMD_RTL => {
                     s.custom_mode = match s.firmware {
-                        Firmware::ArduPilot => AP_RTL,
-                        Firmware::Px4 => (4 << 16) | (5 << 24),
+                        AutopilotKind::ArduPilot => AP_RTL,
+                        AutopilotKind::Px4 => (4 << 16) | (5 << 24),
                     };
                     s.target_ned_m = None;
                 }

@@ -11,6 +11,7 @@ use radiovis::config::{
     micros, parse_toml, read_toml_file, validate_endpoint, ConfigError, Problems, RadioSection,
     Validate,
 };
+use radiovis::mavlink::AutopilotKind;
 use radiovis::models::{Camera, DetectionModel, Gaussian2, RadioModel};
 use serde::{Deserialize, Serialize};
 
@@ -21,27 +22,58 @@ pub const ARDUPILOT_ARM_DELAY_S: f64 = 40.0;
 /// seconds after boot).
 pub const PX4_ARM_DELAY_S: f64 = 5.0;
 
-/// Which autopilot the SITL plays.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
+/// Which autopilot the SITL plays: "ardupilot", "px4" or "external" in the file.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum SitlAutopilot {
-    /// ArduPilot Copter-like (MAV_AUTOPILOT_ARDUPILOTMEGA, GUIDED = custom mode 4).
-    Ardupilot,
-    /// PX4-like (MAV_AUTOPILOT_PX4, OFFBOARD = main mode 6 in bits 16..24).
-    Px4,
+    /// The SITL simulates an ArduPilot Copter-like or a PX4-like vehicle (its HEARTBEAT, modes,
+    /// commands and parameters; [`super::vehicle`]).
+    Simulated(AutopilotKind),
     /// No autopilot: a real one runs beside the SITL, which plays only the target, the radio,
     /// the camera and the gimbal device (Gimbal Protocol v2, component 154).
     External,
 }
 
 impl SitlAutopilot {
-    /// The kebab-case name used in the file.
+    /// The word for an external autopilot.
+    const EXTERNAL: &'static str = "external";
+
+    /// The name used in the file and on the command line.
     pub fn name(self) -> &'static str {
         match self {
-            SitlAutopilot::Ardupilot => "ardupilot",
-            SitlAutopilot::Px4 => "px4",
-            SitlAutopilot::External => "external",
+            SitlAutopilot::Simulated(kind) => kind.name(),
+            SitlAutopilot::External => Self::EXTERNAL,
         }
+    }
+
+    /// The simulated autopilot's kind; `None` for an external one.
+    pub fn simulated(self) -> Option<AutopilotKind> {
+        match self {
+            SitlAutopilot::Simulated(kind) => Some(kind),
+            SitlAutopilot::External => None,
+        }
+    }
+}
+
+impl std::str::FromStr for SitlAutopilot {
+    type Err = String;
+
+    fn from_str(word: &str) -> Result<Self, String> {
+        AutopilotKind::parse_or(word, Self::EXTERNAL)
+            .map(|kind| kind.map_or(SitlAutopilot::External, SitlAutopilot::Simulated))
+    }
+}
+
+impl Serialize for SitlAutopilot {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(self.name())
+    }
+}
+
+impl<'de> Deserialize<'de> for SitlAutopilot {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        String::deserialize(d)?
+            .parse()
+            .map_err(serde::de::Error::custom)
     }
 }
 
@@ -355,7 +387,7 @@ pub struct Px4Section {
 impl Default for SitlConfig {
     fn default() -> Self {
         Self {
-            autopilot: SitlAutopilot::Ardupilot,
+            autopilot: SitlAutopilot::Simulated(AutopilotKind::ArduPilot),
             speedup: 1.0,
             seed: 1,
             max_sim_s: None,
@@ -545,12 +577,13 @@ impl SitlConfig {
         p.into_result(origin)
     }
 
-    /// The arming delay, seconds: `vehicle.arm_delay_s`, or the firmware's when absent (40 s for
-    /// ArduPilot, whose EKF waits that long for GPS at speed-up 1; 5 s for PX4).
-    pub fn arm_delay_s(&self) -> f64 {
-        self.vehicle.arm_delay_s.unwrap_or(match self.autopilot {
-            SitlAutopilot::Px4 => PX4_ARM_DELAY_S,
-            SitlAutopilot::Ardupilot | SitlAutopilot::External => ARDUPILOT_ARM_DELAY_S,
+    /// The arming delay of a simulated `kind`, seconds: `vehicle.arm_delay_s`, or the
+    /// firmware's when absent (40 s for ArduPilot, whose EKF waits that long for GPS at
+    /// speed-up 1; 5 s for PX4).
+    pub fn arm_delay_s(&self, kind: AutopilotKind) -> f64 {
+        self.vehicle.arm_delay_s.unwrap_or(match kind {
+            AutopilotKind::ArduPilot => ARDUPILOT_ARM_DELAY_S,
+            AutopilotKind::Px4 => PX4_ARM_DELAY_S,
         })
     }
 
@@ -847,6 +880,34 @@ mod tests {
         }
         assert!(!all.contains("links.gcs_link"), "{all}");
         assert_eq!(err.problems.len(), 8, "{all}");
+    }
+
+    #[test]
+    fn the_autopilot_is_ardupilot_px4_or_external() {
+        for (word, autopilot) in [
+            (
+                "ardupilot",
+                SitlAutopilot::Simulated(AutopilotKind::ArduPilot),
+            ),
+            ("px4", SitlAutopilot::Simulated(AutopilotKind::Px4)),
+            ("external", SitlAutopilot::External),
+        ] {
+            let cfg = SitlConfig::from_toml(&format!("autopilot = \"{word}\"\n"), "t").unwrap();
+            assert_eq!(cfg.autopilot, autopilot, "{word}");
+            assert_eq!(autopilot.name(), word);
+            assert_eq!(word.parse(), Ok(autopilot));
+            let again = toml::to_string(&cfg).unwrap();
+            assert!(
+                again.contains(&format!("autopilot = \"{word}\"")),
+                "{again}"
+            );
+        }
+        let err = SitlConfig::from_toml("autopilot = \"auto\"\n", "t").unwrap_err();
+        assert!(
+            err.to_string()
+                .contains("unknown autopilot `auto`, expected `external`, `ardupilot` or `px4`"),
+            "{err}"
+        );
     }
 
     #[test]

@@ -10,16 +10,16 @@ use radiovis::mavlink::dialect::{apm, Msg};
 use radiovis::mavlink::gimbal::yaw_in_earth_frame;
 use radiovis::mavlink::link::Received;
 use radiovis::mavlink::types::{DropReason, Event, Source};
-use radiovis::mavlink::{decode, MavHeader};
+use radiovis::mavlink::{decode, AutopilotKind, MavHeader};
 use tracing::{debug, info, warn};
 
-use super::config::{SitlAutopilot, SitlConfig};
+use super::config::SitlConfig;
 use super::gimbal::{Gimbal, GimbalLimits, YawTarget};
 use super::messages as m;
 use super::params::ParamTable;
 use super::routing;
 use super::truth::{Truth, TruthCsv, TruthRow};
-use super::vehicle::{Firmware, Setpoint, Vehicle, VehicleParams};
+use super::vehicle::{Setpoint, Vehicle, VehicleParams};
 use super::{Drops, VehicleSummary};
 
 /// Drop reason: addressed to another system or component.
@@ -201,7 +201,7 @@ pub struct Engine {
 /// ArduPilot's parameter encoding stated (PARAM_ENCODE_C_CAST; ArduPilot 4.7 sets only the
 /// older PARAM_FLOAT bit); ArduCopter 4.7.0-dev and PX4 1.16.0-dev.
 #[allow(deprecated)] // MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT: ArduPilot and PX4 still set it.
-fn version_info(firmware: Firmware) -> m::VersionInfo {
+fn version_info(firmware: AutopilotKind) -> m::VersionInfo {
     use apm::MavProtocolCapability as C;
     let common = C::MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
         | C::MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
@@ -215,7 +215,7 @@ fn version_info(firmware: Firmware) -> m::VersionInfo {
         | C::MAV_PROTOCOL_CAPABILITY_MISSION_RALLY;
     const DEV: u32 = 0; // FIRMWARE_VERSION_TYPE_DEV
     match firmware {
-        Firmware::ArduPilot => m::VersionInfo {
+        AutopilotKind::ArduPilot => m::VersionInfo {
             capabilities: common
                 | C::MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
                 | C::MAV_PROTOCOL_CAPABILITY_COMPASS_CALIBRATION
@@ -223,7 +223,7 @@ fn version_info(firmware: Firmware) -> m::VersionInfo {
             flight_sw_version: (4 << 24) | (7 << 16) | DEV,
             uid: 0x5256_5349_544c_4150, // "RVSITLAP"
         },
-        Firmware::Px4 => m::VersionInfo {
+        AutopilotKind::Px4 => m::VersionInfo {
             capabilities: common
                 | C::MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
                 | C::MAV_PROTOCOL_CAPABILITY_COMPONENT_IMPLEMENTS_GIMBAL_MANAGER,
@@ -263,11 +263,7 @@ impl Engine {
     /// A core for a validated configuration; `present` tells which links exist
     /// (autopilot, sensors, gcs); `csv` receives the truth rows.
     pub fn new(cfg: &SitlConfig, present: [bool; 3], csv: Option<TruthCsv>) -> Self {
-        let firmware = match cfg.autopilot {
-            SitlAutopilot::Ardupilot => Some(Firmware::ArduPilot),
-            SitlAutopilot::Px4 => Some(Firmware::Px4),
-            SitlAutopilot::External => None,
-        };
+        let firmware = cfg.autopilot.simulated();
         let vehicle = firmware.map(|f| Vehicle::new(VehicleParams::from_config(cfg, f)));
         let params = firmware.map(|f| ParamTable::new(cfg, f));
         let version = firmware.map(version_info);
@@ -299,11 +295,11 @@ impl Engine {
             };
             for (id, iv) in AUTOPILOT_STREAMS {
                 let key = match (id, fw) {
-                    (ID_EKF_STATUS_REPORT, Firmware::Px4) => continue,
+                    (ID_EKF_STATUS_REPORT, AutopilotKind::Px4) => continue,
                     // ArduPilot's copy of the device attitude is part of its GCS streams
                     // (SRn_EXTRA3); the companion's link leaves it out (the service uses the
                     // device's own).
-                    (ID_GIMBAL_DEVICE_ATTITUDE_STATUS, Firmware::ArduPilot)
+                    (ID_GIMBAL_DEVICE_ATTITUDE_STATUS, AutopilotKind::ArduPilot)
                         if port == Port::Gcs =>
                     {
                         (ap_comp, id)
@@ -394,7 +390,7 @@ impl Engine {
     fn px4(&self) -> bool {
         self.vehicle
             .as_ref()
-            .is_some_and(|v| v.firmware() == Firmware::Px4)
+            .is_some_and(|v| v.firmware() == AutopilotKind::Px4)
     }
 
     /// Whether `sender` may command the gimbal through the manager: the primary controller;
@@ -731,10 +727,7 @@ impl Engine {
         }
         if matches!(port, Port::Autopilot | Port::Gcs) {
             if let Some(v) = &self.vehicle {
-                let autopilot = match v.firmware() {
-                    Firmware::ArduPilot => A::MAV_AUTOPILOT_ARDUPILOTMEGA,
-                    Firmware::Px4 => A::MAV_AUTOPILOT_PX4,
-                };
+                let autopilot = v.firmware().mav();
                 let hb = m::heartbeat(
                     T::MAV_TYPE_QUADROTOR,
                     autopilot,
@@ -749,7 +742,7 @@ impl Engine {
 
     fn manager_device_id(&self) -> u8 {
         match self.vehicle.as_ref().map(Vehicle::firmware) {
-            Some(Firmware::Px4) => self.gimbal_comp,
+            Some(AutopilotKind::Px4) => self.gimbal_comp,
             _ => 1,
         }
     }
@@ -802,7 +795,7 @@ impl Engine {
             return None;
         }
         let v = self.vehicle.as_ref()?;
-        let ardupilot = v.firmware() == Firmware::ArduPilot;
+        let ardupilot = v.firmware() == AutopilotKind::ArduPilot;
         Some(match id {
             ID_HEARTBEAT => return None,
             ID_LOCAL_POSITION_NED => {
@@ -1103,8 +1096,8 @@ impl Engine {
         };
         let c = d.custom_mode;
         let (main, sub) = match v.firmware() {
-            Firmware::ArduPilot => (c, 0),
-            Firmware::Px4 => ((c >> 16) & 0xff, c >> 24),
+            AutopilotKind::ArduPilot => (c, 0),
+            AutopilotKind::Px4 => ((c >> 16) & 0xff, c >> 24),
         };
         let out = v.set_mode(u32::from(d.base_mode.bits()), main, sub, t);
         info!(custom_mode = c, result = ?out.result, "SET_MODE");
@@ -1160,7 +1153,7 @@ impl Engine {
             return;
         };
         let reply_index = match self.vehicle.as_ref().map(Vehicle::firmware) {
-            Some(Firmware::ArduPilot) => index as u16,
+            Some(AutopilotKind::ArduPilot) => index as u16,
             _ => i as u16,
         };
         debug!(?port, name = t.get(i).map(|p| p.name), "PARAM_REQUEST_READ");
@@ -1192,8 +1185,8 @@ impl Engine {
         };
         let now = t.get(i).map(|q| q.value);
         let reply_index = match v.firmware() {
-            Firmware::ArduPilot => u16::MAX,
-            Firmware::Px4 => i as u16,
+            AutopilotKind::ArduPilot => u16::MAX,
+            AutopilotKind::Px4 => i as u16,
         };
         if accepted {
             info!(name = p.name, value = now, "parameter set");
@@ -1391,7 +1384,7 @@ impl Engine {
                 let px4 = self
                     .vehicle
                     .as_ref()
-                    .is_some_and(|v| v.firmware() == Firmware::Px4);
+                    .is_some_and(|v| v.firmware() == AutopilotKind::Px4);
                 if id == ID_GIMBAL_DEVICE_ATTITUDE_STATUS && px4 {
                     self.gimbal_comp
                 } else {
@@ -1632,6 +1625,7 @@ fn configure(cur: Option<Source>, sysid: f32, compid: f32, sender: Source) -> Op
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::sitl::SitlAutopilot;
     use radiovis::mavlink::encode::command_long;
     use radiovis::mavlink::link::{deframe, to_frame};
 
@@ -1639,9 +1633,9 @@ mod tests {
     const COMPANION: Source = Source::new(1, 191);
     const AP: Source = Source::new(1, 1);
 
-    fn engine(autopilot: SitlAutopilot) -> Engine {
+    fn engine(kind: AutopilotKind) -> Engine {
         let mut cfg = SitlConfig {
-            autopilot,
+            autopilot: SitlAutopilot::Simulated(kind),
             ..SitlConfig::default()
         };
         cfg.world.start_altitude_m = None;
@@ -1698,7 +1692,7 @@ mod tests {
 
     #[test]
     fn frames_are_routed_between_the_companion_and_the_gcs_like_ardupilot() {
-        let mut e = engine(SitlAutopilot::Ardupilot);
+        let mut e = engine(AutopilotKind::ArduPilot);
         e.advance(0);
         e.outbox.clear();
         // Both sides introduce themselves.
@@ -1780,7 +1774,7 @@ mod tests {
 
     #[test]
     fn ardupilot_parameters_over_the_parameter_protocol() {
-        let mut e = engine(SitlAutopilot::Ardupilot);
+        let mut e = engine(AutopilotKind::ArduPilot);
         e.advance(0);
         e.outbox.clear();
         let list = Msg::Std(apm::MavMessage::PARAM_REQUEST_LIST(
@@ -1842,7 +1836,7 @@ mod tests {
 
     #[test]
     fn px4_parameters_are_bytewise() {
-        let mut e = engine(SitlAutopilot::Px4);
+        let mut e = engine(AutopilotKind::Px4);
         e.advance(0);
         e.outbox.clear();
         e.on_received(
@@ -1882,7 +1876,7 @@ mod tests {
     #[test]
     fn readiness_on_the_wire_follows_the_ekf() {
         use apm::MavMessage as M;
-        let mut e = engine(SitlAutopilot::Ardupilot);
+        let mut e = engine(AutopilotKind::ArduPilot);
         e.advance(0);
         e.advance(10_000_000);
         let out = take(&mut e, Port::Autopilot);
@@ -1964,11 +1958,11 @@ mod tests {
         use apm::MavProtocolCapability as C;
         for (autopilot, encoding) in [
             (
-                SitlAutopilot::Ardupilot,
+                AutopilotKind::ArduPilot,
                 C::MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST,
             ),
             (
-                SitlAutopilot::Px4,
+                AutopilotKind::Px4,
                 C::MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE,
             ),
         ] {
@@ -2015,7 +2009,7 @@ mod tests {
                 let major = v[0].1.flight_sw_version >> 24;
                 assert_eq!(
                     major,
-                    if autopilot == SitlAutopilot::Px4 {
+                    if autopilot == AutopilotKind::Px4 {
                         1
                     } else {
                         4
@@ -2051,7 +2045,7 @@ mod tests {
     #[test]
     fn mavsdk_sees_exactly_one_gimbal_in_both_modes() {
         use apm::MavMessage as M;
-        for autopilot in [SitlAutopilot::Ardupilot, SitlAutopilot::Px4] {
+        for autopilot in AutopilotKind::ALL {
             let mut e = engine(autopilot);
             e.advance(0);
             e.advance(2_000_000);
@@ -2073,12 +2067,12 @@ mod tests {
                 .collect();
             assert_eq!(matched.len(), 1, "{autopilot:?}: {statuses:?}");
             match autopilot {
-                SitlAutopilot::Ardupilot => {
+                AutopilotKind::ArduPilot => {
                     assert_eq!(advertised, 1);
                     assert_eq!(matched, HashSet::from([(1, 1)]), "the manager's copy");
                     assert!(statuses.contains(&(154, 0)), "the device keeps its own");
                 }
-                _ => {
+                AutopilotKind::Px4 => {
                     assert_eq!(advertised, 154);
                     assert_eq!(matched, HashSet::from([(154, 0)]));
                 }
@@ -2118,7 +2112,7 @@ mod tests {
     #[test]
     fn px4_land_takes_the_gimbal_to_neutral_and_releases_it_to_nobody() {
         use apm::{MavCmd as C, MavResult as R};
-        let mut e = engine(SitlAutopilot::Px4);
+        let mut e = engine(AutopilotKind::Px4);
         e.advance(0);
         let take_control = [-2.0, -2.0, -1.0, -1.0, 0.0, 0.0, 0.0];
         let configure = command_long(AP, C::MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE, take_control);
@@ -2171,7 +2165,7 @@ mod tests {
     #[test]
     fn ardupilot_land_leaves_the_gimbal_alone() {
         use apm::MavCmd as C;
-        let mut e = engine(SitlAutopilot::Ardupilot);
+        let mut e = engine(AutopilotKind::ArduPilot);
         e.advance(0);
         let pitch = command_long(
             AP,

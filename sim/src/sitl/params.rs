@@ -10,9 +10,10 @@
 //! The others are stored and echoed, like a firmware parameter that needs a reboot.
 
 use radiovis::mavlink::apm::MavParamType;
+use radiovis::mavlink::AutopilotKind;
 
 use super::config::{LinkLossAction, SitlConfig};
-use super::vehicle::{Firmware, Setting, DEFAULT_JERK_MPS3};
+use super::vehicle::{Setting, DEFAULT_JERK_MPS3};
 
 /// A parameter's type on the wire.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -116,7 +117,7 @@ pub struct ParamTable {
 
 impl ParamTable {
     /// The parameters of `firmware` with the values of `cfg`.
-    pub fn new(cfg: &SitlConfig, firmware: Firmware) -> Self {
+    pub fn new(cfg: &SitlConfig, firmware: AutopilotKind) -> Self {
         use Kind::*;
         use Setting as S;
         let v = &cfg.vehicle;
@@ -125,7 +126,7 @@ impl ParamTable {
         let mut params = match firmware {
             // ArduCopter 4.7 names, types and units (Parameters.cpp, AC_WPNav, AC_PosControl,
             // AP_Mount_Params, GCS_MAVLink; MAV_SYSID was SYSID_THISMAV before 4.7).
-            Firmware::ArduPilot => vec![
+            AutopilotKind::ArduPilot => vec![
                 param("ANGLE_MAX", Int16, 3000.0),
                 param("ARMING_CHECK", Int32, 1.0),
                 driving("DISARM_DELAY", Int8, v.disarm_delay_s, S::DisarmDelay, 1.0),
@@ -195,7 +196,7 @@ impl ParamTable {
             ],
             // PX4 names, types and units (PARAM_DEFINE_* in commander, mc_pos_control,
             // navigator, gimbal, mavlink, systemlib).
-            Firmware::Px4 => {
+            AutopilotKind::Px4 => {
                 let x = &cfg.px4;
                 vec![
                     param("CAL_ACC0_ID", Int32, 1_310_988.0),
@@ -297,8 +298,8 @@ impl ParamTable {
         params.sort_by(|a, b| a.name.cmp(b.name));
         Self {
             encoding: match firmware {
-                Firmware::ArduPilot => Encoding::CCast,
-                Firmware::Px4 => Encoding::Bytewise,
+                AutopilotKind::ArduPilot => Encoding::CCast,
+                AutopilotKind::Px4 => Encoding::Bytewise,
             },
             params,
         }
@@ -379,7 +380,7 @@ mod tests {
 
     #[test]
     fn ardupilot_values_are_c_cast_and_typed() {
-        let t = ParamTable::new(&SitlConfig::default(), Firmware::ArduPilot);
+        let t = ParamTable::new(&SitlConfig::default(), AutopilotKind::ArduPilot);
         assert_eq!(t.encoding(), Encoding::CCast);
         let i = t.find("WPNAV_SPEED").unwrap();
         assert_eq!(t.get(i).unwrap().kind, Kind::Real32);
@@ -407,7 +408,7 @@ mod tests {
     fn px4_int32_values_travel_bytewise() {
         let mut cfg = SitlConfig::default();
         cfg.px4.link_loss_action = LinkLossAction::Rtl;
-        let t = ParamTable::new(&cfg, Firmware::Px4);
+        let t = ParamTable::new(&cfg, AutopilotKind::Px4);
         assert_eq!(t.encoding(), Encoding::Bytewise);
         let i = t.find("NAV_DLL_ACT").unwrap();
         assert_eq!(t.get(i).unwrap().kind, Kind::Int32);

@@ -38,6 +38,8 @@ use std::collections::VecDeque;
 
 use nalgebra::{Vector2, Vector3};
 use radiovis::mavlink::apm::{MavLandedState, MavResult, MavState, MavVtolState};
+use radiovis::mavlink::consts::severity;
+use radiovis::mavlink::AutopilotKind;
 
 use super::config::{LinkLossAction, OffboardLossAction, SitlConfig};
 
@@ -54,16 +56,6 @@ const BRAKE_STOPPED_MPS: f64 = 0.05;
 const VERTICAL_GAIN_PER_S: f64 = 2.0;
 /// ArduPilot's default PSC_JERK_XY, m/s^3 (`POSCONTROL_JERK_NE_MSSS`).
 pub const DEFAULT_JERK_MPS3: f64 = 5.0;
-use radiovis::mavlink::consts::severity;
-
-/// Which flight stack's logic to follow.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Firmware {
-    /// ArduPilot Copter.
-    ArduPilot,
-    /// PX4.
-    Px4,
-}
 
 /// What the vehicle does in its current mode.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -136,7 +128,7 @@ enum RtlPhase {
 #[derive(Debug, Clone, PartialEq)]
 pub struct VehicleParams {
     /// ArduPilot or PX4.
-    pub firmware: Firmware,
+    pub firmware: AutopilotKind,
     /// Start position on the ground, NED.
     pub start_ne_m: Vector2<f64>,
     /// Horizontal speed limit, m/s.
@@ -191,13 +183,9 @@ fn us(s: f64) -> u64 {
 
 impl VehicleParams {
     /// The parameters of `cfg` for `firmware`.
-    pub fn from_config(cfg: &SitlConfig, firmware: Firmware) -> Self {
+    pub fn from_config(cfg: &SitlConfig, firmware: AutopilotKind) -> Self {
         let v = &cfg.vehicle;
-        let arm_delay_s = v.arm_delay_s.unwrap_or(match firmware {
-            Firmware::ArduPilot => super::config::ARDUPILOT_ARM_DELAY_S,
-            Firmware::Px4 => super::config::PX4_ARM_DELAY_S,
-        });
-        let arm_delay_us = us(arm_delay_s);
+        let arm_delay_us = us(cfg.arm_delay_s(firmware));
         Self {
             firmware,
             start_ne_m: Vector2::from(v.start_ne_m),
@@ -208,14 +196,14 @@ impl VehicleParams {
             descent_rate_mps: v.descent_rate_mps,
             land_speed_mps: v.land_speed_mps,
             rtl_altitude_m: match firmware {
-                Firmware::ArduPilot => v.rtl_altitude_m,
-                Firmware::Px4 => cfg.px4.rtl_altitude_m,
+                AutopilotKind::ArduPilot => v.rtl_altitude_m,
+                AutopilotKind::Px4 => cfg.px4.rtl_altitude_m,
             },
             max_yaw_rate_rps: v.max_yaw_rate_rps,
             takeoff_spool_us: us(v.takeoff_spool_s),
             boot_us: match firmware {
-                Firmware::ArduPilot => us(v.boot_mode_change_s),
-                Firmware::Px4 => 0,
+                AutopilotKind::ArduPilot => us(v.boot_mode_change_s),
+                AutopilotKind::Px4 => 0,
             },
             gps_fix_us: us(v.gps_fix_s).min(arm_delay_us),
             arm_delay_us,
@@ -331,14 +319,14 @@ impl Vehicle {
     pub fn new(p: VehicleParams) -> Self {
         let start = Vector3::new(p.start_ne_m.x, p.start_ne_m.y, 0.0);
         let (custom_mode, behaviour) = match p.firmware {
-            Firmware::ArduPilot => (ardupilot::STABILIZE, Behaviour::Manual),
-            Firmware::Px4 => (px4::mode(px4::MANUAL, 0), Behaviour::Manual),
+            AutopilotKind::ArduPilot => (ardupilot::STABILIZE, Behaviour::Manual),
+            AutopilotKind::Px4 => (px4::mode(px4::MANUAL, 0), Behaviour::Manual),
         };
         Self {
             accel0_mps2: p.max_accel_mps2,
             gain0_per_s: p.position_gain_per_s,
             jerk_mps3: DEFAULT_JERK_MPS3,
-            booted: p.firmware == Firmware::Px4 || p.boot_us == 0,
+            booted: p.firmware == AutopilotKind::Px4 || p.boot_us == 0,
             p,
             position_ned_m: start,
             velocity_ned_mps: Vector3::zeros(),
@@ -372,7 +360,7 @@ impl Vehicle {
     }
 
     /// The firmware.
-    pub fn firmware(&self) -> Firmware {
+    pub fn firmware(&self) -> AutopilotKind {
         self.p.firmware
     }
 
@@ -497,8 +485,8 @@ impl Vehicle {
     /// multicopter that is not a VTOL.
     pub fn vtol_state(&self) -> MavVtolState {
         match self.p.firmware {
-            Firmware::ArduPilot => MavVtolState::MAV_VTOL_STATE_MC,
-            Firmware::Px4 => MavVtolState::MAV_VTOL_STATE_UNDEFINED,
+            AutopilotKind::ArduPilot => MavVtolState::MAV_VTOL_STATE_MC,
+            AutopilotKind::Px4 => MavVtolState::MAV_VTOL_STATE_UNDEFINED,
         }
     }
 
@@ -507,12 +495,12 @@ impl Vehicle {
     /// ACTIVE armed.
     pub fn system_status(&self, now_us: u64) -> MavState {
         match self.p.firmware {
-            Firmware::ArduPilot if !self.booted => MavState::MAV_STATE_BOOT,
-            Firmware::ArduPilot if self.landed => MavState::MAV_STATE_STANDBY,
-            Firmware::ArduPilot => MavState::MAV_STATE_ACTIVE,
-            Firmware::Px4 if self.armed => MavState::MAV_STATE_ACTIVE,
-            Firmware::Px4 if self.ready(now_us) => MavState::MAV_STATE_STANDBY,
-            Firmware::Px4 => MavState::MAV_STATE_UNINIT,
+            AutopilotKind::ArduPilot if !self.booted => MavState::MAV_STATE_BOOT,
+            AutopilotKind::ArduPilot if self.landed => MavState::MAV_STATE_STANDBY,
+            AutopilotKind::ArduPilot => MavState::MAV_STATE_ACTIVE,
+            AutopilotKind::Px4 if self.armed => MavState::MAV_STATE_ACTIVE,
+            AutopilotKind::Px4 if self.ready(now_us) => MavState::MAV_STATE_STANDBY,
+            AutopilotKind::Px4 => MavState::MAV_STATE_UNINIT,
         }
     }
 
@@ -579,7 +567,8 @@ impl Vehicle {
             return;
         }
         self.behaviour = behaviour;
-        if self.p.firmware == Firmware::Px4 && matches!(behaviour, Behaviour::Land | Behaviour::Rtl)
+        if self.p.firmware == AutopilotKind::Px4
+            && matches!(behaviour, Behaviour::Land | Behaviour::Rtl)
         {
             self.landing_activations += 1;
         }
@@ -598,22 +587,22 @@ impl Vehicle {
 
     fn hold_mode(&self) -> u32 {
         match self.p.firmware {
-            Firmware::ArduPilot => ardupilot::LOITER,
-            Firmware::Px4 => px4::mode(px4::AUTO, px4::SUB_LOITER),
+            AutopilotKind::ArduPilot => ardupilot::LOITER,
+            AutopilotKind::Px4 => px4::mode(px4::AUTO, px4::SUB_LOITER),
         }
     }
 
     fn rtl_mode(&self) -> u32 {
         match self.p.firmware {
-            Firmware::ArduPilot => ardupilot::RTL,
-            Firmware::Px4 => px4::mode(px4::AUTO, px4::SUB_RTL),
+            AutopilotKind::ArduPilot => ardupilot::RTL,
+            AutopilotKind::Px4 => px4::mode(px4::AUTO, px4::SUB_RTL),
         }
     }
 
     fn land_mode(&self) -> u32 {
         match self.p.firmware {
-            Firmware::ArduPilot => ardupilot::LAND,
-            Firmware::Px4 => px4::mode(px4::AUTO, px4::SUB_LAND),
+            AutopilotKind::ArduPilot => ardupilot::LAND,
+            AutopilotKind::Px4 => px4::mode(px4::AUTO, px4::SUB_LAND),
         }
     }
 
@@ -621,8 +610,8 @@ impl Vehicle {
     /// (`handle_command_component_arm_disarm`), PX4 TEMPORARILY_REJECTED (Commander).
     fn refused(&self) -> Outcome {
         Outcome::with(match self.p.firmware {
-            Firmware::ArduPilot => MavResult::MAV_RESULT_FAILED,
-            Firmware::Px4 => MavResult::MAV_RESULT_TEMPORARILY_REJECTED,
+            AutopilotKind::ArduPilot => MavResult::MAV_RESULT_FAILED,
+            AutopilotKind::Px4 => MavResult::MAV_RESULT_TEMPORARILY_REJECTED,
         })
     }
 
@@ -647,7 +636,7 @@ impl Vehicle {
             return Outcome::with(MavResult::MAV_RESULT_UNSUPPORTED);
         }
         let target = match self.p.firmware {
-            Firmware::ArduPilot => match main {
+            AutopilotKind::ArduPilot => match main {
                 ardupilot::STABILIZE => Some((main, Behaviour::Manual)),
                 ardupilot::GUIDED => Some((main, Behaviour::Guided)),
                 ardupilot::LOITER => Some((main, Behaviour::Hold)),
@@ -656,7 +645,7 @@ impl Vehicle {
                 ardupilot::BRAKE => Some((main, Behaviour::Brake)),
                 _ => None,
             },
-            Firmware::Px4 => match (main, sub) {
+            AutopilotKind::Px4 => match (main, sub) {
                 (px4::MANUAL, _) | (px4::ALTCTL, _) => {
                     Some((px4::mode(main, 0), Behaviour::Manual))
                 }
@@ -678,7 +667,7 @@ impl Vehicle {
             );
             return Outcome::with(MavResult::MAV_RESULT_UNSUPPORTED);
         };
-        if self.p.firmware == Firmware::Px4
+        if self.p.firmware == AutopilotKind::Px4
             && behaviour == Behaviour::Guided
             && !self.setpoint_stream_ok(now_us)
         {
@@ -692,7 +681,7 @@ impl Vehicle {
         if behaviour == Behaviour::Takeoff {
             self.takeoff_alt_m = Some(self.p.takeoff_altitude_m);
         }
-        if self.p.firmware == Firmware::Px4 {
+        if self.p.firmware == AutopilotKind::Px4 {
             // The user's choice replaces a restored intention; it is what a disarm restores
             // unless it prevents arming or is a take-off.
             self.offboard_intended = false;
@@ -726,8 +715,8 @@ impl Vehicle {
             self.say(
                 severity::WARNING,
                 match self.p.firmware {
-                    Firmware::ArduPilot => "PreArm: Need Position Estimate",
-                    Firmware::Px4 => "Arming denied: Resolve system health failures first",
+                    AutopilotKind::ArduPilot => "PreArm: Need Position Estimate",
+                    AutopilotKind::Px4 => "Arming denied: Resolve system health failures first",
                 },
             );
             return self.refused();
@@ -755,7 +744,7 @@ impl Vehicle {
         self.say(severity::NOTICE, text);
         // PX4 `UserModeIntention::onDisarm`: the user's last armable mode comes back; OFFBOARD
         // only while its setpoints stream (`restore_intention`).
-        if self.p.firmware == Firmware::Px4 {
+        if self.p.firmware == AutopilotKind::Px4 {
             match self.mode_after_disarm {
                 Some((_, Behaviour::Guided)) => self.offboard_intended = true,
                 Some((custom, behaviour)) => self.enter(custom, behaviour),
@@ -783,7 +772,7 @@ impl Vehicle {
     /// MAV_CMD_NAV_TAKEOFF with param7.
     pub fn takeoff(&mut self, param7: f64, _now_us: u64) -> Outcome {
         match self.p.firmware {
-            Firmware::ArduPilot => {
+            AutopilotKind::ArduPilot => {
                 // `Mode::do_user_takeoff`: armed, landed, a mode with user take-off, above.
                 if self.behaviour != Behaviour::Guided || !self.armed || !self.landed {
                     self.say(
@@ -799,7 +788,7 @@ impl Vehicle {
                 self.say(severity::INFO, format!("Takeoff to {param7:.1} m"));
                 Outcome::accepted()
             }
-            Firmware::Px4 => {
+            AutopilotKind::Px4 => {
                 if !self.armed || !self.landed {
                     self.say(severity::WARNING, "Takeoff denied: disarmed or in the air");
                     return Outcome::with(MavResult::MAV_RESULT_DENIED);
@@ -887,7 +876,7 @@ impl Vehicle {
         // A target replaces a take-off in progress (ArduPilot `set_destination` ->
         // `pos_control_start`; on the ground `pos_control_run` then does nothing).
         self.takeoff_alt_m = None;
-        self.armed && (!self.landed || self.p.firmware == Firmware::Px4)
+        self.armed && (!self.landed || self.p.firmware == AutopilotKind::Px4)
     }
 
     /// The vehicle, landed and armed, is asked to leave the ground.
@@ -897,7 +886,7 @@ impl Vehicle {
         {
             return true;
         }
-        self.p.firmware == Firmware::Px4
+        self.p.firmware == AutopilotKind::Px4
             && self.behaviour == Behaviour::Guided
             && match self.guided {
                 GuidedTarget::Position(t) => t.z < self.position_ned_m.z - 0.3,
@@ -928,7 +917,7 @@ impl Vehicle {
         }
         self.boot(now_us);
         self.failsafes(now_us);
-        if self.p.firmware == Firmware::Px4 {
+        if self.p.firmware == AutopilotKind::Px4 {
             self.restore_intention(now_us);
         }
 
@@ -1080,7 +1069,7 @@ impl Vehicle {
                 match self.guided {
                     GuidedTarget::Position(t) => self.position_velocity(t),
                     GuidedTarget::Velocity(v, since) => {
-                        if self.p.firmware == Firmware::ArduPilot
+                        if self.p.firmware == AutopilotKind::ArduPilot
                             && now_us.saturating_sub(since) > VELOCITY_TIMEOUT_US
                         {
                             self.guided = GuidedTarget::Position(p);
@@ -1167,7 +1156,7 @@ impl Vehicle {
     }
 
     fn failsafes(&mut self, now_us: u64) {
-        if self.p.firmware != Firmware::Px4 {
+        if self.p.firmware != AutopilotKind::Px4 {
             return;
         }
         // COM_OF_LOSS_T: armed in OFFBOARD without setpoints -> `offboard_loss_action`.
@@ -1238,7 +1227,7 @@ mod tests {
     const DT: u64 = 20_000;
 
     /// A vehicle of the default configuration with the arming delay and boot shortened.
-    fn quick(fw: Firmware) -> Vehicle {
+    fn quick(fw: AutopilotKind) -> Vehicle {
         let mut cfg = SitlConfig::default();
         cfg.vehicle.arm_delay_s = Some(0.0);
         cfg.vehicle.boot_mode_change_s = 0.0;
@@ -1281,7 +1270,7 @@ mod tests {
 
     #[test]
     fn ardupilot_guided_takeoff_goto_and_land() {
-        let mut v = quick(Firmware::ArduPilot);
+        let mut v = quick(AutopilotKind::ArduPilot);
         let mut t = 0;
         run(&mut v, &mut t, 0.1);
         assert_eq!(
@@ -1332,7 +1321,7 @@ mod tests {
 
     #[test]
     fn ardupilot_takeoff_spools_up_then_climbs() {
-        let mut v = quick(Firmware::ArduPilot);
+        let mut v = quick(AutopilotKind::ArduPilot);
         let mut t = 100_000;
         v.set_mode(1, ardupilot::GUIDED, 0, t);
         v.arm(true, false, t);
@@ -1364,7 +1353,7 @@ mod tests {
     /// DISARM_DELAY later.
     #[test]
     fn ardupilot_setpoints_on_the_ground_replace_the_takeoff_and_it_disarms() {
-        let mut v = quick(Firmware::ArduPilot);
+        let mut v = quick(AutopilotKind::ArduPilot);
         let mut t = 100_000;
         v.set_mode(1, ardupilot::GUIDED, 0, t);
         v.arm(true, false, t);
@@ -1402,7 +1391,7 @@ mod tests {
 
     #[test]
     fn ardupilot_a_setpoint_during_the_climb_replaces_the_takeoff_and_is_followed() {
-        let mut v = quick(Firmware::ArduPilot);
+        let mut v = quick(AutopilotKind::ArduPilot);
         let mut t = 100_000;
         v.set_mode(1, ardupilot::GUIDED, 0, t);
         v.arm(true, false, t);
@@ -1423,7 +1412,7 @@ mod tests {
     fn ardupilot_boots_into_stabilize_and_refuses_arming_until_the_ekf_is_ready() {
         let mut v = Vehicle::new(VehicleParams::from_config(
             &SitlConfig::default(),
-            Firmware::ArduPilot,
+            AutopilotKind::ArduPilot,
         ));
         let mut t = 0;
         assert_eq!(v.system_status(t), MavState::MAV_STATE_BOOT);
@@ -1466,11 +1455,11 @@ mod tests {
     #[test]
     fn px4_arming_is_temporarily_rejected_for_a_few_seconds() {
         let cfg = SitlConfig {
-            autopilot: crate::sitl::SitlAutopilot::Px4,
+            autopilot: crate::sitl::SitlAutopilot::Simulated(AutopilotKind::Px4),
             ..SitlConfig::default()
         };
-        assert_eq!(cfg.arm_delay_s(), 5.0);
-        let mut v = Vehicle::new(VehicleParams::from_config(&cfg, Firmware::Px4));
+        assert_eq!(cfg.arm_delay_s(AutopilotKind::Px4), 5.0);
+        let mut v = Vehicle::new(VehicleParams::from_config(&cfg, AutopilotKind::Px4));
         let mut t = 0;
         assert_eq!(v.system_status(t), MavState::MAV_STATE_UNINIT);
         run(&mut v, &mut t, 4.9);
@@ -1495,7 +1484,7 @@ mod tests {
 
     #[test]
     fn a_moving_setpoint_is_trailed_by_the_inverse_position_gain() {
-        let mut v = quick(Firmware::ArduPilot);
+        let mut v = quick(AutopilotKind::ArduPilot);
         let mut t = 0;
         airborne(&mut v, &mut t);
         // A setpoint moving north at 3 m/s, sent at 10 Hz for 30 s.
@@ -1527,7 +1516,7 @@ mod tests {
 
     #[test]
     fn wpnav_accel_and_psc_jerk_scale_the_position_gain_like_ardupilot() {
-        let mut v = quick(Firmware::ArduPilot);
+        let mut v = quick(AutopilotKind::ArduPilot);
         assert_relative_eq!(v.position_gain_per_s(), 0.77);
         assert!(v.set_param(Setting::MaxAccel, 10.0)); // WPNAV_ACCEL 1000
         assert_relative_eq!(v.position_gain_per_s(), 0.77 / 4.0);
@@ -1547,7 +1536,7 @@ mod tests {
 
     #[test]
     fn brake_stops_at_the_braking_deceleration_and_holds() {
-        let mut v = quick(Firmware::ArduPilot);
+        let mut v = quick(AutopilotKind::ArduPilot);
         let mut t = 0;
         airborne(&mut v, &mut t);
         v.setpoint(&pos_sp(500.0, 0.0, -10.0), t);
@@ -1577,14 +1566,14 @@ mod tests {
         assert_relative_eq!(v.position_ned_m(), held, epsilon = 0.05);
         assert_relative_eq!(held.z, -10.0, epsilon = 0.05);
         // Not armable in BRAKE.
-        let mut w = quick(Firmware::ArduPilot);
+        let mut w = quick(AutopilotKind::ArduPilot);
         w.set_mode(1, ardupilot::BRAKE, 0, 0);
         assert_eq!(w.arm(true, false, 0).result, MavResult::MAV_RESULT_FAILED);
     }
 
     #[test]
     fn rtl_and_auto_disarm() {
-        let mut v = quick(Firmware::ArduPilot);
+        let mut v = quick(AutopilotKind::ArduPilot);
         let mut t = 0;
         run(&mut v, &mut t, 0.1);
         v.set_mode(1, 4, 0, t);
@@ -1628,7 +1617,7 @@ mod tests {
 
     #[test]
     fn px4_offboard_loss_returns_home_at_the_rtl_altitude() {
-        let mut v = quick(Firmware::Px4);
+        let mut v = quick(AutopilotKind::Px4);
         let mut t = 0;
         px4_offboard_at(&mut v, &mut t, -10.0);
         run(&mut v, &mut t, 0.7);
@@ -1661,7 +1650,7 @@ mod tests {
         let mut cfg = SitlConfig::default();
         cfg.vehicle.arm_delay_s = Some(0.0);
         cfg.px4.offboard_loss_action = OffboardLossAction::Land;
-        let mut v = Vehicle::new(VehicleParams::from_config(&cfg, Firmware::Px4));
+        let mut v = Vehicle::new(VehicleParams::from_config(&cfg, AutopilotKind::Px4));
         let mut t = 0;
         px4_offboard_at(&mut v, &mut t, -5.0);
         run(&mut v, &mut t, 1.2);
@@ -1682,7 +1671,7 @@ mod tests {
     /// arming then lifts off to a setpoint above.
     #[test]
     fn px4_after_landing_a_streamed_vehicle_falls_back_to_offboard_disarmed() {
-        let mut v = quick(Firmware::Px4);
+        let mut v = quick(AutopilotKind::Px4);
         let mut t = 0;
         px4_offboard_at(&mut v, &mut t, -10.0);
         assert_eq!(v.mode_after_disarm(), Some(px4::mode(px4::OFFBOARD, 0)));
@@ -1730,7 +1719,7 @@ mod tests {
 
     #[test]
     fn px4_disarm_does_not_restore_takeoff_land_or_rtl() {
-        let mut v = quick(Firmware::Px4);
+        let mut v = quick(AutopilotKind::Px4);
         let mut t = 0;
         assert_eq!(v.mode_after_disarm(), None);
         v.set_mode(1, 4, 3, t);
@@ -1752,7 +1741,7 @@ mod tests {
         assert!(v.landed() && !v.armed());
         assert_eq!(v.custom_mode(), px4::mode(4, 3), "AUTO.LOITER restored");
         // ArduPilot counts no landing activations and keeps LAND.
-        let mut a = quick(Firmware::ArduPilot);
+        let mut a = quick(AutopilotKind::ArduPilot);
         a.land();
         assert_eq!(a.landing_activations(), 0);
     }
@@ -1762,7 +1751,7 @@ mod tests {
         let mut cfg = SitlConfig::default();
         cfg.vehicle.arm_delay_s = Some(0.0);
         cfg.px4.offboard_loss_action = OffboardLossAction::Hold;
-        let mut v = Vehicle::new(VehicleParams::from_config(&cfg, Firmware::Px4));
+        let mut v = Vehicle::new(VehicleParams::from_config(&cfg, AutopilotKind::Px4));
         let mut t = 0;
         let offboard = |v: &mut Vehicle, t| v.set_mode(1, 6, 0, t).result;
         assert_eq!(offboard(&mut v, t), MavResult::MAV_RESULT_DENIED);
@@ -1810,7 +1799,7 @@ mod tests {
         cfg.vehicle.arm_delay_s = Some(0.0);
         cfg.px4.link_loss_action = LinkLossAction::Land;
         cfg.px4.link_loss_timeout_s = 2.0;
-        let mut v = Vehicle::new(VehicleParams::from_config(&cfg, Firmware::Px4));
+        let mut v = Vehicle::new(VehicleParams::from_config(&cfg, AutopilotKind::Px4));
         let mut t = 0;
         v.peer_heartbeat(t);
         v.arm(true, false, t);

@@ -497,13 +497,11 @@ impl Core {
                 _ => {}
             }
         }
-        if from_autopilot && !self.intervals_requested && self.supervisor.autopilot().is_some() {
+        if from_autopilot && !self.intervals_requested && self.supervisor.heard_autopilot() {
             self.request_intervals();
         }
         if self.speed_param.is_none() {
-            if let Some(kind) = self.supervisor.autopilot() {
-                self.speed_param = SpeedParam::for_autopilot(kind);
-            }
+            self.speed_param = self.supervisor.autopilot().map(SpeedParam::for_autopilot);
         }
     }
 

@@ -14,19 +14,18 @@ pub(super) struct SpeedParam {
 }
 
 impl SpeedParam {
-    pub(super) fn for_autopilot(kind: AutopilotKind) -> Option<Self> {
+    pub(super) fn for_autopilot(kind: AutopilotKind) -> Self {
         let (name, scale) = match kind {
             AutopilotKind::ArduPilot => ("WPNAV_SPEED", 0.01), // cm/s
             AutopilotKind::Px4 => ("MPC_XY_VEL_MAX", 1.0),     // m/s
-            AutopilotKind::Other => return None,
         };
-        Some(Self {
+        Self {
             name,
             scale,
             attempts: 0,
             last_sent_us: None,
             done: false,
-        })
+        }
     }
 }
 
@@ -236,7 +235,7 @@ mod tests {
     #[test]
     fn the_speed_parameter_is_asked_every_command_timeout_at_most_five_times() {
         let mut c = core();
-        c.speed_param = SpeedParam::for_autopilot(AutopilotKind::ArduPilot);
+        c.speed_param = Some(SpeedParam::for_autopilot(AutopilotKind::ArduPilot));
         let mut asked_at = Vec::new();
         for now in (0..3_000_000).step_by(50_000) {
             c.drive_speed_param(now);
@@ -254,7 +253,7 @@ mod tests {
     #[test]
     fn an_answer_stops_the_requests_and_caps_the_speed_in_the_parameters_unit() {
         let mut c = core();
-        c.speed_param = SpeedParam::for_autopilot(AutopilotKind::ArduPilot);
+        c.speed_param = Some(SpeedParam::for_autopilot(AutopilotKind::ArduPilot));
         c.drive_speed_param(0);
         assert_eq!(param_requests(&mut c), 1);
         // Another parameter's value is not the answer.
@@ -271,7 +270,7 @@ mod tests {
     #[test]
     fn an_unusable_speed_answer_keeps_the_configured_limit() {
         let mut c = core();
-        c.speed_param = SpeedParam::for_autopilot(AutopilotKind::Px4);
+        c.speed_param = Some(SpeedParam::for_autopilot(AutopilotKind::Px4));
         c.on_param("MPC_XY_VEL_MAX", -1.0);
         assert_eq!(c.speed_limit_mps, 5.0);
         c.on_param("MPC_XY_VEL_MAX", 3.0);

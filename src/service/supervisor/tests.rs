@@ -4,8 +4,10 @@ use nalgebra::Vector3;
 
 const AP: Source = Source::new(1, 1);
 const S: u64 = 1_000_000;
+/// `kind = "auto"`: the kind comes from HEARTBEAT.autopilot.
+const AUTO: Option<AutopilotKind> = None;
 
-fn cfg(kind: AutopilotChoice, auto_start: bool) -> SupervisorConfig {
+fn cfg(kind: Option<AutopilotKind>, auto_start: bool) -> SupervisorConfig {
     SupervisorConfig {
         kind,
         auto_start,
@@ -33,10 +35,10 @@ fn prearm(ok: bool) -> Event {
     }
 }
 
-fn hb(autopilot: AutopilotKind, custom_mode: u32, armed: bool) -> Event {
+fn hb(autopilot: impl Into<Option<AutopilotKind>>, custom_mode: u32, armed: bool) -> Event {
     Event::Heartbeat {
         src: AP,
-        autopilot,
+        autopilot: autopilot.into(),
         mav_type: 2,
         custom_mode,
         armed,
@@ -73,7 +75,7 @@ fn sent(actions: &[Action]) -> Vec<Command> {
 
 #[test]
 fn engages_only_armed_in_guided_with_a_position() {
-    let mut s = Supervisor::new(cfg(AutopilotChoice::Auto, false));
+    let mut s = Supervisor::new(cfg(AUTO, false));
     assert_eq!(s.phase(), Phase::WaitingForAutopilot);
     s.on_event(&hb(AutopilotKind::ArduPilot, 5, true), 0, true); // LOITER, armed
     assert_eq!(s.phase(), Phase::Standby);
@@ -103,7 +105,7 @@ fn engages_only_armed_in_guided_with_a_position() {
 
 #[test]
 fn ardupilot_auto_start_waits_for_readiness_then_guided_arm_takeoff_climb() {
-    let mut c = cfg(AutopilotChoice::Auto, true);
+    let mut c = cfg(AUTO, true);
     c.link_timeout_us = 100 * S; // this test sends only what matters
     let mut s = Supervisor::new(c);
     s.on_event(&hb(AutopilotKind::ArduPilot, 0, false), 0, true);
@@ -175,7 +177,7 @@ fn ardupilot_auto_start_waits_for_readiness_then_guided_arm_takeoff_climb() {
 
 #[test]
 fn arming_refused_after_readiness_keeps_trying_until_the_ready_timeout() {
-    let mut c = cfg(AutopilotChoice::Auto, true);
+    let mut c = cfg(AUTO, true);
     c.ready_timeout_us = 60 * S;
     let mut s = Supervisor::new(c);
     s.on_event(
@@ -209,10 +211,10 @@ fn arming_refused_after_readiness_keeps_trying_until_the_ready_timeout() {
 fn auto_start_ignores_mode_changes_while_the_autopilot_boots() {
     // ArduPilot switches to STABILIZE as it finishes booting; auto start has not set a mode
     // yet (waiting for readiness), so the change is not a pilot's.
-    let mut s = Supervisor::new(cfg(AutopilotChoice::Auto, true));
+    let mut s = Supervisor::new(cfg(AUTO, true));
     let booting = Event::Heartbeat {
         src: AP,
-        autopilot: AutopilotKind::ArduPilot,
+        autopilot: Some(AutopilotKind::ArduPilot),
         mav_type: 2,
         custom_mode: ardupilot::GUIDED,
         armed: false,
@@ -244,7 +246,7 @@ fn auto_start_ignores_mode_changes_while_the_autopilot_boots() {
 
 #[test]
 fn nothing_is_streamed_to_a_landed_vehicle_and_the_search_starts_at_altitude() {
-    let mut s = Supervisor::new(cfg(AutopilotChoice::Auto, false));
+    let mut s = Supervisor::new(cfg(AUTO, false));
     s.on_event(
         &hb(AutopilotKind::ArduPilot, ardupilot::GUIDED, true),
         0,
@@ -270,7 +272,7 @@ fn nothing_is_streamed_to_a_landed_vehicle_and_the_search_starts_at_altitude() {
     s.on_event(&pos(0.0), 7 * S, true);
     assert_eq!(s.phase(), Phase::AwaitingTakeoff);
     // Without EXTENDED_SYS_STATE the altitude decides.
-    let mut u = Supervisor::new(cfg(AutopilotChoice::Auto, false));
+    let mut u = Supervisor::new(cfg(AUTO, false));
     u.on_event(
         &hb(AutopilotKind::ArduPilot, ardupilot::GUIDED, true),
         0,
@@ -284,8 +286,8 @@ fn nothing_is_streamed_to_a_landed_vehicle_and_the_search_starts_at_altitude() {
 
 #[test]
 fn commands_give_up_after_the_configured_attempts() {
-    let mut s = Supervisor::new(cfg(AutopilotChoice::Ardupilot, true));
-    s.on_event(&hb(AutopilotKind::Other, 0, false), 0, true);
+    let mut s = Supervisor::new(cfg(Some(AutopilotKind::ArduPilot), true));
+    s.on_event(&hb(None, 0, false), 0, true);
     s.on_event(&pos(0.0), 0, true);
     let mut sends = 0;
     let mut failed = false;
@@ -309,7 +311,7 @@ fn commands_give_up_after_the_configured_attempts() {
 fn px4_auto_start_takes_off_then_primes_setpoints_and_switches_to_offboard() {
     let loiter = px4::mode(px4::AUTO, px4::SUB_LOITER);
     let takeoff = px4::mode(px4::AUTO, px4::SUB_TAKEOFF);
-    let mut c = cfg(AutopilotChoice::Auto, true);
+    let mut c = cfg(AUTO, true);
     c.link_timeout_us = 100 * S; // this test sends only what matters
     let mut s = Supervisor::new(c);
     s.on_event(&hb(AutopilotKind::Px4, 1 << 16, false), 0, true);
@@ -381,7 +383,7 @@ fn px4_auto_start_takes_off_then_primes_setpoints_and_switches_to_offboard() {
 
 #[test]
 fn px4_operator_flow_holds_only_in_the_air() {
-    let mut s = Supervisor::new(cfg(AutopilotChoice::Auto, false));
+    let mut s = Supervisor::new(cfg(AUTO, false));
     s.on_event(&hb(AutopilotKind::Px4, px4::OFFBOARD_MODE, false), 0, true);
     s.on_event(&landed(LandedState::OnGround), 0, true);
     s.on_event(&pos(0.0), 0, true);
@@ -408,7 +410,7 @@ fn px4_operator_flow_holds_only_in_the_air() {
 
 #[test]
 fn link_loss_stops_commanding_until_a_fresh_heartbeat() {
-    let mut s = Supervisor::new(cfg(AutopilotChoice::Auto, false));
+    let mut s = Supervisor::new(cfg(AUTO, false));
     s.on_event(
         &hb(AutopilotKind::ArduPilot, ardupilot::GUIDED, true),
         0,
@@ -434,7 +436,7 @@ fn link_loss_stops_commanding_until_a_fresh_heartbeat() {
 
 #[test]
 fn reboot_and_energy() {
-    let mut s = Supervisor::new(cfg(AutopilotChoice::Auto, false));
+    let mut s = Supervisor::new(cfg(AUTO, false));
     s.on_event(
         &hb(AutopilotKind::ArduPilot, ardupilot::GUIDED, true),
         0,
@@ -446,7 +448,7 @@ fn reboot_and_energy() {
     s.on_tick(1);
     assert_eq!(s.phase(), Phase::Exhausted);
     assert!(s.holding() && !s.tracking());
-    let mut r = Supervisor::new(cfg(AutopilotChoice::Auto, false));
+    let mut r = Supervisor::new(cfg(AUTO, false));
     r.on_event(
         &hb(AutopilotKind::ArduPilot, ardupilot::GUIDED, true),
         0,
