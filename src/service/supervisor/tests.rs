@@ -46,6 +46,20 @@ fn hb(autopilot: impl Into<Option<AutopilotKind>>, custom_mode: u32, armed: bool
     }
 }
 
+/// An ArduPilot HEARTBEAT in GUIDED.
+fn guided(armed: bool) -> Event {
+    hb(AutopilotKind::ArduPilot, ardupilot::GUIDED, armed)
+}
+
+/// A supervisor (auto kind, no auto start) tracking an armed ArduPilot in GUIDED at 10 m.
+fn tracking_ardupilot() -> Supervisor {
+    let mut s = Supervisor::new(cfg(AUTO, false));
+    s.on_event(&guided(true), 0, true);
+    s.on_event(&pos(-10.0), 0, true);
+    assert!(s.tracking());
+    s
+}
+
 fn pos(z: f64) -> Event {
     Event::LocalPosition {
         src: AP,
@@ -79,11 +93,7 @@ fn engages_only_armed_in_guided_with_a_position() {
     assert_eq!(s.phase(), Phase::WaitingForAutopilot);
     s.on_event(&hb(AutopilotKind::ArduPilot, 5, true), 0, true); // LOITER, armed
     assert_eq!(s.phase(), Phase::Standby);
-    s.on_event(
-        &hb(AutopilotKind::ArduPilot, ardupilot::GUIDED, true),
-        10,
-        true,
-    );
+    s.on_event(&guided(true), 10, true);
     assert_eq!(s.phase(), Phase::Standby, "no position yet");
     s.on_event(&pos(-10.0), 20, true);
     assert!(s.tracking());
@@ -95,11 +105,7 @@ fn engages_only_armed_in_guided_with_a_position() {
         to: Phase::Standby
     }));
     // Back in GUIDED: resume.
-    s.on_event(
-        &hb(AutopilotKind::ArduPilot, ardupilot::GUIDED, true),
-        40,
-        true,
-    );
+    s.on_event(&guided(true), 40, true);
     assert!(s.tracking());
 }
 
@@ -129,11 +135,7 @@ fn ardupilot_auto_start_waits_for_readiness_then_guided_arm_takeoff_climb() {
         sent(&s.on_tick(t + 1)).is_empty(),
         "arms only once the vehicle reports GUIDED"
     );
-    s.on_event(
-        &hb(AutopilotKind::ArduPilot, ardupilot::GUIDED, false),
-        t + 2,
-        true,
-    );
+    s.on_event(&guided(false), t + 2, true);
     assert_eq!(sent(&s.on_tick(t + 3)), vec![Command::Arm { arm: true }]);
     // Denied ("Need Position Estimate"): retried after the timeout.
     s.on_event(&ack(400, 4), t + 4, true);
@@ -144,11 +146,7 @@ fn ardupilot_auto_start_waits_for_readiness_then_guided_arm_takeoff_climb() {
     );
     let t = t + 3 + S;
     s.on_event(&ack(400, 0), t + 1, true);
-    s.on_event(
-        &hb(AutopilotKind::ArduPilot, ardupilot::GUIDED, true),
-        t + 2,
-        true,
-    );
+    s.on_event(&guided(true), t + 2, true);
     assert!(
         !s.holding() && !s.climbing() && !s.tracking(),
         "armed on the ground"
@@ -180,11 +178,7 @@ fn arming_refused_after_readiness_keeps_trying_until_the_ready_timeout() {
     let mut c = cfg(AUTO, true);
     c.ready_timeout_us = 60 * S;
     let mut s = Supervisor::new(c);
-    s.on_event(
-        &hb(AutopilotKind::ArduPilot, ardupilot::GUIDED, false),
-        0,
-        true,
-    );
+    s.on_event(&guided(false), 0, true);
     s.on_event(&pos(0.0), 0, true);
     s.on_event(&prearm(true), 0, true);
     let mut arms = 0;
@@ -247,11 +241,7 @@ fn auto_start_ignores_mode_changes_while_the_autopilot_boots() {
 #[test]
 fn nothing_is_streamed_to_a_landed_vehicle_and_the_search_starts_at_altitude() {
     let mut s = Supervisor::new(cfg(AUTO, false));
-    s.on_event(
-        &hb(AutopilotKind::ArduPilot, ardupilot::GUIDED, true),
-        0,
-        true,
-    );
+    s.on_event(&guided(true), 0, true);
     s.on_event(&landed(LandedState::OnGround), 0, true);
     s.on_event(&pos(-0.05), 0, true);
     assert_eq!(s.phase(), Phase::AwaitingTakeoff);
@@ -273,11 +263,7 @@ fn nothing_is_streamed_to_a_landed_vehicle_and_the_search_starts_at_altitude() {
     assert_eq!(s.phase(), Phase::AwaitingTakeoff);
     // Without EXTENDED_SYS_STATE the altitude decides.
     let mut u = Supervisor::new(cfg(AUTO, false));
-    u.on_event(
-        &hb(AutopilotKind::ArduPilot, ardupilot::GUIDED, true),
-        0,
-        true,
-    );
+    u.on_event(&guided(true), 0, true);
     u.on_event(&pos(-0.5), 0, true);
     assert_eq!(u.phase(), Phase::AwaitingTakeoff);
     u.on_event(&pos(-3.0), 1, true);
@@ -410,14 +396,7 @@ fn px4_operator_flow_holds_only_in_the_air() {
 
 #[test]
 fn link_loss_stops_commanding_until_a_fresh_heartbeat() {
-    let mut s = Supervisor::new(cfg(AUTO, false));
-    s.on_event(
-        &hb(AutopilotKind::ArduPilot, ardupilot::GUIDED, true),
-        0,
-        true,
-    );
-    s.on_event(&pos(-10.0), 0, true);
-    assert!(s.tracking());
+    let mut s = tracking_ardupilot();
     s.on_tick(2 * S + 1);
     assert_eq!(s.phase(), Phase::LinkLost);
     assert!(!s.tracking());
@@ -426,35 +405,18 @@ fn link_loss_stops_commanding_until_a_fresh_heartbeat() {
     // The heartbeat says the pilot switched to LOITER meanwhile: stay out.
     s.on_event(&hb(AutopilotKind::ArduPilot, 5, true), 3 * S + 1, true);
     assert_eq!(s.phase(), Phase::Standby);
-    s.on_event(
-        &hb(AutopilotKind::ArduPilot, ardupilot::GUIDED, true),
-        3 * S + 2,
-        true,
-    );
+    s.on_event(&guided(true), 3 * S + 2, true);
     assert!(s.tracking());
 }
 
 #[test]
 fn reboot_and_energy() {
-    let mut s = Supervisor::new(cfg(AUTO, false));
-    s.on_event(
-        &hb(AutopilotKind::ArduPilot, ardupilot::GUIDED, true),
-        0,
-        true,
-    );
-    s.on_event(&pos(-10.0), 0, true);
-    assert!(s.tracking());
+    let mut s = tracking_ardupilot();
     s.energy_exhausted();
     s.on_tick(1);
     assert_eq!(s.phase(), Phase::Exhausted);
     assert!(s.holding() && !s.tracking());
-    let mut r = Supervisor::new(cfg(AUTO, false));
-    r.on_event(
-        &hb(AutopilotKind::ArduPilot, ardupilot::GUIDED, true),
-        0,
-        true,
-    );
-    r.on_event(&pos(-10.0), 0, true);
+    let mut r = tracking_ardupilot();
     r.autopilot_rebooted();
     r.on_tick(1);
     assert!(!r.tracking());
