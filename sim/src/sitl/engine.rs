@@ -690,47 +690,27 @@ impl Engine {
     /// (autopilot INVALID, as MAVSDK and pymavlink's `probably_vehicle_heartbeat` need them),
     /// and the companion's forwarded ones, go first.
     fn heartbeats(&mut self, port: Port) {
-        use apm::{MavAutopilot as A, MavState as S, MavType as T};
+        use apm::MavType;
         let t = self.t_us;
         for (header, msg) in std::mem::take(&mut self.ports[port as usize].forwarded_heartbeats) {
             self.forwarded += 1;
             self.push_from(port, header, msg);
         }
         if matches!(port, Port::Autopilot | Port::Gcs) {
-            let gimbal_hb = m::heartbeat(
-                T::MAV_TYPE_GIMBAL,
-                A::MAV_AUTOPILOT_INVALID,
-                0,
-                false,
-                S::MAV_STATE_ACTIVE,
-            );
+            let gimbal_hb = m::component_heartbeat(MavType::MAV_TYPE_GIMBAL);
             self.push(port, self.gimbal_comp, gimbal_hb);
         }
         // The sensors' own link, and the GCS (as a router would forward them).
         if port == self.sensors_port || port == Port::Gcs {
-            let radio = m::heartbeat(
-                T::MAV_TYPE_GENERIC,
-                A::MAV_AUTOPILOT_INVALID,
-                0,
-                false,
-                S::MAV_STATE_ACTIVE,
-            );
-            let camera = m::heartbeat(
-                T::MAV_TYPE_CAMERA,
-                A::MAV_AUTOPILOT_INVALID,
-                0,
-                false,
-                S::MAV_STATE_ACTIVE,
-            );
+            let radio = m::component_heartbeat(MavType::MAV_TYPE_GENERIC);
+            let camera = m::component_heartbeat(MavType::MAV_TYPE_CAMERA);
             self.push(port, self.radio_comp, radio);
             self.push(port, self.camera_comp, camera);
         }
         if matches!(port, Port::Autopilot | Port::Gcs) {
             if let Some(v) = &self.vehicle {
-                let autopilot = v.firmware().mav();
-                let hb = m::heartbeat(
-                    T::MAV_TYPE_QUADROTOR,
-                    autopilot,
+                let hb = m::autopilot_heartbeat(
+                    v.firmware(),
                     v.custom_mode(),
                     v.armed(),
                     v.system_status(t),
@@ -1633,13 +1613,23 @@ mod tests {
     const COMPANION: Source = Source::new(1, 191);
     const AP: Source = Source::new(1, 1);
 
+    /// An engine simulating `kind` on all three links, stepped once at t = 0.
     fn engine(kind: AutopilotKind) -> Engine {
         let mut cfg = SitlConfig {
             autopilot: SitlAutopilot::Simulated(kind),
             ..SitlConfig::default()
         };
         cfg.world.start_altitude_m = None;
-        Engine::new(&cfg, [true, true, true], None)
+        let mut e = Engine::new(&cfg, [true, true, true], None);
+        e.advance(0);
+        e
+    }
+
+    /// [`engine`] without what it sent at t = 0.
+    fn quiet_engine(kind: AutopilotKind) -> Engine {
+        let mut e = engine(kind);
+        e.outbox.clear();
+        e
     }
 
     /// `msg` as it arrives from `from` (through the real framing).
@@ -1658,16 +1648,6 @@ mod tests {
         ours.into_iter()
             .map(|o| (o.header.component_id, o.msg))
             .collect()
-    }
-
-    fn heartbeat_of(kind: apm::MavType) -> Msg {
-        m::heartbeat(
-            kind,
-            apm::MavAutopilot::MAV_AUTOPILOT_INVALID,
-            0,
-            false,
-            apm::MavState::MAV_STATE_ACTIVE,
-        )
     }
 
     fn param_request_read(name: &str, index: i16) -> Msg {
@@ -1692,19 +1672,17 @@ mod tests {
 
     #[test]
     fn frames_are_routed_between_the_companion_and_the_gcs_like_ardupilot() {
-        let mut e = engine(AutopilotKind::ArduPilot);
-        e.advance(0);
-        e.outbox.clear();
+        let mut e = quiet_engine(AutopilotKind::ArduPilot);
         // Both sides introduce themselves.
         e.on_received(
             Port::Gcs,
-            rx(GCS, &heartbeat_of(apm::MavType::MAV_TYPE_GCS)),
+            rx(GCS, &m::component_heartbeat(apm::MavType::MAV_TYPE_GCS)),
         );
         e.on_received(
             Port::Autopilot,
             rx(
                 COMPANION,
-                &heartbeat_of(apm::MavType::MAV_TYPE_ONBOARD_CONTROLLER),
+                &m::component_heartbeat(apm::MavType::MAV_TYPE_ONBOARD_CONTROLLER),
             ),
         );
         // The service's STATUSTEXT reaches the GCS; its RADIOVIS_ESTIMATE does not.
@@ -1774,9 +1752,7 @@ mod tests {
 
     #[test]
     fn ardupilot_parameters_over_the_parameter_protocol() {
-        let mut e = engine(AutopilotKind::ArduPilot);
-        e.advance(0);
-        e.outbox.clear();
+        let mut e = quiet_engine(AutopilotKind::ArduPilot);
         let list = Msg::Std(apm::MavMessage::PARAM_REQUEST_LIST(
             apm::PARAM_REQUEST_LIST_DATA {
                 target_system: 1,
@@ -1836,9 +1812,7 @@ mod tests {
 
     #[test]
     fn px4_parameters_are_bytewise() {
-        let mut e = engine(AutopilotKind::Px4);
-        e.advance(0);
-        e.outbox.clear();
+        let mut e = quiet_engine(AutopilotKind::Px4);
         e.on_received(
             Port::Autopilot,
             rx(COMPANION, &param_request_read("MPC_XY_VEL_MAX", -1)),
@@ -1877,7 +1851,6 @@ mod tests {
     fn readiness_on_the_wire_follows_the_ekf() {
         use apm::MavMessage as M;
         let mut e = engine(AutopilotKind::ArduPilot);
-        e.advance(0);
         e.advance(10_000_000);
         let out = take(&mut e, Port::Autopilot);
         let sys = find(&out, |m| match m {
@@ -1966,9 +1939,7 @@ mod tests {
                 C::MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE,
             ),
         ] {
-            let mut e = engine(autopilot);
-            e.advance(0);
-            e.outbox.clear();
+            let mut e = quiet_engine(autopilot);
             let request = command_long(
                 AP,
                 apm::MavCmd::MAV_CMD_REQUEST_MESSAGE,
@@ -2047,7 +2018,6 @@ mod tests {
         use apm::MavMessage as M;
         for autopilot in AutopilotKind::ALL {
             let mut e = engine(autopilot);
-            e.advance(0);
             e.advance(2_000_000);
             let out = take(&mut e, Port::Gcs);
             let managers = find(&out, |m| match m {
@@ -2113,7 +2083,6 @@ mod tests {
     fn px4_land_takes_the_gimbal_to_neutral_and_releases_it_to_nobody() {
         use apm::{MavCmd as C, MavResult as R};
         let mut e = engine(AutopilotKind::Px4);
-        e.advance(0);
         let take_control = [-2.0, -2.0, -1.0, -1.0, 0.0, 0.0, 0.0];
         let configure = command_long(AP, C::MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE, take_control);
         let pitch = command_long(
@@ -2166,7 +2135,6 @@ mod tests {
     fn ardupilot_land_leaves_the_gimbal_alone() {
         use apm::MavCmd as C;
         let mut e = engine(AutopilotKind::ArduPilot);
-        e.advance(0);
         let pitch = command_long(
             AP,
             C::MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW,

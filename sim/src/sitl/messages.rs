@@ -4,12 +4,40 @@
 use nalgebra::{UnitQuaternion, Vector3};
 use radiovis::mavlink::dialect::{apm, radiovis as rv, Msg};
 use radiovis::mavlink::encode::encode;
-use radiovis::mavlink::types::{Command, Source};
+use radiovis::mavlink::types::{AutopilotKind, Command, Source};
 
 use super::gimbal::GimbalLimits;
 
-/// HEARTBEAT.
-pub fn heartbeat(
+/// HEARTBEAT of a component that is no autopilot (gimbal, radio, camera, or a test's GCS):
+/// MAV_AUTOPILOT_INVALID, no custom mode, active.
+pub fn component_heartbeat(mavtype: apm::MavType) -> Msg {
+    heartbeat(
+        mavtype,
+        apm::MavAutopilot::MAV_AUTOPILOT_INVALID,
+        0,
+        false,
+        apm::MavState::MAV_STATE_ACTIVE,
+    )
+}
+
+/// HEARTBEAT of the simulated quadrotor's `kind` autopilot.
+pub fn autopilot_heartbeat(
+    kind: AutopilotKind,
+    custom_mode: u32,
+    armed: bool,
+    system_status: apm::MavState,
+) -> Msg {
+    heartbeat(
+        apm::MavType::MAV_TYPE_QUADROTOR,
+        kind.mav(),
+        custom_mode,
+        armed,
+        system_status,
+    )
+}
+
+/// HEARTBEAT; an autopilot's says its custom mode is set.
+fn heartbeat(
     mavtype: apm::MavType,
     autopilot: apm::MavAutopilot,
     custom_mode: u32,
