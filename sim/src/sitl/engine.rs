@@ -1670,6 +1670,14 @@ mod tests {
             .collect()
     }
 
+    /// The components of the HEARTBEATs in `out`, in order.
+    fn heartbeat_senders(out: &[(u8, Msg)]) -> Vec<u8> {
+        out.iter()
+            .filter(|(_, m)| matches!(m, Msg::Std(apm::MavMessage::HEARTBEAT(_))))
+            .map(|(c, _)| *c)
+            .collect()
+    }
+
     #[test]
     fn frames_are_routed_between_the_companion_and_the_gcs_like_ardupilot() {
         let mut e = quiet_engine(AutopilotKind::ArduPilot);
@@ -1727,21 +1735,13 @@ mod tests {
         assert_eq!(e.drops.get(DROP_NOT_FOR_US), 0, "{}", e.drops);
         // Heartbeats cross too, just before the autopilot's own, which comes last.
         e.advance(1_000_000);
-        let burst: Vec<u8> = take(&mut e, Port::Gcs)
-            .into_iter()
-            .filter(|(_, m)| matches!(m, Msg::Std(apm::MavMessage::HEARTBEAT(_))))
-            .map(|(c, _)| c)
-            .collect();
+        let burst = heartbeat_senders(&take(&mut e, Port::Gcs));
         assert_eq!(
             burst,
             vec![191, 154, 25, 100, 1],
             "the autopilot's HEARTBEAT is last"
         );
-        let burst: Vec<u8> = take(&mut e, Port::Autopilot)
-            .into_iter()
-            .filter(|(_, m)| matches!(m, Msg::Std(apm::MavMessage::HEARTBEAT(_))))
-            .map(|(c, _)| c)
-            .collect();
+        let burst = heartbeat_senders(&take(&mut e, Port::Autopilot));
         assert_eq!(
             burst,
             vec![190, 154, 1],
