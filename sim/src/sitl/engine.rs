@@ -10,16 +10,16 @@ use radiovis::mavlink::dialect::{apm, Msg};
 use radiovis::mavlink::gimbal::yaw_in_earth_frame;
 use radiovis::mavlink::link::Received;
 use radiovis::mavlink::types::{DropReason, Event, Source};
-use radiovis::mavlink::{decode, MavHeader};
+use radiovis::mavlink::{decode, AutopilotKind, MavHeader};
 use tracing::{debug, info, warn};
 
-use super::config::{SitlAutopilot, SitlConfig};
+use super::config::SitlConfig;
 use super::gimbal::{Gimbal, GimbalLimits, YawTarget};
 use super::messages as m;
 use super::params::ParamTable;
 use super::routing;
 use super::truth::{Truth, TruthCsv, TruthRow};
-use super::vehicle::{Firmware, Setpoint, Vehicle, VehicleParams};
+use super::vehicle::{Setpoint, Vehicle, VehicleParams};
 use super::{Drops, VehicleSummary};
 
 /// Drop reason: addressed to another system or component.
@@ -201,7 +201,7 @@ pub struct Engine {
 /// ArduPilot's parameter encoding stated (PARAM_ENCODE_C_CAST; ArduPilot 4.7 sets only the
 /// older PARAM_FLOAT bit); ArduCopter 4.7.0-dev and PX4 1.16.0-dev.
 #[allow(deprecated)] // MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT: ArduPilot and PX4 still set it.
-fn version_info(firmware: Firmware) -> m::VersionInfo {
+fn version_info(firmware: AutopilotKind) -> m::VersionInfo {
     use apm::MavProtocolCapability as C;
     let common = C::MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
         | C::MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
@@ -215,7 +215,7 @@ fn version_info(firmware: Firmware) -> m::VersionInfo {
         | C::MAV_PROTOCOL_CAPABILITY_MISSION_RALLY;
     const DEV: u32 = 0; // FIRMWARE_VERSION_TYPE_DEV
     match firmware {
-        Firmware::ArduPilot => m::VersionInfo {
+        AutopilotKind::ArduPilot => m::VersionInfo {
             capabilities: common
                 | C::MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
                 | C::MAV_PROTOCOL_CAPABILITY_COMPASS_CALIBRATION
@@ -223,7 +223,7 @@ fn version_info(firmware: Firmware) -> m::VersionInfo {
             flight_sw_version: (4 << 24) | (7 << 16) | DEV,
             uid: 0x5256_5349_544c_4150, // "RVSITLAP"
         },
-        Firmware::Px4 => m::VersionInfo {
+        AutopilotKind::Px4 => m::VersionInfo {
             capabilities: common
                 | C::MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
                 | C::MAV_PROTOCOL_CAPABILITY_COMPONENT_IMPLEMENTS_GIMBAL_MANAGER,
@@ -263,11 +263,7 @@ impl Engine {
     /// A core for a validated configuration; `present` tells which links exist
     /// (autopilot, sensors, gcs); `csv` receives the truth rows.
     pub fn new(cfg: &SitlConfig, present: [bool; 3], csv: Option<TruthCsv>) -> Self {
-        let firmware = match cfg.autopilot {
-            SitlAutopilot::Ardupilot => Some(Firmware::ArduPilot),
-            SitlAutopilot::Px4 => Some(Firmware::Px4),
-            SitlAutopilot::External => None,
-        };
+        let firmware = cfg.autopilot.simulated();
         let vehicle = firmware.map(|f| Vehicle::new(VehicleParams::from_config(cfg, f)));
         let params = firmware.map(|f| ParamTable::new(cfg, f));
         let version = firmware.map(version_info);
@@ -299,11 +295,11 @@ impl Engine {
             };
             for (id, iv) in AUTOPILOT_STREAMS {
                 let key = match (id, fw) {
-                    (ID_EKF_STATUS_REPORT, Firmware::Px4) => continue,
+                    (ID_EKF_STATUS_REPORT, AutopilotKind::Px4) => continue,
                     // ArduPilot's copy of the device attitude is part of its GCS streams
                     // (SRn_EXTRA3); the companion's link leaves it out (the service uses the
                     // device's own).
-                    (ID_GIMBAL_DEVICE_ATTITUDE_STATUS, Firmware::ArduPilot)
+                    (ID_GIMBAL_DEVICE_ATTITUDE_STATUS, AutopilotKind::ArduPilot)
                         if port == Port::Gcs =>
                     {
                         (ap_comp, id)
@@ -394,7 +390,7 @@ impl Engine {
     fn px4(&self) -> bool {
         self.vehicle
             .as_ref()
-            .is_some_and(|v| v.firmware() == Firmware::Px4)
+            .is_some_and(|v| v.firmware() == AutopilotKind::Px4)
     }
 
     /// Whether `sender` may command the gimbal through the manager: the primary controller;
@@ -694,50 +690,27 @@ impl Engine {
     /// (autopilot INVALID, as MAVSDK and pymavlink's `probably_vehicle_heartbeat` need them),
     /// and the companion's forwarded ones, go first.
     fn heartbeats(&mut self, port: Port) {
-        use apm::{MavAutopilot as A, MavState as S, MavType as T};
+        use apm::MavType;
         let t = self.t_us;
         for (header, msg) in std::mem::take(&mut self.ports[port as usize].forwarded_heartbeats) {
             self.forwarded += 1;
             self.push_from(port, header, msg);
         }
         if matches!(port, Port::Autopilot | Port::Gcs) {
-            let gimbal_hb = m::heartbeat(
-                T::MAV_TYPE_GIMBAL,
-                A::MAV_AUTOPILOT_INVALID,
-                0,
-                false,
-                S::MAV_STATE_ACTIVE,
-            );
+            let gimbal_hb = m::component_heartbeat(MavType::MAV_TYPE_GIMBAL);
             self.push(port, self.gimbal_comp, gimbal_hb);
         }
         // The sensors' own link, and the GCS (as a router would forward them).
         if port == self.sensors_port || port == Port::Gcs {
-            let radio = m::heartbeat(
-                T::MAV_TYPE_GENERIC,
-                A::MAV_AUTOPILOT_INVALID,
-                0,
-                false,
-                S::MAV_STATE_ACTIVE,
-            );
-            let camera = m::heartbeat(
-                T::MAV_TYPE_CAMERA,
-                A::MAV_AUTOPILOT_INVALID,
-                0,
-                false,
-                S::MAV_STATE_ACTIVE,
-            );
+            let radio = m::component_heartbeat(MavType::MAV_TYPE_GENERIC);
+            let camera = m::component_heartbeat(MavType::MAV_TYPE_CAMERA);
             self.push(port, self.radio_comp, radio);
             self.push(port, self.camera_comp, camera);
         }
         if matches!(port, Port::Autopilot | Port::Gcs) {
             if let Some(v) = &self.vehicle {
-                let autopilot = match v.firmware() {
-                    Firmware::ArduPilot => A::MAV_AUTOPILOT_ARDUPILOTMEGA,
-                    Firmware::Px4 => A::MAV_AUTOPILOT_PX4,
-                };
-                let hb = m::heartbeat(
-                    T::MAV_TYPE_QUADROTOR,
-                    autopilot,
+                let hb = m::autopilot_heartbeat(
+                    v.firmware(),
                     v.custom_mode(),
                     v.armed(),
                     v.system_status(t),
@@ -749,7 +722,7 @@ impl Engine {
 
     fn manager_device_id(&self) -> u8 {
         match self.vehicle.as_ref().map(Vehicle::firmware) {
-            Some(Firmware::Px4) => self.gimbal_comp,
+            Some(AutopilotKind::Px4) => self.gimbal_comp,
             _ => 1,
         }
     }
@@ -802,7 +775,7 @@ impl Engine {
             return None;
         }
         let v = self.vehicle.as_ref()?;
-        let ardupilot = v.firmware() == Firmware::ArduPilot;
+        let ardupilot = v.firmware() == AutopilotKind::ArduPilot;
         Some(match id {
             ID_HEARTBEAT => return None,
             ID_LOCAL_POSITION_NED => {
@@ -1103,8 +1076,8 @@ impl Engine {
         };
         let c = d.custom_mode;
         let (main, sub) = match v.firmware() {
-            Firmware::ArduPilot => (c, 0),
-            Firmware::Px4 => ((c >> 16) & 0xff, c >> 24),
+            AutopilotKind::ArduPilot => (c, 0),
+            AutopilotKind::Px4 => ((c >> 16) & 0xff, c >> 24),
         };
         let out = v.set_mode(u32::from(d.base_mode.bits()), main, sub, t);
         info!(custom_mode = c, result = ?out.result, "SET_MODE");
@@ -1160,7 +1133,7 @@ impl Engine {
             return;
         };
         let reply_index = match self.vehicle.as_ref().map(Vehicle::firmware) {
-            Some(Firmware::ArduPilot) => index as u16,
+            Some(AutopilotKind::ArduPilot) => index as u16,
             _ => i as u16,
         };
         debug!(?port, name = t.get(i).map(|p| p.name), "PARAM_REQUEST_READ");
@@ -1192,8 +1165,8 @@ impl Engine {
         };
         let now = t.get(i).map(|q| q.value);
         let reply_index = match v.firmware() {
-            Firmware::ArduPilot => u16::MAX,
-            Firmware::Px4 => i as u16,
+            AutopilotKind::ArduPilot => u16::MAX,
+            AutopilotKind::Px4 => i as u16,
         };
         if accepted {
             info!(name = p.name, value = now, "parameter set");
@@ -1391,7 +1364,7 @@ impl Engine {
                 let px4 = self
                     .vehicle
                     .as_ref()
-                    .is_some_and(|v| v.firmware() == Firmware::Px4);
+                    .is_some_and(|v| v.firmware() == AutopilotKind::Px4);
                 if id == ID_GIMBAL_DEVICE_ATTITUDE_STATUS && px4 {
                     self.gimbal_comp
                 } else {
@@ -1632,6 +1605,7 @@ fn configure(cur: Option<Source>, sysid: f32, compid: f32, sender: Source) -> Op
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::sitl::SitlAutopilot;
     use radiovis::mavlink::encode::command_long;
     use radiovis::mavlink::link::{deframe, to_frame};
 
@@ -1639,13 +1613,23 @@ mod tests {
     const COMPANION: Source = Source::new(1, 191);
     const AP: Source = Source::new(1, 1);
 
-    fn engine(autopilot: SitlAutopilot) -> Engine {
+    /// An engine simulating `kind` on all three links, stepped once at t = 0.
+    fn engine(kind: AutopilotKind) -> Engine {
         let mut cfg = SitlConfig {
-            autopilot,
+            autopilot: SitlAutopilot::Simulated(kind),
             ..SitlConfig::default()
         };
         cfg.world.start_altitude_m = None;
-        Engine::new(&cfg, [true, true, true], None)
+        let mut e = Engine::new(&cfg, [true, true, true], None);
+        e.advance(0);
+        e
+    }
+
+    /// [`engine`] without what it sent at t = 0.
+    fn quiet_engine(kind: AutopilotKind) -> Engine {
+        let mut e = engine(kind);
+        e.outbox.clear();
+        e
     }
 
     /// `msg` as it arrives from `from` (through the real framing).
@@ -1664,16 +1648,6 @@ mod tests {
         ours.into_iter()
             .map(|o| (o.header.component_id, o.msg))
             .collect()
-    }
-
-    fn heartbeat_of(kind: apm::MavType) -> Msg {
-        m::heartbeat(
-            kind,
-            apm::MavAutopilot::MAV_AUTOPILOT_INVALID,
-            0,
-            false,
-            apm::MavState::MAV_STATE_ACTIVE,
-        )
     }
 
     fn param_request_read(name: &str, index: i16) -> Msg {
@@ -1696,21 +1670,27 @@ mod tests {
             .collect()
     }
 
+    /// The components of the HEARTBEATs in `out`, in order.
+    fn heartbeat_senders(out: &[(u8, Msg)]) -> Vec<u8> {
+        out.iter()
+            .filter(|(_, m)| matches!(m, Msg::Std(apm::MavMessage::HEARTBEAT(_))))
+            .map(|(c, _)| *c)
+            .collect()
+    }
+
     #[test]
     fn frames_are_routed_between_the_companion_and_the_gcs_like_ardupilot() {
-        let mut e = engine(SitlAutopilot::Ardupilot);
-        e.advance(0);
-        e.outbox.clear();
+        let mut e = quiet_engine(AutopilotKind::ArduPilot);
         // Both sides introduce themselves.
         e.on_received(
             Port::Gcs,
-            rx(GCS, &heartbeat_of(apm::MavType::MAV_TYPE_GCS)),
+            rx(GCS, &m::component_heartbeat(apm::MavType::MAV_TYPE_GCS)),
         );
         e.on_received(
             Port::Autopilot,
             rx(
                 COMPANION,
-                &heartbeat_of(apm::MavType::MAV_TYPE_ONBOARD_CONTROLLER),
+                &m::component_heartbeat(apm::MavType::MAV_TYPE_ONBOARD_CONTROLLER),
             ),
         );
         // The service's STATUSTEXT reaches the GCS; its RADIOVIS_ESTIMATE does not.
@@ -1755,21 +1735,13 @@ mod tests {
         assert_eq!(e.drops.get(DROP_NOT_FOR_US), 0, "{}", e.drops);
         // Heartbeats cross too, just before the autopilot's own, which comes last.
         e.advance(1_000_000);
-        let burst: Vec<u8> = take(&mut e, Port::Gcs)
-            .into_iter()
-            .filter(|(_, m)| matches!(m, Msg::Std(apm::MavMessage::HEARTBEAT(_))))
-            .map(|(c, _)| c)
-            .collect();
+        let burst = heartbeat_senders(&take(&mut e, Port::Gcs));
         assert_eq!(
             burst,
             vec![191, 154, 25, 100, 1],
             "the autopilot's HEARTBEAT is last"
         );
-        let burst: Vec<u8> = take(&mut e, Port::Autopilot)
-            .into_iter()
-            .filter(|(_, m)| matches!(m, Msg::Std(apm::MavMessage::HEARTBEAT(_))))
-            .map(|(c, _)| c)
-            .collect();
+        let burst = heartbeat_senders(&take(&mut e, Port::Autopilot));
         assert_eq!(
             burst,
             vec![190, 154, 1],
@@ -1780,9 +1752,7 @@ mod tests {
 
     #[test]
     fn ardupilot_parameters_over_the_parameter_protocol() {
-        let mut e = engine(SitlAutopilot::Ardupilot);
-        e.advance(0);
-        e.outbox.clear();
+        let mut e = quiet_engine(AutopilotKind::ArduPilot);
         let list = Msg::Std(apm::MavMessage::PARAM_REQUEST_LIST(
             apm::PARAM_REQUEST_LIST_DATA {
                 target_system: 1,
@@ -1842,9 +1812,7 @@ mod tests {
 
     #[test]
     fn px4_parameters_are_bytewise() {
-        let mut e = engine(SitlAutopilot::Px4);
-        e.advance(0);
-        e.outbox.clear();
+        let mut e = quiet_engine(AutopilotKind::Px4);
         e.on_received(
             Port::Autopilot,
             rx(COMPANION, &param_request_read("MPC_XY_VEL_MAX", -1)),
@@ -1882,8 +1850,7 @@ mod tests {
     #[test]
     fn readiness_on_the_wire_follows_the_ekf() {
         use apm::MavMessage as M;
-        let mut e = engine(SitlAutopilot::Ardupilot);
-        e.advance(0);
+        let mut e = engine(AutopilotKind::ArduPilot);
         e.advance(10_000_000);
         let out = take(&mut e, Port::Autopilot);
         let sys = find(&out, |m| match m {
@@ -1964,17 +1931,15 @@ mod tests {
         use apm::MavProtocolCapability as C;
         for (autopilot, encoding) in [
             (
-                SitlAutopilot::Ardupilot,
+                AutopilotKind::ArduPilot,
                 C::MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST,
             ),
             (
-                SitlAutopilot::Px4,
+                AutopilotKind::Px4,
                 C::MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE,
             ),
         ] {
-            let mut e = engine(autopilot);
-            e.advance(0);
-            e.outbox.clear();
+            let mut e = quiet_engine(autopilot);
             let request = command_long(
                 AP,
                 apm::MavCmd::MAV_CMD_REQUEST_MESSAGE,
@@ -2015,7 +1980,7 @@ mod tests {
                 let major = v[0].1.flight_sw_version >> 24;
                 assert_eq!(
                     major,
-                    if autopilot == SitlAutopilot::Px4 {
+                    if autopilot == AutopilotKind::Px4 {
                         1
                     } else {
                         4
@@ -2051,9 +2016,8 @@ mod tests {
     #[test]
     fn mavsdk_sees_exactly_one_gimbal_in_both_modes() {
         use apm::MavMessage as M;
-        for autopilot in [SitlAutopilot::Ardupilot, SitlAutopilot::Px4] {
+        for autopilot in AutopilotKind::ALL {
             let mut e = engine(autopilot);
-            e.advance(0);
             e.advance(2_000_000);
             let out = take(&mut e, Port::Gcs);
             let managers = find(&out, |m| match m {
@@ -2073,12 +2037,12 @@ mod tests {
                 .collect();
             assert_eq!(matched.len(), 1, "{autopilot:?}: {statuses:?}");
             match autopilot {
-                SitlAutopilot::Ardupilot => {
+                AutopilotKind::ArduPilot => {
                     assert_eq!(advertised, 1);
                     assert_eq!(matched, HashSet::from([(1, 1)]), "the manager's copy");
                     assert!(statuses.contains(&(154, 0)), "the device keeps its own");
                 }
-                _ => {
+                AutopilotKind::Px4 => {
                     assert_eq!(advertised, 154);
                     assert_eq!(matched, HashSet::from([(154, 0)]));
                 }
@@ -2118,8 +2082,7 @@ mod tests {
     #[test]
     fn px4_land_takes_the_gimbal_to_neutral_and_releases_it_to_nobody() {
         use apm::{MavCmd as C, MavResult as R};
-        let mut e = engine(SitlAutopilot::Px4);
-        e.advance(0);
+        let mut e = engine(AutopilotKind::Px4);
         let take_control = [-2.0, -2.0, -1.0, -1.0, 0.0, 0.0, 0.0];
         let configure = command_long(AP, C::MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE, take_control);
         let pitch = command_long(
@@ -2171,8 +2134,7 @@ mod tests {
     #[test]
     fn ardupilot_land_leaves_the_gimbal_alone() {
         use apm::MavCmd as C;
-        let mut e = engine(SitlAutopilot::Ardupilot);
-        e.advance(0);
+        let mut e = engine(AutopilotKind::ArduPilot);
         let pitch = command_long(
             AP,
             C::MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW,
