@@ -88,14 +88,5 @@ def sitl_rig(tmp_path, bin_dir, rv):
         return rig.start()
 
     yield start
-    problems = []
-    for rig in rigs:
-        rig.close()
-        print(rig.describe())
-        problems += rig.panics()
-        rejected = rig.sitl_rejections()
-        if rejected is None:
-            problems.append("radiovis-sim did not stop cleanly on SIGTERM")
-        elif rejected:
-            problems.append(f"radiovis-sim rejected inputs from the service: {rejected}")
+    problems = [p for rig in rigs for p in rig.close_and_check()]
     assert not problems, "\n".join(problems)

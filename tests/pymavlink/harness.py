@@ -32,6 +32,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable, Optional
 
+import pytest
+
 LOOPBACK = "127.0.0.1"
 
 # MAVLink constants used by the tests (common.xml / ardupilotmega.xml values).
@@ -108,6 +110,20 @@ def wait_until(predicate: Callable[[], object], timeout: float, what: str, poll:
         if time.monotonic() >= deadline:
             raise AssertionError(f"timed out after {timeout:.1f} s waiting for {what}")
         time.sleep(poll)
+
+
+def real_autopilot_file(var: str, what: str) -> Path:
+    """The file the environment variable `var` names (`what`: a real autopilot's binary or
+    start script). The calling test is skipped when `var` is unset, so CI passes without one
+    (docs/deployment.md), and fails when it names no file."""
+    path = os.environ.get(var)
+    if not path:
+        pytest.skip(f"{var} is not set: no real {what} to fly beside "
+                    "(see docs/deployment.md; CI runs without it)")
+    file = Path(path)
+    if not file.is_file():
+        pytest.fail(f"{var}={path}: no such file")
+    return file
 
 
 def src_of(msg) -> tuple[int, int]:
@@ -554,26 +570,56 @@ SERVICE_BASE = {
 SITL_BASE = {"vehicle": {"arm_delay_s": 4.0}}
 
 
-class Rig:
-    """One `radiovis` service and one `radiovis-sim sitl` wired as in the module docstring,
-    configured from TOML files in `work_dir`. `start()` returns once the service has heard the
-    autopilot; `close()` (always call it) stops everything."""
+class _SitlHost:
+    """What `Rig` and `SitlOnly` share: the directory of the release binaries (`BUILD` says
+    how to build the ones they run), a work directory, and `radiovis-sim sitl` started from a
+    sitl.toml written there (autopilot, speed-up and seed; its ground truth in truth.csv)."""
 
-    def __init__(self, rv, bin_dir: Path, work_dir: Path, autopilot: str = "ardupilot",
-                 speedup: float = 4.0, seed: int = 1, auto_start: bool = False,
-                 service: Optional[dict] = None, sitl: Optional[dict] = None):
-        self.rv = rv
-        # SITL drops a test expects, per reason, up to a count (see `sitl_rejections`).
-        self.tolerated: dict = {}
+    BUILD = ""
+
+    def __init__(self, bin_dir: Path, work_dir: Path, autopilot: str, speedup: float,
+                 seed: int, sitl_config: dict):
         self.bin_dir = Path(bin_dir)
         self.dir = Path(work_dir)
         self.dir.mkdir(parents=True, exist_ok=True)
         self.autopilot = autopilot
         self.speedup = speedup
         self.seed = seed
+        self.sitl_config = sitl_config
+        self.sim: Optional[Proc] = None
+
+    def _exe(self, name: str) -> Path:
+        exe = self.bin_dir / name
+        if not exe.exists():
+            raise FileNotFoundError(f"{exe} not found: run `{self.BUILD}` first")
+        return exe
+
+    def _start_sitl(self, exe: Path, links: dict) -> Proc:
+        """Write sitl.toml (the config with these links) and start the SITL from it."""
+        toml = self.dir / "sitl.toml"
+        toml.write_text(toml_text(merge(self.sitl_config, {"links": links})))
+        self.sim = Proc("radiovis-sim", [
+            exe, "sitl", "--config", toml, "--speedup", self.speedup, "--seed", self.seed,
+            "--autopilot", self.autopilot, "--truth", self.dir / "truth.csv"], self.dir)
+        return self.sim
+
+
+class Rig(_SitlHost):
+    """One `radiovis` service and one `radiovis-sim sitl` wired as in the module docstring,
+    configured from TOML files in `work_dir`. `start()` returns once the service has heard the
+    autopilot; `close()` (always call it) stops everything."""
+
+    BUILD = "cargo build --release --workspace --bins"
+
+    def __init__(self, rv, bin_dir: Path, work_dir: Path, autopilot: str = "ardupilot",
+                 speedup: float = 4.0, seed: int = 1, auto_start: bool = False,
+                 service: Optional[dict] = None, sitl: Optional[dict] = None):
+        super().__init__(bin_dir, work_dir, autopilot, speedup, seed, merge(SITL_BASE, sitl))
+        self.rv = rv
+        # SITL drops a test expects, per reason, up to a count (see `sitl_rejections`).
+        self.tolerated: dict = {}
         self.auto_start = auto_start
         self.service_config = merge(SERVICE_BASE, service)
-        self.sitl_config = merge(SITL_BASE, sitl)
         (self.service_autopilot_port, self.service_sensors_port,
          self.sitl_gcs_port) = free_udp_ports(3)
         self.ap_relay: Optional[Relay] = None
@@ -581,15 +627,7 @@ class Rig:
         self.service_gcs: Optional[MavPeer] = None
         self.gcs: Optional[Gcs] = None
         self.service: Optional[Proc] = None
-        self.sim: Optional[Proc] = None
         self._closeables: list = []
-
-    def _exe(self, name: str) -> Path:
-        exe = self.bin_dir / name
-        if not exe.exists():
-            raise FileNotFoundError(
-                f"{exe} not found: run `cargo build --release --workspace --bins` first")
-        return exe
 
     def start(self, timeout: float = 15.0) -> "Rig":
         radiovis, sim = self._exe("radiovis"), self._exe("radiovis-sim")
@@ -610,17 +648,11 @@ class Rig:
             argv.append("--auto-start")
         self.service = Proc("radiovis", argv, self.dir)
 
-        sitl_cfg = merge(self.sitl_config, {"links": {
+        self._start_sitl(sim, {
             "autopilot_link": f"udpout:{LOOPBACK}:{self.ap_relay.port}",
             "sensors_link": f"udpout:{LOOPBACK}:{self.sensors_relay.port}",
             "gcs_link": f"udpin:{LOOPBACK}:{self.sitl_gcs_port}",
-        }})
-        sitl_toml = self.dir / "sitl.toml"
-        sitl_toml.write_text(toml_text(sitl_cfg))
-        self.sim = Proc("radiovis-sim", [
-            sim, "sitl", "--config", sitl_toml, "--speedup", self.speedup,
-            "--seed", self.seed, "--autopilot", self.autopilot,
-            "--truth", self.dir / "truth.csv"], self.dir)
+        })
         self.gcs = self._own(Gcs(self.rv, self.sitl_gcs_port))
 
         deadline = time.monotonic() + timeout
@@ -722,6 +754,20 @@ class Rig:
                 drops.pop(reason, None)
         return drops
 
+    def close_and_check(self) -> list:
+        """`close()`, print the logs' tails (pytest shows them for failed tests) and return
+        what went wrong: panics, a SITL that did not stop cleanly on SIGTERM or that rejected
+        inputs from the service."""
+        self.close()
+        print(self.describe())
+        problems = self.panics()
+        rejected = self.sitl_rejections()
+        if rejected is None:
+            problems.append("radiovis-sim did not stop cleanly on SIGTERM")
+        elif rejected:
+            problems.append(f"radiovis-sim rejected inputs from the service: {rejected}")
+        return problems
+
     def panics(self) -> list:
         """Lines where either process panicked."""
         out = []
@@ -767,42 +813,29 @@ class UdpSink:
         self.sock.close()
 
 
-class SitlOnly:
+class SitlOnly(_SitlHost):
     """`radiovis-sim sitl` without the service, for a ground station on its gcs link
     (udpin on an OS-chosen loopback port, `gcs_port`): the autopilot link (with the sensors on
     it) goes to a `UdpSink`. `sitl` is merged into the config ({section: {key: value}}), e.g.
     {"vehicle": {"arm_delay_s": 1.0}}. `start()` returns at once (the link is udpin: it answers
     whoever talks to it first); `close()` (always call it) stops the process."""
 
+    BUILD = "cargo build --release -p radiovis-sim"
+
     def __init__(self, bin_dir: Path, work_dir: Path, autopilot: str = "ardupilot",
                  speedup: float = 4.0, seed: int = 1, sitl: Optional[dict] = None):
-        self.bin_dir = Path(bin_dir)
-        self.dir = Path(work_dir)
-        self.dir.mkdir(parents=True, exist_ok=True)
-        self.autopilot = autopilot
-        self.speedup = speedup
-        self.seed = seed
-        self.sitl_config = dict(sitl or {})
+        super().__init__(bin_dir, work_dir, autopilot, speedup, seed, dict(sitl or {}))
         (self.gcs_port,) = free_udp_ports(1)
         self.sink: Optional[UdpSink] = None
-        self.sim: Optional[Proc] = None
 
     def start(self) -> "SitlOnly":
-        exe = self.bin_dir / "radiovis-sim"
-        if not exe.exists():
-            raise FileNotFoundError(
-                f"{exe} not found: run `cargo build --release -p radiovis-sim` first")
+        exe = self._exe("radiovis-sim")
         self.sink = UdpSink()
-        cfg = merge(self.sitl_config, {"links": {
+        self._start_sitl(exe, {
             "autopilot_link": f"udpout:{LOOPBACK}:{self.sink.port}",
             "sensors_link": "",
             "gcs_link": f"udpin:{LOOPBACK}:{self.gcs_port}",
-        }})
-        toml = self.dir / "sitl.toml"
-        toml.write_text(toml_text(cfg))
-        self.sim = Proc("radiovis-sim", [
-            exe, "sitl", "--config", toml, "--speedup", self.speedup, "--seed", self.seed,
-            "--autopilot", self.autopilot, "--truth", self.dir / "truth.csv"], self.dir)
+        })
         return self
 
     def describe(self, tail: int = 40) -> str:

@@ -24,7 +24,8 @@ import pytest
 
 from harness import (
     AUTOPILOT, ARDUPILOT_GUIDED, LOOPBACK, MAV_RESULT_ACCEPTED, MAV_STATE_STANDBY,
-    NOTICE_ENGAGED, SERVICE, Gcs, MavPeer, Proc, free_udp_ports, merge, toml_text, wait_until,
+    NOTICE_ENGAGED, SERVICE, Gcs, MavPeer, Proc, free_udp_ports, merge, real_autopilot_file,
+    toml_text, wait_until,
 )
 from test_search import write_world
 
@@ -34,17 +35,6 @@ PARAMS = {
     "MNT1_TYPE": 6, "MNT1_DEFLT_MODE": 2, "SERIAL1_PROTOCOL": 2, "SERIAL2_PROTOCOL": 2,
     "WPNAV_SPEED": 2000, "WPNAV_ACCEL": 1000, "ANGLE_MAX": 4500, "PSC_JERK_XY": 30,
 }
-
-
-def arducopter() -> Path:
-    path = os.environ.get(ENV)
-    if not path:
-        pytest.skip(f"{ENV} is not set: no real ArduPilot SITL to fly beside "
-                    "(see docs/deployment.md; CI runs without it)")
-    exe = Path(path)
-    if not exe.is_file():
-        pytest.fail(f"{ENV}={path}: no such file")
-    return exe
 
 
 def copter_parm(exe: Path) -> Path:
@@ -60,7 +50,7 @@ class RealArduPilot:
     """arducopter + radiovis-sim (external) + radiovis, wired as documented."""
 
     def __init__(self, rv, bin_dir, work: Path, sitl: dict, service: dict, auto_start: bool):
-        exe = arducopter()
+        exe = real_autopilot_file(ENV, "ArduPilot SITL")
         work.mkdir(parents=True, exist_ok=True)
         self.work = work
         self.gcs_port, self.companion_port, self.gimbal_port, self.sensors_port = \

@@ -12,7 +12,6 @@ import math
 import os
 import re
 import socket
-import struct
 import subprocess
 import time
 import xml.etree.ElementTree as ET
@@ -21,35 +20,15 @@ from pathlib import Path
 import pytest
 
 from conftest import REPO
+from wire import (
+    KEY, KEY_HEX, NAN, check_fields, parse_lines, receiver, run_xcheck, same_value,
+)
 
-KEY = b"radiovis-test-key-32-bytes-long!"
-KEY_HEX = KEY.hex()
-NAN = float("nan")
 RADIOVIS_IDS = {61500: "RADIOVIS_RSSI", 61501: "RADIOVIS_DETECTION", 61502: "RADIOVIS_ESTIMATE"}
 
 
 # ------------------------------------------------------------------------------------------
 # helpers
-
-
-def f32(x):
-    return struct.unpack("<f", struct.pack("<f", x))[0]
-
-
-def same_value(got, want):
-    if isinstance(want, (list, tuple)):
-        return len(got) == len(want) and all(same_value(g, w) for g, w in zip(got, want))
-    if isinstance(want, float):
-        if math.isnan(want):
-            return isinstance(got, float) and math.isnan(got)
-        return f32(float(got)) == f32(want)
-    return got == want
-
-
-def check_fields(msg, want: dict):
-    for k, w in want.items():
-        g = getattr(msg, k)
-        assert same_value(g, w), f"{msg.get_type()}.{k}: got {g!r}, want {w!r}"
 
 
 def new_mav(rv, sys_id=1, comp_id=191):
@@ -74,10 +53,7 @@ def pack(mav, msg, **kw):
 def parse_all(rv, buf, key=None):
     """(good messages, number of BAD_DATA) as pymavlink parses `buf`; with `key`, unsigned and
     badly signed frames are rejected."""
-    mav = new_mav(rv, 255, 0)
-    mav.robust_parsing = True
-    if key is not None:
-        mav.signing.secret_key = key
+    mav = receiver(rv, key)
     good, bad = [], 0
     for m in mav.parse_buffer(buf) or []:
         if m.get_type() == "BAD_DATA":
@@ -85,25 +61,6 @@ def parse_all(rv, buf, key=None):
         else:
             good.append(m)
     return good, bad
-
-
-def parse_lines(text):
-    """wire_xcheck output -> [{'kind': 'frame'|'dropped', key: value, ...}]."""
-    out = []
-    for line in text.splitlines():
-        kind, *pairs = line.split(" ")
-        item = {"kind": kind}
-        for p in pairs:
-            k, _, v = p.partition("=")
-            item[k] = v
-        out.append(item)
-    return out
-
-
-def run_xcheck(xcheck, *args):
-    r = subprocess.run([str(xcheck), *map(str, args)], capture_output=True, text=True, timeout=20)
-    assert r.returncode == 0, f"wire_xcheck {' '.join(map(str, args))} failed:\n{r.stderr}"
-    return r.stdout
 
 
 def xml_messages(path: Path, seen=None) -> dict:

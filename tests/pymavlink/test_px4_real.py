@@ -17,14 +17,11 @@ import os
 import signal
 import subprocess
 import time
-from pathlib import Path
-
-import pytest
 
 from harness import (
     AUTOPILOT, GIMBAL, LOOPBACK, MAV_CMD_DO_SET_MODE, MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-    MAV_RESULT_ACCEPTED, NOTICE_ENGAGED, SERVICE, Gcs, MavPeer, Proc, armed, merge, toml_text,
-    wait_until,
+    MAV_RESULT_ACCEPTED, NOTICE_ENGAGED, SERVICE, Gcs, MavPeer, Proc, armed, merge,
+    real_autopilot_file, toml_text, wait_until,
 )
 from test_px4 import PX4_AUTO, PX4_SUB_LAND, PX4_SUB_LOITER, _pitch_deg, px4_sub_mode
 from harness import px4_main_mode
@@ -33,23 +30,12 @@ ENV = "RADIOVIS_PX4_SITL"
 GCS_PORT, OFFBOARD_PORT, ONBOARD_PORT, SENSORS_PORT = 14550, 14540, 14030, 14560
 
 
-def px4_script() -> Path:
-    path = os.environ.get(ENV)
-    if not path:
-        pytest.skip(f"{ENV} is not set: no real PX4 SITL to fly beside "
-                    "(see docs/deployment.md; CI runs without it)")
-    script = Path(path)
-    if not script.is_file():
-        pytest.fail(f"{ENV}={path}: no such file")
-    return script
-
-
 def mode(gcs, main, sub=0):
     return gcs.command(MAV_CMD_DO_SET_MODE, MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub)
 
 
 def test_search_land_and_stop_beside_a_real_px4(rv, bin_dir, tmp_path):
-    script = px4_script()
+    script = real_autopilot_file(ENV, "PX4 SITL")
     work = tmp_path / "rig"
     work.mkdir()
     service = merge({"service": {"log_level": "info"}}, {

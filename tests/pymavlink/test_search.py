@@ -43,6 +43,26 @@ def write_world(bin_dir, out_dir):
     return sitl, service, prediction
 
 
+def read_truth(rig, frames):
+    """The SITL's ground truth (truth.csv, a row per camera frame, `frames` of them) and the
+    frames the camera saw the target in (at least one)."""
+    with open(rig.dir / "truth.csv") as f:
+        truth = list(csv.DictReader(f))
+    assert len(truth) == frames
+    detected = [int(r["frame_seq"]) for r in truth if r["detected"] == "1"]
+    assert detected, "the target was never detected"
+    return truth, detected
+
+
+def map_errors(estimates, truth):
+    """The MAP estimate's error (m) against the truth, frame by frame, and the median and the
+    maximum of the last 50 frames' errors."""
+    errors = [math.hypot(e.map_n_m - float(r["target_n"]), e.map_e_m - float(r["target_e"]))
+              for e, r in zip(estimates, truth)]
+    tail = sorted(errors[-50:])
+    return errors, 0.5 * (tail[24] + tail[25]), tail[-1]
+
+
 def test_fixed_seed_world_is_detected_within_the_predicted_frames_and_tracked(
         sitl_rig, bin_dir, tmp_path):
     sitl, service, prediction = write_world(bin_dir, tmp_path / "world")
@@ -58,11 +78,7 @@ def test_fixed_seed_world_is_detected_within_the_predicted_frames_and_tracked(
     wait_until(lambda: not rig.sim.alive(), sim_s / SPEEDUP + 20, "the SITL's last frame")
     assert rig.sim.popen.returncode == 0, rig.describe()
 
-    with open(rig.dir / "truth.csv") as f:
-        truth = list(csv.DictReader(f))
-    assert len(truth) == frames
-    detected = [int(r["frame_seq"]) for r in truth if r["detected"] == "1"]
-    assert detected, "the target was never detected"
+    truth, detected = read_truth(rig, frames)
     t_d = detected[0]
     print(f"end to end: first detection at frame {t_d}, {len(detected)} detections; "
           f"the Monte Carlo: median {prediction['t_d_p50']}, p90 {prediction['t_d_p90']}, "
@@ -75,11 +91,8 @@ def test_fixed_seed_world_is_detected_within_the_predicted_frames_and_tracked(
     estimates = [m for _, m in rig.estimates()]
     assert len(estimates) == frames, (len(estimates), frames)
     assert all(m.get_srcComponent() == SERVICE[1] for m in estimates)
-    errors = [math.hypot(e.map_n_m - float(r["target_n"]), e.map_e_m - float(r["target_e"]))
-              for e, r in zip(estimates, truth)]
     assert all(e.detected for e in estimates[t_d:]), "the detection flag latches"
     assert all(e.first_detection_seq == t_d for e in estimates[t_d:])
-    tail = sorted(errors[-50:])
-    median = 0.5 * (tail[24] + tail[25])
-    print(f"MAP error over the last 50 frames: median {median:.1f} m, max {tail[-1]:.1f} m")
+    errors, median, worst = map_errors(estimates, truth)
+    print(f"MAP error over the last 50 frames: median {median:.1f} m, max {worst:.1f} m")
     assert median < TRACKING_BOUND_M, errors

@@ -41,32 +41,13 @@ from conftest import REPO
 from harness import (
     LOOPBACK, SERVICE, UP, Proc, Relay, Rig, free_udp_ports, toml_text, wait_until,
 )
+from wire import KEY, KEY_HEX, NAN, check_fields, parse_lines, receiver, run_xcheck, same_value
 
 PYTHON_DIR = REPO / "python"
 XML = REPO / "src" / "mavlink" / "radiovis.xml"
 sys.path.insert(0, str(PYTHON_DIR))
 
-KEY = b"radiovis-test-key-32-bytes-long!"
-KEY_HEX = KEY.hex()
-NAN = float("nan")
 RADIOVIS_CRC_EXTRA = {61500: 50, 61501: 187, 61502: 151}  # src/mavlink/dialect.rs
-
-
-def f32(x):
-    return struct.unpack("<f", struct.pack("<f", x))[0]
-
-
-def same(got, want) -> bool:
-    if isinstance(want, float):
-        if math.isnan(want):
-            return math.isnan(float(got))
-        return f32(float(got)) == f32(want)
-    return got == want
-
-
-def check_fields(msg, want: dict):
-    for k, w in want.items():
-        assert same(getattr(msg, k), w), f"{msg.get_type()}.{k}: got {getattr(msg, k)!r}, want {w!r}"
 
 
 # ------------------------------------------------------------------------------------------
@@ -150,10 +131,7 @@ def capture():
 def parse(rv, datagrams, key=None):
     """Messages as pymavlink (the suite's module) parses the datagrams; with `key`,
     signatures are verified (unsigned frames rejected)."""
-    mav = rv.MAVLink(None, srcSystem=255, srcComponent=0)
-    mav.robust_parsing = True
-    if key is not None:
-        mav.signing.secret_key = key
+    mav = receiver(rv, key)
     out = []
     for _, data in datagrams:
         msgs = mav.parse_buffer(data) or []
@@ -162,26 +140,10 @@ def parse(rv, datagrams, key=None):
     return out
 
 
-def parse_lines(text):
-    """wire_xcheck output -> [{'kind': 'frame'|'dropped', key: value, ...}]."""
-    items = []
-    for line in text.splitlines():
-        kind, *pairs = line.split(" ")
-        item = {"kind": kind}
-        for p in pairs:
-            k, _, v = p.partition("=")
-            item[k] = v
-        items.append(item)
-    return items
-
-
 def rust_decode(xcheck, tmp_path, datagrams, *args):
     path = tmp_path / f"frames-{len(list(tmp_path.iterdir()))}.bin"
     path.write_bytes(b"".join(d for _, d in datagrams))
-    r = subprocess.run([str(xcheck), "decode", str(path), *args], capture_output=True,
-                       text=True, timeout=20)
-    assert r.returncode == 0, r.stderr
-    return parse_lines(r.stdout)
+    return parse_lines(run_xcheck(xcheck, "decode", path, *args))
 
 
 # ------------------------------------------------------------------------------------------
@@ -308,7 +270,7 @@ def test_frames_decode_in_pymavlink_and_rust(rs, rv, xcheck, capture, tmp_path):
         for k, v in fields.items():
             got = getattr(m, k)
             if isinstance(got, float):
-                assert same(float(v), got), (k, item, m)
+                assert same_value(float(v), got), (k, item, m)
             else:
                 assert int(v) == got, (k, item, m)
 
@@ -657,7 +619,6 @@ def test_wheel_and_sdist_ship_radiovis_xml(rs, dialect_cache, tmp_path):
 # a search through the package
 
 SPEEDUP = 20.0  # the demo world's 100 frames of 3 s: 15 s of wall-clock time
-TRACKING_BOUND_M = 3.0  # as test_search.py
 # Drops on the service's sensors side that would mean the package's frames were refused.
 SENSOR_DROPS = ("unsigned", "not_finite", "out_of_range", "unknown_source", "duplicate",
                 "reordered", "future_timestamp", "wrong_link", "other_beacon", "unknown_peer")
@@ -786,20 +747,13 @@ def bridged(tmp_path, bin_dir, rv, rs):
     problems = []
     for rig, bridge in made:
         bridge.close()
-        rig.close()
-        print(rig.describe())
-        problems += rig.panics()
+        problems += rig.close_and_check()
         problems += [f"bridge: {e}" for e in bridge.errors]
-        rejected = rig.sitl_rejections()
-        if rejected is None:
-            problems.append("radiovis-sim did not stop cleanly on SIGTERM")
-        elif rejected:
-            problems.append(f"radiovis-sim rejected inputs from the service: {rejected}")
     assert not problems, "\n".join(problems)
 
 
 def test_search_with_the_sensors_sent_through_the_package(bridged, bin_dir, tmp_path):
-    from test_search import write_world
+    from test_search import TRACKING_BOUND_M, map_errors, read_truth, write_world
 
     t_start = time.monotonic()
     sitl, service, prediction = write_world(bin_dir, tmp_path / "world")
@@ -823,11 +777,11 @@ def test_search_with_the_sensors_sent_through_the_package(bridged, bin_dir, tmp_
     assert len(from_sitl) == len(sent) == frames
     for a, b in zip(from_sitl, sent):
         assert (b.frame_seq, b.detected, b.class_id) == (a.frame_seq, a.detected, a.class_id)
-        assert same(b.u, a.u) and same(b.v, a.v) and same(b.confidence, a.confidence)
+        assert same_value(b.u, a.u) and same_value(b.v, a.v) and same_value(b.confidence, a.confidence)
         assert b.get_srcComponent() == 100
     rssi_sitl, rssi_sent = bridge.of("RADIOVIS_RSSI", bridge.from_sitl), bridge.of("RADIOVIS_RSSI")
     assert rssi_sent and len(rssi_sent) == len(rssi_sitl)
-    assert all(same(b.rssi_dbm, a.rssi_dbm) and b.beacon_id == a.beacon_id
+    assert all(same_value(b.rssi_dbm, a.rssi_dbm) and b.beacon_id == a.beacon_id
                for a, b in zip(rssi_sitl, rssi_sent))
     stamps = [m.time_usec for _, m in sorted(bridge.sent, key=lambda x: x[0])
               if m.get_type() == "RADIOVIS_DETECTION"]
@@ -853,11 +807,7 @@ def test_search_with_the_sensors_sent_through_the_package(bridged, bin_dir, tmp_
 
     # Detected: the first frame the SITL's camera saw the target in, as the Monte Carlo
     # predicts for this world, latched by the service from the frame the package sent.
-    with open(rig.dir / "truth.csv") as f:
-        truth = list(csv.DictReader(f))
-    assert len(truth) == frames
-    detected = [int(r["frame_seq"]) for r in truth if r["detected"] == "1"]
-    assert detected, "the target was never detected"
+    truth, detected = read_truth(rig, frames)
     t_d = detected[0]
     assert t_d <= max(predicted), (t_d, prediction)
     assert not any(e.detected for e in estimates[:t_d])
@@ -865,10 +815,7 @@ def test_search_with_the_sensors_sent_through_the_package(bridged, bin_dir, tmp_
     assert back[-1].detected and back[-1].first_detection_seq == t_d
 
     # Tracked: the MAP estimate against the SITL's ground truth, frame by frame.
-    errors = [math.hypot(e.map_n_m - float(r["target_n"]), e.map_e_m - float(r["target_e"]))
-              for e, r in zip(estimates, truth)]
-    tail = sorted(errors[-50:])
-    median = 0.5 * (tail[24] + tail[25])
+    errors, median, worst = map_errors(estimates, truth)
 
     # No frame of the package's refused on the way in.
     statuses = service_status(rig.service)
@@ -878,7 +825,7 @@ def test_search_with_the_sensors_sent_through_the_package(bridged, bin_dir, tmp_
     print(f"through radiovis_sensors: {frames} frames ({len(rssi_sent)} RSSI) in "
           f"{flown_s:.1f} s after GUIDED; first detection at frame {t_d} (the Monte Carlo: "
           f"median {prediction['t_d_p50']}, range {min(predicted)}..{max(predicted)}); MAP "
-          f"error over the last 50 frames: median {median:.2f} m, max {tail[-1]:.2f} m; "
+          f"error over the last 50 frames: median {median:.2f} m, max {worst:.2f} m; "
           f"service drops {drops}")
     assert median < TRACKING_BOUND_M, errors
     assert not refused, f"the service refused frames: {refused}"
