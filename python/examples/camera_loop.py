@@ -96,35 +96,8 @@ def process_frame(camera, detect, min_score=0.0, class_id=0):
                            class_id=class_id)
 
 
-def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--connect", default="udpout:127.0.0.1:14560",
-                   help="the service's sensors link (pymavlink connection string; "
-                        "default %(default)s, config/default.toml [links] sensors)")
-    p.add_argument("--detector", default="dummy", help="MODULE:FUNCTION, or dummy")
-    p.add_argument("--rate", type=float, default=2.0,
-                   help="frames per second (the service's [sensors] frame_period_s is "
-                        "0.5 s by default); 0: as fast as the detector runs")
-    p.add_argument("--frames", type=int, default=0, help="stop after this many (0: never)")
-    p.add_argument("--min-score", type=float, default=0.5)
-    p.add_argument("--class-id", type=int, default=0)
-    p.add_argument("--system", type=int, default=rs.SYSTEM_ID)
-    p.add_argument("--component", type=int, default=rs.CAMERA_COMPONENT_ID)
-    p.add_argument("--key", help="signing key file (32 raw bytes or 64 hex characters)")
-    p.add_argument("--link-id", type=int, default=0, help="signing link id")
-    p.add_argument("--no-heartbeat", action="store_true",
-                   help="do not send the camera component's 1 Hz HEARTBEAT")
-    p.add_argument("-v", "--verbose", action="store_true", help="print every frame sent")
-    args = p.parse_args(argv)
-    if args.rate < 0 or args.frames < 0:
-        p.error("--rate and --frames must be >= 0")
-    detect = load_detector(args.detector)
-
-    link = rs.connect(args.connect, source_system=args.system, key=args.key,
-                      link_id=args.link_id)
-    camera = rs.Camera(link, args.component)
-    if not args.no_heartbeat:
-        link.start_heartbeats()
+def run(camera, detect, args):
+    """Process frames at --rate until --frames are done or Ctrl-C; returns (hits, misses)."""
     period = 1.0 / args.rate if args.rate > 0 else 0.0
     next_t = time.monotonic()
     hits = misses = 0
@@ -148,10 +121,32 @@ def main(argv=None):
                     next_t = time.monotonic()  # the detector is slower than --rate
     except KeyboardInterrupt:
         pass
-    finally:
-        link.close()
+    return hits, misses
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    rs.add_link_arguments(p, rs.CAMERA_COMPONENT_ID, "camera")
+    p.add_argument("--detector", default="dummy", help="MODULE:FUNCTION, or dummy")
+    p.add_argument("--rate", type=float, default=2.0,
+                   help="frames per second (the service's [sensors] frame_period_s is "
+                        "0.5 s by default); 0: as fast as the detector runs")
+    p.add_argument("--frames", type=int, default=0, help="stop after this many (0: never)")
+    p.add_argument("--min-score", type=float, default=0.5)
+    p.add_argument("--class-id", type=int, default=0)
+    p.add_argument("-v", "--verbose", action="store_true", help="print every frame sent")
+    args = p.parse_args(argv)
+    if args.rate < 0 or args.frames < 0:
+        p.error("--rate and --frames must be >= 0")
+    detect = load_detector(args.detector)
+
+    with rs.connect_from_args(args) as link:
+        camera = rs.Camera(link, args.component)
+        if not args.no_heartbeat:
+            link.start_heartbeats()
+        hits, misses = run(camera, detect, args)
     print(f"camera_loop: {hits + misses} frames ({hits} hits, {misses} misses) to "
-          f"{args.connect} as {args.system}/{args.component}{', signed' if args.key else ''}")
+          f"{rs.link_summary(args)}")
     return 0
 
 

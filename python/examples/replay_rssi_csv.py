@@ -87,51 +87,9 @@ def read_samples(path):
     return rows
 
 
-def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("csv", help="the samples")
-    p.add_argument("--connect", default="udpout:127.0.0.1:14560",
-                   help="the service's sensors link (pymavlink connection string; "
-                        "default %(default)s, config/default.toml [links] sensors)")
-    p.add_argument("--speed", type=float, default=1.0,
-                   help="replay this many times faster than the CSV's times (0: no pacing)")
-    p.add_argument("--stamps", choices=("send", "csv"), default="send")
-    p.add_argument("--system", type=int, default=rs.SYSTEM_ID)
-    p.add_argument("--component", type=int, default=rs.RADIO_COMPONENT_ID)
-    p.add_argument("--beacon-id", type=int, default=1)
-    p.add_argument("--receiver-id", type=int, default=0)
-    p.add_argument("--key", help="signing key file (32 raw bytes or 64 hex characters)")
-    p.add_argument("--link-id", type=int, default=0, help="signing link id")
-    p.add_argument("--no-heartbeat", action="store_true",
-                   help="do not send the radio component's 1 Hz HEARTBEAT")
-    p.add_argument("-v", "--verbose", action="store_true", help="print every sample sent")
-    args = p.parse_args(argv)
-    if args.speed < 0:
-        p.error("--speed must be >= 0")
-    try:
-        samples = read_samples(args.csv)
-    except (OSError, CsvError) as e:
-        print(f"replay_rssi_csv: {e}", file=sys.stderr)
-        return 2
-    if not samples:
-        print(f"replay_rssi_csv: {args.csv}: no samples", file=sys.stderr)
-        return 2
-
-    link = rs.connect(args.connect, source_system=args.system, key=args.key,
-                      link_id=args.link_id)
-    radios = {}
-
-    def radio(beacon, receiver):
-        key = (args.beacon_id if beacon is None else beacon,
-               args.receiver_id if receiver is None else receiver)
-        if key not in radios:
-            radios[key] = rs.Radio(link, args.component, receiver_id=key[1],
-                                   beacon_id=key[0])
-        return radios[key]
-
-    radio(None, None)  # registered for the heartbeat before the first sample
-    if not args.no_heartbeat:
-        link.start_heartbeats()
+def replay(samples, radio, args):
+    """Send the samples, paced by --speed, until the last or Ctrl-C; `radio(beacon, receiver)`
+    is the Radio for a sample's ids (None: the defaults). Returns (sent, skipped, seconds)."""
     t_first = samples[0][1]
     start = time.monotonic()
     sent = skipped = 0
@@ -157,12 +115,48 @@ def main(argv=None):
                       f"beacon_id={msg.beacon_id} receiver_id={msg.receiver_id}")
     except KeyboardInterrupt:
         pass
-    finally:
-        elapsed = time.monotonic() - start
-        link.close()
+    return sent, skipped, time.monotonic() - start
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("csv", help="the samples")
+    rs.add_link_arguments(p, rs.RADIO_COMPONENT_ID, "radio")
+    p.add_argument("--speed", type=float, default=1.0,
+                   help="replay this many times faster than the CSV's times (0: no pacing)")
+    p.add_argument("--stamps", choices=("send", "csv"), default="send")
+    p.add_argument("--beacon-id", type=int, default=1)
+    p.add_argument("--receiver-id", type=int, default=0)
+    p.add_argument("-v", "--verbose", action="store_true", help="print every sample sent")
+    args = p.parse_args(argv)
+    if args.speed < 0:
+        p.error("--speed must be >= 0")
+    try:
+        samples = read_samples(args.csv)
+    except (OSError, CsvError) as e:
+        print(f"replay_rssi_csv: {e}", file=sys.stderr)
+        return 2
+    if not samples:
+        print(f"replay_rssi_csv: {args.csv}: no samples", file=sys.stderr)
+        return 2
+
+    with rs.connect_from_args(args) as link:
+        radios = {}
+
+        def radio(beacon, receiver):
+            key = (args.beacon_id if beacon is None else beacon,
+                   args.receiver_id if receiver is None else receiver)
+            if key not in radios:
+                radios[key] = rs.Radio(link, args.component, receiver_id=key[1],
+                                       beacon_id=key[0])
+            return radios[key]
+
+        radio(None, None)  # registered for the heartbeat before the first sample
+        if not args.no_heartbeat:
+            link.start_heartbeats()
+        sent, skipped, elapsed = replay(samples, radio, args)
     print(f"replay_rssi_csv: sent {sent} samples ({skipped} skipped) in {elapsed:.2f} s "
-          f"to {args.connect} as {args.system}/{args.component}"
-          f"{', signed' if args.key else ''}")
+          f"to {rs.link_summary(args)}")
     return 0
 
 

@@ -13,6 +13,7 @@ The radiovis dialect is generated from src/mavlink/radiovis.xml with pymavlink's
 first use and cached per user (see `radiovis_sensors._dialect`).
 """
 from ._dialect import DialectError, cache_root, dialect, dialect_path, xml_path
+from .cli import add_link_arguments, connect_from_args, link_summary
 from .clock import MonotonicClock
 from .link import (
     MAV_AUTOPILOT_INVALID, MAV_STATE_ACTIVE, MAV_TYPE_CAMERA, MAV_TYPE_GENERIC, Heartbeat,
@@ -29,6 +30,6 @@ __all__ = [
     "CAMERA_COMPONENT_ID", "Camera", "DialectError", "Heartbeat", "Link",
     "MAV_AUTOPILOT_INVALID", "MAV_STATE_ACTIVE", "MAV_TYPE_CAMERA", "MAV_TYPE_GENERIC",
     "MonotonicClock", "RADIO_COMPONENT_ID", "RSSI_RANGE_DBM", "Radio", "SYSTEM_ID",
-    "box_centre_uv", "cache_root", "connect", "dialect", "dialect_path", "load_key",
-    "xml_path", "__version__",
+    "add_link_arguments", "box_centre_uv", "cache_root", "connect", "connect_from_args",
+    "dialect", "dialect_path", "link_summary", "load_key", "xml_path", "__version__",
 ]
