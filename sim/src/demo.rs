@@ -10,6 +10,7 @@ use serde::Serialize;
 
 use crate::e2e::{E2eEpisode, FrameEstimate, Progress};
 use crate::experiment::EstimateKind;
+use crate::report::{chart_builder, draw_legend, legend_line, rgb, svg_figure};
 use radiovis::models::{Camera, CameraView};
 
 /// One progress line: simulation time, frame, phase, belief spread, estimate error, energy.
@@ -288,14 +289,9 @@ pub fn plot_frames(
     let (ce, cn) = (0.5 * (lo_e + hi_e), 0.5 * (lo_n + hi_n));
     let (x_range, y_range) = (ce - half..ce + half, cn - half..cn + half);
 
-    let root = SVGBackend::new(path, (860, 860)).into_drawing_area();
-    root.fill(&WHITE)?;
-    let mut chart = ChartBuilder::on(&root)
-        .caption(title, ("sans-serif", 18))
-        .margin(14)
-        .x_label_area_size(40)
-        .y_label_area_size(56)
-        .build_cartesian_2d(x_range, y_range)?;
+    let root = svg_figure(path, (860, 860))?;
+    let mut chart =
+        chart_builder(&root, title, 14, (40, 56)).build_cartesian_2d(x_range, y_range)?;
     chart
         .configure_mesh()
         .x_desc("east [m]")
@@ -304,14 +300,7 @@ pub fn plot_frames(
         .draw()?;
 
     // Particle clouds, early to late in purple to orange, each labelled with its frame.
-    let palette = [
-        RGBColor(117, 112, 179),
-        RGBColor(152, 78, 163),
-        RGBColor(231, 41, 138),
-        RGBColor(217, 95, 2),
-        RGBColor(166, 118, 29),
-        RGBColor(102, 102, 102),
-    ];
+    let palette = [0x7570b3, 0x984ea3, 0xe7298a, 0xd95f02, 0xa6761d, 0x666666].map(rgb);
     for (i, &k) in clouds.iter().enumerate() {
         let Some(e) = truth.get(k).and_then(|t| t.estimate.as_ref()) else {
             continue;
@@ -354,31 +343,22 @@ pub fn plot_frames(
         if !labelled {
             labelled = true;
             s.label("field of view, every 10th frame (bold: target detected)")
-                .legend(move |(x, y)| {
-                    PathElement::new([(x, y), (x + 18, y)], fov_colour.stroke_width(2))
-                });
+                .legend(legend_line(fov_colour.stroke_width(2)));
         }
     }
-    let target_colour = BLACK;
     if !targets.is_empty() {
+        let style = BLACK.stroke_width(2);
         chart
-            .draw_series(LineSeries::new(
-                targets.iter().copied(),
-                target_colour.stroke_width(2),
-            ))?
+            .draw_series(LineSeries::new(targets.iter().copied(), style))?
             .label("target (truth)")
-            .legend(move |(x, y)| {
-                PathElement::new([(x, y), (x + 18, y)], target_colour.stroke_width(2))
-            });
+            .legend(legend_line(style));
     }
     let uav_colour = RGBColor(31, 119, 180);
+    let uav_path = truth.iter().map(|t| (t.uav_ned_m[1], t.uav_ned_m[0]));
     chart
-        .draw_series(LineSeries::new(
-            truth.iter().map(|t| (t.uav_ned_m[1], t.uav_ned_m[0])),
-            uav_colour.stroke_width(2),
-        ))?
+        .draw_series(LineSeries::new(uav_path, uav_colour.stroke_width(2)))?
         .label("UAV")
-        .legend(move |(x, y)| PathElement::new([(x, y), (x + 18, y)], uav_colour.stroke_width(2)));
+        .legend(legend_line(uav_colour.stroke_width(2)));
     let est_colour = RGBColor(214, 39, 40);
     chart
         .draw_series(LineSeries::new(
@@ -389,7 +369,7 @@ pub fn plot_frames(
             EstimateKind::Map => "estimate (MAP)",
             EstimateKind::Mean => "estimate (mean)",
         })
-        .legend(move |(x, y)| PathElement::new([(x, y), (x + 18, y)], est_colour.stroke_width(1)));
+        .legend(legend_line(est_colour.stroke_width(1)));
     chart.draw_series(
         truth
             .iter()
@@ -408,12 +388,7 @@ pub fn plot_frames(
         marks.push(Circle::new((e1, n1), 5, WHITE.filled()));
     }
     chart.draw_series(marks)?;
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .position(SeriesLabelPosition::UpperLeft)
-        .draw()?;
+    draw_legend(&mut chart, 0.85, SeriesLabelPosition::UpperLeft)?;
     root.present()
         .with_context(|| format!("cannot write {}", path.display()))?;
     Ok(())

@@ -6,6 +6,7 @@ use std::fs;
 use std::path::Path;
 
 use anyhow::Context;
+use plotters::coord::Shift;
 use plotters::prelude::*;
 
 use crate::episode::EpisodeResult;
@@ -20,35 +21,31 @@ pub fn write_all(run: &McRun, summary: &Summary, dir: &Path) -> anyhow::Result<V
     write(dir, "tests.csv", &tests_csv(run), &mut written)?;
     for (i, scenario) in run.config.scenarios.iter().enumerate() {
         let rows: Vec<_> = run.rows.iter().filter(|r| r.row.scenario == i).collect();
-        let series = row_series(&rows, |e| e.t_d.map(|t| t as f64));
-        let name = format!("ecdf_t_d_{}.svg", scenario.name);
-        ecdf_plot(
-            &dir.join(&name),
-            &format!(
-                "{}: detection time ECDF ({})",
-                run.config.name, scenario.name
-            ),
+        // One ECDF figure of the scenario: a series per row, over the tests, from 0 to `x_max`.
+        let ecdf = |stem: &str, what: &str, x_label: &str, series: Series, x_max: f64| {
+            let name = format!("{stem}_{}.svg", scenario.name);
+            let title = format!("{}: {what} ECDF ({})", run.config.name, scenario.name);
+            let n = run.config.tests;
+            ecdf_plot(&dir.join(&name), &title, x_label, &series, n, (0.0, x_max)).map(|()| name)
+        };
+        let t_d = row_series(&rows, |e| e.t_d.map(|t| t as f64));
+        let frames = run.config.frames as f64;
+        written.push(ecdf(
+            "ecdf_t_d",
+            "detection time",
             "t_D [frames]",
-            &series,
-            run.config.tests,
-            (0.0, run.config.frames as f64),
-        )?;
-        written.push(name);
+            t_d,
+            frames,
+        )?);
         if let Some(total) = scenario.energy_m {
-            let series = row_series(&rows, |e| Some(e.residual_energy_m));
-            let name = format!("ecdf_energy_{}.svg", scenario.name);
-            ecdf_plot(
-                &dir.join(&name),
-                &format!(
-                    "{}: residual energy ECDF ({})",
-                    run.config.name, scenario.name
-                ),
+            let energy = row_series(&rows, |e| Some(e.residual_energy_m));
+            written.push(ecdf(
+                "ecdf_energy",
+                "residual energy",
                 "E_T [m]",
-                &series,
-                run.config.tests,
-                (0.0, total),
-            )?;
-            written.push(name);
+                energy,
+                total,
+            )?);
         }
         let rmse: Vec<(String, Vec<f64>)> = summary
             .rows
@@ -69,11 +66,11 @@ pub fn write_all(run: &McRun, summary: &Summary, dir: &Path) -> anyhow::Result<V
     Ok(written)
 }
 
+/// Labelled series of values, one per row or run: `(label, values)`.
+type Series = Vec<(String, Vec<f64>)>;
+
 /// One `(label, values)` series per row: `value` of each episode, skipping `None`s.
-fn row_series(
-    rows: &[&RowResult],
-    value: impl Fn(&EpisodeResult) -> Option<f64>,
-) -> Vec<(String, Vec<f64>)> {
+fn row_series(rows: &[&RowResult], value: impl Fn(&EpisodeResult) -> Option<f64>) -> Series {
     rows.iter()
         .map(|r| {
             (
@@ -123,16 +120,15 @@ pub fn tests_csv(run: &McRun) -> String {
     s
 }
 
-const COLOURS: [RGBColor; 8] = [
-    RGBColor(31, 119, 180),
-    RGBColor(255, 127, 14),
-    RGBColor(44, 160, 44),
-    RGBColor(214, 39, 40),
-    RGBColor(148, 103, 189),
-    RGBColor(140, 86, 75),
-    RGBColor(227, 119, 194),
-    RGBColor(127, 127, 127),
+/// The line colours (0xRRGGBB), in order: the first eight of Tableau's palette.
+const COLOURS: [u32; 8] = [
+    0x1f77b4, 0xff7f0e, 0x2ca02c, 0xd62728, 0x9467bd, 0x8c564b, 0xe377c2, 0x7f7f7f,
 ];
+
+/// The colour 0xRRGGBB.
+pub(crate) const fn rgb(hex: u32) -> RGBColor {
+    RGBColor((hex >> 16) as u8, (hex >> 8) as u8, hex as u8)
+}
 
 /// Step ECDF of each series over `n` tests (a series may hold fewer values: the rest never
 /// happened, so the curve tops out below 1).
@@ -187,20 +183,15 @@ fn ecdf_plot(
     n: usize,
     x_range: (f64, f64),
 ) -> anyhow::Result<()> {
-    let root = SVGBackend::new(path, (720, 480)).into_drawing_area();
-    root.fill(&WHITE)?;
-    let mut chart = ChartBuilder::on(&root)
-        .caption(title, ("sans-serif", 18))
-        .margin(12)
-        .x_label_area_size(36)
-        .y_label_area_size(48)
+    let root = svg_figure(path, (720, 480))?;
+    let mut chart = chart_builder(&root, title, 12, (36, 48))
         .build_cartesian_2d(x_range.0..x_range.1, 0.0..1.0)?;
     chart
         .configure_mesh()
         .x_desc(x_label)
         .y_desc("ECDF")
         .draw()?;
-    for (i, (label, xs)) in series.iter().enumerate() {
+    let steps = series.iter().map(|(label, xs)| {
         let mut xs = xs.clone();
         xs.sort_by(f64::total_cmp);
         let mut pts = vec![(x_range.0, 0.0)];
@@ -209,56 +200,99 @@ fn ecdf_plot(
             pts.push((*x, (k + 1) as f64 / n as f64));
         }
         pts.push((x_range.1, xs.len() as f64 / n as f64));
-        let colour = COLOURS[i % COLOURS.len()];
-        chart
-            .draw_series(LineSeries::new(pts, colour.stroke_width(2)))?
-            .label(label.clone())
-            .legend(move |(x, y)| PathElement::new([(x, y), (x + 18, y)], colour.stroke_width(2)));
-    }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .position(SeriesLabelPosition::LowerRight)
-        .draw()?;
+        (label.as_str(), pts)
+    });
+    draw_lines(&mut chart, steps)?;
+    draw_legend(&mut chart, 0.8, SeriesLabelPosition::LowerRight)?;
     root.present()?;
     Ok(())
 }
 
 fn line_plot(path: &Path, title: &str, series: &[(String, Vec<f64>)]) -> anyhow::Result<()> {
-    let root = SVGBackend::new(path, (720, 480)).into_drawing_area();
-    root.fill(&WHITE)?;
+    let root = svg_figure(path, (720, 480))?;
     let frames = series.iter().map(|s| s.1.len()).max().unwrap_or(1) as f64;
     let y_max = series
         .iter()
         .flat_map(|s| s.1.iter().copied())
         .fold(1.0f64, f64::max)
         * 1.05;
-    let mut chart = ChartBuilder::on(&root)
-        .caption(title, ("sans-serif", 18))
-        .margin(12)
-        .x_label_area_size(36)
-        .y_label_area_size(56)
+    let mut chart = chart_builder(&root, title, 12, (36, 56))
         .build_cartesian_2d(0.0..frames, (0.1f64..y_max).log_scale())?;
     chart
         .configure_mesh()
         .x_desc("frame")
         .y_desc("RMSE [m]")
         .draw()?;
-    for (i, (label, ys)) in series.iter().enumerate() {
-        let colour = COLOURS[i % COLOURS.len()];
+    let lines = series.iter().map(|(label, ys)| {
         let pts = ys.iter().enumerate().map(|(t, y)| (t as f64, y.max(0.1)));
+        (label.as_str(), pts.collect())
+    });
+    draw_lines(&mut chart, lines)?;
+    draw_legend(&mut chart, 0.8, SeriesLabelPosition::MiddleRight)?;
+    root.present()?;
+    Ok(())
+}
+
+/// A white SVG figure of `size` pixels, written to `path` when presented.
+pub(crate) fn svg_figure(
+    path: &Path,
+    size: (u32, u32),
+) -> anyhow::Result<DrawingArea<SVGBackend<'_>, Shift>> {
+    let root = SVGBackend::new(path, size).into_drawing_area();
+    root.fill(&WHITE)?;
+    Ok(root)
+}
+
+/// A chart on `root` captioned `title`, with `margin` and the `(x, y)` axis label areas, in
+/// pixels.
+pub(crate) fn chart_builder<'a, 'b>(
+    root: &'a DrawingArea<SVGBackend<'b>, Shift>,
+    title: &str,
+    margin: u32,
+    label_areas: (u32, u32),
+) -> ChartBuilder<'a, 'b, SVGBackend<'b>> {
+    let mut builder = ChartBuilder::on(root);
+    builder
+        .caption(title, ("sans-serif", 18))
+        .margin(margin)
+        .x_label_area_size(label_areas.0)
+        .y_label_area_size(label_areas.1);
+    builder
+}
+
+/// Draw each `(label, points)` as a labelled line in the next of [`COLOURS`].
+fn draw_lines<'a, 'b: 'a, 'l, CT: CoordTranslate<From = (f64, f64)>>(
+    chart: &mut ChartContext<'a, SVGBackend<'b>, CT>,
+    lines: impl Iterator<Item = (&'l str, Vec<(f64, f64)>)>,
+) -> anyhow::Result<()> {
+    for (i, (label, pts)) in lines.enumerate() {
+        let style = rgb(COLOURS[i % COLOURS.len()]).stroke_width(2);
         chart
-            .draw_series(LineSeries::new(pts, colour.stroke_width(2)))?
-            .label(label.clone())
-            .legend(move |(x, y)| PathElement::new([(x, y), (x + 18, y)], colour.stroke_width(2)));
+            .draw_series(LineSeries::new(pts, style))?
+            .label(label)
+            .legend(legend_line(style));
     }
+    Ok(())
+}
+
+/// The legend mark of a line drawn in `style`: a short stroke.
+pub(crate) fn legend_line(style: ShapeStyle) -> impl Fn((i32, i32)) -> PathElement<(i32, i32)> {
+    move |(x, y)| PathElement::new([(x, y), (x + 18, y)], style)
+}
+
+/// Draw the legend of `chart`'s labelled series at `position`: a black frame on white at
+/// `opacity`.
+pub(crate) fn draw_legend<'a, 'b: 'a, CT: CoordTranslate>(
+    chart: &mut ChartContext<'a, SVGBackend<'b>, CT>,
+    opacity: f64,
+    position: SeriesLabelPosition,
+) -> anyhow::Result<()> {
     chart
         .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
+        .background_style(WHITE.mix(opacity))
         .border_style(BLACK)
+        .position(position)
         .draw()?;
-    root.present()?;
     Ok(())
 }
 
