@@ -237,9 +237,13 @@ fn read_stamp(bytes: &[u8], pos: usize) -> Option<u64> {
     Some(u64::from_be_bytes(ts))
 }
 
-/// Split a `.tlog` into records. Frame lengths come from the frame headers; CRCs are not
-/// checked (feed [`TlogRecord::frame`] to a reader for that).
-pub fn read_tlog(bytes: &[u8]) -> Result<Vec<TlogRecord>, TlogError> {
+/// Split `bytes` into records that each start with a big-endian 8-byte timestamp:
+/// `record(bytes, pos, time_us)` reads the one at `pos` and returns it with where the next one
+/// starts. An error's offset is the start of the record it is in.
+fn read_records<T>(
+    bytes: &[u8],
+    record: impl Fn(&[u8], usize, u64) -> Result<(T, usize), &'static str>,
+) -> Result<Vec<T>, TlogError> {
     let mut out = Vec::new();
     let mut pos = 0;
     while pos < bytes.len() {
@@ -248,18 +252,33 @@ pub fn read_tlog(bytes: &[u8]) -> Result<Vec<TlogRecord>, TlogError> {
             reason,
         };
         let time_us = read_stamp(bytes, pos).ok_or_else(|| err("truncated timestamp"))?;
-        let frame_start = pos + 8;
-        let len = frame_len(&bytes[frame_start..]).ok_or_else(|| err("not a MAVLink frame"))?;
-        let frame = bytes
-            .get(frame_start..frame_start + len)
-            .ok_or_else(|| err("truncated frame"))?;
-        out.push(TlogRecord {
-            time_us,
-            frame: frame.to_vec(),
-        });
-        pos = frame_start + len;
+        let (item, next) = record(bytes, pos, time_us).map_err(err)?;
+        out.push(item);
+        pos = next;
     }
     Ok(out)
+}
+
+/// The MAVLink frame that starts at `start` (its length from its header).
+fn read_frame(bytes: &[u8], start: usize) -> Result<&[u8], &'static str> {
+    let len = frame_len(bytes.get(start..).unwrap_or_default()).ok_or("not a MAVLink frame")?;
+    bytes.get(start..start + len).ok_or("truncated frame")
+}
+
+/// Split a `.tlog` into records. Frame lengths come from the frame headers; CRCs are not
+/// checked (feed [`TlogRecord::frame`] to a reader for that).
+pub fn read_tlog(bytes: &[u8]) -> Result<Vec<TlogRecord>, TlogError> {
+    read_records(bytes, |bytes, pos, time_us| {
+        let frame = read_frame(bytes, pos + 8)?;
+        let next = pos + 8 + frame.len();
+        Ok((
+            TlogRecord {
+                time_us,
+                frame: frame.to_vec(),
+            },
+            next,
+        ))
+    })
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -421,31 +440,20 @@ pub fn is_core_log(bytes: &[u8]) -> bool {
 /// Split a [`CoreLog`] into records. On a bad record the error's offset is where it starts, so
 /// the records before it can be read from `&bytes[..offset]` (a log cut short by a crash).
 pub fn read_core_log(bytes: &[u8]) -> Result<Vec<CoreRecord>, TlogError> {
-    let mut out = Vec::new();
-    let mut pos = 0;
-    while pos < bytes.len() {
-        let err = |reason| TlogError {
-            offset: pos,
-            reason,
-        };
-        let time_us = read_stamp(bytes, pos).ok_or_else(|| err("truncated timestamp"))?;
-        let kind = *bytes.get(pos + 8).ok_or_else(|| err("truncated record"))?;
+    read_records(bytes, |bytes, pos, time_us| {
+        let kind = *bytes.get(pos + 8).ok_or("truncated record")?;
         let body = pos + 9;
-        let (record, end) = match kind {
+        Ok(match kind {
             CORE_START => {
                 let len: [u8; 4] = bytes
                     .get(body..body + 4)
                     .and_then(|b| b.try_into().ok())
-                    .ok_or_else(|| err("truncated start record"))?;
+                    .ok_or("truncated start record")?;
                 let end = body + 4 + u32::from_be_bytes(len) as usize;
-                let text = bytes
-                    .get(body + 4..end)
-                    .ok_or_else(|| err("truncated configuration"))?;
-                let config_toml = String::from_utf8(text.to_vec())
-                    .map_err(|_| err("configuration is not UTF-8"))?;
-                let links = *bytes
-                    .get(end)
-                    .ok_or_else(|| err("truncated start record"))?;
+                let text = bytes.get(body + 4..end).ok_or("truncated configuration")?;
+                let config_toml =
+                    String::from_utf8(text.to_vec()).map_err(|_| "configuration is not UTF-8")?;
+                let links = *bytes.get(end).ok_or("truncated start record")?;
                 (
                     CoreRecord::Start {
                         unix_us: time_us,
@@ -459,28 +467,21 @@ pub fn read_core_log(bytes: &[u8]) -> Result<Vec<CoreRecord>, TlogError> {
             CORE_TICK => (CoreRecord::Tick { now_us: time_us }, body),
             CORE_STOP => (CoreRecord::Stop { now_us: time_us }, body),
             CORE_EVENT => {
-                let link = *bytes.get(body).ok_or_else(|| err("truncated event"))?;
+                let link = *bytes.get(body).ok_or("truncated event")?;
                 let start = body + 1;
-                let len = frame_len(bytes.get(start..).unwrap_or_default())
-                    .ok_or_else(|| err("not a MAVLink frame"))?;
-                let frame = bytes
-                    .get(start..start + len)
-                    .ok_or_else(|| err("truncated frame"))?;
+                let frame = read_frame(bytes, start)?;
                 (
                     CoreRecord::Event {
                         now_us: time_us,
                         link,
                         frame: frame.to_vec(),
                     },
-                    start + len,
+                    start + frame.len(),
                 )
             }
-            _ => return Err(err("unknown core log record")),
-        };
-        out.push(record);
-        pos = end;
-    }
-    Ok(out)
+            _ => return Err("unknown core log record"),
+        })
+    })
 }
 
 #[cfg(test)]
