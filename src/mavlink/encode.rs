@@ -47,18 +47,12 @@ pub fn encode(cmd: &Command, target: Source) -> Msg {
             x: position_ned_m.x as f32,
             y: position_ned_m.y as f32,
             z: position_ned_m.z as f32,
-            vx: 0.0,
-            vy: 0.0,
-            vz: 0.0,
-            afx: 0.0,
-            afy: 0.0,
-            afz: 0.0,
-            yaw: 0.0,
-            yaw_rate: 0.0,
             type_mask: apm::PositionTargetTypemask::from_bits_retain(POSITION_ONLY_TYPE_MASK),
             target_system: target.system,
             target_component: target.component,
             coordinate_frame: apm::MavFrame::MAV_FRAME_LOCAL_NED,
+            // Velocity, acceleration, yaw and yaw rate zero: the type mask ignores them.
+            ..apm::SET_POSITION_TARGET_LOCAL_NED_DATA::DEFAULT
         })
         .into(),
         Command::GimbalAttitude {
