@@ -189,6 +189,36 @@ impl RfLikelihood {
     fn at(&self, north: f64, east: f64) -> f64 {
         self.given_log10_ratio(log10(self.distance_ratio_sq(north, east)))
     }
+
+    /// `apply(&mut out[i], log-likelihood of particle i)` for every particle; `apply` either
+    /// stores or adds, so that it may be given -0.0 first (nothing stored that stays, nothing
+    /// added) and then the value.
+    #[inline(always)]
+    fn batch(&self, north: &[f64], east: &[f64], out: &mut [f64], apply: impl Fn(&mut f64, f64)) {
+        debug_assert!(north.len() == out.len() && east.len() == out.len());
+        if self.count == 0.0 {
+            out.iter_mut().for_each(|o| apply(o, 0.0));
+            return;
+        }
+        // Branch-free main loop (it vectorises); the rare ratios outside the normal range
+        // (NaN positions, overflow) get -0.0 here and are redone with the general path
+        // afterwards.
+        let mut any_abnormal = false;
+        for ((o, &n), &e) in out.iter_mut().zip(north).zip(east) {
+            let x = self.distance_ratio_sq(n, e);
+            let normal = is_normal_positive(x);
+            any_abnormal |= !normal;
+            let ll = self.given_log10_ratio(log10_normal(if normal { x } else { 1.0 }));
+            apply(o, if normal { ll } else { -0.0 });
+        }
+        if any_abnormal {
+            for ((o, &n), &e) in out.iter_mut().zip(north).zip(east) {
+                if !is_normal_positive(self.distance_ratio_sq(n, e)) {
+                    apply(o, self.at(n, e));
+                }
+            }
+        }
+    }
 }
 
 impl Likelihood for RfLikelihood {
@@ -202,52 +232,12 @@ impl Likelihood for RfLikelihood {
 
     #[inline(always)]
     fn log_likelihoods(&self, north: &[f64], east: &[f64], out: &mut [f64]) {
-        debug_assert!(north.len() == out.len() && east.len() == out.len());
-        if self.count == 0.0 {
-            out.fill(0.0);
-            return;
-        }
-        // Branch-free main loop (it vectorises); the rare ratios outside the normal range
-        // (NaN positions, overflow) are redone with the general path afterwards.
-        let mut any_abnormal = false;
-        for ((o, &n), &e) in out.iter_mut().zip(north).zip(east) {
-            let x = self.distance_ratio_sq(n, e);
-            let normal = is_normal_positive(x);
-            any_abnormal |= !normal;
-            *o = self.given_log10_ratio(log10_normal(if normal { x } else { 1.0 }));
-        }
-        if any_abnormal {
-            for ((o, &n), &e) in out.iter_mut().zip(north).zip(east) {
-                if !is_normal_positive(self.distance_ratio_sq(n, e)) {
-                    *o = self.at(n, e);
-                }
-            }
-        }
+        self.batch(north, east, out, |o, ll| *o = ll);
     }
 
     #[inline(always)]
     fn add_log_likelihoods(&self, north: &[f64], east: &[f64], out: &mut [f64]) {
-        debug_assert!(north.len() == out.len() && east.len() == out.len());
-        if self.count == 0.0 {
-            out.iter_mut().for_each(|o| *o += 0.0);
-            return;
-        }
-        let mut any_abnormal = false;
-        for ((o, &n), &e) in out.iter_mut().zip(north).zip(east) {
-            let x = self.distance_ratio_sq(n, e);
-            let normal = is_normal_positive(x);
-            any_abnormal |= !normal;
-            let ll = self.given_log10_ratio(log10_normal(if normal { x } else { 1.0 }));
-            // Abnormal ones are left alone here and added below.
-            *o = if normal { *o + ll } else { *o };
-        }
-        if any_abnormal {
-            for ((o, &n), &e) in out.iter_mut().zip(north).zip(east) {
-                if !is_normal_positive(self.distance_ratio_sq(n, e)) {
-                    *o += self.at(n, e);
-                }
-            }
-        }
+        self.batch(north, east, out, |o, ll| *o += ll);
     }
 }
 
@@ -514,12 +504,7 @@ mod tests {
     };
 
     fn view() -> CameraView {
-        let cam = Camera {
-            width_px: 300.0,
-            height_px: 300.0,
-            pixel_pitch_m: 0.25e-3,
-            focal_m: 0.05,
-        };
+        let cam = Camera::paper(0.05);
         CameraView::from_pose(cam, &Pose::nadir(Vector2::zeros()), 10.0)
     }
 
@@ -707,12 +692,7 @@ mod tests {
 
     #[test]
     fn batch_forms_match_the_per_particle_form() {
-        let cam = Camera {
-            width_px: 300.0,
-            height_px: 300.0,
-            pixel_pitch_m: 0.25e-3,
-            focal_m: 0.05,
-        };
+        let cam = Camera::paper(0.05);
         let hit = VisualObservation::Hit {
             u_px: 120.0,
             v_px: 170.0,
