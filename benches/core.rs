@@ -40,14 +40,14 @@ const DETECTION: DetectionModel = DetectionModel {
 };
 const SIGMA_DB: f64 = 3.5;
 
-/// 300 x 300 px, 0.25 mm pitch, f = 50 mm.
+/// The paper's camera at f = 50 mm (300 x 300 px, 0.25 mm pitch).
 fn camera() -> Camera {
-    Camera {
-        width_px: 300.0,
-        height_px: 300.0,
-        pixel_pitch_m: 0.25e-3,
-        focal_m: 0.05,
-    }
+    Camera::paper(0.05)
+}
+
+/// The paper's process model: `N(0, [[10, 1], [1, 10]])` m^2 per frame.
+fn process() -> Gaussian2 {
+    Gaussian2::new(Vector2::zeros(), Matrix2::new(10.0, 1.0, 1.0, 10.0)).unwrap()
 }
 
 /// UAV at the origin, pan 0.2, tilt -0.3: the footprint is off the nadir point, and a part of
@@ -89,13 +89,12 @@ fn scene() -> Scene {
 fn filter(n: usize, centre: Vector2<f64>) -> (ParticleFilter, ChaCha8Rng) {
     let mut rng = ChaCha8Rng::seed_from_u64(0x5eed);
     let prior = Gaussian2::isotropic(centre, 30.0).unwrap();
-    let process = Gaussian2::new(Vector2::zeros(), Matrix2::new(10.0, 1.0, 1.0, 10.0)).unwrap();
     let config = FilterConfig {
         particles: n,
         resample_threshold: 0.5,
         weight_floor: Some(1e-300),
     };
-    let f = ParticleFilter::new(config, prior, process, &mut rng).unwrap();
+    let f = ParticleFilter::new(config, prior, process(), &mut rng).unwrap();
     (f, rng)
 }
 
@@ -161,20 +160,10 @@ fn bench_filter(c: &mut Criterion) {
     }
 
     // RF + V update (FoV test), weight floor, normalisation, forced systematic resampling.
-    let mut group = c.benchmark_group("filter/update_rfv_resample");
-    for n in SIZES {
-        group.throughput(Throughput::Elements(n as u64));
-        let mut state = State::new(n, scene.footprint_centre);
-        group.bench_with_input(BenchmarkId::from_parameter(n), &n, |b, _| {
-            b.iter_custom(|iters| {
-                state.time(iters, |f, rng| {
-                    black_box(f.update(black_box(lik), rng));
-                    f.resample(rng);
-                })
-            });
-        });
-    }
-    group.finish();
+    bench_restored(c, "filter/update_rfv_resample", &scene, |f, rng| {
+        black_box(f.update(black_box(lik), rng));
+        f.resample(rng);
+    });
 
     // Prediction alone (process model draws).
     let mut group = c.benchmark_group("filter/predict");
@@ -191,16 +180,25 @@ fn bench_filter(c: &mut Criterion) {
     group.finish();
 
     // A full frame: predict, update, resample if needed, estimate.
-    let mut group = c.benchmark_group("filter/step");
+    bench_restored(c, "filter/step", &scene, |f, rng| {
+        black_box(f.step(black_box(lik), rng));
+    });
+}
+
+/// The group `name`: `routine` at each of [`SIZES`], every run from the same restored prior
+/// around the scene's footprint centre ([`State`]).
+fn bench_restored(
+    c: &mut Criterion,
+    name: &str,
+    scene: &Scene,
+    mut routine: impl FnMut(&mut ParticleFilter, &mut ChaCha8Rng),
+) {
+    let mut group = c.benchmark_group(name);
     for n in SIZES {
         group.throughput(Throughput::Elements(n as u64));
         let mut state = State::new(n, scene.footprint_centre);
         group.bench_with_input(BenchmarkId::from_parameter(n), &n, |b, _| {
-            b.iter_custom(|iters| {
-                state.time(iters, |f, rng| {
-                    black_box(f.step(black_box(lik), rng));
-                })
-            });
+            b.iter_custom(|iters| state.time(iters, &mut routine));
         });
     }
     group.finish();
@@ -258,7 +256,7 @@ fn bench_planner(c: &mut Criterion) {
     let g = scene().footprint_centre;
     let mut cfg = controller_config(ConstraintMode::Projection);
     cfg.kind = ControllerKind::Search;
-    let process = Gaussian2::new(Vector2::zeros(), Matrix2::new(10.0, 1.0, 1.0, 10.0)).unwrap();
+    let process = process();
     for (name, n, sigma, tracking) in [
         ("spread-30m", 300, 30.0, false),
         ("concentrated-5m", 300, 5.0, false),
