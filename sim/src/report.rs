@@ -130,8 +130,6 @@ pub(crate) const fn rgb(hex: u32) -> RGBColor {
     RGBColor((hex >> 16) as u8, (hex >> 8) as u8, hex as u8)
 }
 
-/// Step ECDF of each series over `n` tests (a series may hold fewer values: the rest never
-/// happened, so the curve tops out below 1).
 /// One run's detection times for [`compare_ecdf`]: `(label, t_D of the detected tests, tests)`
 /// from the text of a `summary.json`.
 pub fn ecdf_series(
@@ -175,6 +173,8 @@ pub fn compare_ecdf(
     ecdf_plot(path, title, "t_D (frames)", &plain, n, (0.0, frames))
 }
 
+/// Step ECDF of each series over `n` tests (a series may hold fewer values: the rest never
+/// happened, so the curve tops out below 1).
 fn ecdf_plot(
     path: &Path,
     title: &str,
@@ -208,6 +208,7 @@ fn ecdf_plot(
     Ok(())
 }
 
+/// One line per series over the frames, on a log scale from 0.1 (the RMSE by frame).
 fn line_plot(path: &Path, title: &str, series: &[(String, Vec<f64>)]) -> anyhow::Result<()> {
     let root = svg_figure(path, (720, 480))?;
     let frames = series.iter().map(|s| s.1.len()).max().unwrap_or(1) as f64;
