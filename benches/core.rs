@@ -29,15 +29,8 @@ const ALTITUDE_M: f64 = 10.0;
 /// Particle counts of the filter benchmarks.
 const SIZES: [usize; 4] = [300, 10_000, 100_000, 1_000_000];
 
-const PATH_LOSS: PathLoss = PathLoss {
-    kappa_dbm: -35.0,
-    exponent: 2.0,
-    d0_m: 1.0,
-};
-const DETECTION: DetectionModel = DetectionModel {
-    gamma: 1e-3,
-    eps: 625.0,
-};
+const PATH_LOSS: PathLoss = PathLoss::PAPER;
+const DETECTION: DetectionModel = DetectionModel::PAPER;
 const SIGMA_DB: f64 = 3.5;
 
 /// The paper's camera at f = 50 mm (300 x 300 px, 0.25 mm pitch).

@@ -266,10 +266,7 @@ impl Default for Config {
             sensors: SensorsSection::default(),
             mission: MissionSection::default(),
             camera: Camera::paper(0.05),
-            detection: DetectionModel {
-                gamma: 1e-3,
-                eps: 625.0,
-            },
+            detection: DetectionModel::PAPER,
             radio: RadioSection::default(),
             filter: FilterSection::default(),
             controller: ControllerConfig::default(),

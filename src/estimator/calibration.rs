@@ -734,11 +734,7 @@ mod tests {
 
     #[test]
     fn flagged_samples_are_kept_but_not_fitted() {
-        let truth = PathLoss {
-            kappa_dbm: -35.0,
-            exponent: 2.0,
-            d0_m: 1.0,
-        };
+        let truth = PathLoss::PAPER;
         let mut data: Vec<CalibrationSample> = [2.0, 5.0, 10.0, 30.0]
             .iter()
             .map(|&d| CalibrationSample {

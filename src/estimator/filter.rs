@@ -795,17 +795,13 @@ mod tests {
             tilt_rad: -0.3,
         };
         let view = CameraView::from_pose(cam, &pose, 10.0);
-        let pl = PathLoss {
-            kappa_dbm: -35.0,
-            exponent: 2.0,
-            d0_m: 1.0,
-        };
-        let rf = RfLikelihood::new(view.position_ned_m(), pl, 3.5, &[-57.0]);
-        let det = DetectionModel {
-            gamma: 1e-3,
-            eps: 625.0,
-        };
-        let vis = VisualLikelihood::new(view, det, VisualObservation::Miss, VisualMode::Binary);
+        let rf = RfLikelihood::new(view.position_ned_m(), PathLoss::PAPER, 3.5, &[-57.0]);
+        let vis = VisualLikelihood::new(
+            view,
+            DetectionModel::PAPER,
+            VisualObservation::Miss,
+            VisualMode::Binary,
+        );
         for floor in [None, Some(1e-300)] {
             let (mut a, _) = filter(10_001, floor);
             let mut b = a.clone();

@@ -493,15 +493,8 @@ mod tests {
     use approx::assert_relative_eq;
     use nalgebra::Vector3;
 
-    const PL: PathLoss = PathLoss {
-        kappa_dbm: -35.0,
-        exponent: 2.0,
-        d0_m: 1.0,
-    };
-    const DET: DetectionModel = DetectionModel {
-        gamma: 1e-3,
-        eps: 625.0,
-    };
+    const PL: PathLoss = PathLoss::PAPER;
+    const DET: DetectionModel = DetectionModel::PAPER;
 
     fn view() -> CameraView {
         let cam = Camera::paper(0.05);

@@ -20,6 +20,12 @@ pub struct DetectionModel {
 }
 
 impl DetectionModel {
+    /// The paper's detection model: `gamma = 1e-3`, `eps = 625` (50 m / 0.08 m).
+    pub const PAPER: Self = Self {
+        gamma: 1e-3,
+        eps: 625.0,
+    };
+
     /// Detection probability for a target in the field of view at 3D distance `d_m` seen with
     /// focal length `focal_m`; in `[0, 1]`.
     #[inline]
@@ -75,10 +81,7 @@ mod tests {
     use super::*;
     use approx::assert_relative_eq;
 
-    const PAPER: DetectionModel = DetectionModel {
-        gamma: 1e-3,
-        eps: 625.0,
-    };
+    const PAPER: DetectionModel = DetectionModel::PAPER;
 
     #[test]
     fn upsilon_by_hand() {

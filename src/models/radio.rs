@@ -20,6 +20,13 @@ pub struct PathLoss {
 }
 
 impl PathLoss {
+    /// The paper's path loss: `kappa = -35 dBm` at `d0 = 1 m`, exponent `n = 2`.
+    pub const PAPER: Self = Self {
+        kappa_dbm: -35.0,
+        exponent: 2.0,
+        d0_m: 1.0,
+    };
+
     /// Expected RSSI at distance `d_m` (clamped below at [`MIN_DISTANCE_M`]), dBm.
     #[inline]
     pub fn rssi_dbm(&self, d_m: f64) -> f64 {
@@ -64,11 +71,7 @@ mod tests {
     use super::*;
     use approx::assert_relative_eq;
 
-    const PAPER: PathLoss = PathLoss {
-        kappa_dbm: -35.0,
-        exponent: 2.0,
-        d0_m: 1.0,
-    };
+    const PAPER: PathLoss = PathLoss::PAPER;
 
     #[test]
     fn path_loss_by_hand() {

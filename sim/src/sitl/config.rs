@@ -408,10 +408,7 @@ impl Default for SitlConfig {
             },
             receiver: ReceiverSection::default(),
             camera: CameraSection::default(),
-            detection: DetectionModel {
-                gamma: 1e-3,
-                eps: 625.0,
-            },
+            detection: DetectionModel::PAPER,
             battery: BatterySection::default(),
             px4: Px4Section::default(),
             external_pose_timeout_s: 120.0,
