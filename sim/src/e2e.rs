@@ -24,7 +24,7 @@ use crate::episode::EpisodeResult;
 use crate::experiment::{EpisodeEnd, EstimateKind, ExperimentConfig, Scenario, Strategy};
 use crate::sitl::{Sitl, SitlAutopilot, SitlConfig, SitlReport, TruthRow};
 use crate::world::World;
-use radiovis::config::{Config, FilterSection};
+use radiovis::config::{Config, FilterSection, StopAction};
 use radiovis::controller::{ConstraintMode, ControllerConfig};
 use radiovis::mavlink::link::Endpoint;
 use radiovis::mavlink::AutopilotKind;
@@ -190,6 +190,10 @@ pub fn setup(
     service.service.status_period_s = 3600.0;
     service.autopilot.kind = Some(AutopilotKind::ArduPilot);
     service.autopilot.auto_start = true;
+    // The service is stopped after the SITL has ended the episode: no autopilot is left to
+    // switch to its hold mode (the service would wait `stop_timeout_s` for it and warn), so
+    // it leaves a hold setpoint.
+    service.autopilot.on_stop = StopAction::Setpoint;
     service.sensors.frame_period_s = e2e.frame_period_s;
     // The sensors' clocks are simulation time, `speedup` times faster than the service's: an
     // RSSI interval of simulation time must not look like a jump into the future.
