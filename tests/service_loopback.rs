@@ -22,21 +22,44 @@ use common::*;
 
 const POSITION_ONLY: u16 = 3576;
 
-fn pitch_of(q: [f32; 4]) -> f64 {
-    let q = UnitQuaternion::from_quaternion(Quaternion::new(
-        q[0] as f64,
-        q[1] as f64,
-        q[2] as f64,
-        q[3] as f64,
-    ));
-    q.euler_angles().1
+/// The rotation a MAVLink quaternion (w, x, y, z) stands for.
+fn unit_q(q: [f32; 4]) -> UnitQuaternion<f64> {
+    UnitQuaternion::from_quaternion(Quaternion::new(
+        f64::from(q[0]),
+        f64::from(q[1]),
+        f64::from(q[2]),
+        f64::from(q[3]),
+    ))
 }
 
-fn max_gap(times: &[Instant]) -> f64 {
-    times
-        .windows(2)
-        .map(|w| secs(w[0], w[1]))
-        .fold(0.0, f64::max)
+fn pitch_of(q: [f32; 4]) -> f64 {
+    unit_q(q).euler_angles().1
+}
+
+/// How many samples a restarted clock takes to be believed (per stream).
+const STRIKES: u64 = radiovis::service::gate::RESTART_STRIKES as u64;
+
+/// Assert `stamped` resumed after `from`: its first item came less than `within_s` later.
+fn assert_resumed<T>(stamped: &[(Instant, T)], from: Instant, within_s: f64, what: &str) {
+    let resumed = first_offset_after(stamped, from);
+    assert!(
+        resumed.is_some_and(|d| d < within_s),
+        "{what} resumed {resumed:?} s after the mark"
+    );
+}
+
+/// The seconds after `from` at which the items of `stamped` arrived later than `quiet_s` after
+/// it and before `until`.
+fn late_offsets<T>(
+    stamped: &[(Instant, T)],
+    from: Instant,
+    quiet_s: f64,
+    until: Instant,
+) -> Vec<f64> {
+    offsets_between(stamped, from, until)
+        .into_iter()
+        .filter(|d| *d > quiet_s)
+        .collect()
 }
 
 fn assert_setpoint_shape(d: &apm::SET_POSITION_TARGET_LOCAL_NED_DATA, altitude_m: f64) {
@@ -54,8 +77,24 @@ fn assert_setpoint_shape(d: &apm::SET_POSITION_TARGET_LOCAL_NED_DATA, altitude_m
     assert!(d.x.is_finite() && d.y.is_finite(), "{d:?}");
 }
 
-fn elapsed(what: &str, t0: Instant) {
-    eprintln!("{what}: {:.2} s", t0.elapsed().as_secs_f64());
+/// Prints how long a test took when it is dropped (at the test's end).
+struct Timer {
+    what: &'static str,
+    t0: Instant,
+}
+
+impl Drop for Timer {
+    fn drop(&mut self) {
+        eprintln!("{}: {:.2} s", self.what, self.t0.elapsed().as_secs_f64());
+    }
+}
+
+/// A [`Timer`] for the test named `what`, started now.
+fn timer(what: &'static str) -> Timer {
+    Timer {
+        what,
+        t0: Instant::now(),
+    }
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -66,7 +105,7 @@ fn elapsed(what: &str, t0: Instant) {
 /// altitude) and gimbal control (configure, then attitudes inside the manager's pitch limits).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn ardupilot_auto_start_sets_guided_arms_takes_off_then_tracks() {
-    let t_test = Instant::now();
+    let _timer = timer("ardupilot auto start");
     let mut h = Harness::builder()
         .auto_start()
         .autopilot(ApOptions {
@@ -81,19 +120,7 @@ async fn ardupilot_auto_start_sets_guided_arms_takes_off_then_tracks() {
     h.ap.rec.wait_setpoints(3.0, 4, t_engaged).await;
     h.ap.rec.wait_gimbal_sets(3.0, 5, t_engaged).await;
     h.ap.rec
-        .wait_select(
-            3.0,
-            "an ACTIVE HEARTBEAT once engaged",
-            1,
-            |r| match std_msg(r)? {
-                apm::MavMessage::HEARTBEAT(d)
-                    if r.at > t_engaged && d.system_status == apm::MavState::MAV_STATE_ACTIVE =>
-                {
-                    Some(())
-                }
-                _ => None,
-            },
-        )
+        .wait_heartbeat_status(3.0, apm::MavState::MAV_STATE_ACTIVE, t_engaged)
         .await;
     assert_eq!(h.status().phase, Phase::Engaged);
     let (_, final_status) = h.stop().await;
@@ -153,11 +180,7 @@ async fn ardupilot_auto_start_sets_guided_arms_takes_off_then_tracks() {
         .filter(|t| *t >= t_engaged)
         .collect();
     assert!(after.len() >= 4, "{} setpoints once engaged", after.len());
-    assert!(
-        max_gap(&after) <= 0.5,
-        "setpoint gap {:.3} s",
-        max_gap(&after)
-    );
+    assert_max_gap(&after, 0.5, "setpoint");
 
     let configure = rec.commands_of(CMD_GIMBAL_CONFIGURE);
     let (t_cfg, c) = configure.first().expect("no DO_GIMBAL_MANAGER_CONFIGURE");
@@ -193,22 +216,12 @@ async fn ardupilot_auto_start_sets_guided_arms_takes_off_then_tracks() {
     assert!(hbs
         .iter()
         .any(|(t, hb)| *t > t_engaged && hb.system_status == apm::MavState::MAV_STATE_ACTIVE));
-    let times: Vec<Instant> = hbs.iter().map(|h| h.0).collect();
-    assert!(
-        max_gap(&times) <= 1.3,
-        "heartbeat gap {:.2} s",
-        max_gap(&times)
-    );
+    assert_max_gap(&times_of(&hbs), 1.3, "heartbeat");
     assert!(rec
         .all()
         .iter()
         .all(|r| (r.header.system_id, r.header.component_id) == (1, 191)));
-    assert!(
-        rec.text_after("engaged", h.started).is_some(),
-        "{:?}",
-        rec.texts()
-    );
-    elapsed("ardupilot auto start", t_test);
+    rec.assert_text_after("engaged", h.started);
 }
 
 /// PX4, auto start: AUTO.LOITER, ARM, NAV_TAKEOFF (NaN: MIS_TAKEOFF_ALT) with nothing streamed
@@ -219,7 +232,7 @@ async fn ardupilot_auto_start_sets_guided_arms_takes_off_then_tracks() {
 /// back; back to OFFBOARD resumes.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn px4_auto_start_primes_setpoints_before_offboard_and_yields() {
-    let t_test = Instant::now();
+    let _timer = timer("px4 auto start");
     let mut h = Harness::builder()
         .auto_start()
         .autopilot(ApOptions::px4_ground())
@@ -280,17 +293,12 @@ async fn px4_auto_start_primes_setpoints_before_offboard_and_yields() {
         "{} setpoints before OFFBOARD",
         primes.len()
     );
-    let times: Vec<Instant> = primes.iter().map(|p| p.0).collect();
-    let span = secs(times[0], *t_mode);
+    let span = secs(primes[0].0, *t_mode);
     assert!(
         span >= 0.9,
         "setpoints streamed for {span:.2} s before OFFBOARD"
     );
-    assert!(
-        max_gap(&times) <= 0.5,
-        "priming gap {:.2} s",
-        max_gap(&times)
-    );
+    assert_max_gap(&times_of(&primes), 0.5, "priming");
     for (_, d) in &primes {
         assert!(
             d.x.abs() < 1e-3 && d.y.abs() < 1e-3 && (d.z + 2.5).abs() < 0.3,
@@ -314,11 +322,7 @@ async fn px4_auto_start_primes_setpoints_before_offboard_and_yields() {
     // Yield: gimbal and tracking setpoints stop within 1 s; a constant hold remains.
     let gimbal = rec.gimbal_sets();
     assert!(gimbal.iter().any(|(t, _)| *t < t_yield));
-    let late: Vec<f64> = gimbal
-        .iter()
-        .filter(|(t, _)| *t > t_yield && *t < t_back)
-        .map(|(t, _)| secs(t_yield, *t))
-        .collect();
+    let late = offsets_between(&gimbal, t_yield, t_back);
     assert!(
         late.iter().all(|d| *d < 1.0),
         "gimbal commands {late:?} s after the pilot's switch"
@@ -338,7 +342,6 @@ async fn px4_auto_start_primes_setpoints_before_offboard_and_yields() {
         gimbal.iter().any(|(t, _)| *t > t_back),
         "gimbal commands resumed in OFFBOARD"
     );
-    elapsed("px4 auto start", t_test);
 }
 
 /// ArduPilot: the pilot switches to LOITER; the last setpoint and gimbal command arrive < 1 s
@@ -346,9 +349,8 @@ async fn px4_auto_start_primes_setpoints_before_offboard_and_yields() {
 /// pilot); back in GUIDED the setpoints resume.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn ardupilot_mode_change_yields_within_one_second() {
-    let t_test = Instant::now();
-    let mut h = Harness::builder().auto_start().start().await;
-    h.wait_phase(5.0, Phase::Engaged).await;
+    let _timer = timer("mode yield");
+    let mut h = Harness::builder().auto_start().start_engaged().await;
     h.ap.rec.wait_setpoints(3.0, 3, h.started).await;
     let t_switch = Instant::now();
     h.ap.set_mode(AP_LOITER);
@@ -365,23 +367,14 @@ async fn ardupilot_mode_change_yields_within_one_second() {
     let rec = &h.ap.rec;
     let sps = rec.setpoints();
     assert!(sps.iter().filter(|(t, _)| *t < t_switch).count() >= 3);
-    let after: Vec<f64> = sps
-        .iter()
-        .filter(|(t, _)| *t > t_switch && *t < t_back)
-        .map(|(t, _)| secs(t_switch, *t))
-        .collect();
+    let after = offsets_between(&sps, t_switch, t_back);
     let last = after.last().copied().unwrap_or(0.0);
     eprintln!("last setpoint {last:.3} s after LOITER");
     assert!(
         last < 1.0,
         "setpoints {after:?} s after the switch to LOITER"
     );
-    let g_after: Vec<f64> = rec
-        .gimbal_sets()
-        .iter()
-        .filter(|(t, _)| *t > t_switch && *t < t_back)
-        .map(|(t, _)| secs(t_switch, *t))
-        .collect();
+    let g_after = offsets_between(&rec.gimbal_sets(), t_switch, t_back);
     assert!(
         g_after.iter().all(|d| *d < 1.0),
         "gimbal commands {g_after:?} s after LOITER"
@@ -392,15 +385,7 @@ async fn ardupilot_mode_change_yields_within_one_second() {
             "auto start sent MAV_CMD {cmd} to an armed, flying vehicle in GUIDED"
         );
     }
-    let resumed = sps
-        .iter()
-        .find(|(t, _)| *t > t_back)
-        .map(|(t, _)| secs(t_back, *t));
-    assert!(
-        resumed.is_some_and(|d| d < 0.8),
-        "setpoints resumed {resumed:?} s after GUIDED"
-    );
-    elapsed("mode yield", t_test);
+    assert_resumed(&sps, t_back, 0.8, "setpoints (after GUIDED)");
 }
 
 /// ArduPilot auto start, the pilot takes over mid-sequence: after DO_SET_MODE(GUIDED) was
@@ -410,7 +395,7 @@ async fn ardupilot_mode_change_yields_within_one_second() {
 /// has seen the new mode, and the vehicle is not armed by the service.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn auto_start_stops_when_the_pilot_changes_mode_mid_sequence() {
-    let t_test = Instant::now();
+    let _timer = timer("auto start abort");
     let mut h = Harness::builder()
         .auto_start()
         .autopilot(ApOptions {
@@ -421,15 +406,14 @@ async fn auto_start_stops_when_the_pilot_changes_mode_mid_sequence() {
         .await;
     let (t_arm, _) = h.ap.rec.wait_command(5.0, CMD_ARM, h.started).await;
     // The fake switched to GUIDED on the ack, before the ARM: its next HEARTBEAT shows it.
-    h.ap
-        .sent
-        .wait_for(1.0, "a GUIDED HEARTBEAT from the fake", |sent| {
-            sent.iter().any(|s| {
-                s.at > t_arm
-                    && matches!(&s.1, Msg::Std(apm::MavMessage::HEARTBEAT(d)) if d.custom_mode == AP_GUIDED)
-            })
-        })
-        .await;
+    h.ap.wait_sent(
+        1.0,
+        "a GUIDED HEARTBEAT from the fake",
+        1,
+        t_arm,
+        |_, m| matches!(m, Msg::Std(apm::MavMessage::HEARTBEAT(d)) if d.custom_mode == AP_GUIDED),
+    )
+    .await;
     let t_switch = Instant::now();
     h.ap.set_mode(AP_LOITER);
     h.observe(1.2).await;
@@ -453,7 +437,6 @@ async fn auto_start_stops_when_the_pilot_changes_mode_mid_sequence() {
         !h.ap.snapshot().armed,
         "the service armed the vehicle in the pilot's LOITER"
     );
-    elapsed("auto start abort", t_test);
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -464,9 +447,8 @@ async fn auto_start_stops_when_the_pilot_changes_mode_mid_sequence() {
 /// disarmed keeps it in standby; armed and GUIDED again, setpoints resume.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn autopilot_link_loss_stops_commanding_and_rechecks_before_resuming() {
-    let t_test = Instant::now();
-    let mut h = Harness::builder().start().await;
-    h.wait_phase(5.0, Phase::Engaged).await;
+    let _timer = timer("link loss");
+    let mut h = Harness::builder().start_engaged().await;
     h.ap.rec.wait_setpoints(2.0, 2, h.started).await;
     let t0 = Instant::now();
     h.ap.set_silent(true);
@@ -477,14 +459,7 @@ async fn autopilot_link_loss_stops_commanding_and_rechecks_before_resuming() {
     })
     .await;
     h.ap.rec
-        .wait_select(3.0, "a CRITICAL HEARTBEAT", 1, |r| match std_msg(r)? {
-            apm::MavMessage::HEARTBEAT(d)
-                if r.at > t_lost && d.system_status == apm::MavState::MAV_STATE_CRITICAL =>
-            {
-                Some(())
-            }
-            _ => None,
-        })
+        .wait_heartbeat_status(3.0, apm::MavState::MAV_STATE_CRITICAL, t_lost)
         .await;
     h.ap.set_heartbeats(false);
     let t1 = Instant::now();
@@ -514,22 +489,12 @@ async fn autopilot_link_loss_stops_commanding_and_rechecks_before_resuming() {
     );
     let rec = &h.ap.rec;
     let quiet_from = 0.65;
-    let bad: Vec<f64> = rec
-        .setpoints()
-        .iter()
-        .filter(|(t, _)| secs(t0, *t) > quiet_from && *t < t3)
-        .map(|(t, _)| secs(t0, *t))
-        .collect();
+    let bad = late_offsets(&rec.setpoints(), t0, quiet_from, t3);
     assert!(
         bad.is_empty(),
         "setpoints {bad:?} s after the autopilot went silent"
     );
-    let g: Vec<f64> = rec
-        .gimbal_sets()
-        .iter()
-        .filter(|(t, _)| secs(t0, *t) > quiet_from && *t < t3)
-        .map(|(t, _)| secs(t0, *t))
-        .collect();
+    let g = late_offsets(&rec.gimbal_sets(), t0, quiet_from, t3);
     assert!(
         g.is_empty(),
         "gimbal commands {g:?} s after the autopilot went silent"
@@ -540,39 +505,18 @@ async fn autopilot_link_loss_stops_commanding_and_rechecks_before_resuming() {
             && hb.system_status == apm::MavState::MAV_STATE_CRITICAL),
         "HEARTBEAT CRITICAL while the link is lost"
     );
-    assert!(
-        rec.text_after("link lost", t0).is_some(),
-        "{:?}",
-        rec.texts()
-    );
-    assert!(
-        rec.text_after("rechecking", t1).is_some(),
-        "{:?}",
-        rec.texts()
-    );
-    let resumed = rec
-        .setpoints()
-        .iter()
-        .find(|(t, _)| *t > t3)
-        .map(|(t, _)| secs(t3, *t));
-    assert!(
-        resumed.is_some_and(|d| d < 0.8),
-        "setpoints resumed {resumed:?} s after re-arming"
-    );
-    elapsed("link loss", t_test);
+    rec.assert_text_after("link lost", t0);
+    rec.assert_text_after("rechecking", t1);
+    assert_resumed(&rec.setpoints(), t3, 0.8, "setpoints (after re-arming)");
 }
 
 /// Camera frames stop: after camera_timeout_s the filter steps RF-only at the configured frame
 /// period (one RADIOVIS_ESTIMATE per step), tracking goes on; frames back, RF-only stops.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn camera_silence_runs_rf_only_steps_at_the_frame_period() {
-    let t_test = Instant::now();
+    let _timer = timer("camera failsafe");
     let mut h = Harness::builder().start().await;
-    let s = h
-        .wait_status(5.0, "engaged with frames", |s| {
-            s.phase == Phase::Engaged && s.frames >= 5
-        })
-        .await;
+    let s = h.wait_engaged_frames(5).await;
     assert_eq!(s.rf_only_steps, 0);
     let t0 = Instant::now();
     h.sensors.set_detections(false);
@@ -654,29 +598,17 @@ async fn camera_silence_runs_rf_only_steps_at_the_frame_period() {
         rf_a, rf_b,
         "RF-only steps continue after the camera came back"
     );
-    assert!(
-        h.ap.rec.text_after("camera silent", t0).is_some(),
-        "{:?}",
-        h.ap.rec.texts()
-    );
-    assert!(
-        h.ap.rec.text_after("camera frames back", t1).is_some(),
-        "{:?}",
-        h.ap.rec.texts()
-    );
-    elapsed("camera failsafe", t_test);
+    h.ap.rec.assert_text_after("camera silent", t0);
+    h.ap.rec.assert_text_after("camera frames back", t1);
 }
 
 /// Camera silent for a few seconds: the RF-only steps come at the configured frame period on
 /// average (not at the frame period rounded up to the next 20 ms tick).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn rf_only_steps_keep_the_configured_frame_period_on_average() {
-    let t_test = Instant::now();
+    let _timer = timer("rf-only rate");
     let mut h = Harness::builder().start().await;
-    h.wait_status(5.0, "engaged with frames", |s| {
-        s.phase == Phase::Engaged && s.frames >= 3
-    })
-    .await;
+    h.wait_engaged_frames(3).await;
     let t0 = Instant::now();
     h.sensors.set_detections(false);
     let steady = t0 + Duration::from_millis(800);
@@ -700,7 +632,6 @@ async fn rf_only_steps_keep_the_configured_frame_period_on_average() {
         (mean - 0.1).abs() <= 0.005,
         "RF-only steps every {mean:.4} s on average; sensors.frame_period_s is 0.1 s"
     );
-    elapsed("rf-only rate", t_test);
 }
 
 /// A flight that spends an energy budget of `budget_m`: the target believed far away (the
@@ -722,9 +653,8 @@ fn energy_flight(budget_m: f64) -> HarnessBuilder {
 /// vehicle was, still streamed) and sends no gimbal commands; the budget is not spent further.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn energy_exhausted_holds_position() {
-    let t_test = Instant::now();
-    let mut h = energy_flight(4.0).start().await;
-    h.wait_phase(5.0, Phase::Engaged).await;
+    let _timer = timer("energy hold");
+    let mut h = energy_flight(4.0).start_engaged().await;
     let ex = h.wait_phase(6.0, Phase::Exhausted).await;
     let t_ex = Instant::now();
     let p_ex = h.ap.position();
@@ -741,12 +671,7 @@ async fn energy_exhausted_holds_position() {
         .filter(|(t, _)| secs(t_ex, *t) > 0.15)
         .collect();
     assert!(holds.len() >= 4, "hold setpoints streamed: {}", holds.len());
-    let times: Vec<Instant> = holds.iter().map(|h| h.0).collect();
-    assert!(
-        max_gap(&times) <= 0.5,
-        "hold stream gap {:.2}",
-        max_gap(&times)
-    );
+    assert_max_gap(&times_of(&holds), 0.5, "hold stream");
     let h0 = holds[0].1.clone();
     for (_, d) in &holds {
         assert_setpoint_shape(d, 10.0);
@@ -768,11 +693,7 @@ async fn energy_exhausted_holds_position() {
         .filter(|d| *d > 0.15)
         .collect();
     assert!(g.is_empty(), "gimbal commands {g:?} s after exhaustion");
-    assert!(
-        rec.text_after("energy exhausted", h.started).is_some(),
-        "{:?}",
-        rec.texts()
-    );
+    rec.assert_text_after("energy exhausted", h.started);
     assert!(
         fin.energy_used_m - ex.energy_used_m < 0.3,
         "energy still spent after exhaustion: {} -> {}",
@@ -780,14 +701,13 @@ async fn energy_exhausted_holds_position() {
         fin.energy_used_m
     );
     assert_eq!(fin.phase, Phase::Exhausted);
-    elapsed("energy hold", t_test);
 }
 
 /// Energy budget spent with on_energy_exhausted = rtl: one MAV_CMD_NAV_RETURN_TO_LAUNCH, no more
 /// setpoints or gimbal commands.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn energy_exhausted_rtl_commands_return_to_launch() {
-    let t_test = Instant::now();
+    let _timer = timer("energy rtl");
     let mut h = energy_flight(3.0)
         .config(|c| c.autopilot.on_energy_exhausted = radiovis::config::EnergyAction::Rtl)
         .start()
@@ -800,26 +720,20 @@ async fn energy_exhausted_rtl_commands_return_to_launch() {
     let rec = &h.ap.rec;
     assert_eq!(rec.commands_of(CMD_RTL).len(), 1);
     assert_eq!(h.ap.snapshot().custom_mode, AP_RTL);
-    let late = rec
-        .setpoints()
-        .iter()
-        .filter(|(t, _)| secs(t_ex, *t) > 0.15)
-        .count();
-    assert_eq!(late, 0, "setpoints after RTL");
-    let late = rec
-        .gimbal_sets()
-        .iter()
-        .filter(|(t, _)| secs(t_ex, *t) > 0.15)
-        .count();
-    assert_eq!(late, 0, "gimbal commands after RTL");
-    elapsed("energy rtl", t_test);
+    let (sps, gimbal) = (rec.setpoints(), rec.gimbal_sets());
+    // Everything recorded so far arrived before this instant.
+    let end = Instant::now();
+    let late = late_offsets(&sps, t_ex, 0.15, end);
+    assert_eq!(late, [], "setpoints (s after exhaustion) after RTL");
+    let late = late_offsets(&gimbal, t_ex, 0.15, end);
+    assert_eq!(late, [], "gimbal commands (s after exhaustion) after RTL");
 }
 
 /// A vehicle outside a small geofence and a target belief far outside it: every setpoint
 /// (including the shutdown hold) is inside the fence, at the search altitude.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn setpoints_always_inside_the_geofence() {
-    let t_test = Instant::now();
+    let _timer = timer("geofence");
     let mut h = Harness::builder()
         .config(|c| {
             c.mission.geofence_north_m = [-3.0, 3.0];
@@ -831,9 +745,8 @@ async fn setpoints_always_inside_the_geofence() {
             position_ned_m: [8.0, -8.0, -10.0],
             ..ApOptions::ardupilot_flying()
         })
-        .start()
+        .start_engaged()
         .await;
-    h.wait_phase(5.0, Phase::Engaged).await;
     let clamped = |d: &apm::SET_POSITION_TARGET_LOCAL_NED_DATA| {
         (d.x - 3.0).abs() < 1e-3 || (d.y + 3.0).abs() < 1e-3
     };
@@ -858,7 +771,6 @@ async fn setpoints_always_inside_the_geofence() {
         sps.iter().any(|(_, d)| clamped(d)),
         "the fence never clamped (test is not exercising it)"
     );
-    elapsed("geofence", t_test);
 }
 
 /// The autopilot reboots (time_boot_ms goes back): the service resets what it knows about the
@@ -866,9 +778,8 @@ async fn setpoints_always_inside_the_geofence() {
 /// again, gimbal control taken again) and the post-reboot telemetry is not dropped as reordered.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn autopilot_reboot_resets_vehicle_state() {
-    let t_test = Instant::now();
-    let mut h = Harness::builder().start().await;
-    h.wait_phase(5.0, Phase::Engaged).await;
+    let _timer = timer("reboot");
+    let mut h = Harness::builder().start_engaged().await;
     h.ap.rec.wait_setpoints(2.0, 2, h.started).await;
     let before = h.status().counters;
     let t0 = Instant::now();
@@ -898,11 +809,10 @@ async fn autopilot_reboot_resets_vehicle_state() {
     // A reboot is believed after RESTART_STRIKES consecutive samples of the new clock: the
     // ones before (at most that many per autopilot stream: position, attitude, global
     // position) are dropped as reordered, and nothing after.
-    let strikes = u64::from(radiovis::service::gate::RESTART_STRIKES);
     let reordered =
         fin.counters.dropped(DropReason::Reordered) - before.dropped(DropReason::Reordered);
     assert!(
-        reordered <= 3 * strikes,
+        reordered <= 3 * STRIKES,
         "{reordered} post-reboot samples dropped as reordered"
     );
     for r in [DropReason::FutureTimestamp, DropReason::Duplicate] {
@@ -920,12 +830,7 @@ async fn autopilot_reboot_resets_vehicle_state() {
         re_requested,
         "message intervals not requested again after the reboot"
     );
-    let bad: Vec<f64> = rec
-        .setpoints()
-        .iter()
-        .filter(|(t, _)| secs(t0, *t) > 0.3 && *t < t1)
-        .map(|(t, _)| secs(t0, *t))
-        .collect();
+    let bad = late_offsets(&rec.setpoints(), t0, 0.3, t1);
     assert!(
         bad.is_empty(),
         "setpoints {bad:?} s after the reboot, while disarmed"
@@ -950,7 +855,6 @@ async fn autopilot_reboot_resets_vehicle_state() {
         dist < 3.0,
         "setpoint {d:?} far from the post-reboot vehicle at (2, 1)"
     );
-    elapsed("reboot", t_test);
 }
 
 /// A vehicle power cycle reboots the gimbal device with the autopilot: its boot clock restarts
@@ -960,13 +864,12 @@ async fn autopilot_reboot_resets_vehicle_state() {
 /// never pointed it; the first command after re-engaging must start from there.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn power_cycle_gimbal_clock_reset_is_accepted() {
-    let t_test = Instant::now();
+    let _timer = timer("gimbal power cycle");
     let rate_rps = 0.5;
     let mut h = Harness::builder()
         .config(|c| c.mission.max_gimbal_rate_rps = rate_rps)
-        .start()
+        .start_engaged()
         .await;
-    h.wait_phase(5.0, Phase::Engaged).await;
     h.ap.rec.wait_gimbal_sets(3.0, 3, h.started).await;
     let before = h.status().counters.dropped(DropReason::Reordered);
     let t0 = Instant::now();
@@ -981,19 +884,20 @@ async fn power_cycle_gimbal_clock_reset_is_accepted() {
     let t_look = Instant::now();
     h.ap.with(|s| s.gimbal_q = [look.w as f32, look.i as f32, look.j as f32, look.k as f32]);
     // Ten attitudes on the gimbal's new clock (RESTART_STRIKES of them re-anchor it).
-    h.ap.sent
-        .wait_for(3.0, "10 gimbal attitudes after the power cycle", |sent| {
-            let attitudes = sent.iter().filter(|s| {
-                s.at > t_look
-                    && s.0 == 154
-                    && matches!(
-                        &s.1,
-                        Msg::Std(apm::MavMessage::GIMBAL_DEVICE_ATTITUDE_STATUS(_))
-                    )
-            });
-            attitudes.count() >= 10
-        })
-        .await;
+    h.ap.wait_sent(
+        3.0,
+        "10 gimbal attitudes after the power cycle",
+        10,
+        t_look,
+        |comp, m| {
+            comp == 154
+                && matches!(
+                    m,
+                    Msg::Std(apm::MavMessage::GIMBAL_DEVICE_ATTITUDE_STATUS(_))
+                )
+        },
+    )
+    .await;
     let t1 = Instant::now();
     h.ap.with(|s| {
         s.custom_mode = AP_GUIDED;
@@ -1001,13 +905,7 @@ async fn power_cycle_gimbal_clock_reset_is_accepted() {
     });
     h.wait_phase(1.5, Phase::Engaged).await;
     let (_, first) = h.ap.rec.wait_gimbal_sets(3.0, 1, t1).await[0].clone();
-    let pointed: Vec<f64> =
-        h.ap.rec
-            .gimbal_sets()
-            .iter()
-            .filter(|(t, _)| *t > t_look && *t < t1)
-            .map(|(t, _)| secs(t_look, *t))
-            .collect();
+    let pointed = offsets_between(&h.ap.rec.gimbal_sets(), t_look, t1);
     assert!(
         pointed.is_empty(),
         "gimbal commands {pointed:?} s after the attitude was set (the test needs none)"
@@ -1025,14 +923,12 @@ async fn power_cycle_gimbal_clock_reset_is_accepted() {
     );
     // The new clocks are believed after RESTART_STRIKES samples each (gimbal and the
     // autopilot's position, attitude and global position streams); no more are dropped.
-    let strikes = u64::from(radiovis::service::gate::RESTART_STRIKES);
     assert!(
-        after - before <= 4 * strikes,
+        after - before <= 4 * STRIKES,
         "{} samples dropped as reordered after a power cycle (the gimbal device's clock \
          restarted with the autopilot's)",
         after - before
     );
-    elapsed("gimbal power cycle", t_test);
 }
 
 /// The camera restarts and its boot clock (time_usec) starts again from a small value: its frames
@@ -1040,13 +936,9 @@ async fn power_cycle_gimbal_clock_reset_is_accepted() {
 /// the new clock passes the old one.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn camera_restart_with_clock_reset_is_accepted() {
-    let t_test = Instant::now();
+    let _timer = timer("camera restart");
     let mut h = Harness::builder().start().await;
-    let before = h
-        .wait_status(5.0, "engaged with frames", |s| {
-            s.phase == Phase::Engaged && s.frames >= 5
-        })
-        .await;
+    let before = h.wait_engaged_frames(5).await;
     // The sensors' clock is at more than 5 s; it restarts at 1 s: dropped until it passed the
     // old one, its frames would be unused for 4 s and more.
     h.sensors.restart(1_000_000);
@@ -1058,12 +950,10 @@ async fn camera_restart_with_clock_reset_is_accepted() {
     h.stop().await;
     let reordered = after.counters.dropped(DropReason::Reordered)
         - before.counters.dropped(DropReason::Reordered);
-    let strikes = u64::from(radiovis::service::gate::RESTART_STRIKES);
     assert!(
-        reordered <= 2 * strikes,
+        reordered <= 2 * STRIKES,
         "{reordered} camera and RSSI samples dropped as reordered after the restart"
     );
-    elapsed("camera restart", t_test);
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -1098,11 +988,40 @@ enum Via {
     Autopilot,
 }
 
+/// Send `bytes` to the service as they are, over the link `via`.
+async fn inject(h: &Harness, via: Via, bytes: &[u8]) {
+    match via {
+        Via::Sensors => h.sensors.peer.send_raw(bytes).await,
+        Via::Autopilot => h.ap.peer.send_raw(bytes).await,
+    }
+}
+
 struct Bad {
     what: &'static str,
     reason: DropReason,
     via: Via,
     bytes: Vec<u8>,
+}
+
+/// An ArduPilot Copter HEARTBEAT in `custom_mode`: armed (and active) or disarmed (standby).
+fn copter_heartbeat(custom_mode: u32, armed: bool) -> Msg {
+    let custom = apm::MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED;
+    let (base_mode, system_status) = if armed {
+        (
+            apm::MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED | custom,
+            apm::MavState::MAV_STATE_ACTIVE,
+        )
+    } else {
+        (custom, apm::MavState::MAV_STATE_STANDBY)
+    };
+    Msg::Std(apm::MavMessage::HEARTBEAT(apm::HEARTBEAT_DATA {
+        custom_mode,
+        mavtype: apm::MavType::MAV_TYPE_QUADROTOR,
+        autopilot: apm::MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
+        base_mode,
+        system_status,
+        mavlink_version: 3,
+    }))
 }
 
 /// The bad frames injected after good frame `k`.
@@ -1268,15 +1187,7 @@ fn bad_frames(h: &Harness, k: u32) -> Vec<Bad> {
             ]
         }
         3 => {
-            let guided_hb = Msg::Std(apm::MavMessage::HEARTBEAT(apm::HEARTBEAT_DATA {
-                custom_mode: AP_GUIDED,
-                mavtype: apm::MavType::MAV_TYPE_QUADROTOR,
-                autopilot: apm::MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
-                base_mode: apm::MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED
-                    | apm::MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-                system_status: apm::MavState::MAV_STATE_ACTIVE,
-                mavlink_version: 3,
-            }));
+            let guided_hb = copter_heartbeat(AP_GUIDED, true);
             let ack = Msg::Std(apm::MavMessage::COMMAND_ACK(apm::COMMAND_ACK_DATA {
                 command: apm::MavCmd::MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE,
                 result: apm::MavResult::MAV_RESULT_ACCEPTED,
@@ -1441,10 +1352,7 @@ async fn drive(h: &mut Harness, dirty: bool) -> (Vec<Estimate>, Vec<(DropReason,
         for bad in bad_frames(h, k) {
             // A status published after everything so far was counted.
             let s0 = h.next_statuses(1.0, 1).await;
-            match bad.via {
-                Via::Sensors => h.sensors.peer.send_raw(&bad.bytes).await,
-                Via::Autopilot => h.ap.peer.send_raw(&bad.bytes).await,
-            }
+            inject(h, bad.via, &bad.bytes).await;
             let n0 = s0.counters.dropped(bad.reason);
             let what = format!("drop counted for {}", bad.what);
             let s = h
@@ -1501,7 +1409,7 @@ async fn drive(h: &mut Harness, dirty: bool) -> (Vec<Estimate>, Vec<(DropReason,
 /// estimates after each good frame are bit-identical to a run that got only the good frames.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bad_input_is_dropped_counted_and_leaves_the_estimate_unchanged() {
-    let t_test = Instant::now();
+    let _timer = timer("bad input");
     let mut clean = bad_input_harness().await;
     let mut dirty = bad_input_harness().await;
     let ((clean_est, _), (dirty_est, expected)) = within(20.0, "driving both services", async {
@@ -1546,7 +1454,6 @@ async fn bad_input_is_dropped_counted_and_leaves_the_estimate_unchanged() {
     }
     dirty.stop().await;
     clean.stop().await;
-    elapsed("bad input", t_test);
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -1558,7 +1465,7 @@ async fn bad_input_is_dropped_counted_and_leaves_the_estimate_unchanged() {
 /// frame the service sends is signed with the key.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn signing_accepts_signed_and_rejects_everything_else() {
-    let t_test = Instant::now();
+    let _timer = timer("signing");
     let mut h = Harness::builder().signed(7).start().await;
     let s0 = h
         .wait_status(5.0, "engaged on signed frames", |s| {
@@ -1590,14 +1497,7 @@ async fn signing_accepts_signed_and_rejects_everything_else() {
         .last_detection
         .clone()
         .unwrap();
-    let loiter = Msg::Std(apm::MavMessage::HEARTBEAT(apm::HEARTBEAT_DATA {
-        custom_mode: AP_LOITER,
-        mavtype: apm::MavType::MAV_TYPE_QUADROTOR,
-        autopilot: apm::MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
-        base_mode: apm::MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-        system_status: apm::MavState::MAV_STATE_STANDBY,
-        mavlink_version: 3,
-    }));
+    let loiter = copter_heartbeat(AP_LOITER, false);
     let far = Msg::Std(apm::MavMessage::LOCAL_POSITION_NED(
         apm::LOCAL_POSITION_NED_DATA {
             time_boot_ms: h.ap.last_position_ms() + 20,
@@ -1633,10 +1533,7 @@ async fn signing_accepts_signed_and_rejects_everything_else() {
     ];
     let t_inject = Instant::now();
     for (i, (what, via, bytes)) in injections.iter().enumerate() {
-        match via {
-            Via::Sensors => h.sensors.peer.send_raw(bytes).await,
-            Via::Autopilot => h.ap.peer.send_raw(bytes).await,
-        }
+        inject(&h, *via, bytes).await;
         let want = i as u64 + 1;
         let s = h
             .wait_status(1.0, what, |s| {
@@ -1699,24 +1596,27 @@ async fn signing_accepts_signed_and_rejects_everything_else() {
             assert_eq!(link_id, 7, "signature link id");
         }
     }
-    elapsed("signing", t_test);
 }
 
 // ---------------------------------------------------------------------------------------------
 // Tlog and shutdown
 
+/// Microseconds since the Unix epoch (the tlog's timestamps).
+fn wall_clock_us() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_micros() as u64
+}
+
 /// With a tlog, every frame in (accepted) and out is recorded; pymavlink's layout reads back.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn tlog_records_both_directions_and_reads_back() {
-    let t_test = Instant::now();
-    let wall0 = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .unwrap()
-        .as_micros() as u64;
+    let _timer = timer("tlog");
+    let wall0 = wall_clock_us();
     let dir = TempPath(temp_path("tlog"));
     let path = dir.0.join("flight.tlog");
-    let mut h = Harness::builder().tlog(path.clone()).start().await;
-    h.wait_phase(5.0, Phase::Engaged).await;
+    let mut h = Harness::builder().tlog(path.clone()).start_engaged().await;
     // Every message the check below names has been sent both ways once the gimbal (configured
     // and acknowledged) and the estimates stream.
     h.ap.rec.wait_gimbal_sets(3.0, 1, h.started).await;
@@ -1727,10 +1627,7 @@ async fn tlog_records_both_directions_and_reads_back() {
         .await;
     let (_, fin) = h.stop().await;
     h.sync().await;
-    let wall1 = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .unwrap()
-        .as_micros() as u64;
+    let wall1 = wall_clock_us();
 
     let records = read_tlog(&read(&path)).expect("tlog reads back");
     let mut out_names = Vec::new();
@@ -1783,7 +1680,6 @@ async fn tlog_records_both_directions_and_reads_back() {
         fin.counters.frames_in,
         "incoming frames in the tlog vs frames_in"
     );
-    elapsed("tlog", t_test);
 }
 
 /// Shutdown while engaged: a hold setpoint where the vehicle is, ArduPilot switched to BRAKE
@@ -1791,12 +1687,11 @@ async fn tlog_records_both_directions_and_reads_back() {
 /// (DO_GIMBAL_MANAGER_CONFIGURE -3/-3), a STATUSTEXT; `run` returns promptly, nothing after.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn clean_shutdown_holds_and_releases_the_gimbal() {
-    let t_test = Instant::now();
+    let _timer = timer("shutdown");
     let mut h = Harness::builder()
         .config(|c| c.autopilot.on_stop = radiovis::config::StopAction::HoldMode)
-        .start()
+        .start_engaged()
         .await;
-    h.wait_phase(5.0, Phase::Engaged).await;
     h.ap.rec.wait_gimbal_sets(2.0, 3, h.started).await;
     assert_eq!(
         h.ap.snapshot().gimbal_owner,
@@ -1876,12 +1771,7 @@ async fn clean_shutdown_holds_and_releases_the_gimbal() {
         None,
         "gimbal control not released"
     );
-    assert!(
-        rec.text_after("shutting down", t_stop).is_some(),
-        "{:?}",
-        rec.texts()
-    );
-    elapsed("shutdown", t_test);
+    rec.assert_text_after("shutting down", t_stop);
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -1893,7 +1783,7 @@ async fn clean_shutdown_holds_and_releases_the_gimbal() {
 /// for the autopilot's copy of GIMBAL_DEVICE_ATTITUDE_STATUS (it takes the device's own).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_vehicles_speed_parameter_caps_the_per_frame_step() {
-    let t_test = Instant::now();
+    let _timer = timer("speed parameter");
     let frame_period_s = 0.5;
     let mut h = Harness::builder()
         .frame_period_s(frame_period_s)
@@ -1958,7 +1848,6 @@ async fn the_vehicles_speed_parameter_caps_the_per_frame_step() {
             "no interval for {id}: {intervals:?}"
         );
     }
-    elapsed("speed parameter", t_test);
 }
 
 /// A GCS takes primary gimbal control (GIMBAL_MANAGER_STATUS names it): the service stops its
@@ -1968,7 +1857,7 @@ async fn the_vehicles_speed_parameter_caps_the_per_frame_step() {
 async fn gimbal_control_taken_by_a_gcs_is_noticed_yielded_and_retaken_when_released() {
     use radiovis::mavlink::types::Source;
     use radiovis::service::GimbalControl;
-    let t_test = Instant::now();
+    let _timer = timer("gimbal control");
     let ap = ApOptions {
         manager_status: true,
         ..ApOptions::ardupilot_flying()
@@ -2006,22 +1895,12 @@ async fn gimbal_control_taken_by_a_gcs_is_noticed_yielded_and_retaken_when_relea
     h.ap.rec.wait_gimbal_sets(3.0, 1, t_released).await;
     h.stop().await;
     let rec = &h.ap.rec;
-    let during: Vec<f64> = rec
-        .gimbal_sets()
-        .iter()
-        .filter(|(t, _)| *t > t_noticed && *t < t_released)
-        .map(|(t, _)| secs(t_noticed, *t))
-        .collect();
+    let during = offsets_between(&rec.gimbal_sets(), t_noticed, t_released);
     assert!(
         during.iter().all(|d| *d < 0.05),
         "gimbal commands while another component held control: {during:?}"
     );
-    assert!(
-        rec.text_after("radiovis: gimbal taken by 255/190", t_taken)
-            .is_some(),
-        "{:?}",
-        rec.texts()
-    );
+    rec.assert_text_after("radiovis: gimbal taken by 255/190", t_taken);
     let retakes = rec
         .commands_of(CMD_GIMBAL_CONFIGURE)
         .iter()
@@ -2035,7 +1914,6 @@ async fn gimbal_control_taken_by_a_gcs_is_noticed_yielded_and_retaken_when_relea
         rec.gimbal_sets().iter().any(|(t, _)| *t > t_released),
         "gimbal commands resumed"
     );
-    elapsed("gimbal control", t_test);
 }
 
 /// Consecutive GIMBAL_MANAGER_SET_ATTITUDE commands never differ by more than the gimbal rate
@@ -2043,12 +1921,11 @@ async fn gimbal_control_taken_by_a_gcs_is_noticed_yielded_and_retaken_when_relea
 /// jitter), even when the controller's pose jumps at a frame.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn gimbal_commands_ramp_at_the_rate_limit() {
-    let t_test = Instant::now();
+    let _timer = timer("gimbal ramp");
     let mut h = Harness::builder()
         .config(|c| c.mission.max_gimbal_rate_rps = 0.5)
-        .start()
+        .start_engaged()
         .await;
-    h.wait_phase(5.0, Phase::Engaged).await;
     // 4 s of commands at gimbal_rate_hz (10 Hz).
     h.ap.rec.wait_gimbal_sets(8.0, 40, h.started).await;
     h.stop().await;
@@ -2056,13 +1933,7 @@ async fn gimbal_commands_ramp_at_the_rate_limit() {
     assert!(sets.len() >= 20, "{} gimbal commands", sets.len());
     // Per axis of the pitch/yaw gimbal (yaw only where the axis is off nadir).
     let yaw_pitch = |q: [f32; 4]| {
-        let q = UnitQuaternion::from_quaternion(Quaternion::new(
-            f64::from(q[0]),
-            f64::from(q[1]),
-            f64::from(q[2]),
-            f64::from(q[3]),
-        ));
-        let axis = q * nalgebra::Vector3::x();
+        let axis = unit_q(q) * nalgebra::Vector3::x();
         let yaw = (axis.x.hypot(axis.y) > 1e-3).then(|| axis.y.atan2(axis.x));
         (yaw, -axis.z.clamp(-1.0, 1.0).asin())
     };
@@ -2108,7 +1979,6 @@ async fn gimbal_commands_ramp_at_the_rate_limit() {
         worst.0,
         worst.1
     );
-    elapsed("gimbal ramp", t_test);
 }
 
 /// PX4, stopping while engaged in OFFBOARD: the service streams the hold setpoint (PX4 would
@@ -2117,7 +1987,7 @@ async fn gimbal_commands_ramp_at_the_rate_limit() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn px4_stop_hands_over_to_hold_or_leaves_a_setpoint_as_configured() {
     use radiovis::config::StopAction;
-    let t_test = Instant::now();
+    let _timer = timer("px4 stop");
     for action in [StopAction::HoldMode, StopAction::Setpoint] {
         let mut h = Harness::builder()
             .config(|c| c.autopilot.on_stop = action)
@@ -2126,9 +1996,8 @@ async fn px4_stop_hands_over_to_hold_or_leaves_a_setpoint_as_configured() {
                 custom_mode: PX4_OFFBOARD,
                 ..ApOptions::ardupilot_flying()
             })
-            .start()
+            .start_engaged()
             .await;
-        h.wait_phase(5.0, Phase::Engaged).await;
         h.ap.rec.wait_setpoints(2.0, 2, h.started).await;
         let (t_stop, _) = h.stop().await;
         h.sync().await;
@@ -2158,20 +2027,18 @@ async fn px4_stop_hands_over_to_hold_or_leaves_a_setpoint_as_configured() {
             }
         }
     }
-    elapsed("px4 stop", t_test);
 }
 
 /// Re-engaging after the pilot flew the vehicle elsewhere (LOITER, 40 m away, back to GUIDED):
 /// the first setpoint is where the vehicle is now, not the controller's pose from before.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn re_engaging_starts_from_the_vehicles_pose_not_a_stale_one() {
-    let t_test = Instant::now();
+    let _timer = timer("re-engage pose");
     let mut h = Harness::builder()
         .frame_period_s(0.5)
         .config(|c| c.sensors.camera_timeout_s = 5.0)
-        .start()
+        .start_engaged()
         .await;
-    h.wait_phase(5.0, Phase::Engaged).await;
     // The controller has a pose of its own to go stale.
     let engaged = h.status().frames;
     h.wait_status(3.0, "two frames stepped", |s| s.frames >= engaged + 2)
@@ -2185,17 +2052,15 @@ async fn re_engaging_starts_from_the_vehicles_pose_not_a_stale_one() {
     });
     // The service has the new position before the pilot switches back: a jump is believed
     // after RESTART_STRIKES consistent samples; twice as many are sent.
-    let samples = 2 * radiovis::service::gate::RESTART_STRIKES as usize;
-    h.ap
-        .sent
-        .wait_for(2.0, "the new position sent", |sent| {
-            let at_new = sent.iter().filter(|s| {
-                s.at > t_moved
-                    && matches!(&s.1, Msg::Std(apm::MavMessage::LOCAL_POSITION_NED(d)) if d.x == 40.0)
-            });
-            at_new.count() >= samples
-        })
-        .await;
+    let samples = 2 * STRIKES as usize;
+    h.ap.wait_sent(
+        2.0,
+        "the new position sent",
+        samples,
+        t_moved,
+        |_, m| matches!(m, Msg::Std(apm::MavMessage::LOCAL_POSITION_NED(d)) if d.x == 40.0),
+    )
+    .await;
     let t_back = Instant::now();
     h.ap.set_mode(AP_GUIDED);
     h.wait_phase(1.5, Phase::Engaged).await;
@@ -2214,7 +2079,6 @@ async fn re_engaging_starts_from_the_vehicles_pose_not_a_stale_one() {
         "first setpoint after the re-engage {:?} is {d:.1} m from the vehicle",
         [first.x, first.y]
     );
-    elapsed("re-engage pose", t_test);
 }
 
 /// Sensor failsafe: with neither camera frames nor RSSI for `data_timeout_s` the service stops
@@ -2222,15 +2086,12 @@ async fn re_engaging_starts_from_the_vehicles_pose_not_a_stale_one() {
 /// GCS, and resumes when data returns.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sensor_silence_holds_position_and_resumes_when_data_returns() {
-    let t_test = Instant::now();
+    let _timer = timer("sensor failsafe");
     let mut h = Harness::builder()
         .config(|c| c.sensors.data_timeout_s = 1.0)
         .start()
         .await;
-    h.wait_status(5.0, "engaged with frames", |s| {
-        s.phase == Phase::Engaged && s.frames >= 3
-    })
-    .await;
+    h.wait_engaged_frames(3).await;
     let t0 = Instant::now();
     h.sensors.set_detections(false);
     h.sensors.set_rssi(false);
@@ -2280,6 +2141,5 @@ async fn sensor_silence_holds_position_and_resumes_when_data_returns() {
         during.windows(2).all(|w| w[0] == w[1]),
         "the hold setpoint moved: {during:?}"
     );
-    assert!(h.ap.rec.text_after("no sensor data", t0).is_some());
-    elapsed("sensor failsafe", t_test);
+    h.ap.rec.assert_text_after("no sensor data", t0);
 }

@@ -75,6 +75,43 @@ pub fn secs(a: Instant, b: Instant) -> f64 {
     }
 }
 
+/// When each of `stamped` arrived.
+pub fn times_of<T>(stamped: &[(Instant, T)]) -> Vec<Instant> {
+    stamped.iter().map(|(t, _)| *t).collect()
+}
+
+/// The seconds after `from` at which the items of `stamped` strictly between `from` and
+/// `until` arrived.
+pub fn offsets_between<T>(stamped: &[(Instant, T)], from: Instant, until: Instant) -> Vec<f64> {
+    stamped
+        .iter()
+        .filter(|(t, _)| *t > from && *t < until)
+        .map(|(t, _)| secs(from, *t))
+        .collect()
+}
+
+/// The seconds from `from` to the first item of `stamped` after it, if one came.
+pub fn first_offset_after<T>(stamped: &[(Instant, T)], from: Instant) -> Option<f64> {
+    stamped
+        .iter()
+        .find(|(t, _)| *t > from)
+        .map(|(t, _)| secs(from, *t))
+}
+
+/// The largest gap between consecutive `times`, in seconds (0 for fewer than two).
+pub fn max_gap(times: &[Instant]) -> f64 {
+    times
+        .windows(2)
+        .map(|w| secs(w[0], w[1]))
+        .fold(0.0, f64::max)
+}
+
+/// Assert no gap between consecutive `times` is longer than `limit_s` (`what` names them).
+pub fn assert_max_gap(times: &[Instant], limit_s: f64, what: &str) {
+    let gap = max_gap(times);
+    assert!(gap <= limit_s, "{what} gap {gap:.3} s (> {limit_s} s)");
+}
+
 /// A header from `sys`/`comp`.
 pub fn hdr(sys: u8, comp: u8) -> MavHeader {
     MavHeader {
@@ -232,6 +269,15 @@ impl Recorder<Frame> {
             .map(|(t, _)| t)
     }
 
+    /// Assert a STATUSTEXT containing `needle` arrived at or after `after`.
+    pub fn assert_text_after(&self, needle: &str, after: Instant) {
+        assert!(
+            self.text_after(needle, after).is_some(),
+            "no STATUSTEXT {needle:?}: {:?}",
+            self.texts()
+        );
+    }
+
     /// HEARTBEAT frames from the service: (arrival, system_status).
     pub fn heartbeats(&self) -> Vec<(Instant, apm::HEARTBEAT_DATA)> {
         self.select(|r| match std_msg(r)? {
@@ -280,6 +326,17 @@ impl Recorder<Frame> {
     ) -> Vec<(Instant, apm::GIMBAL_MANAGER_SET_ATTITUDE_DATA)> {
         self.wait_after(secs, "gimbal attitude command", n, after, as_gimbal_set)
             .await
+    }
+
+    /// Wait at most `secs` for a HEARTBEAT from the service saying `status` that arrived after
+    /// `after`.
+    pub async fn wait_heartbeat_status(&self, secs: f64, status: apm::MavState, after: Instant) {
+        let what = format!("a {status:?} HEARTBEAT");
+        self.wait_after(secs, &what, 1, after, |r| match std_msg(r)? {
+            apm::MavMessage::HEARTBEAT(d) if d.system_status == status => Some(()),
+            _ => None,
+        })
+        .await;
     }
 
     /// Wait at most `secs` for a COMMAND_LONG of `cmd` that arrived after `after`.
@@ -754,6 +811,26 @@ impl FakeAutopilot {
             state,
             tasks: vec![recv, acks, sim],
         }
+    }
+
+    /// Wait at most `secs` until the fake has sent `n` messages after `after` that `pred`
+    /// accepts (by component and message; `what` names them).
+    pub async fn wait_sent(
+        &self,
+        secs: f64,
+        what: &str,
+        n: usize,
+        after: Instant,
+        pred: impl Fn(u8, &Msg) -> bool,
+    ) {
+        self.sent
+            .wait_for(secs, what, |sent| {
+                sent.iter()
+                    .filter(|s| s.at > after && pred(s.0, &s.1))
+                    .count()
+                    >= n
+            })
+            .await
     }
 
     /// A copy of the state.
@@ -1399,6 +1476,14 @@ impl Service {
         self.status()
     }
 
+    /// Wait at most 5 s for the service to be engaged with at least `frames` camera frames.
+    pub async fn wait_engaged_frames(&mut self, frames: u64) -> Status {
+        self.wait_status(5.0, "engaged with frames", |s| {
+            s.phase == Phase::Engaged && s.frames >= frames
+        })
+        .await
+    }
+
     /// Wait for a phase.
     pub async fn wait_phase(&mut self, secs: f64, phase: Phase) -> Status {
         let what = format!("phase {phase:?}");
@@ -1550,6 +1635,13 @@ impl HarnessBuilder {
     /// Start the service alone, with the links as configured (no fakes).
     pub fn start_service(self) -> Service {
         Service::spawn(self.cfg, self.opts)
+    }
+
+    /// [`HarnessBuilder::start`], then wait at most 5 s for the engaged phase.
+    pub async fn start_engaged(self) -> Harness {
+        let mut h = self.start().await;
+        h.wait_phase(5.0, Phase::Engaged).await;
+        h
     }
 
     /// Start the fakes, then the service with its links pointed at them; returns once both
