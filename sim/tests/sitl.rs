@@ -181,6 +181,52 @@ impl Peer {
         })
         .await
     }
+
+    /// Send a COMMAND_LONG to 1/`target` and assert it is accepted.
+    async fn accept(&mut self, target: u8, cmd: apm::MavCmd, p: [f32; 7]) {
+        let result = self.command(target, cmd, p).await;
+        assert_eq!(result, apm::MavResult::MAV_RESULT_ACCEPTED, "{cmd:?}");
+    }
+
+    /// Wait for the first HEARTBEAT of any component.
+    async fn first_heartbeat(&mut self) {
+        self.wait(T, "first heartbeat", |_, m| heartbeat(m).map(|_| ()))
+            .await
+    }
+
+    /// Wait for a HEARTBEAT of the autopilot (component 1); `what` names it.
+    async fn autopilot_heartbeat(&mut self, what: &str) -> apm::HEARTBEAT_DATA {
+        self.wait(T, what, |h, m| {
+            heartbeat(m).filter(|_| h.component_id == 1).cloned()
+        })
+        .await
+    }
+}
+
+/// DO_SET_MODE GUIDED (ArduPilot Copter mode 4).
+const GUIDED: [f32; 7] = [1.0, 4.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+
+/// COMPONENT_ARM_DISARM: arm.
+const ARM: [f32; 7] = [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
+
+/// NAV_TAKEOFF to `alt` m (no pitch, yaw or position given).
+fn takeoff_to(alt: f32) -> [f32; 7] {
+    [0.0, 0.0, 0.0, f32::NAN, f32::NAN, f32::NAN, alt]
+}
+
+/// REQUEST_MESSAGE of message `id`.
+fn request_message(id: f32) -> [f32; 7] {
+    [id, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+}
+
+/// The payload of `$msg` if it is the standard message `$name`.
+macro_rules! std_payload {
+    ($msg:expr, $name:ident) => {
+        match $msg {
+            Msg::Std(apm::MavMessage::$name(d)) => Some(d),
+            _ => None,
+        }
+    };
 }
 
 /// COMMAND_LONG for component `target` of system 1.
@@ -262,11 +308,17 @@ struct Running {
     task: JoinHandle<anyhow::Result<SitlReport>>,
 }
 
-fn start(cfg: SitlConfig) -> Running {
+/// A shutdown signal for a run: it resolves once the sender is used or dropped.
+fn stop_signal() -> (oneshot::Sender<()>, impl std::future::Future<Output = ()>) {
     let (stop, rx) = oneshot::channel::<()>();
-    let task = tokio::spawn(sitl::run(cfg, async move {
+    (stop, async move {
         let _ = rx.await;
-    }));
+    })
+}
+
+fn start(cfg: SitlConfig) -> Running {
+    let (stop, signal) = stop_signal();
+    let task = tokio::spawn(sitl::run(cfg, signal));
     Running { stop, task }
 }
 
@@ -281,36 +333,17 @@ impl Running {
     }
 }
 
+/// GUIDED, arm and take off to `alt`, each command accepted.
+async fn guided_arm_takeoff(ap: &mut Peer, alt: f32) {
+    use apm::MavCmd as C;
+    ap.accept(1, C::MAV_CMD_DO_SET_MODE, GUIDED).await;
+    ap.accept(1, C::MAV_CMD_COMPONENT_ARM_DISARM, ARM).await;
+    ap.accept(1, C::MAV_CMD_NAV_TAKEOFF, takeoff_to(alt)).await;
+}
+
 /// GUIDED, arm, take off to `alt`; returns when LOCAL_POSITION_NED shows the altitude.
 async fn take_off(ap: &mut Peer, alt: f32) {
-    use apm::{MavCmd as C, MavResult as R};
-    assert_eq!(
-        ap.command(
-            1,
-            C::MAV_CMD_DO_SET_MODE,
-            [1.0, 4.0, 0.0, 0.0, 0.0, 0.0, 0.0]
-        )
-        .await,
-        R::MAV_RESULT_ACCEPTED
-    );
-    assert_eq!(
-        ap.command(
-            1,
-            C::MAV_CMD_COMPONENT_ARM_DISARM,
-            [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
-        )
-        .await,
-        R::MAV_RESULT_ACCEPTED
-    );
-    assert_eq!(
-        ap.command(
-            1,
-            C::MAV_CMD_NAV_TAKEOFF,
-            [0.0, 0.0, 0.0, f32::NAN, f32::NAN, f32::NAN, alt]
-        )
-        .await,
-        R::MAV_RESULT_ACCEPTED
-    );
+    guided_arm_takeoff(ap, alt).await;
     ap.wait(T, "climb to the takeoff altitude", |_, m| {
         local_position(m).filter(|(_, p, _)| p.z <= -(f64::from(alt) - 0.15))
     })
@@ -378,14 +411,9 @@ async fn heartbeats_of_autopilot_gimbal_radio_and_camera() {
 async fn guided_takeoff_then_a_setpoint_is_followed_within_the_speed_limit() {
     let mut ap = Peer::bind().await;
     let sitl = start(config(&ap, None, 5.0));
-    ap.wait(T, "first heartbeat", |_, m| heartbeat(m).map(|_| ()))
-        .await;
+    ap.first_heartbeat().await;
     take_off(&mut ap, 10.0).await;
-    let hb = ap
-        .wait(T, "heartbeat", |h, m| {
-            heartbeat(m).filter(|_| h.component_id == 1).cloned()
-        })
-        .await;
+    let hb = ap.autopilot_heartbeat("heartbeat").await;
     assert_eq!(hb.custom_mode, 4, "GUIDED");
     assert!(hb
         .base_mode
@@ -424,19 +452,15 @@ async fn guided_takeoff_then_a_setpoint_is_followed_within_the_speed_limit() {
     // GLOBAL_POSITION_INT around home: 100 m north is 9e-4 deg of latitude, 10 m up.
     let cfg = SitlConfig::default();
     let (lat, rel_alt) = ap
-        .wait(T, "GLOBAL_POSITION_INT", |_, m| match m {
-            Msg::Std(apm::MavMessage::GLOBAL_POSITION_INT(d)) => {
-                Some((f64::from(d.lat) * 1e-7, d.relative_alt))
-            }
-            _ => None,
+        .wait(T, "GLOBAL_POSITION_INT", |_, m| {
+            std_payload!(m, GLOBAL_POSITION_INT).map(|d| (f64::from(d.lat) * 1e-7, d.relative_alt))
         })
         .await;
     assert!((lat - cfg.home.lat_deg - (100.0 / 6_378_137f64).to_degrees()).abs() < 2e-6);
     assert!((rel_alt - 10_000).abs() < 100, "{rel_alt} mm");
     let pct = ap
-        .wait(T, "BATTERY_STATUS", |_, m| match m {
-            Msg::Std(apm::MavMessage::BATTERY_STATUS(d)) => Some(d.battery_remaining),
-            _ => None,
+        .wait(T, "BATTERY_STATUS", |_, m| {
+            std_payload!(m, BATTERY_STATUS).map(|d| d.battery_remaining)
         })
         .await;
     assert!((95..=100).contains(&pct), "{pct} %");
@@ -447,22 +471,17 @@ async fn guided_takeoff_then_a_setpoint_is_followed_within_the_speed_limit() {
 
 #[tokio::test]
 async fn gimbal_command_moves_at_the_rate_limit() {
-    use apm::{MavCmd as C, MavResult as R};
+    use apm::MavCmd as C;
     let mut ap = Peer::bind().await;
     let sitl = start(config(&ap, None, 2.0));
-    ap.wait(T, "first heartbeat", |_, m| heartbeat(m).map(|_| ()))
-        .await;
+    ap.first_heartbeat().await;
     // Take primary control as the service does (1/191).
     let configure = [1.0, 191.0, -1.0, -1.0, 0.0, 0.0, 0.0];
-    assert_eq!(
-        ap.command(1, C::MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE, configure)
-            .await,
-        R::MAV_RESULT_ACCEPTED
-    );
+    ap.accept(1, C::MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE, configure)
+        .await;
     let status = ap
-        .wait(T, "GIMBAL_MANAGER_STATUS", |_, m| match m {
-            Msg::Std(apm::MavMessage::GIMBAL_MANAGER_STATUS(d)) => Some(d.clone()),
-            _ => None,
+        .wait(T, "GIMBAL_MANAGER_STATUS", |_, m| {
+            std_payload!(m, GIMBAL_MANAGER_STATUS).cloned()
         })
         .await;
     assert_eq!(
@@ -470,9 +489,8 @@ async fn gimbal_command_moves_at_the_rate_limit() {
         (1, 191)
     );
     let info = ap
-        .wait(T, "GIMBAL_MANAGER_INFORMATION", |_, m| match m {
-            Msg::Std(apm::MavMessage::GIMBAL_MANAGER_INFORMATION(d)) => Some(d.clone()),
-            _ => None,
+        .wait(T, "GIMBAL_MANAGER_INFORMATION", |_, m| {
+            std_payload!(m, GIMBAL_MANAGER_INFORMATION).cloned()
         })
         .await;
     assert!((f64::from(info.pitch_min) + std::f64::consts::FRAC_PI_2).abs() < 1e-6);
@@ -548,8 +566,7 @@ async fn detections_every_frame_and_rssi_every_t_rf_frames_in_sim_time() {
     cfg.world.target_drift_m = [0.0, 0.0];
     cfg.world.target_step_cov_m2 = [[1e-6, 0.0], [0.0, 1e-6]];
     let sitl = start(cfg);
-    ap.wait(T, "first heartbeat", |_, m| heartbeat(m).map(|_| ()))
-        .await;
+    ap.first_heartbeat().await;
     take_off(&mut ap, 10.0).await;
 
     let mut detections: Vec<rv::RADIOVIS_DETECTION_DATA> = Vec::new();
@@ -628,18 +645,11 @@ const OFFBOARD: [f32; 7] = [1.0, 6.0, 0.0, 0.0, 0.0, 0.0, 0.0];
 /// accepted, and the climb to the setpoint while the stream goes on (10 s of simulation time
 /// at most).
 async fn offboard_climb(ap: &mut Peer) {
-    use apm::{MavCmd as C, MavResult as R};
+    use apm::MavCmd as C;
     let target = position_target(0.0, 0.0, -5.0);
     ap.stream(12, &target).await;
-    assert_eq!(
-        ap.command(1, C::MAV_CMD_DO_SET_MODE, OFFBOARD).await,
-        R::MAV_RESULT_ACCEPTED
-    );
-    let arm = [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
-    assert_eq!(
-        ap.command(1, C::MAV_CMD_COMPONENT_ARM_DISARM, arm).await,
-        R::MAV_RESULT_ACCEPTED
-    );
+    ap.accept(1, C::MAV_CMD_DO_SET_MODE, OFFBOARD).await;
+    ap.accept(1, C::MAV_CMD_COMPONENT_ARM_DISARM, ARM).await;
     assert!(
         ap.stream_until(100, &target, |p| p.z < -4.8).await,
         "climbed to 5 m in OFFBOARD"
@@ -653,11 +663,7 @@ async fn px4_offboard_needs_a_setpoint_stream() {
     let mut cfg = config(&ap, None, 2.0);
     cfg.autopilot = SitlAutopilot::Px4;
     let sitl = start(cfg);
-    let hb = ap
-        .wait(T, "PX4 heartbeat", |h, m| {
-            heartbeat(m).filter(|_| h.component_id == 1).cloned()
-        })
-        .await;
+    let hb = ap.autopilot_heartbeat("PX4 heartbeat").await;
     assert_eq!(hb.autopilot, apm::MavAutopilot::MAV_AUTOPILOT_PX4);
     assert_eq!(hb.custom_mode, 1 << 16, "MANUAL");
     assert_eq!(
@@ -686,22 +692,16 @@ async fn px4_offboard_needs_a_setpoint_stream() {
 
 #[tokio::test]
 async fn px4_hold_before_the_stream_stops_keeps_holding() {
-    use apm::{MavCmd as C, MavResult as R};
+    use apm::MavCmd as C;
     let mut ap = Peer::bind().await;
     let mut cfg = config(&ap, None, 2.0);
     cfg.autopilot = SitlAutopilot::Px4;
     let sitl = start(cfg);
-    ap.wait(T, "PX4 heartbeat", |h, m| {
-        heartbeat(m).filter(|_| h.component_id == 1).map(|_| ())
-    })
-    .await;
+    ap.autopilot_heartbeat("PX4 heartbeat").await;
     offboard_climb(&mut ap).await;
     // The companion hands over to Hold, then stops: AUTO.LOITER stays, no RTL.
     let loiter = [1.0, 4.0, 3.0, 0.0, 0.0, 0.0, 0.0];
-    assert_eq!(
-        ap.command(1, C::MAV_CMD_DO_SET_MODE, loiter).await,
-        R::MAV_RESULT_ACCEPTED
-    );
+    ap.accept(1, C::MAV_CMD_DO_SET_MODE, loiter).await;
     // Past COM_OF_LOSS_T (1 s) with no setpoints: 3 s of simulation time.
     ap.wait_sim_ms(3000).await;
     let report = sitl.stop().await;
@@ -721,15 +721,10 @@ async fn external_mode_without_a_vehicle_pose_stops_with_the_cause() {
     cfg.autopilot = SitlAutopilot::External;
     cfg.external_pose_timeout_s = 2.0;
     let started = Instant::now();
-    let (_stop, rx) = oneshot::channel::<()>();
-    let result = timeout(
-        T,
-        sitl::run(cfg, async move {
-            let _ = rx.await;
-        }),
-    )
-    .await
-    .expect("the episode stops by itself");
+    let (_stop, signal) = stop_signal();
+    let result = timeout(T, sitl::run(cfg, signal))
+        .await
+        .expect("the episode stops by itself");
     let err = result.expect_err("no pose is an error").to_string();
     assert!(err.contains("LOCAL_POSITION_NED"), "{err}");
     assert!(err.contains("onboard"), "{err}");
@@ -744,11 +739,10 @@ async fn external_mode_without_a_vehicle_pose_stops_with_the_cause() {
 
 #[tokio::test]
 async fn garbage_is_counted_not_fatal() {
-    use apm::{MavCmd as C, MavResult as R};
+    use apm::MavCmd as C;
     let mut ap = Peer::bind().await;
     let sitl = start(config(&ap, None, 2.0));
-    ap.wait(T, "first heartbeat", |_, m| heartbeat(m).map(|_| ()))
-        .await;
+    ap.first_heartbeat().await;
     // Not MAVLink at all.
     ap.send_raw(b"\x00\x01garbage\xfe\x09").await;
     // A frame with a broken CRC.
@@ -788,15 +782,7 @@ async fn garbage_is_counted_not_fatal() {
     });
     ap.send(191, q.into()).await;
     // Still alive: a valid command is answered.
-    assert_eq!(
-        ap.command(
-            1,
-            C::MAV_CMD_DO_SET_MODE,
-            [1.0, 4.0, 0.0, 0.0, 0.0, 0.0, 0.0]
-        )
-        .await,
-        R::MAV_RESULT_ACCEPTED
-    );
+    ap.accept(1, C::MAV_CMD_DO_SET_MODE, GUIDED).await;
     let hb = ap
         .wait(T, "GUIDED heartbeat", |h, m| {
             heartbeat(m)
@@ -857,7 +843,7 @@ async fn truth_csv_is_written_and_max_sim_s_stops_the_run() {
 
 #[tokio::test]
 async fn external_autopilot_gimbal_device() {
-    use apm::{MavCmd as C, MavResult as R};
+    use apm::MavCmd as C;
     let mut ap = Peer::bind().await; // plays a real ArduPilot
     let mut sensors = Peer::bind().await; // radiovis messages never travel through ArduPilot
     let mut cfg = config(&ap, Some(&sensors), 2.0);
@@ -883,15 +869,8 @@ async fn external_autopilot_gimbal_device() {
     })
     .await;
     // ArduPilot: MAV_CMD_REQUEST_MESSAGE(283) until GIMBAL_DEVICE_INFORMATION arrives.
-    assert_eq!(
-        ap.command(
-            154,
-            C::MAV_CMD_REQUEST_MESSAGE,
-            [283.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
-        )
-        .await,
-        R::MAV_RESULT_ACCEPTED
-    );
+    ap.accept(154, C::MAV_CMD_REQUEST_MESSAGE, request_message(283.0))
+        .await;
     let info = ap
         .wait(T, "GIMBAL_DEVICE_INFORMATION", |h, m| match m {
             Msg::Std(apm::MavMessage::GIMBAL_DEVICE_INFORMATION(d)) => {
@@ -992,17 +971,11 @@ async fn external_autopilot_gimbal_device() {
 
 #[tokio::test]
 async fn message_intervals_are_per_link() {
-    use apm::{MavCmd as C, MavResult as R};
+    use apm::MavCmd as C;
     let mut ap = Peer::bind().await;
     let mut cfg = config(&ap, None, 5.0);
     cfg.stream_defaults = false;
-    cfg.links.gcs_link = "udpin:127.0.0.1:0".into();
-    let sitl = sitl::Sitl::bind(cfg).await.unwrap();
-    let gcs_addr = sitl.local_addrs().gcs.unwrap();
-    let (stop, rx) = oneshot::channel::<()>();
-    let task = tokio::spawn(sitl.run(async move {
-        let _ = rx.await;
-    }));
+    let (sitl, gcs_addr) = with_gcs(cfg).await;
     let count_lpn = |frames: &[(MavHeader, Msg)]| {
         frames
             .iter()
@@ -1022,11 +995,8 @@ async fn message_intervals_are_per_link() {
     assert!(quiet.iter().any(|(_, m)| heartbeat(m).is_some()));
     assert!(count_lpn(&quiet).is_empty());
     let interval = [32.0, 100_000.0, 0.0, 0.0, 0.0, 0.0, 0.0];
-    assert_eq!(
-        ap.command(1, C::MAV_CMD_SET_MESSAGE_INTERVAL, interval)
-            .await,
-        R::MAV_RESULT_ACCEPTED
-    );
+    ap.accept(1, C::MAV_CMD_SET_MESSAGE_INTERVAL, interval)
+        .await;
     let streamed = count_lpn(&collect(&mut ap, Duration::from_secs(1)).await);
     // 1 s of real time = 5 s of simulation time at 10 Hz.
     assert!(
@@ -1041,37 +1011,18 @@ async fn message_intervals_are_per_link() {
 
     // The GCS link has its own intervals: nothing streams there.
     let mut gcs = Peer::to(gcs_addr).await;
-    let hb = apm::MavMessage::HEARTBEAT(apm::HEARTBEAT_DATA {
-        custom_mode: 0,
-        mavtype: apm::MavType::MAV_TYPE_GCS,
-        autopilot: apm::MavAutopilot::MAV_AUTOPILOT_INVALID,
-        base_mode: apm::MavModeFlag::empty(),
-        system_status: apm::MavState::MAV_STATE_ACTIVE,
-        mavlink_version: 3,
-    });
-    gcs.send(190, hb.into()).await;
-    gcs.wait(T, "autopilot heartbeat on the GCS link", |h, m| {
-        heartbeat(m).filter(|_| h.component_id == 1).map(|_| ())
-    })
-    .await;
+    gcs.send(190, gcs_heartbeat()).await;
+    gcs.autopilot_heartbeat("autopilot heartbeat on the GCS link")
+        .await;
     assert!(count_lpn(&collect(&mut gcs, Duration::from_millis(500)).await).is_empty());
     // REQUEST_MESSAGE answers once, on the link it came from.
-    assert_eq!(
-        gcs.command(
-            1,
-            C::MAV_CMD_REQUEST_MESSAGE,
-            [33.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
-        )
-        .await,
-        R::MAV_RESULT_ACCEPTED
-    );
-    gcs.wait(T, "GLOBAL_POSITION_INT on the GCS link", |_, m| match m {
-        Msg::Std(apm::MavMessage::GLOBAL_POSITION_INT(_)) => Some(()),
-        _ => None,
+    gcs.accept(1, C::MAV_CMD_REQUEST_MESSAGE, request_message(33.0))
+        .await;
+    gcs.wait(T, "GLOBAL_POSITION_INT on the GCS link", |_, m| {
+        std_payload!(m, GLOBAL_POSITION_INT).map(|_| ())
     })
     .await;
-    let _ = stop.send(());
-    let report = timeout(T, task).await.unwrap().unwrap().unwrap();
+    let report = sitl.stop().await;
     assert_eq!(report.drops.total(), 0, "{}", report.drops);
 }
 
@@ -1218,16 +1169,14 @@ async fn with_gcs(mut cfg: SitlConfig) -> (Running, SocketAddr) {
     cfg.links.gcs_link = "udpin:127.0.0.1:0".into();
     let sitl = sitl::Sitl::bind(cfg).await.unwrap();
     let gcs_addr = sitl.local_addrs().gcs.unwrap();
-    let (stop, rx) = oneshot::channel::<()>();
-    let task = tokio::spawn(sitl.run(async move {
-        let _ = rx.await;
-    }));
+    let (stop, signal) = stop_signal();
+    let task = tokio::spawn(sitl.run(signal));
     (Running { stop, task }, gcs_addr)
 }
 
 #[tokio::test]
 async fn a_gcs_gets_autopilot_version_parameters_and_gap_free_sequences_per_component() {
-    use apm::{MavCmd as C, MavResult as R};
+    use apm::MavCmd as C;
     let ap = Peer::bind().await;
     let (sitl, gcs_addr) = with_gcs(config(&ap, None, 5.0)).await;
     let mut gcs = Peer::to(gcs_addr).await;
@@ -1251,13 +1200,9 @@ async fn a_gcs_gets_autopilot_version_parameters_and_gap_free_sequences_per_comp
     assert!(last.contains_key(&1) && last.contains_key(&154), "{last:?}");
     assert!(counted > 50, "{counted}");
     // MAVSDK's info: AUTOPILOT_VERSION on request.
-    let version = gcs.command(
-        1,
-        C::MAV_CMD_REQUEST_MESSAGE,
-        [148.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
-    );
-    // (command() sends as 1/191: the ack comes back to it on this link.)
-    assert_eq!(version.await, R::MAV_RESULT_ACCEPTED);
+    // (accept() sends as 1/191: the ack comes back to it on this link.)
+    gcs.accept(1, C::MAV_CMD_REQUEST_MESSAGE, request_message(148.0))
+        .await;
     let caps = gcs
         .wait(T, "AUTOPILOT_VERSION", |h, m| match m {
             Msg::Std(apm::MavMessage::AUTOPILOT_VERSION(d)) if h.component_id == 1 => {
@@ -1276,9 +1221,8 @@ async fn a_gcs_gets_autopilot_version_parameters_and_gap_free_sequences_per_comp
     });
     gcs.send_as(255, 190, read.into()).await;
     let value = gcs
-        .wait(T, "PARAM_VALUE", |_, m| match m {
-            Msg::Std(apm::MavMessage::PARAM_VALUE(d)) => Some(d.param_value),
-            _ => None,
+        .wait(T, "PARAM_VALUE", |_, m| {
+            std_payload!(m, PARAM_VALUE).map(|d| d.param_value)
         })
         .await;
     assert_eq!(value, 1000.0);
@@ -1292,8 +1236,7 @@ async fn the_companion_and_the_gcs_reach_each_other_through_the_autopilot() {
     let (sitl, gcs_addr) = with_gcs(config(&ap, None, 2.0)).await;
     let mut gcs = Peer::to(gcs_addr).await;
     gcs.send_as(255, 190, gcs_heartbeat()).await;
-    ap.wait(T, "first heartbeat", |_, m| heartbeat(m).map(|_| ()))
-        .await;
+    ap.first_heartbeat().await;
     // The service's HEARTBEAT and STATUSTEXT (1/191) reach the GCS.
     let service_hb = encode(
         &Command::Heartbeat { system_status: 4 },
@@ -1369,26 +1312,10 @@ async fn the_companion_and_the_gcs_reach_each_other_through_the_autopilot() {
 /// accepted, the next setpoint replaces it, the copter never leaves the ground and disarms.
 #[tokio::test]
 async fn setpoints_on_the_ground_leave_an_ardupilot_landed_and_it_disarms() {
-    use apm::{MavCmd as C, MavResult as R};
     let mut ap = Peer::bind().await;
     let sitl = start(config(&ap, None, 10.0));
-    ap.wait(T, "first heartbeat", |_, m| heartbeat(m).map(|_| ()))
-        .await;
-    let guided = [1.0, 4.0, 0.0, 0.0, 0.0, 0.0, 0.0];
-    assert_eq!(
-        ap.command(1, C::MAV_CMD_DO_SET_MODE, guided).await,
-        R::MAV_RESULT_ACCEPTED
-    );
-    let arm = [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0];
-    assert_eq!(
-        ap.command(1, C::MAV_CMD_COMPONENT_ARM_DISARM, arm).await,
-        R::MAV_RESULT_ACCEPTED
-    );
-    let takeoff = [0.0, 0.0, 0.0, f32::NAN, f32::NAN, f32::NAN, 10.0];
-    assert_eq!(
-        ap.command(1, C::MAV_CMD_NAV_TAKEOFF, takeoff).await,
-        R::MAV_RESULT_ACCEPTED
-    );
+    ap.first_heartbeat().await;
+    guided_arm_takeoff(&mut ap, 10.0).await;
     // 4 Hz of simulation time (every 25 ms at speed-up 10) for 15 s of simulation time.
     let start_real = Instant::now();
     let mut highest: f64 = 0.0;

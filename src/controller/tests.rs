@@ -25,17 +25,22 @@ fn rng() -> ChaCha8Rng {
     ChaCha8Rng::seed_from_u64(5)
 }
 
+/// One step of `ctl` from a nadir pose at the origin towards `target`, without an energy limit.
+fn from_origin(ctl: &Controller, target: &Vector2<f64>) -> ControlOutput {
+    ctl.step(
+        &Pose::nadir(Vector2::zeros()),
+        target,
+        f64::INFINITY,
+        &mut rng(),
+    )
+}
+
 #[test]
 fn normalized_steps_are_gain_metres_long() {
     // 201 steps of 0.1 m straight at a far target: 20.1 m along the bearing.
     let ctl = Controller::new(config(0.1, 0.0), &camera(0.05), H).unwrap();
     let target = Vector2::new(300.0, 400.0);
-    let out = ctl.step(
-        &Pose::nadir(Vector2::zeros()),
-        &target,
-        f64::INFINITY,
-        &mut rng(),
-    );
+    let out = from_origin(&ctl, &target);
     assert_relative_eq!(out.displacement_m, 20.1, epsilon = 1e-9);
     assert_relative_eq!(
         out.pose.c_ne_m,
@@ -52,12 +57,7 @@ fn raw_gradient_is_geometric_by_hand() {
     cfg.gradient = Gradient::Raw;
     let ctl = Controller::new(cfg, &camera(0.05), H).unwrap();
     let target = Vector2::new(10.0, -4.0);
-    let out = ctl.step(
-        &Pose::nadir(Vector2::zeros()),
-        &target,
-        f64::INFINITY,
-        &mut rng(),
-    );
+    let out = from_origin(&ctl, &target);
     assert_relative_eq!(
         out.pose.c_ne_m,
         target * (1.0 - 0.9f64.powi(201)),
@@ -69,12 +69,7 @@ fn raw_gradient_is_geometric_by_hand() {
 fn near_target_ends_within_one_step() {
     let ctl = Controller::new(config(0.1, 0.0), &camera(0.05), H).unwrap();
     let target = Vector2::new(3.0, -2.0);
-    let out = ctl.step(
-        &Pose::nadir(Vector2::new(0.0, 0.0)),
-        &target,
-        f64::INFINITY,
-        &mut rng(),
-    );
+    let out = from_origin(&ctl, &target);
     assert!((out.pose.c_ne_m - target).norm() <= 0.1 + 1e-9);
 }
 
@@ -110,12 +105,7 @@ fn gimbal_alone_points_the_axis_at_a_reachable_target() {
     // Static platform: tilting by atan(5 / 10) puts the axis on a target 5 m north.
     let ctl = Controller::new(config(0.0, 5e-4), &camera(0.05), H).unwrap();
     let target = Vector2::new(5.0, -3.0);
-    let out = ctl.step(
-        &Pose::nadir(Vector2::zeros()),
-        &target,
-        f64::INFINITY,
-        &mut rng(),
-    );
+    let out = from_origin(&ctl, &target);
     assert_eq!(out.displacement_m, 0.0);
     let g = axis_ground_point(&out.pose, H).unwrap();
     assert!((g - target).norm() < 0.2, "g = {g}");
@@ -126,12 +116,7 @@ fn gimbal_alone_points_the_axis_at_a_reachable_target() {
 fn gimbal_saturates_on_a_far_target() {
     let ctl = Controller::new(config(0.0, 5e-4), &camera(0.05), H).unwrap();
     let lim = *ctl.limits();
-    let out = ctl.step(
-        &Pose::nadir(Vector2::zeros()),
-        &Vector2::new(200.0, 0.0),
-        f64::INFINITY,
-        &mut rng(),
-    );
+    let out = from_origin(&ctl, &Vector2::new(200.0, 0.0));
     // theta = atan(0.75): the box is pi/2 - 1.5 theta = 0.6057 rad; the diagonal,
     // pi/2 - 1.2 atan(0.075 / (sqrt(2) 0.05)) = 0.5930 rad, is tighter and binds.
     assert_relative_eq!(
@@ -153,21 +138,11 @@ fn paper_clamp_pins_wide_lenses_to_the_upper_bound() {
     let ctl = Controller::new(cfg, &camera(0.02), H).unwrap();
     let hi = ctl.limits().pan_tilt_max_rad;
     assert!(hi < 0.0);
-    let out = ctl.step(
-        &Pose::nadir(Vector2::zeros()),
-        &Vector2::new(30.0, 20.0),
-        f64::INFINITY,
-        &mut rng(),
-    );
+    let out = from_origin(&ctl, &Vector2::new(30.0, 20.0));
     assert_eq!((out.pose.pan_rad, out.pose.tilt_rad), (hi, hi));
     // Projection mode pins the empty box to nadir instead.
     let proj = Controller::new(config(0.1, 5e-4), &camera(0.02), H).unwrap();
-    let out = proj.step(
-        &Pose::nadir(Vector2::zeros()),
-        &Vector2::new(30.0, 20.0),
-        f64::INFINITY,
-        &mut rng(),
-    );
+    let out = from_origin(&proj, &Vector2::new(30.0, 20.0));
     assert_eq!((out.pose.pan_rad, out.pose.tilt_rad), (0.0, 0.0));
 }
 

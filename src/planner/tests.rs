@@ -35,8 +35,26 @@ fn rng() -> ChaCha8Rng {
     ChaCha8Rng::seed_from_u64(11)
 }
 
-/// A belief of `n` particles around `centre` (a seeded Gaussian cloud), equal weights.
-fn cloud(n: usize, centre: Vector2<f64>, sigma: f64, seed: u64) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+/// The particles of a belief, owned.
+struct Cloud {
+    north: Vec<f64>,
+    east: Vec<f64>,
+    weights: Vec<f64>,
+}
+
+impl Cloud {
+    /// The belief over these particles.
+    fn belief(&self) -> Belief<'_> {
+        Belief {
+            north: &self.north,
+            east: &self.east,
+            weights: &self.weights,
+        }
+    }
+}
+
+/// `n` particles around `centre` (a seeded Gaussian cloud), equal weights.
+fn cloud(n: usize, centre: Vector2<f64>, sigma: f64, seed: u64) -> Cloud {
     let g = Gaussian2::isotropic(centre, sigma).unwrap();
     let mut r = ChaCha8Rng::seed_from_u64(seed);
     let (mut north, mut east) = (Vec::new(), Vec::new());
@@ -45,7 +63,28 @@ fn cloud(n: usize, centre: Vector2<f64>, sigma: f64, seed: u64) -> (Vec<f64>, Ve
         north.push(p.x);
         east.push(p.y);
     }
-    (north, east, vec![1.0 / n as f64; n])
+    Cloud {
+        north,
+        east,
+        weights: vec![1.0 / n as f64; n],
+    }
+}
+
+/// Searching (not tracking) from `pose` with `belief`, `residual_energy_m` left and
+/// `frames_left` to go.
+fn searching(
+    pose: Pose,
+    belief: Belief<'_>,
+    residual_energy_m: f64,
+    frames_left: Option<u32>,
+) -> Situation<'_> {
+    Situation {
+        pose,
+        belief,
+        residual_energy_m,
+        frames_left,
+        tracking: false,
+    }
 }
 
 #[test]
@@ -159,18 +198,13 @@ fn with_one_frame_the_plan_is_the_best_candidate() {
         (0.025, Vector2::new(40.0, 40.0), 3),
     ] {
         let mut p = planner(cfg, focal);
-        let (north, east, weights) = cloud(300, centre, 12.0, seed);
-        let situation = Situation {
-            pose: Pose::nadir(Vector2::zeros()),
-            belief: Belief {
-                north: &north,
-                east: &east,
-                weights: &weights,
-            },
-            residual_energy_m: f64::INFINITY,
-            frames_left: None,
-            tracking: false,
-        };
+        let particles = cloud(300, centre, 12.0, seed);
+        let situation = searching(
+            Pose::nadir(Vector2::zeros()),
+            particles.belief(),
+            f64::INFINITY,
+            None,
+        );
         let candidates = p.candidates(&situation, &mut rng());
         let best = candidates
             .iter()
@@ -187,18 +221,11 @@ fn with_one_frame_the_plan_is_the_best_candidate() {
 #[test]
 fn refinement_and_horizon_never_lower_the_first_frame_objective_below_a_candidate() {
     // With refinement on, the executed plan's own P_det is at least the best H = 1 candidate's.
-    let (north, east, weights) = cloud(300, Vector2::new(12.0, 5.0), 6.0, 4);
-    let belief = Belief {
-        north: &north,
-        east: &east,
-        weights: &weights,
-    };
+    let particles = cloud(300, Vector2::new(12.0, 5.0), 6.0, 4);
+    let belief = particles.belief();
     let situation = Situation {
-        pose: Pose::nadir(Vector2::zeros()),
-        belief,
-        residual_energy_m: f64::INFINITY,
-        frames_left: None,
         tracking: true,
+        ..searching(Pose::nadir(Vector2::zeros()), belief, f64::INFINITY, None)
     };
     let mut cfg = config();
     cfg.search.lookahead_weight = 0.0;
@@ -215,22 +242,17 @@ fn refinement_and_horizon_never_lower_the_first_frame_objective_below_a_candidat
 
 #[test]
 fn a_static_platform_keeps_its_position_and_a_fixed_gimbal_its_angles() {
-    let (north, east, weights) = cloud(300, Vector2::new(30.0, 0.0), 10.0, 5);
-    let situation = Situation {
-        pose: Pose {
+    let particles = cloud(300, Vector2::new(30.0, 0.0), 10.0, 5);
+    let situation = searching(
+        Pose {
             c_ne_m: Vector2::new(1.0, 2.0),
             pan_rad: 0.1,
             tilt_rad: -0.2,
         },
-        belief: Belief {
-            north: &north,
-            east: &east,
-            weights: &weights,
-        },
-        residual_energy_m: f64::INFINITY,
-        frames_left: None,
-        tracking: false,
-    };
+        particles.belief(),
+        f64::INFINITY,
+        None,
+    );
     let mut cfg = config();
     cfg.gain_position = 0.0;
     let out = planner(cfg, 0.08).plan(&situation, &mut rng());
@@ -250,18 +272,13 @@ fn a_static_platform_keeps_its_position_and_a_fixed_gimbal_its_angles() {
 
 #[test]
 fn the_same_seed_gives_the_same_plan() {
-    let (north, east, weights) = cloud(300, Vector2::new(-60.0, 80.0), 40.0, 6);
-    let situation = Situation {
-        pose: Pose::nadir(Vector2::zeros()),
-        belief: Belief {
-            north: &north,
-            east: &east,
-            weights: &weights,
-        },
-        residual_energy_m: 250.0,
-        frames_left: Some(80),
-        tracking: false,
-    };
+    let particles = cloud(300, Vector2::new(-60.0, 80.0), 40.0, 6);
+    let situation = searching(
+        Pose::nadir(Vector2::zeros()),
+        particles.belief(),
+        250.0,
+        Some(80),
+    );
     let mut a = planner(config(), 0.06);
     let mut b = planner(config(), 0.06);
     let first = a.plan(&situation, &mut rng());
@@ -274,18 +291,13 @@ fn the_same_seed_gives_the_same_plan() {
 fn nothing_in_reach_flies_towards_the_belief() {
     // The whole belief is 300 m away: every candidate has P_det = 0 and the look-ahead term
     // moves the UAV a full step towards it.
-    let (north, east, weights) = cloud(300, Vector2::new(300.0, 0.0), 10.0, 7);
-    let situation = Situation {
-        pose: Pose::nadir(Vector2::zeros()),
-        belief: Belief {
-            north: &north,
-            east: &east,
-            weights: &weights,
-        },
-        residual_energy_m: f64::INFINITY,
-        frames_left: None,
-        tracking: false,
-    };
+    let particles = cloud(300, Vector2::new(300.0, 0.0), 10.0, 7);
+    let situation = searching(
+        Pose::nadir(Vector2::zeros()),
+        particles.belief(),
+        f64::INFINITY,
+        None,
+    );
     let out = planner(config(), 0.05).plan(&situation, &mut rng());
     assert_relative_eq!(out.displacement_m, 20.1, epsilon = 1e-9);
     assert!(out.pose.c_ne_m.x > 19.0, "{:?}", out.pose);
@@ -295,18 +307,13 @@ fn nothing_in_reach_flies_towards_the_belief() {
 fn an_energy_price_keeps_the_uav_still_when_moving_gains_nothing() {
     // Inside the reserve, with a price, and a belief it can already see from where it is,
     // the planner stays; with the price off it may move.
-    let (north, east, weights) = cloud(300, Vector2::new(0.0, 0.0), 1.0, 8);
-    let situation = Situation {
-        pose: Pose::nadir(Vector2::zeros()),
-        belief: Belief {
-            north: &north,
-            east: &east,
-            weights: &weights,
-        },
-        residual_energy_m: 50.0,
-        frames_left: Some(90),
-        tracking: false,
-    };
+    let particles = cloud(300, Vector2::new(0.0, 0.0), 1.0, 8);
+    let situation = searching(
+        Pose::nadir(Vector2::zeros()),
+        particles.belief(),
+        50.0,
+        Some(90),
+    );
     let mut cfg = config();
     cfg.search.energy_reserve_m = 100.0;
     cfg.search.energy_price = 1.0;
@@ -321,20 +328,10 @@ fn steering_gradient_is_the_gradient_controller() {
     cfg.kind = ControllerKind::Gradient;
     let mut steering = Steering::new(&cfg, &camera(0.05), DETECTION, H, &still()).unwrap();
     let controller = Controller::new(cfg, &camera(0.05), H).unwrap();
-    let (north, east, weights) = cloud(10, Vector2::new(30.0, 0.0), 10.0, 9);
+    let particles = cloud(10, Vector2::new(30.0, 0.0), 10.0, 9);
     let pose = Pose::nadir(Vector2::new(-5.0, 3.0));
     let target = Vector2::new(40.0, -20.0);
-    let situation = Situation {
-        pose,
-        belief: Belief {
-            north: &north,
-            east: &east,
-            weights: &weights,
-        },
-        residual_energy_m: 15.0,
-        frames_left: None,
-        tracking: false,
-    };
+    let situation = searching(pose, particles.belief(), 15.0, None);
     assert_eq!(
         steering.step(&situation, &target, &mut rng()),
         controller.step(&pose, &target, 15.0, &mut rng())
@@ -357,17 +354,12 @@ fn bad_parameters_are_refused() {
 
 #[test]
 fn non_finite_particles_are_ignored() {
-    let situation = Situation {
-        pose: Pose::nadir(Vector2::zeros()),
-        belief: Belief {
-            north: &[f64::NAN, 2.0, f64::INFINITY],
-            east: &[0.0, 1.0, 0.0],
-            weights: &[0.3, 0.4, 0.3],
-        },
-        residual_energy_m: f64::INFINITY,
-        frames_left: None,
-        tracking: false,
+    let belief = Belief {
+        north: &[f64::NAN, 2.0, f64::INFINITY],
+        east: &[0.0, 1.0, 0.0],
+        weights: &[0.3, 0.4, 0.3],
     };
+    let situation = searching(Pose::nadir(Vector2::zeros()), belief, f64::INFINITY, None);
     let out = planner(config(), 0.05).plan(&situation, &mut rng());
     assert!(out.pose.c_ne_m.iter().all(|x| x.is_finite()));
     assert!(out.p_det.is_finite() && out.p_det > 0.0);
@@ -401,14 +393,11 @@ proptest! {
         let process = Gaussian2::from_rows(Vector2::new(0.5, -0.5), [[10.0, 1.0], [1.0, 10.0]]).unwrap();
         let mut p = Planner::new(&cfg, &camera(focal_m), DETECTION, H, &process).unwrap();
         let (a0, b0) = p.limits().project(a0, b0);
-        let (north, east, weights) = cloud(300, Vector2::new(bn, be), spread, seed);
+        let particles = cloud(300, Vector2::new(bn, be), spread, seed);
         let start = Pose { c_ne_m: Vector2::new(cn, ce), pan_rad: a0, tilt_rad: b0 };
         let situation = Situation {
-            pose: start,
-            belief: Belief { north: &north, east: &east, weights: &weights },
-            residual_energy_m: energy,
-            frames_left: Some(50),
             tracking,
+            ..searching(start, particles.belief(), energy, Some(50))
         };
         let out = p.plan(&situation, &mut ChaCha8Rng::seed_from_u64(seed));
         prop_assert!(p.limits().feasible(out.pose.pan_rad, out.pose.tilt_rad), "infeasible {:?}", out.pose);
