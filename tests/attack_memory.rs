@@ -21,29 +21,14 @@ fn rss_kib() -> u64 {
         .expect("VmRSS")
 }
 
+/// A LOCAL_POSITION_NED `north_m` north, 10 m up.
 fn position(t_ms: u32, north_m: f32) -> Msg {
-    Msg::Std(apm::MavMessage::LOCAL_POSITION_NED(
-        apm::LOCAL_POSITION_NED_DATA {
-            time_boot_ms: t_ms,
-            x: north_m,
-            y: 0.0,
-            z: -10.0,
-            vx: 0.0,
-            vy: 0.0,
-            vz: 0.0,
-        },
-    ))
+    local_position_msg(t_ms, [north_m, 0.0, -10.0])
 }
 
+/// A disarmed copter's HEARTBEAT in LOITER.
 fn heartbeat() -> Msg {
-    Msg::Std(apm::MavMessage::HEARTBEAT(apm::HEARTBEAT_DATA {
-        custom_mode: 5,
-        mavtype: apm::MavType::MAV_TYPE_QUADROTOR,
-        autopilot: apm::MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
-        base_mode: apm::MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
-        system_status: apm::MavState::MAV_STATE_ACTIVE,
-        mavlink_version: 3,
-    }))
+    copter_heartbeat(AP_LOITER, false, apm::MavState::MAV_STATE_ACTIVE)
 }
 
 /// One round of lies and junk, `k` making stamps and values differ between rounds.

@@ -448,8 +448,7 @@ async fn auto_start_stops_when_the_pilot_changes_mode_mid_sequence() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn autopilot_link_loss_stops_commanding_and_rechecks_before_resuming() {
     let _timer = timer("link loss");
-    let mut h = Harness::builder().start_engaged().await;
-    h.ap.rec.wait_setpoints(2.0, 2, h.started).await;
+    let mut h = Harness::builder().start_tracking().await;
     let t0 = Instant::now();
     h.ap.set_silent(true);
     let lost = h.wait_phase(1.5, Phase::LinkLost).await;
@@ -510,6 +509,14 @@ async fn autopilot_link_loss_stops_commanding_and_rechecks_before_resuming() {
     assert_resumed(&rec.setpoints(), t3, 0.8, "setpoints (after re-arming)");
 }
 
+/// When the sensors received each RADIOVIS_ESTIMATE after `after`.
+fn estimates_after(h: &Harness, after: Instant) -> Vec<Instant> {
+    times_of(&h.sensors.rec.estimates())
+        .into_iter()
+        .filter(|t| *t > after)
+        .collect()
+}
+
 /// Camera frames stop: after camera_timeout_s the filter steps RF-only at the configured frame
 /// period (one RADIOVIS_ESTIMATE per step), tracking goes on; frames back, RF-only stops.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -555,13 +562,9 @@ async fn camera_silence_runs_rf_only_steps_at_the_frame_period() {
         "RF-only steps began {onset:.2} s after the last frame"
     );
     assert_eq!(paused.frames, frames_paused, "no camera frames were sent");
-    let est: Vec<Instant> = h
-        .sensors
-        .rec
-        .estimates()
-        .iter()
-        .map(|(t, _)| *t)
-        .filter(|t| secs(t0, *t) > 0.7 && *t < t1)
+    let est: Vec<Instant> = estimates_after(&h, steady)
+        .into_iter()
+        .filter(|t| *t < t1)
         .collect();
     let window = secs(t0, t1) - 0.7;
     let mut gaps: Vec<f64> = est.windows(2).map(|w| secs(w[0], w[1])).collect();
@@ -617,14 +620,7 @@ async fn rf_only_steps_keep_the_configured_frame_period_on_average() {
         .wait_after(8.0, "RF-only estimate", 22, steady, as_estimate)
         .await;
     h.stop().await;
-    let est: Vec<Instant> = h
-        .sensors
-        .rec
-        .estimates()
-        .iter()
-        .map(|(t, _)| *t)
-        .filter(|t| secs(t0, *t) > 0.8)
-        .collect();
+    let est = estimates_after(&h, steady);
     assert!(est.len() >= 10, "{} RF-only steps", est.len());
     let mean = secs(est[0], *est.last().unwrap()) / (est.len() - 1) as f64;
     eprintln!("RF-only mean period {mean:.4} s over {} steps", est.len());
@@ -779,8 +775,7 @@ async fn setpoints_always_inside_the_geofence() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn autopilot_reboot_resets_vehicle_state() {
     let _timer = timer("reboot");
-    let mut h = Harness::builder().start_engaged().await;
-    h.ap.rec.wait_setpoints(2.0, 2, h.started).await;
+    let mut h = Harness::builder().start_tracking().await;
     let before = h.status().counters;
     let t0 = Instant::now();
     h.ap.reboot(800, [0.0, 0.0, 0.0], false);
@@ -1003,27 +998,6 @@ struct Bad {
     bytes: Vec<u8>,
 }
 
-/// An ArduPilot Copter HEARTBEAT in `custom_mode`: armed (and active) or disarmed (standby).
-fn copter_heartbeat(custom_mode: u32, armed: bool) -> Msg {
-    let custom = apm::MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED;
-    let (base_mode, system_status) = if armed {
-        (
-            apm::MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED | custom,
-            apm::MavState::MAV_STATE_ACTIVE,
-        )
-    } else {
-        (custom, apm::MavState::MAV_STATE_STANDBY)
-    };
-    Msg::Std(apm::MavMessage::HEARTBEAT(apm::HEARTBEAT_DATA {
-        custom_mode,
-        mavtype: apm::MavType::MAV_TYPE_QUADROTOR,
-        autopilot: apm::MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
-        base_mode,
-        system_status,
-        mavlink_version: 3,
-    }))
-}
-
 /// The bad frames injected after good frame `k`.
 fn bad_frames(h: &Harness, k: u32) -> Vec<Bad> {
     let s = &h.sensors.peer;
@@ -1031,19 +1005,7 @@ fn bad_frames(h: &Harness, k: u32) -> Vec<Bad> {
     let (tk, rk, seqk) = (good_det_time(k), good_rssi_time(k), good_seq(k));
     let fresh = tk + 30_000;
     let hit = |t: u64, seq: u32| detection_msg(t, seq, Some((0.9, 0.1)));
-    let pos = |time_boot_ms: u32, x: f32| {
-        Msg::Std(apm::MavMessage::LOCAL_POSITION_NED(
-            apm::LOCAL_POSITION_NED_DATA {
-                time_boot_ms,
-                x,
-                y: 0.0,
-                z: -10.0,
-                vx: 0.0,
-                vy: 0.0,
-                vz: 0.0,
-            },
-        ))
-    };
+    let pos = |time_boot_ms: u32, x: f32| local_position_msg(time_boot_ms, [x, 0.0, -10.0]);
     let last_ms = h.ap.last_position_ms();
     let sens = |what, reason, bytes| Bad {
         what,
@@ -1187,7 +1149,7 @@ fn bad_frames(h: &Harness, k: u32) -> Vec<Bad> {
             ]
         }
         3 => {
-            let guided_hb = copter_heartbeat(AP_GUIDED, true);
+            let guided_hb = copter_heartbeat(AP_GUIDED, true, apm::MavState::MAV_STATE_ACTIVE);
             let ack = Msg::Std(apm::MavMessage::COMMAND_ACK(apm::COMMAND_ACK_DATA {
                 command: apm::MavCmd::MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE,
                 result: apm::MavResult::MAV_RESULT_ACCEPTED,
@@ -1497,15 +1459,8 @@ async fn signing_accepts_signed_and_rejects_everything_else() {
         .last_detection
         .clone()
         .unwrap();
-    let loiter = copter_heartbeat(AP_LOITER, false);
-    let far = Msg::Std(apm::MavMessage::LOCAL_POSITION_NED(
-        apm::LOCAL_POSITION_NED_DATA {
-            time_boot_ms: h.ap.last_position_ms() + 20,
-            x: 100.0,
-            z: -10.0,
-            ..apm::LOCAL_POSITION_NED_DATA::DEFAULT
-        },
-    ));
+    let loiter = copter_heartbeat(AP_LOITER, false, apm::MavState::MAV_STATE_STANDBY);
+    let far = local_position_msg(h.ap.last_position_ms() + 20, [100.0, 0.0, -10.0]);
     let injections: Vec<(&str, Via, Vec<u8>)> = vec![
         (
             "unsigned detection",
@@ -1996,9 +1951,8 @@ async fn px4_stop_hands_over_to_hold_or_leaves_a_setpoint_as_configured() {
                 custom_mode: PX4_OFFBOARD,
                 ..ApOptions::ardupilot_flying()
             })
-            .start_engaged()
+            .start_tracking()
             .await;
-        h.ap.rec.wait_setpoints(2.0, 2, h.started).await;
         let (t_stop, _) = h.stop().await;
         h.sync().await;
         let modes: Vec<(f32, f32, f32)> =

@@ -30,13 +30,9 @@ const DETECTION: DetectionModel = DetectionModel {
     eps: 625.0,
 };
 
+/// The paper's camera: 300 x 300 px, 0.25 mm pitch, f = 50 mm.
 fn camera() -> Camera {
-    Camera {
-        width_px: 300.0,
-        height_px: 300.0,
-        pixel_pitch_m: 0.25e-3,
-        focal_m: 0.05,
-    }
+    Camera::paper(0.05)
 }
 
 /// Starting points 20 m north and 20 m east of the receiver's start: the same distance.

@@ -3,9 +3,13 @@
 //! written with the service's own writer (`docs/field.md`, "Calibrating the radio model from a
 //! walk").
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+use common::TempDir;
+use nalgebra::Vector3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -13,6 +17,7 @@ use radiovis::config::Config;
 use radiovis::estimator::calibration::{fit, CalibrationSample, FitOptions, RadioFit};
 use radiovis::mavlink::{apm, header, radiovis as rv, to_frame, MavHeader, Msg, Tlog};
 use radiovis::models::{PathLoss, RadioModel};
+use radiovis_sim::sitl::messages;
 
 /// Master seed of the synthetic walks; repetition `k` uses ChaCha8 stream `k`.
 const SEED: u64 = 20_250_601;
@@ -201,20 +206,6 @@ fn a_floor_inside_the_walk_biases_the_exponent_low() {
 // ---------------------------------------------------------------------------------------------
 // The binary
 
-/// A unique empty directory under the temp directory.
-fn temp_dir(stem: &str) -> PathBuf {
-    let nanos = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_nanos())
-        .unwrap_or(0);
-    let dir = std::env::temp_dir().join(format!(
-        "radiovis-calibrate-{stem}-{}-{nanos}",
-        std::process::id()
-    ));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
 fn calibrate(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_radiovis-sim"))
         .arg("calibrate")
@@ -294,7 +285,7 @@ fn hand_made_walk_through_the_binary() {
     assert_eq!(pairs.len(), 12);
     let (kappa, n, sigma) = direct_least_squares(&pairs);
 
-    let dir = temp_dir("csv");
+    let dir = TempDir::new("calibrate-csv");
     let out = stdout_of(&calibrate(&[
         "--rssi",
         csv.to_str().unwrap(),
@@ -377,12 +368,11 @@ fn hand_made_walk_through_the_binary() {
         toml_text.lines().skip(1).collect::<Vec<_>>(),
         "the same fit (the first comment names the file)"
     );
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
 fn ranges_and_another_reference_distance() {
-    let dir = temp_dir("range");
+    let dir = TempDir::new("calibrate-range");
     let truth = PathLoss {
         kappa_dbm: -48.0,
         exponent: 2.6,
@@ -412,12 +402,11 @@ fn ranges_and_another_reference_distance() {
     assert!(text.contains("# 90 % intervals"), "{text}");
     assert_close(k, -48.0, 0.5, "kappa at d0 = 5 m");
     assert_close(e, 2.6, 0.05, "exponent");
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
 fn bad_csv_lines_are_named() {
-    let dir = temp_dir("bad");
+    let dir = TempDir::new("calibrate-bad");
     let cases = [
         (
             "rx_n,rx_e,rx_d,beacon_n,beacon_e,beacon_d,rssi_dbm\n# c\n1,2,0,0,0,0,-50\n\
@@ -475,7 +464,6 @@ fn bad_csv_lines_are_named() {
     std::fs::write(&tlog, []).unwrap();
     let out = calibrate(&["--rssi", tlog.to_str().unwrap()]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("give --beacon N,E,D"));
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -490,7 +478,7 @@ const RADIO: MavHeader = header(1, 25);
 /// of the tlog matches the fit of the true (distance, rssi) pairs.
 #[test]
 fn tlog_round_trip() {
-    let dir = temp_dir("tlog");
+    let dir = TempDir::new("calibrate-tlog");
     let path = dir.join("walk.tlog");
     let beacon = [25.0, -10.0, 0.0];
     let t0_us: u64 = 1_750_000_000_000_000; // UNIX epoch, like the service's records
@@ -514,16 +502,12 @@ fn tlog_round_trip() {
     let mut t = t0_us;
     while t <= t0_us + duration_us {
         let p = receiver(t);
-        let lp = apm::LOCAL_POSITION_NED_DATA {
-            time_boot_ms: ((t - t0_us) / 1000) as u32,
-            x: p[0] as f32,
-            y: p[1] as f32,
-            z: p[2] as f32,
-            vx: 0.42,
-            vy: 0.42,
-            vz: 0.0,
-        };
-        records.push((t, apm::MavMessage::LOCAL_POSITION_NED(lp).into(), AUTOPILOT));
+        let lp = messages::local_position(
+            ((t - t0_us) / 1000) as u32,
+            Vector3::from(p),
+            Vector3::new(0.42, 0.42, 0.0),
+        );
+        records.push((t, lp, AUTOPILOT));
         if (t - t0_us) % 1_000_000 == 0 {
             let hb = apm::MavMessage::HEARTBEAT(apm::HEARTBEAT_DATA::default());
             records.push((t + 1, hb.into(), AUTOPILOT));
@@ -577,18 +561,13 @@ fn tlog_round_trip() {
     ]));
     eprintln!("{out}");
     let m = truth_pairs.len();
-    assert!(
-        out.contains(&format!("{m} RADIOVIS_RSSI of beacon 3")),
-        "{out}"
-    );
-    assert!(
-        out.contains(&format!("{m} RSSI samples of other beacons")),
-        "{out}"
-    );
-    assert!(
-        out.contains(&format!("{m} samples used, 0 flagged")),
-        "{out}"
-    );
+    for line in [
+        format!("{m} RADIOVIS_RSSI of beacon 3"),
+        format!("{m} RSSI samples of other beacons"),
+        format!("{m} samples used, 0 flagged"),
+    ] {
+        assert!(out.contains(&line), "{line} missing from:\n{out}");
+    }
     let direct = fit_default(&truth_pairs);
     let (k, e, _, s, text) = read_radio_toml(&out_dir);
     eprintln!(
@@ -634,5 +613,4 @@ fn tlog_round_trip() {
         err.contains(&format!("0 usable samples ({m} flagged)")),
         "{err}"
     );
-    std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -13,6 +13,13 @@ fn config(name: &str) -> ExperimentConfig {
     ExperimentConfig::load(&path).unwrap()
 }
 
+/// The summary of `tests` paired tests of the experiment `name`.
+fn summary_of(name: &str, tests: usize) -> mc::Summary {
+    let mut cfg = config(name);
+    cfg.tests = tests;
+    mc::run(&cfg, || {}).summary(name)
+}
+
 fn summary_json(cfg: &ExperimentConfig) -> serde_json::Value {
     let run = mc::run(cfg, || {});
     let mut v = serde_json::to_value(run.summary("paper.toml")).unwrap();
@@ -237,11 +244,7 @@ fn search_planner_meets_its_targets() {
 /// clean row's Wilson half-width (300 paired tests).
 #[test]
 fn search_rows_are_no_worse_than_the_gradient_controller() {
-    let run = |name: &str| {
-        let mut cfg = config(name);
-        cfg.tests = 300;
-        mc::run(&cfg, || {}).summary(name)
-    };
+    let run = |name: &str| summary_of(name, 300);
     let (search, clean) = (run("search.toml"), run("clean.toml"));
     assert_eq!(search.rows.len(), clean.rows.len());
     for (s, c) in search.rows.iter().zip(&clean.rows) {
@@ -265,11 +268,7 @@ fn search_rows_are_no_worse_than_the_gradient_controller() {
 /// controller's in `clean-continue.toml` with either likelihood.
 #[test]
 fn search_planner_keeps_the_target_in_view_after_detection() {
-    let run = |name: &str| {
-        let mut cfg = config(name);
-        cfg.tests = 400;
-        mc::run(&cfg, || {}).summary(name)
-    };
+    let run = |name: &str| summary_of(name, 400);
     let (search, clean) = (run("search-continue.toml"), run("clean-continue.toml"));
     let row = |s: &radiovis_sim::mc::Summary, scenario: &str| {
         let r = s

@@ -8,9 +8,13 @@
 //!   1e-9 m (they are equal), and so is the final status; with another radio model and particle
 //!   count it runs and differs; from the tlog alone (approximate) it runs.
 
-use std::path::{Path, PathBuf};
+mod common;
+
+use std::path::Path;
 use std::time::{Duration, Instant};
 
+use common::TempDir;
+use nalgebra::Vector3;
 use radiovis::mavlink::{apm, radiovis as rv, to_frame, MavHeader, Msg, TlogRecord};
 use radiovis::service::LinkRole;
 use radiovis_sim::e2e;
@@ -19,6 +23,7 @@ use radiovis_sim::replay::{
     compare_with_flight, flight_estimates, replay, resolve_config, tlog_steps, write_outputs,
     Flight, NotFed, ReplaySummary, Step, MAX_GAP_US,
 };
+use radiovis_sim::sitl::messages;
 use radiovis_sim::world::World;
 
 fn frame(system_id: u8, component_id: u8, msg: Msg) -> Vec<u8> {
@@ -45,28 +50,9 @@ fn a_hand_built_tlog_becomes_events_on_their_links_between_ticks() {
     let (own, ap, cam) = ((1, 191), (1, 1), (1, 100));
     let t = 1_700_000_000_000_000u64;
     let quad = heartbeat(apm::MavType::MAV_TYPE_QUADROTOR);
-    let position = Msg::Std(apm::MavMessage::LOCAL_POSITION_NED(
-        apm::LOCAL_POSITION_NED_DATA {
-            time_boot_ms: 47,
-            z: -1.0,
-            ..apm::LOCAL_POSITION_NED_DATA::DEFAULT
-        },
-    ));
-    let attitude = Msg::Std(apm::MavMessage::ATTITUDE(apm::ATTITUDE_DATA {
-        time_boot_ms: 46,
-        ..apm::ATTITUDE_DATA::DEFAULT
-    }));
-    let detection = Msg::Rv(rv::MavMessage::RADIOVIS_DETECTION(
-        rv::RADIOVIS_DETECTION_DATA {
-            time_usec: 3_000_000,
-            frame_seq: 0,
-            detected: 0,
-            u: f32::NAN,
-            v: f32::NAN,
-            confidence: 0.0,
-            class_id: 0,
-        },
-    ));
+    let position = messages::local_position(47, Vector3::new(0.0, 0.0, -1.0), Vector3::zeros());
+    let attitude = messages::attitude(46, Vector3::zeros(), 0.0);
+    let detection = messages::detection(3_000_000, 0, None, 0.0, 0);
     let setpoint = Msg::Std(apm::MavMessage::SET_POSITION_TARGET_LOCAL_NED(
         apm::SET_POSITION_TARGET_LOCAL_NED_DATA {
             time_boot_ms: 100,
@@ -183,30 +169,6 @@ fn experiment(name: &str) -> ExperimentConfig {
     ExperimentConfig::load(&path).unwrap()
 }
 
-/// A unique empty directory under the temp directory, removed when dropped.
-struct TempDir(PathBuf);
-
-impl TempDir {
-    fn new(stem: &str) -> Self {
-        let nanos = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.as_nanos())
-            .unwrap_or(0);
-        let dir = std::env::temp_dir().join(format!(
-            "radiovis-replay-{stem}-{}-{nanos}",
-            std::process::id()
-        ));
-        std::fs::create_dir_all(&dir).unwrap();
-        Self(dir)
-    }
-}
-
-impl Drop for TempDir {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
-
 #[test]
 fn a_recorded_episode_replays_to_the_flights_estimates() {
     let mut cfg = experiment("demo.toml");
@@ -216,8 +178,8 @@ fn a_recorded_episode_replays_to_the_flights_estimates() {
     let world = World::generate(&exp, 0);
     let speedup = 20.0;
     let mut setup = e2e::setup(&exp, scenario, &strategy, &world, speedup).unwrap();
-    let dir = TempDir::new("episode");
-    let tlog = dir.0.join("flight.tlog");
+    let dir = TempDir::new("replay-episode");
+    let tlog = dir.join("flight.tlog");
     setup.run_options.tlog = Some(tlog.clone());
     let runtime = tokio::runtime::Runtime::new().unwrap();
     let t_fly = Instant::now();
@@ -319,7 +281,7 @@ fn a_recorded_episode_replays_to_the_flights_estimates() {
     assert!(summary.exact);
     assert_eq!(summary.frames as u64, s.frames);
     assert!(summary.inputs["RADIOVIS_DETECTION"].used >= 20);
-    let out = dir.0.join("out");
+    let out = dir.join("out");
     let files = write_outputs(&r, &summary, &own, &out, "replay test").unwrap();
     assert_eq!(
         files,

@@ -256,6 +256,22 @@ fn position_target(x: f32, y: f32, z: f32) -> Msg {
     )
 }
 
+/// GIMBAL_MANAGER_SET_ATTITUDE to 1/1: attitude `q` (w, x, y, z) with yaw locked to north, no
+/// rates.
+fn gimbal_manager_set(q: [f32; 4]) -> Msg {
+    apm::MavMessage::GIMBAL_MANAGER_SET_ATTITUDE(apm::GIMBAL_MANAGER_SET_ATTITUDE_DATA {
+        flags: apm::GimbalManagerFlags::GIMBAL_MANAGER_FLAGS_YAW_LOCK,
+        q,
+        angular_velocity_x: f32::NAN,
+        angular_velocity_y: f32::NAN,
+        angular_velocity_z: f32::NAN,
+        target_system: 1,
+        target_component: 1,
+        gimbal_device_id: 0,
+    })
+    .into()
+}
+
 fn local_position(m: &Msg) -> Option<(u32, Vector3<f64>, Vector3<f64>)> {
     match m {
         Msg::Std(apm::MavMessage::LOCAL_POSITION_NED(d)) => Some((
@@ -497,18 +513,8 @@ async fn gimbal_command_moves_at_the_rate_limit() {
 
     // From nadir to pitch -30 deg, yaw 0 relative to north.
     let target = UnitQuaternion::from_euler_angles(0.0, (-30f64).to_radians(), 0.0);
-    let set = |q: &UnitQuaternion<f64>| -> Msg {
-        apm::MavMessage::GIMBAL_MANAGER_SET_ATTITUDE(apm::GIMBAL_MANAGER_SET_ATTITUDE_DATA {
-            flags: apm::GimbalManagerFlags::GIMBAL_MANAGER_FLAGS_YAW_LOCK,
-            q: [q.w as f32, q.i as f32, q.j as f32, q.k as f32],
-            angular_velocity_x: f32::NAN,
-            angular_velocity_y: f32::NAN,
-            angular_velocity_z: f32::NAN,
-            target_system: 1,
-            target_component: 1,
-            gimbal_device_id: 0,
-        })
-        .into()
+    let set = |q: &UnitQuaternion<f64>| {
+        gimbal_manager_set([q.w as f32, q.i as f32, q.j as f32, q.k as f32])
     };
     // Someone without control is ignored.
     ap.send(42, set(&UnitQuaternion::from_euler_angles(0.0, 0.2, 1.0)))
@@ -770,17 +776,7 @@ async fn garbage_is_counted_not_fatal() {
     ap.send(191, other).await;
     ap.send_raw(&[]).await;
     // A non-unit quaternion for the gimbal.
-    let q = apm::MavMessage::GIMBAL_MANAGER_SET_ATTITUDE(apm::GIMBAL_MANAGER_SET_ATTITUDE_DATA {
-        flags: apm::GimbalManagerFlags::GIMBAL_MANAGER_FLAGS_YAW_LOCK,
-        q: [3.0, 0.0, 0.0, 0.0],
-        angular_velocity_x: f32::NAN,
-        angular_velocity_y: f32::NAN,
-        angular_velocity_z: f32::NAN,
-        target_system: 1,
-        target_component: 1,
-        gimbal_device_id: 0,
-    });
-    ap.send(191, q.into()).await;
+    ap.send(191, gimbal_manager_set([3.0, 0.0, 0.0, 0.0])).await;
     // Still alive: a valid command is answered.
     ap.accept(1, C::MAV_CMD_DO_SET_MODE, GUIDED).await;
     let hb = ap
@@ -1285,21 +1281,8 @@ async fn the_companion_and_the_gcs_reach_each_other_through_the_autopilot() {
     })
     .await;
     // radiovis messages do not cross the autopilot.
-    ap.send(
-        100,
-        radiovis::mavlink::dialect::Msg::Rv(rv::MavMessage::RADIOVIS_DETECTION(
-            rv::RADIOVIS_DETECTION_DATA {
-                time_usec: 1,
-                frame_seq: 0,
-                detected: 0,
-                u: f32::NAN,
-                v: f32::NAN,
-                confidence: 0.0,
-                class_id: 0,
-            },
-        )),
-    )
-    .await;
+    ap.send(100, sitl::messages::detection(1, 0, None, 0.0, 0))
+        .await;
     let deadline = Instant::now() + Duration::from_millis(300);
     while let Some((_, m)) = gcs.next(deadline).await {
         assert!(!matches!(m, Msg::Rv(_)), "{m:?}");

@@ -112,6 +112,37 @@ pub fn assert_max_gap(times: &[Instant], limit_s: f64, what: &str) {
     assert!(gap <= limit_s, "{what} gap {gap:.3} s (> {limit_s} s)");
 }
 
+/// A LOCAL_POSITION_NED at `ned_m`, still (zero velocity).
+pub fn local_position_msg(time_boot_ms: u32, ned_m: [f32; 3]) -> Msg {
+    Msg::Std(apm::MavMessage::LOCAL_POSITION_NED(
+        apm::LOCAL_POSITION_NED_DATA {
+            time_boot_ms,
+            x: ned_m[0],
+            y: ned_m[1],
+            z: ned_m[2],
+            vx: 0.0,
+            vy: 0.0,
+            vz: 0.0,
+        },
+    ))
+}
+
+/// An ArduPilot Copter HEARTBEAT in `custom_mode`, armed or not, saying `system_status`.
+pub fn copter_heartbeat(custom_mode: u32, armed: bool, system_status: apm::MavState) -> Msg {
+    let mut base_mode = apm::MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED;
+    if armed {
+        base_mode |= apm::MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED;
+    }
+    Msg::Std(apm::MavMessage::HEARTBEAT(apm::HEARTBEAT_DATA {
+        custom_mode,
+        mavtype: apm::MavType::MAV_TYPE_QUADROTOR,
+        autopilot: apm::MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
+        base_mode,
+        system_status,
+        mavlink_version: 3,
+    }))
+}
+
 /// A header from `sys`/`comp`.
 pub fn hdr(sys: u8, comp: u8) -> MavHeader {
     MavHeader {
@@ -707,12 +738,15 @@ pub struct FakeAutopilot {
     /// The telemetry it sent (not the acks): (component, message).
     pub sent: Recorder<(u8, Msg)>,
     pub state: Arc<Mutex<ApState>>,
-    tasks: Vec<JoinHandle<()>>,
+    _tasks: Tasks,
 }
 
-impl Drop for FakeAutopilot {
+/// A fake's tasks, aborted when it is dropped.
+struct Tasks(Vec<JoinHandle<()>>);
+
+impl Drop for Tasks {
     fn drop(&mut self) {
-        for t in &self.tasks {
+        for t in &self.0 {
             t.abort();
         }
     }
@@ -809,7 +843,7 @@ impl FakeAutopilot {
             rec,
             sent,
             state,
-            tasks: vec![recv, acks, sim],
+            _tasks: Tasks(vec![recv, acks, sim]),
         }
     }
 
@@ -997,17 +1031,7 @@ fn telemetry(s: &mut ApState, n: u64) -> Vec<(u8, Msg)> {
         let p = s.position_ned_m;
         out.push((
             1,
-            Msg::Std(apm::MavMessage::LOCAL_POSITION_NED(
-                apm::LOCAL_POSITION_NED_DATA {
-                    time_boot_ms: t,
-                    x: p[0] as f32,
-                    y: p[1] as f32,
-                    z: p[2] as f32,
-                    vx: 0.0,
-                    vy: 0.0,
-                    vz: 0.0,
-                },
-            )),
+            local_position_msg(t, [p[0] as f32, p[1] as f32, p[2] as f32]),
         ));
     }
     if let Some((lo, hi)) = s.gimbal_pitch_limits_rad {
@@ -1238,38 +1262,22 @@ pub struct FakeSensors {
     /// Every frame the service sent to the sensors link (the peer's recorder).
     pub rec: Recorder<Frame>,
     pub state: Arc<Mutex<SensorState>>,
-    tasks: Vec<JoinHandle<()>>,
-}
-
-impl Drop for FakeSensors {
-    fn drop(&mut self) {
-        for t in &self.tasks {
-            t.abort();
-        }
-    }
+    _tasks: Tasks,
 }
 
 /// Sensor clock origin, us (the sensors stamp with their own boot clock).
 pub const SENSOR_CLOCK0_US: u64 = 5_000_000;
 
+/// A RADIOVIS_DETECTION of class 1: a hit at image point `det` (confidence 0.9) or a miss.
 pub fn detection_msg(time_usec: u64, frame_seq: u32, det: Option<(f32, f32)>) -> Msg {
     let (detected, u, v, confidence) = match det {
         Some((u, v)) => (1, u, v, 0.9),
         None => (0, f32::NAN, f32::NAN, 0.0),
     };
-    Msg::Rv(rv::MavMessage::RADIOVIS_DETECTION(
-        rv::RADIOVIS_DETECTION_DATA {
-            time_usec,
-            frame_seq,
-            detected,
-            u,
-            v,
-            confidence,
-            class_id: 1,
-        },
-    ))
+    detection_raw(time_usec, frame_seq, detected, u, v, confidence)
 }
 
+/// A RADIOVIS_DETECTION of class 1 with every field given (valid or not).
 pub fn detection_raw(
     time_usec: u64,
     frame_seq: u32,
@@ -1346,7 +1354,7 @@ impl FakeSensors {
             peer,
             rec,
             state,
-            tasks,
+            _tasks: Tasks(tasks),
         }
     }
 
@@ -1641,6 +1649,13 @@ impl HarnessBuilder {
     pub async fn start_engaged(self) -> Harness {
         let mut h = self.start().await;
         h.wait_phase(5.0, Phase::Engaged).await;
+        h
+    }
+
+    /// [`HarnessBuilder::start_engaged`], then wait at most 2 s for two setpoints.
+    pub async fn start_tracking(self) -> Harness {
+        let h = self.start_engaged().await;
+        h.ap.rec.wait_setpoints(2.0, 2, h.started).await;
         h
     }
 
