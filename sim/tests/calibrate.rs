@@ -214,6 +214,13 @@ fn calibrate(args: &[&str]) -> Output {
         .expect("run radiovis-sim")
 }
 
+/// `radiovis-sim calibrate --rssi <rssi> <options> --out <out>`.
+fn calibrate_into(rssi: &Path, options: &[&str], out: &Path) -> Output {
+    let (rssi, out) = (rssi.to_str().unwrap(), out.to_str().unwrap());
+    let args: Vec<&str> = [&["--rssi", rssi][..], options, &["--out", out]].concat();
+    calibrate(&args)
+}
+
 fn stdout_of(out: &Output) -> String {
     assert!(
         out.status.success(),
@@ -286,16 +293,11 @@ fn hand_made_walk_through_the_binary() {
     let (kappa, n, sigma) = direct_least_squares(&pairs);
 
     let dir = TempDir::new("calibrate-csv");
-    let out = stdout_of(&calibrate(&[
-        "--rssi",
-        csv.to_str().unwrap(),
-        "--noise-floor",
-        "-90",
-        "--saturation",
-        "-25",
-        "--out",
-        dir.to_str().unwrap(),
-    ]));
+    let out = stdout_of(&calibrate_into(
+        &csv,
+        &["--noise-floor", "-90", "--saturation", "-25"],
+        &dir,
+    ));
     eprintln!("{out}");
     assert!(
         out.contains("12 samples used, 2 flagged (noise-floor 1, saturated 1)"),
@@ -352,17 +354,17 @@ fn hand_made_walk_through_the_binary() {
     let csv2 = dir.join("walk-positions.csv");
     std::fs::write(&csv2, no_beacon).unwrap();
     let dir2 = dir.join("fixed-beacon");
-    stdout_of(&calibrate(&[
-        "--rssi",
-        csv2.to_str().unwrap(),
-        "--beacon",
-        "10,5,0",
-        "--noise-floor=-90",
-        "--saturation",
-        "-25",
-        "--out",
-        dir2.to_str().unwrap(),
-    ]));
+    stdout_of(&calibrate_into(
+        &csv2,
+        &[
+            "--beacon",
+            "10,5,0",
+            "--noise-floor=-90",
+            "--saturation",
+            "-25",
+        ],
+        &dir2,
+    ));
     assert_eq!(
         read_radio_toml(&dir2).4.lines().skip(1).collect::<Vec<_>>(),
         toml_text.lines().skip(1).collect::<Vec<_>>(),
@@ -386,16 +388,11 @@ fn ranges_and_another_reference_distance() {
     let path = dir.join("ranges.csv");
     std::fs::write(&path, csv).unwrap();
     let out_dir = dir.join("out");
-    let out = stdout_of(&calibrate(&[
-        "--rssi",
-        path.to_str().unwrap(),
-        "--d0",
-        "5",
-        "--level",
-        "0.9",
-        "--out",
-        out_dir.to_str().unwrap(),
-    ]));
+    let out = stdout_of(&calibrate_into(
+        &path,
+        &["--d0", "5", "--level", "0.9"],
+        &out_dir,
+    ));
     assert!(out.contains("90 % ["), "{out}");
     let (k, e, d0, _, text) = read_radio_toml(&out_dir);
     assert_eq!(d0, 5.0);
@@ -445,12 +442,7 @@ fn bad_csv_lines_are_named() {
     for (i, (text, want)) in cases.iter().enumerate() {
         let path = dir.join(format!("bad-{i}.csv"));
         std::fs::write(&path, text).unwrap();
-        let out = calibrate(&[
-            "--rssi",
-            path.to_str().unwrap(),
-            "--out",
-            dir.join("out").to_str().unwrap(),
-        ]);
+        let out = calibrate_into(&path, &[], &dir.join("out"));
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(!out.status.success(), "case {i} succeeded");
         assert!(err.contains(want), "case {i}: want `{want}` in:\n{err}");
@@ -551,14 +543,7 @@ fn tlog_round_trip() {
     drop(log);
 
     let out_dir = dir.join("out");
-    let out = stdout_of(&calibrate(&[
-        "--rssi",
-        path.to_str().unwrap(),
-        "--beacon",
-        "25,-10,0",
-        "--out",
-        out_dir.to_str().unwrap(),
-    ]));
+    let out = stdout_of(&calibrate_into(&path, &["--beacon", "25,-10,0"], &out_dir));
     eprintln!("{out}");
     let m = truth_pairs.len();
     for line in [
@@ -596,18 +581,18 @@ fn tlog_round_trip() {
     assert!(samples.starts_with("time_us,distance_m,"));
 
     // The other beacon on request: every sample saturated at -20 dBm.
-    let out = calibrate(&[
-        "--rssi",
-        path.to_str().unwrap(),
-        "--beacon",
-        "25,-10,0",
-        "--beacon-id",
-        "4",
-        "--saturation",
-        "-21",
-        "--out",
-        out_dir.to_str().unwrap(),
-    ]);
+    let out = calibrate_into(
+        &path,
+        &[
+            "--beacon",
+            "25,-10,0",
+            "--beacon-id",
+            "4",
+            "--saturation",
+            "-21",
+        ],
+        &out_dir,
+    );
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
         err.contains(&format!("0 usable samples ({m} flagged)")),
