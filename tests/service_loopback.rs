@@ -1406,9 +1406,9 @@ async fn bad_input_is_dropped_counted_and_leaves_the_estimate_unchanged() {
     assert!(dirty.running());
     let t_end = Instant::now();
     for rec in [&dirty.ap.rec, &dirty.sensors.rec] {
-        let hbs: Vec<Instant> = rec.heartbeats().iter().map(|h| h.0).collect();
+        let hbs = times_of(&rec.heartbeats());
         assert!(hbs.len() >= 2, "{} heartbeats", hbs.len());
-        assert!(max_gap(&hbs) <= 1.3, "heartbeat gap {:.2} s", max_gap(&hbs));
+        assert_max_gap(&hbs, 1.3, "heartbeat");
         assert!(
             secs(*hbs.last().unwrap(), t_end) <= 1.3,
             "heartbeats stopped"
