@@ -3,9 +3,13 @@
 //! written with the service's own writer (`docs/field.md`, "Calibrating the radio model from a
 //! walk").
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
+use common::TempDir;
+use nalgebra::Vector3;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -13,6 +17,7 @@ use radiovis::config::Config;
 use radiovis::estimator::calibration::{fit, CalibrationSample, FitOptions, RadioFit};
 use radiovis::mavlink::{apm, header, radiovis as rv, to_frame, MavHeader, Msg, Tlog};
 use radiovis::models::{PathLoss, RadioModel};
+use radiovis_sim::sitl::messages;
 
 /// Master seed of the synthetic walks; repetition `k` uses ChaCha8 stream `k`.
 const SEED: u64 = 20_250_601;
@@ -201,26 +206,19 @@ fn a_floor_inside_the_walk_biases_the_exponent_low() {
 // ---------------------------------------------------------------------------------------------
 // The binary
 
-/// A unique empty directory under the temp directory.
-fn temp_dir(stem: &str) -> PathBuf {
-    let nanos = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_nanos())
-        .unwrap_or(0);
-    let dir = std::env::temp_dir().join(format!(
-        "radiovis-calibrate-{stem}-{}-{nanos}",
-        std::process::id()
-    ));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
 fn calibrate(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_radiovis-sim"))
         .arg("calibrate")
         .args(args)
         .output()
         .expect("run radiovis-sim")
+}
+
+/// `radiovis-sim calibrate --rssi <rssi> <options> --out <out>`.
+fn calibrate_into(rssi: &Path, options: &[&str], out: &Path) -> Output {
+    let (rssi, out) = (rssi.to_str().unwrap(), out.to_str().unwrap());
+    let args: Vec<&str> = [&["--rssi", rssi][..], options, &["--out", out]].concat();
+    calibrate(&args)
 }
 
 fn stdout_of(out: &Output) -> String {
@@ -294,17 +292,12 @@ fn hand_made_walk_through_the_binary() {
     assert_eq!(pairs.len(), 12);
     let (kappa, n, sigma) = direct_least_squares(&pairs);
 
-    let dir = temp_dir("csv");
-    let out = stdout_of(&calibrate(&[
-        "--rssi",
-        csv.to_str().unwrap(),
-        "--noise-floor",
-        "-90",
-        "--saturation",
-        "-25",
-        "--out",
-        dir.to_str().unwrap(),
-    ]));
+    let dir = TempDir::new("calibrate-csv");
+    let out = stdout_of(&calibrate_into(
+        &csv,
+        &["--noise-floor", "-90", "--saturation", "-25"],
+        &dir,
+    ));
     eprintln!("{out}");
     assert!(
         out.contains("12 samples used, 2 flagged (noise-floor 1, saturated 1)"),
@@ -361,28 +354,27 @@ fn hand_made_walk_through_the_binary() {
     let csv2 = dir.join("walk-positions.csv");
     std::fs::write(&csv2, no_beacon).unwrap();
     let dir2 = dir.join("fixed-beacon");
-    stdout_of(&calibrate(&[
-        "--rssi",
-        csv2.to_str().unwrap(),
-        "--beacon",
-        "10,5,0",
-        "--noise-floor=-90",
-        "--saturation",
-        "-25",
-        "--out",
-        dir2.to_str().unwrap(),
-    ]));
+    stdout_of(&calibrate_into(
+        &csv2,
+        &[
+            "--beacon",
+            "10,5,0",
+            "--noise-floor=-90",
+            "--saturation",
+            "-25",
+        ],
+        &dir2,
+    ));
     assert_eq!(
         read_radio_toml(&dir2).4.lines().skip(1).collect::<Vec<_>>(),
         toml_text.lines().skip(1).collect::<Vec<_>>(),
         "the same fit (the first comment names the file)"
     );
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
 fn ranges_and_another_reference_distance() {
-    let dir = temp_dir("range");
+    let dir = TempDir::new("calibrate-range");
     let truth = PathLoss {
         kappa_dbm: -48.0,
         exponent: 2.6,
@@ -396,28 +388,22 @@ fn ranges_and_another_reference_distance() {
     let path = dir.join("ranges.csv");
     std::fs::write(&path, csv).unwrap();
     let out_dir = dir.join("out");
-    let out = stdout_of(&calibrate(&[
-        "--rssi",
-        path.to_str().unwrap(),
-        "--d0",
-        "5",
-        "--level",
-        "0.9",
-        "--out",
-        out_dir.to_str().unwrap(),
-    ]));
+    let out = stdout_of(&calibrate_into(
+        &path,
+        &["--d0", "5", "--level", "0.9"],
+        &out_dir,
+    ));
     assert!(out.contains("90 % ["), "{out}");
     let (k, e, d0, _, text) = read_radio_toml(&out_dir);
     assert_eq!(d0, 5.0);
     assert!(text.contains("# 90 % intervals"), "{text}");
     assert_close(k, -48.0, 0.5, "kappa at d0 = 5 m");
     assert_close(e, 2.6, 0.05, "exponent");
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
 fn bad_csv_lines_are_named() {
-    let dir = temp_dir("bad");
+    let dir = TempDir::new("calibrate-bad");
     let cases = [
         (
             "rx_n,rx_e,rx_d,beacon_n,beacon_e,beacon_d,rssi_dbm\n# c\n1,2,0,0,0,0,-50\n\
@@ -456,12 +442,7 @@ fn bad_csv_lines_are_named() {
     for (i, (text, want)) in cases.iter().enumerate() {
         let path = dir.join(format!("bad-{i}.csv"));
         std::fs::write(&path, text).unwrap();
-        let out = calibrate(&[
-            "--rssi",
-            path.to_str().unwrap(),
-            "--out",
-            dir.join("out").to_str().unwrap(),
-        ]);
+        let out = calibrate_into(&path, &[], &dir.join("out"));
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(!out.status.success(), "case {i} succeeded");
         assert!(err.contains(want), "case {i}: want `{want}` in:\n{err}");
@@ -475,7 +456,6 @@ fn bad_csv_lines_are_named() {
     std::fs::write(&tlog, []).unwrap();
     let out = calibrate(&["--rssi", tlog.to_str().unwrap()]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("give --beacon N,E,D"));
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -490,7 +470,7 @@ const RADIO: MavHeader = header(1, 25);
 /// of the tlog matches the fit of the true (distance, rssi) pairs.
 #[test]
 fn tlog_round_trip() {
-    let dir = temp_dir("tlog");
+    let dir = TempDir::new("calibrate-tlog");
     let path = dir.join("walk.tlog");
     let beacon = [25.0, -10.0, 0.0];
     let t0_us: u64 = 1_750_000_000_000_000; // UNIX epoch, like the service's records
@@ -514,16 +494,12 @@ fn tlog_round_trip() {
     let mut t = t0_us;
     while t <= t0_us + duration_us {
         let p = receiver(t);
-        let lp = apm::LOCAL_POSITION_NED_DATA {
-            time_boot_ms: ((t - t0_us) / 1000) as u32,
-            x: p[0] as f32,
-            y: p[1] as f32,
-            z: p[2] as f32,
-            vx: 0.42,
-            vy: 0.42,
-            vz: 0.0,
-        };
-        records.push((t, apm::MavMessage::LOCAL_POSITION_NED(lp).into(), AUTOPILOT));
+        let lp = messages::local_position(
+            ((t - t0_us) / 1000) as u32,
+            Vector3::from(p),
+            Vector3::new(0.42, 0.42, 0.0),
+        );
+        records.push((t, lp, AUTOPILOT));
         if (t - t0_us) % 1_000_000 == 0 {
             let hb = apm::MavMessage::HEARTBEAT(apm::HEARTBEAT_DATA::default());
             records.push((t + 1, hb.into(), AUTOPILOT));
@@ -567,28 +543,16 @@ fn tlog_round_trip() {
     drop(log);
 
     let out_dir = dir.join("out");
-    let out = stdout_of(&calibrate(&[
-        "--rssi",
-        path.to_str().unwrap(),
-        "--beacon",
-        "25,-10,0",
-        "--out",
-        out_dir.to_str().unwrap(),
-    ]));
+    let out = stdout_of(&calibrate_into(&path, &["--beacon", "25,-10,0"], &out_dir));
     eprintln!("{out}");
     let m = truth_pairs.len();
-    assert!(
-        out.contains(&format!("{m} RADIOVIS_RSSI of beacon 3")),
-        "{out}"
-    );
-    assert!(
-        out.contains(&format!("{m} RSSI samples of other beacons")),
-        "{out}"
-    );
-    assert!(
-        out.contains(&format!("{m} samples used, 0 flagged")),
-        "{out}"
-    );
+    for line in [
+        format!("{m} RADIOVIS_RSSI of beacon 3"),
+        format!("{m} RSSI samples of other beacons"),
+        format!("{m} samples used, 0 flagged"),
+    ] {
+        assert!(out.contains(&line), "{line} missing from:\n{out}");
+    }
     let direct = fit_default(&truth_pairs);
     let (k, e, _, s, text) = read_radio_toml(&out_dir);
     eprintln!(
@@ -617,22 +581,21 @@ fn tlog_round_trip() {
     assert!(samples.starts_with("time_us,distance_m,"));
 
     // The other beacon on request: every sample saturated at -20 dBm.
-    let out = calibrate(&[
-        "--rssi",
-        path.to_str().unwrap(),
-        "--beacon",
-        "25,-10,0",
-        "--beacon-id",
-        "4",
-        "--saturation",
-        "-21",
-        "--out",
-        out_dir.to_str().unwrap(),
-    ]);
+    let out = calibrate_into(
+        &path,
+        &[
+            "--beacon",
+            "25,-10,0",
+            "--beacon-id",
+            "4",
+            "--saturation",
+            "-21",
+        ],
+        &out_dir,
+    );
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
         err.contains(&format!("0 usable samples ({m} flagged)")),
         "{err}"
     );
-    std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -75,6 +75,74 @@ pub fn secs(a: Instant, b: Instant) -> f64 {
     }
 }
 
+/// When each of `stamped` arrived.
+pub fn times_of<T>(stamped: &[(Instant, T)]) -> Vec<Instant> {
+    stamped.iter().map(|(t, _)| *t).collect()
+}
+
+/// The seconds after `from` at which the items of `stamped` strictly between `from` and
+/// `until` arrived.
+pub fn offsets_between<T>(stamped: &[(Instant, T)], from: Instant, until: Instant) -> Vec<f64> {
+    stamped
+        .iter()
+        .filter(|(t, _)| *t > from && *t < until)
+        .map(|(t, _)| secs(from, *t))
+        .collect()
+}
+
+/// The seconds from `from` to the first item of `stamped` after it, if one came.
+pub fn first_offset_after<T>(stamped: &[(Instant, T)], from: Instant) -> Option<f64> {
+    stamped
+        .iter()
+        .find(|(t, _)| *t > from)
+        .map(|(t, _)| secs(from, *t))
+}
+
+/// The largest gap between consecutive `times`, in seconds (0 for fewer than two).
+pub fn max_gap(times: &[Instant]) -> f64 {
+    times
+        .windows(2)
+        .map(|w| secs(w[0], w[1]))
+        .fold(0.0, f64::max)
+}
+
+/// Assert no gap between consecutive `times` is longer than `limit_s` (`what` names them).
+pub fn assert_max_gap(times: &[Instant], limit_s: f64, what: &str) {
+    let gap = max_gap(times);
+    assert!(gap <= limit_s, "{what} gap {gap:.3} s (> {limit_s} s)");
+}
+
+/// A LOCAL_POSITION_NED at `ned_m`, still (zero velocity).
+pub fn local_position_msg(time_boot_ms: u32, ned_m: [f32; 3]) -> Msg {
+    Msg::Std(apm::MavMessage::LOCAL_POSITION_NED(
+        apm::LOCAL_POSITION_NED_DATA {
+            time_boot_ms,
+            x: ned_m[0],
+            y: ned_m[1],
+            z: ned_m[2],
+            vx: 0.0,
+            vy: 0.0,
+            vz: 0.0,
+        },
+    ))
+}
+
+/// An ArduPilot Copter HEARTBEAT in `custom_mode`, armed or not, saying `system_status`.
+pub fn copter_heartbeat(custom_mode: u32, armed: bool, system_status: apm::MavState) -> Msg {
+    let mut base_mode = apm::MavModeFlag::MAV_MODE_FLAG_CUSTOM_MODE_ENABLED;
+    if armed {
+        base_mode |= apm::MavModeFlag::MAV_MODE_FLAG_SAFETY_ARMED;
+    }
+    Msg::Std(apm::MavMessage::HEARTBEAT(apm::HEARTBEAT_DATA {
+        custom_mode,
+        mavtype: apm::MavType::MAV_TYPE_QUADROTOR,
+        autopilot: apm::MavAutopilot::MAV_AUTOPILOT_ARDUPILOTMEGA,
+        base_mode,
+        system_status,
+        mavlink_version: 3,
+    }))
+}
+
 /// A header from `sys`/`comp`.
 pub fn hdr(sys: u8, comp: u8) -> MavHeader {
     MavHeader {
@@ -232,6 +300,15 @@ impl Recorder<Frame> {
             .map(|(t, _)| t)
     }
 
+    /// Assert a STATUSTEXT containing `needle` arrived at or after `after`.
+    pub fn assert_text_after(&self, needle: &str, after: Instant) {
+        assert!(
+            self.text_after(needle, after).is_some(),
+            "no STATUSTEXT {needle:?}: {:?}",
+            self.texts()
+        );
+    }
+
     /// HEARTBEAT frames from the service: (arrival, system_status).
     pub fn heartbeats(&self) -> Vec<(Instant, apm::HEARTBEAT_DATA)> {
         self.select(|r| match std_msg(r)? {
@@ -280,6 +357,17 @@ impl Recorder<Frame> {
     ) -> Vec<(Instant, apm::GIMBAL_MANAGER_SET_ATTITUDE_DATA)> {
         self.wait_after(secs, "gimbal attitude command", n, after, as_gimbal_set)
             .await
+    }
+
+    /// Wait at most `secs` for a HEARTBEAT from the service saying `status` that arrived after
+    /// `after`.
+    pub async fn wait_heartbeat_status(&self, secs: f64, status: apm::MavState, after: Instant) {
+        let what = format!("a {status:?} HEARTBEAT");
+        self.wait_after(secs, &what, 1, after, |r| match std_msg(r)? {
+            apm::MavMessage::HEARTBEAT(d) if d.system_status == status => Some(()),
+            _ => None,
+        })
+        .await;
     }
 
     /// Wait at most `secs` for a COMMAND_LONG of `cmd` that arrived after `after`.
@@ -646,12 +734,15 @@ pub struct FakeAutopilot {
     /// The telemetry it sent (not the acks): (component, message).
     pub sent: Recorder<(u8, Msg)>,
     pub state: Arc<Mutex<ApState>>,
-    tasks: Vec<JoinHandle<()>>,
+    _tasks: Tasks,
 }
 
-impl Drop for FakeAutopilot {
+/// A fake's tasks, aborted when it is dropped.
+struct Tasks(Vec<JoinHandle<()>>);
+
+impl Drop for Tasks {
     fn drop(&mut self) {
-        for t in &self.tasks {
+        for t in &self.0 {
             t.abort();
         }
     }
@@ -748,8 +839,28 @@ impl FakeAutopilot {
             rec,
             sent,
             state,
-            tasks: vec![recv, acks, sim],
+            _tasks: Tasks(vec![recv, acks, sim]),
         }
+    }
+
+    /// Wait at most `secs` until the fake has sent `n` messages after `after` that `pred`
+    /// accepts (by component and message; `what` names them).
+    pub async fn wait_sent(
+        &self,
+        secs: f64,
+        what: &str,
+        n: usize,
+        after: Instant,
+        pred: impl Fn(u8, &Msg) -> bool,
+    ) {
+        self.sent
+            .wait_for(secs, what, |sent| {
+                sent.iter()
+                    .filter(|s| s.at > after && pred(s.0, &s.1))
+                    .count()
+                    >= n
+            })
+            .await
     }
 
     /// A copy of the state.
@@ -913,17 +1024,7 @@ fn telemetry(s: &mut ApState, n: u64) -> Vec<(u8, Msg)> {
         let p = s.position_ned_m;
         out.push((
             1,
-            Msg::Std(apm::MavMessage::LOCAL_POSITION_NED(
-                apm::LOCAL_POSITION_NED_DATA {
-                    time_boot_ms: t,
-                    x: p[0] as f32,
-                    y: p[1] as f32,
-                    z: p[2] as f32,
-                    vx: 0.0,
-                    vy: 0.0,
-                    vz: 0.0,
-                },
-            )),
+            local_position_msg(t, [p[0] as f32, p[1] as f32, p[2] as f32]),
         ));
     }
     if let Some((lo, hi)) = s.gimbal_pitch_limits_rad {
@@ -1154,38 +1255,22 @@ pub struct FakeSensors {
     /// Every frame the service sent to the sensors link (the peer's recorder).
     pub rec: Recorder<Frame>,
     pub state: Arc<Mutex<SensorState>>,
-    tasks: Vec<JoinHandle<()>>,
-}
-
-impl Drop for FakeSensors {
-    fn drop(&mut self) {
-        for t in &self.tasks {
-            t.abort();
-        }
-    }
+    _tasks: Tasks,
 }
 
 /// Sensor clock origin, us (the sensors stamp with their own boot clock).
 pub const SENSOR_CLOCK0_US: u64 = 5_000_000;
 
+/// A RADIOVIS_DETECTION of class 1: a hit at image point `det` (confidence 0.9) or a miss.
 pub fn detection_msg(time_usec: u64, frame_seq: u32, det: Option<(f32, f32)>) -> Msg {
     let (detected, u, v, confidence) = match det {
         Some((u, v)) => (1, u, v, 0.9),
         None => (0, f32::NAN, f32::NAN, 0.0),
     };
-    Msg::Rv(rv::MavMessage::RADIOVIS_DETECTION(
-        rv::RADIOVIS_DETECTION_DATA {
-            time_usec,
-            frame_seq,
-            detected,
-            u,
-            v,
-            confidence,
-            class_id: 1,
-        },
-    ))
+    detection_raw(time_usec, frame_seq, detected, u, v, confidence)
 }
 
+/// A RADIOVIS_DETECTION of class 1 with every field given (valid or not).
 pub fn detection_raw(
     time_usec: u64,
     frame_seq: u32,
@@ -1262,7 +1347,7 @@ impl FakeSensors {
             peer,
             rec,
             state,
-            tasks,
+            _tasks: Tasks(tasks),
         }
     }
 
@@ -1390,6 +1475,14 @@ impl Service {
         })
         .await;
         self.status()
+    }
+
+    /// Wait at most 5 s for the service to be engaged with at least `frames` camera frames.
+    pub async fn wait_engaged_frames(&mut self, frames: u64) -> Status {
+        self.wait_status(5.0, "engaged with frames", |s| {
+            s.phase == Phase::Engaged && s.frames >= frames
+        })
+        .await
     }
 
     /// Wait for a phase.
@@ -1543,6 +1636,20 @@ impl HarnessBuilder {
     /// Start the service alone, with the links as configured (no fakes).
     pub fn start_service(self) -> Service {
         Service::spawn(self.cfg, self.opts)
+    }
+
+    /// [`HarnessBuilder::start`], then wait at most 5 s for the engaged phase.
+    pub async fn start_engaged(self) -> Harness {
+        let mut h = self.start().await;
+        h.wait_phase(5.0, Phase::Engaged).await;
+        h
+    }
+
+    /// [`HarnessBuilder::start_engaged`], then wait at most 2 s for two setpoints.
+    pub async fn start_tracking(self) -> Harness {
+        let h = self.start_engaged().await;
+        h.ap.rec.wait_setpoints(2.0, 2, h.started).await;
+        h
     }
 
     /// Start the fakes, then the service with its links pointed at them; returns once both
