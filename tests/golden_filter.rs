@@ -40,15 +40,8 @@ const CAMERA: Camera = Camera {
     pixel_pitch_m: 6e-6,
     focal_m: 0.004,
 };
-const DETECTION: DetectionModel = DetectionModel {
-    gamma: 1e-3,
-    eps: 625.0,
-};
-const PATH_LOSS: PathLoss = PathLoss {
-    kappa_dbm: -35.0,
-    exponent: 2.0,
-    d0_m: 1.0,
-};
+const DETECTION: DetectionModel = DetectionModel::PAPER;
+const PATH_LOSS: PathLoss = PathLoss::PAPER;
 const SIGMA_DB: f64 = 4.0;
 
 fn fixture() -> PathBuf {

@@ -10,25 +10,15 @@ use nalgebra::{Vector2, Vector3};
 use radiovis::estimator::{
     FilterConfig, ParticleFilter, RfLikelihood, VisualLikelihood, VisualMode, VisualObservation,
 };
-use radiovis::models::{Camera, CameraView, DetectionModel, Gaussian2, PathLoss, Pose, RadioModel};
+use radiovis::models::{Camera, CameraView, DetectionModel, Gaussian2, Pose, RadioModel};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
 const H: f64 = 10.0;
 const GROUP: usize = 20_000;
 const FRAMES: usize = 8;
-const RADIO: RadioModel = RadioModel {
-    path_loss: PathLoss {
-        kappa_dbm: -35.0,
-        exponent: 2.0,
-        d0_m: 1.0,
-    },
-    sigma_db: 3.5,
-};
-const DETECTION: DetectionModel = DetectionModel {
-    gamma: 1e-3,
-    eps: 625.0,
-};
+const RADIO: RadioModel = RadioModel::PAPER;
+const DETECTION: DetectionModel = DetectionModel::PAPER;
 
 /// The paper's camera: 300 x 300 px, 0.25 mm pitch, f = 50 mm.
 fn camera() -> Camera {

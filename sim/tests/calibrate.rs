@@ -23,14 +23,7 @@ use radiovis_sim::sitl::messages;
 const SEED: u64 = 20_250_601;
 
 /// The paper's radio: kappa -35 dBm, n 2, d0 1 m, sigma 3.5 dB.
-const TRUTH: RadioModel = RadioModel {
-    path_loss: PathLoss {
-        kappa_dbm: -35.0,
-        exponent: 2.0,
-        d0_m: 1.0,
-    },
-    sigma_db: 3.5,
-};
+const TRUTH: RadioModel = RadioModel::PAPER;
 
 /// Shortest and longest distance of a synthetic walk, metres (log-uniform in between).
 const WALK_M: (f64, f64) = (2.0, 100.0);

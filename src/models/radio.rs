@@ -53,6 +53,12 @@ pub struct RadioModel {
 }
 
 impl RadioModel {
+    /// The paper's radio: [`PathLoss::PAPER`] with `sigma = 3.5 dB`.
+    pub const PAPER: Self = Self {
+        path_loss: PathLoss::PAPER,
+        sigma_db: 3.5,
+    };
+
     /// One RSSI sample `z = r(d) + v`, `v ~ N(0, sigma^2)`, dBm.
     pub fn sample<R: Rng + ?Sized>(&self, d_m: f64, rng: &mut R) -> f64 {
         let n: f64 = StandardNormal.sample(rng);
@@ -99,10 +105,7 @@ mod tests {
     #[test]
     fn sample_noise_has_the_configured_spread() {
         use rand::SeedableRng;
-        let model = RadioModel {
-            path_loss: PAPER,
-            sigma_db: 3.5,
-        };
+        let model = RadioModel::PAPER;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
         let n = 20_000;
         let xs: Vec<f64> = (0..n).map(|_| model.sample(10.0, &mut rng)).collect();

@@ -11,10 +11,7 @@ fn camera(focal_m: f64) -> Camera {
     Camera::paper(focal_m)
 }
 
-const DETECTION: DetectionModel = DetectionModel {
-    gamma: 1e-3,
-    eps: 625.0,
-};
+const DETECTION: DetectionModel = DetectionModel::PAPER;
 
 /// The paper's controller limits (20.1 m per frame, margins 1.5 / 1.2) with the planner on.
 fn config() -> ControllerConfig {
