@@ -42,6 +42,8 @@ pub use link::{
     LinkOptions, RawSink, Received, Signing, SigningOptions,
 };
 pub use mavlink::{MavHeader, MavlinkVersion};
+pub use tlog::{read_tlog, Tlog, TlogRecord};
+pub use types::{AutopilotKind, Command, DropReason, EstimateReport, Event, Source};
 
 /// The header of a frame from `system_id`/`component_id`, sequence 0 (for tests, tools and
 /// constants; a link numbers what it sends itself).
@@ -52,5 +54,3 @@ pub const fn header(system_id: u32, component_id: u8) -> MavHeader {
         sequence: 0,
     }
 }
-pub use tlog::{read_tlog, Tlog, TlogRecord};
-pub use types::{AutopilotKind, Command, DropReason, EstimateReport, Event, Source};
