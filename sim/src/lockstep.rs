@@ -69,6 +69,8 @@ pub fn fly(
     gimbal: Gimbal,
 ) -> anyhow::Result<LockstepRun> {
     let setup = e2e::setup(exp, scenario, strategy, world, 1.0)?;
+    // This loop stands in for the SITL: its radio's beacon.
+    let beacon_id = setup.sitl.beacon_id();
     let mut cfg = setup.service;
     // The core needs only to know that a sensors link exists; nothing is opened.
     cfg.links.sensors = Some(Endpoint::UdpIn(([127, 0, 0, 1], 0).into()));
@@ -164,7 +166,7 @@ pub fn fly(
                     time_usec: 1_000_000 + now,
                     rssi_dbm: truth.rssi_with_noise(d, world.radio_noise_at(ti)[0]),
                     noise_dbm: None,
-                    beacon_id: cfg.radio.beacon_id.unwrap_or(1),
+                    beacon_id,
                     receiver_id: 0,
                 }));
             }

@@ -22,6 +22,9 @@ pub const ARDUPILOT_ARM_DELAY_S: f64 = 40.0;
 /// seconds after boot).
 pub const PX4_ARM_DELAY_S: f64 = 5.0;
 
+/// The beacon id the SITL's radio reports when `[radio] beacon_id` is absent.
+pub const DEFAULT_BEACON_ID: u32 = 1;
+
 /// Which autopilot the SITL plays: "ardupilot", "px4" or "external" in the file.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum SitlAutopilot {
@@ -403,7 +406,7 @@ impl Default for SitlConfig {
             gimbal: GimbalSection::default(),
             world: WorldSection::default(),
             radio: RadioSection {
-                beacon_id: Some(1),
+                beacon_id: Some(DEFAULT_BEACON_ID),
                 ..RadioSection::default()
             },
             receiver: ReceiverSection::default(),
@@ -592,6 +595,11 @@ impl SitlConfig {
             pixel_pitch_m: self.camera.pixel_pitch_m,
             focal_m: self.camera.focal_m,
         }
+    }
+
+    /// The beacon id the radio reports in RADIOVIS_RSSI.
+    pub fn beacon_id(&self) -> u32 {
+        self.radio.beacon_id.unwrap_or(DEFAULT_BEACON_ID)
     }
 
     /// The true radio model.

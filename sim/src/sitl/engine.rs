@@ -323,7 +323,7 @@ impl Engine {
             radio_comp: cfg.ids.radio_component_id,
             camera_comp: cfg.ids.camera_component_id,
             home: (cfg.home.lat_deg, cfg.home.lon_deg, cfg.home.alt_m),
-            beacon_id: cfg.radio.beacon_id.unwrap_or(1),
+            beacon_id: cfg.beacon_id(),
             class_id: cfg.camera.class_id,
             camera_output: cfg.camera.output,
             battery_full_v: cfg.battery.full_voltage_v,
