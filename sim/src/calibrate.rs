@@ -29,6 +29,7 @@ use radiovis::estimator::calibration::{
 };
 use radiovis::mavlink::{apm, deframe, radiovis as rv, read_tlog, Msg, Received};
 use radiovis::service::tracker::ClockMap;
+use radiovis_sim::report::{draw_legend, legend_line, svg_figure};
 
 /// Longest gap between the two position samples an RSSI sample is interpolated between, us.
 const MAX_POSITION_GAP_US: u64 = 1_000_000;
@@ -653,8 +654,7 @@ fn plot_residuals(path: &Path, fit: &RadioFit) -> anyhow::Result<()> {
     let r_max = r_max.max(2.0 * fit.sigma_db) * 1.1;
     let pl = &fit.path_loss;
 
-    let root = SVGBackend::new(path, (760, 480)).into_drawing_area();
-    root.fill(&WHITE)?;
+    let root = svg_figure(path, (760, 480))?;
     let mut chart = ChartBuilder::on(&root)
         .caption(
             format!(
@@ -682,9 +682,8 @@ fn plot_residuals(path: &Path, fit: &RadioFit) -> anyhow::Result<()> {
         let y = k * fit.sigma_db;
         let s = chart.draw_series(LineSeries::new([(lo, y), (hi, y)], grey.stroke_width(2)))?;
         if k > 0.0 {
-            s.label("+-2 sigma").legend(move |(x, y)| {
-                PathElement::new([(x, y), (x + 18, y)], grey.stroke_width(2))
-            });
+            s.label("+-2 sigma")
+                .legend(legend_line(grey.stroke_width(2)));
         }
     }
     let blue = RGBColor(31, 119, 180);
@@ -713,12 +712,7 @@ fn plot_residuals(path: &Path, fit: &RadioFit) -> anyhow::Result<()> {
             .label(format!("flagged {flag} ({n}, not fitted)"))
             .legend(move |(x, y)| Cross::new((x + 9, y), 4, colour.stroke_width(2)));
     }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .position(SeriesLabelPosition::LowerLeft)
-        .draw()?;
+    draw_legend(&mut chart, 0.8, SeriesLabelPosition::LowerLeft)?;
     root.present()?;
     Ok(())
 }

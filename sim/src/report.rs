@@ -235,7 +235,7 @@ fn line_plot(path: &Path, title: &str, series: &[(String, Vec<f64>)]) -> anyhow:
 }
 
 /// A white SVG figure of `size` pixels, written to `path` when presented.
-pub(crate) fn svg_figure(
+pub fn svg_figure(
     path: &Path,
     size: (u32, u32),
 ) -> anyhow::Result<DrawingArea<SVGBackend<'_>, Shift>> {
@@ -277,13 +277,13 @@ fn draw_lines<'a, 'b: 'a, 'l, CT: CoordTranslate<From = (f64, f64)>>(
 }
 
 /// The legend mark of a line drawn in `style`: a short stroke.
-pub(crate) fn legend_line(style: ShapeStyle) -> impl Fn((i32, i32)) -> PathElement<(i32, i32)> {
+pub fn legend_line(style: ShapeStyle) -> impl Fn((i32, i32)) -> PathElement<(i32, i32)> {
     move |(x, y)| PathElement::new([(x, y), (x + 18, y)], style)
 }
 
 /// Draw the legend of `chart`'s labelled series at `position`: a black frame on white at
 /// `opacity`.
-pub(crate) fn draw_legend<'a, 'b: 'a, CT: CoordTranslate>(
+pub fn draw_legend<'a, 'b: 'a, CT: CoordTranslate>(
     chart: &mut ChartContext<'a, SVGBackend<'b>, CT>,
     opacity: f64,
     position: SeriesLabelPosition,
