@@ -177,12 +177,9 @@ pub fn setup(
     sitl.radio.sigma_db = truth.sigma_db;
     sitl.receiver.rf_period_frames = exp.radio.period_frames;
     sitl.receiver.receivers = 1;
-    sitl.camera.width_px = exp.camera.width_px;
-    sitl.camera.height_px = exp.camera.height_px;
-    sitl.camera.pixel_pitch_m = exp.camera.pixel_pitch_m;
-    sitl.camera.focal_m = world.focal_m;
-    sitl.camera.frame_period_s = e2e.frame_period_s;
-    sitl.camera.pixel_sigma_px = exp.camera.pixel_sigma_px;
+    sitl.camera = exp.camera.with_focal(world.focal_m);
+    sitl.detector.frame_period_s = e2e.frame_period_s;
+    sitl.detector.pixel_sigma_px = exp.camera.pixel_sigma_px;
     sitl.detection = exp.detection;
 
     let mut service = Config::default();
@@ -215,12 +212,7 @@ pub fn setup(
     // 0.3 rad per 3 s frame at speed-up 20 where the Monte Carlo's gimbal turns at once. (The
     // per-frame cap, rate x frame period, stays far above the pan/tilt box either way.)
     service.mission.max_gimbal_rate_rps = e2e.gimbal_rate_rps * speedup;
-    service.camera = radiovis::models::Camera {
-        width_px: exp.camera.width_px,
-        height_px: exp.camera.height_px,
-        pixel_pitch_m: exp.camera.pixel_pitch_m,
-        focal_m: world.focal_m,
-    };
+    service.camera = sitl.camera;
     service.detection = exp.detection;
     service.radio.kappa_dbm = world.kappa_hat_dbm;
     service.radio.exponent = world.exponent_hat;

@@ -8,7 +8,7 @@ use radiovis::controller::ControlOutput;
 use radiovis::estimator::{
     Estimate, ParticleFilter, RfLikelihood, VisualLikelihood, VisualObservation,
 };
-use radiovis::models::{Camera, CameraView, EnergyBudget, Gaussian2, PathLoss, Pose};
+use radiovis::models::{CameraView, EnergyBudget, Gaussian2, PathLoss, Pose};
 use radiovis::planner::{Belief, Situation, Steering};
 
 /// What one episode produced.
@@ -81,12 +81,7 @@ pub fn run_episode_replica(
     mut observe: impl FnMut(&FrameRecord, &ParticleFilter),
 ) -> EpisodeResult {
     let h = cfg.world.altitude_m;
-    let camera = Camera {
-        width_px: cfg.camera.width_px,
-        height_px: cfg.camera.height_px,
-        pixel_pitch_m: cfg.camera.pixel_pitch_m,
-        focal_m: world.focal_m,
-    };
+    let camera = cfg.camera.with_focal(world.focal_m);
     let truth = cfg.radio.truth();
     let path_loss_hat = PathLoss {
         kappa_dbm: world.kappa_hat_dbm,

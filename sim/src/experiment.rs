@@ -11,7 +11,7 @@ use radiovis::config::{
 use radiovis::controller::ControllerConfig;
 use radiovis::estimator::VisualMode;
 pub use radiovis::estimator::{EstimateKind, VisualLikelihoodKind};
-use radiovis::models::{DetectionModel, PathLoss, RadioModel};
+use radiovis::models::{Camera, DetectionModel, PathLoss, RadioModel};
 use serde::{Deserialize, Serialize};
 
 /// One experiment file.
@@ -154,6 +154,18 @@ pub struct CameraConfig {
     pub focal_m_range: [f64; 2],
     /// Detector pixel noise (truth and `pixel` likelihood), pixels (> 0).
     pub pixel_sigma_px: f64,
+}
+
+impl CameraConfig {
+    /// The camera of a test whose focal length was drawn as `focal_m`.
+    pub fn with_focal(&self, focal_m: f64) -> Camera {
+        Camera {
+            width_px: self.width_px,
+            height_px: self.height_px,
+            pixel_pitch_m: self.pixel_pitch_m,
+            focal_m,
+        }
+    }
 }
 
 /// When an episode ends.

@@ -246,7 +246,7 @@ fn a_tracking_status_camera_reaches_a_detection() {
     let prediction = e2e::predict(&exp, scenario, &strategy, &world, 100);
     let latest = prediction.t_d.iter().flatten().max().copied().unwrap();
     let mut setup = e2e::setup(&exp, scenario, &strategy, &world, 30.0).unwrap();
-    setup.sitl.camera.output = radiovis::config::CameraSource::TrackingStatus;
+    setup.sitl.detector.output = radiovis::config::CameraSource::TrackingStatus;
     setup.service.sensors.camera_source = radiovis::config::CameraSource::TrackingStatus;
     let runtime = tokio::runtime::Runtime::new().unwrap();
     let ep = runtime

@@ -9,9 +9,10 @@ use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector2, Vector3};
 use serde::{Deserialize, Serialize};
 
 /// Pinhole intrinsics: `width_px x height_px` sensor of square pixels with pitch `pixel_pitch_m`,
-/// focal length `focal_m`, principal point at the image centre.
+/// focal length `focal_m`, principal point at the image centre. A configuration table may leave
+/// fields out: they default to [`Camera::paper`] at 50 mm.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct Camera {
     /// Image width in pixels (> 0).
     pub width_px: f64,
@@ -21,6 +22,13 @@ pub struct Camera {
     pub pixel_pitch_m: f64,
     /// Focal length in metres (> 0), e.g. 0.05.
     pub focal_m: f64,
+}
+
+impl Default for Camera {
+    /// The paper's camera at 50 mm.
+    fn default() -> Self {
+        Self::paper(0.05)
+    }
 }
 
 impl Camera {

@@ -125,7 +125,7 @@ def fly(rv, bin_dir, tmp_path, auto_start: bool):
             assert rig.gcs.takeoff(service["mission"]["altitude_m"]) == MAV_RESULT_ACCEPTED
         rig.service_gcs.wait_notice(NOTICE_ENGAGED, 240, since=t0)
         frames = sitl["max_frames"]
-        sim_s = frames * sitl["camera"]["frame_period_s"]
+        sim_s = frames * sitl["detector"]["frame_period_s"]
         wait_until(lambda: not rig.sim.alive(), sim_s / SPEEDUP + 120, "the SITL's last frame")
         with open(rig.work / "truth.csv") as f:
             truth = list(csv.DictReader(f))

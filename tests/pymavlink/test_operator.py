@@ -83,7 +83,7 @@ def _check_flight(rig, frames, prediction, t0):
     search engaged at the search altitude."""
     import csv
 
-    sim_s = frames * rig.sitl_config["camera"]["frame_period_s"]
+    sim_s = frames * rig.sitl_config["detector"]["frame_period_s"]
     wait_until(lambda: not rig.sim.alive(), sim_s / SPEEDUP + 60, "the SITL's last frame")
     assert rig.sim.popen.returncode == 0, rig.describe()
     with open(rig.dir / "truth.csv") as f:

@@ -74,7 +74,7 @@ def test_fixed_seed_world_is_detected_within_the_predicted_frames_and_tracked(
     rig = sitl_rig(speedup=SPEEDUP, seed=sitl["seed"], sitl=sitl, service=service)
     rig.fly_guided(service["mission"]["altitude_m"])
     # The SITL stops by itself after `max_frames` camera frames.
-    sim_s = frames * sitl["camera"]["frame_period_s"]
+    sim_s = frames * sitl["detector"]["frame_period_s"]
     wait_until(lambda: not rig.sim.alive(), sim_s / SPEEDUP + 20, "the SITL's last frame")
     assert rig.sim.popen.returncode == 0, rig.describe()
 

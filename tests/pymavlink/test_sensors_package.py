@@ -763,7 +763,7 @@ def test_search_with_the_sensors_sent_through_the_package(bridged, bin_dir, tmp_
 
     rig, bridge = bridged(speedup=SPEEDUP, seed=sitl["seed"], sitl=sitl, service=service)
     t_fly = rig.fly_guided(service["mission"]["altitude_m"])
-    sim_s = frames * sitl["camera"]["frame_period_s"]
+    sim_s = frames * sitl["detector"]["frame_period_s"]
     wait_until(lambda: not rig.sim.alive(), sim_s / SPEEDUP + 20, "the SITL's last frame")
     assert rig.sim.popen.returncode == 0, rig.describe()
     # Everything the SITL measured went through the package, reading for reading.

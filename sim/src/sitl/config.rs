@@ -6,7 +6,6 @@
 use std::path::{Path, PathBuf};
 
 use nalgebra::Vector2;
-use radiovis::config::sections::validate_intrinsics;
 use radiovis::config::{
     micros, parse_toml, read_toml_file, validate_endpoint, ConfigError, Problems, RadioSection,
     Validate,
@@ -121,8 +120,10 @@ pub struct SitlConfig {
     pub radio: RadioSection,
     /// The receiver at the UAV.
     pub receiver: ReceiverSection,
-    /// The camera truth and detector.
-    pub camera: CameraSection,
+    /// The camera's intrinsics (the service's `[camera]` table; `focal_m` is the true lens).
+    pub camera: Camera,
+    /// The detector behind the camera: frame period, pixel noise and what it sends.
+    pub detector: DetectorSection,
     /// Detection probability `Upsilon` (truth).
     pub detection: DetectionModel,
     /// Battery model.
@@ -287,21 +288,15 @@ pub struct ReceiverSection {
     pub receivers: u8,
 }
 
-/// Camera truth and detector.
+/// The simulated detector: one frame every `frame_period_s`, the target's pixel with Gaussian
+/// noise when it is detected, sent as RADIOVIS_DETECTION or CAMERA_TRACKING_IMAGE_STATUS.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
-pub struct CameraSection {
-    /// Image width, pixels. Default 300.
-    pub width_px: f64,
-    /// Image height, pixels. Default 300.
-    pub height_px: f64,
-    /// Pixel pitch, metres. Default 0.25e-3.
-    pub pixel_pitch_m: f64,
-    /// Focal length, metres. Default 0.05.
-    pub focal_m: f64,
-    /// Camera frame period, seconds of simulation time (> 0). Default 0.5.
+pub struct DetectorSection {
+    /// Camera frame period, seconds of simulation time (> 0, at least one physics step).
+    /// Default 0.5.
     pub frame_period_s: f64,
-    /// Detector pixel noise, pixels (>= 0). Default 3.
+    /// Pixel noise on the detected (u, v), pixels (>= 0). Default 3.
     pub pixel_sigma_px: f64,
     /// class_id in RADIOVIS_DETECTION. Default 0.
     pub class_id: u16,
@@ -410,7 +405,8 @@ impl Default for SitlConfig {
                 ..RadioSection::default()
             },
             receiver: ReceiverSection::default(),
-            camera: CameraSection::default(),
+            camera: Camera::default(),
+            detector: DetectorSection::default(),
             detection: DetectionModel::PAPER,
             battery: BatterySection::default(),
             px4: Px4Section::default(),
@@ -506,13 +502,9 @@ impl Default for ReceiverSection {
     }
 }
 
-impl Default for CameraSection {
+impl Default for DetectorSection {
     fn default() -> Self {
         Self {
-            width_px: 300.0,
-            height_px: 300.0,
-            pixel_pitch_m: 0.25e-3,
-            focal_m: 0.05,
             frame_period_s: 0.5,
             pixel_sigma_px: 3.0,
             class_id: 0,
@@ -587,16 +579,6 @@ impl SitlConfig {
         })
     }
 
-    /// The camera intrinsics.
-    pub fn camera_model(&self) -> Camera {
-        Camera {
-            width_px: self.camera.width_px,
-            height_px: self.camera.height_px,
-            pixel_pitch_m: self.camera.pixel_pitch_m,
-            focal_m: self.camera.focal_m,
-        }
-    }
-
     /// The beacon id the radio reports in RADIOVIS_RSSI.
     pub fn beacon_id(&self) -> u32 {
         self.radio.beacon_id.unwrap_or(DEFAULT_BEACON_ID)
@@ -633,7 +615,7 @@ impl SitlConfig {
 
     /// Camera frame period, microseconds of simulation time (at least 1).
     pub fn frame_period_us(&self) -> u64 {
-        micros(self.camera.frame_period_s).max(1)
+        micros(self.detector.frame_period_s).max(1)
     }
 }
 
@@ -658,12 +640,13 @@ impl Validate for SitlConfig {
         p.section("radio", &self.radio);
         p.section("receiver", &self.receiver);
         p.section("camera", &self.camera);
-        p.at("camera", |p| {
-            let (period_s, step_s) = (self.camera.frame_period_s, 1.0 / self.physics_rate_hz);
+        p.section("detector", &self.detector);
+        p.at("detector", |p| {
+            let (period_s, step_s) = (self.detector.frame_period_s, 1.0 / self.physics_rate_hz);
             p.require(
                 period_s.is_nan() || period_s <= 0.0 || period_s >= step_s - 1e-12,
                 "frame_period_s",
-                self.camera.frame_period_s,
+                self.detector.frame_period_s,
                 "must be at least one physics step (1 / physics_rate_hz)",
             );
         });
@@ -797,10 +780,8 @@ impl Validate for ReceiverSection {
     }
 }
 
-impl Validate for CameraSection {
+impl Validate for DetectorSection {
     fn validate(&self, p: &mut Problems) {
-        validate_intrinsics(p, self.width_px, self.height_px, self.pixel_pitch_m);
-        p.positive("focal_m", self.focal_m);
         p.positive("frame_period_s", self.frame_period_s);
         p.non_negative("pixel_sigma_px", self.pixel_sigma_px);
     }
@@ -866,7 +847,7 @@ mod tests {
             target_step_cov_m2 = [[1.0, 3.0], [3.0, 1.0]]
             [receiver]
             rf_period_frames = 0
-            [camera]
+            [detector]
             frame_period_s = -1
         "#;
         let err = SitlConfig::from_toml(text, "test").unwrap_err();
@@ -879,7 +860,7 @@ mod tests {
             "gimbal.initial_pitch_deg",
             "world.target_drift_m",
             "receiver.rf_period_frames",
-            "camera.frame_period_s",
+            "detector.frame_period_s",
         ] {
             assert!(all.contains(path), "{path} missing from\n{all}");
         }

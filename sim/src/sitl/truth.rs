@@ -113,9 +113,9 @@ impl Truth {
             target_ne_m: Vector2::from(cfg.world.target_start_ne_m),
             radio: cfg.radio_model(),
             rf_period_frames: cfg.receiver.rf_period_frames,
-            camera: cfg.camera_model(),
+            camera: cfg.camera,
             detection: cfg.detection,
-            pixel_sigma_px: cfg.camera.pixel_sigma_px,
+            pixel_sigma_px: cfg.detector.pixel_sigma_px,
             next_seq: 0,
         }
     }
@@ -271,7 +271,7 @@ mod tests {
         cfg.world.target_start_ne_m = [0.0, 0.0];
         cfg.world.target_drift_m = [0.0, 0.0];
         cfg.world.target_step_cov_m2 = [[0.0, 0.0], [0.0, 0.0]];
-        cfg.camera.pixel_sigma_px = 0.0;
+        cfg.detector.pixel_sigma_px = 0.0;
         cfg.radio.sigma_db = 0.0;
         let mut t = Truth::new(&cfg);
         // Directly above the target at 10 m, nadir: in view at the image centre; Upsilon(10 m)
