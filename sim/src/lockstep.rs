@@ -9,11 +9,11 @@
 //! seed ([`crate::e2e::service_seed`]) it is what `sitl-batch` flies, minus the SITL. That
 //! separates what the service's logic does from what the wire, the SITL and the timing do.
 
-use nalgebra::{Matrix3, UnitQuaternion, Vector3};
+use nalgebra::{UnitQuaternion, Vector3};
 use radiovis::mavlink::consts::{command, result};
 use radiovis::mavlink::link::Endpoint;
 use radiovis::mavlink::types::{AutopilotKind, Command, Event, LandedState, Source};
-use radiovis::models::camera::pan_tilt_rotation;
+use radiovis::models::camera::{pan_tilt_rotation, R_GIMBAL_CAM};
 use radiovis::models::gimbal::gimbal_q_to_pan_tilt;
 use radiovis::models::CameraView;
 use radiovis::service::counters::Counters;
@@ -238,10 +238,9 @@ pub fn fly(
 /// Carlo's [`CameraView::from_pose`] at the same pan and tilt.
 fn pan_tilt_attitude(q: &UnitQuaternion<f64>) -> UnitQuaternion<f64> {
     let (pan, tilt) = gimbal_q_to_pan_tilt(q);
-    // Camera axes in the gimbal body frame (x forward is the optical axis, u = y, v = z), as
-    // `CameraView::from_gimbal_attitude` has them; its transpose takes them back.
-    let r_gimbal_cam = Matrix3::new(0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0);
-    UnitQuaternion::from_matrix(&(pan_tilt_rotation(pan, tilt) * r_gimbal_cam.transpose()))
+    // The camera axes in the gimbal body frame, as `CameraView::from_gimbal_attitude` has them;
+    // the transpose takes them back.
+    UnitQuaternion::from_matrix(&(pan_tilt_rotation(pan, tilt) * R_GIMBAL_CAM.transpose()))
 }
 
 #[cfg(test)]

@@ -97,6 +97,40 @@ pub fn pan_tilt_rotation(pan_rad: f64, tilt_rad: f64) -> Matrix3<f64> {
     r_y.matrix() * r_x.matrix() * r_nadir
 }
 
+/// Camera axes in a gimbal's body frame (x forward is the optical axis, y right, z down): image
+/// u is the gimbal's y axis, image v its z axis, the optical axis its x axis (columns).
+pub const R_GIMBAL_CAM: Matrix3<f64> = Matrix3::new(0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0);
+
+/// How the camera is turned to a pan/tilt pose. Both mounts put the optical axis at
+/// [`pan_tilt_axis_ned`](super::gimbal::pan_tilt_axis_ned); they differ in the image's roll
+/// about it, so in how the footprint is turned on the ground.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Mount {
+    /// The paper's pan-tilt camera, [`pan_tilt_rotation`] (the Monte Carlo's).
+    #[default]
+    PanTilt,
+    /// A roll-free yaw/pitch gimbal: the attitude the service commands
+    /// ([`pan_tilt_to_gimbal_q`](super::gimbal::pan_tilt_to_gimbal_q)), which ArduPilot's and
+    /// PX4's mounts and the SITL's gimbal hold. The image's u axis stays horizontal, so the
+    /// footprint turns with the pointing azimuth.
+    YawPitch,
+}
+
+impl Mount {
+    /// Rotation from the camera frame to NED at pan `pan_rad` and tilt `tilt_rad`. A yaw/pitch
+    /// gimbal's yaw is taken as 0 at nadir, where it is undefined (the footprint is then the
+    /// pan-tilt camera's).
+    pub fn rotation(self, pan_rad: f64, tilt_rad: f64) -> Matrix3<f64> {
+        match self {
+            Self::PanTilt => pan_tilt_rotation(pan_rad, tilt_rad),
+            Self::YawPitch => {
+                let (q, _) = super::gimbal::pan_tilt_to_gimbal_q(pan_rad, tilt_rad, 0.0);
+                q.to_rotation_matrix().matrix() * R_GIMBAL_CAM
+            }
+        }
+    }
+}
+
 /// A camera placed in the world: intrinsics, focal point in NED and attitude. This is what the
 /// likelihoods project with, so it can be built from pan/tilt (simulation, Monte Carlo) or from
 /// the attitude a real gimbal reported at exposure time (service).
@@ -122,8 +156,13 @@ impl CameraView {
 
     /// The view of `pose` flown at `altitude_m` above the ground (focal point at z = -h).
     pub fn from_pose(camera: Camera, pose: &Pose, altitude_m: f64) -> Self {
+        Self::from_pose_on(Mount::PanTilt, camera, pose, altitude_m)
+    }
+
+    /// The view of `pose` flown at `altitude_m` with the camera on `mount`.
+    pub fn from_pose_on(mount: Mount, camera: Camera, pose: &Pose, altitude_m: f64) -> Self {
         let c = Vector3::new(pose.c_ne_m.x, pose.c_ne_m.y, -altitude_m);
-        Self::new(camera, c, pan_tilt_rotation(pose.pan_rad, pose.tilt_rad))
+        Self::new(camera, c, mount.rotation(pose.pan_rad, pose.tilt_rad))
     }
 
     /// The view of a gimbal whose body frame (x forward, y right, z down) has attitude
@@ -134,11 +173,10 @@ impl CameraView {
         c_ned_m: Vector3<f64>,
         q_ned_gimbal: &UnitQuaternion<f64>,
     ) -> Self {
-        let r_gimbal_cam = Matrix3::new(0.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0);
         Self::new(
             camera,
             c_ned_m,
-            q_ned_gimbal.to_rotation_matrix().matrix() * r_gimbal_cam,
+            q_ned_gimbal.to_rotation_matrix().matrix() * R_GIMBAL_CAM,
         )
     }
 
@@ -467,6 +505,49 @@ mod tests {
                 assert_relative_eq!(db, fd_b, epsilon = 1e-5 * scale);
             }
         }
+    }
+
+    #[test]
+    fn a_yaw_pitch_mount_points_the_axis_as_pan_tilt_with_the_image_u_axis_level() {
+        let (camera, h) = (cam(), 40.0);
+        let c = Vector2::new(3.0, -7.0);
+        for (pan, tilt) in [(0.3, 0.0), (0.0, 0.5), (-0.4, 0.6), (0.7, -0.2)] {
+            let pose = Pose {
+                c_ne_m: c,
+                pan_rad: pan,
+                tilt_rad: tilt,
+            };
+            let r = Mount::YawPitch.rotation(pan, tilt);
+            let axis = Mount::PanTilt.rotation(pan, tilt).column(2).into_owned();
+            assert_relative_eq!(r.column(2).into_owned(), axis, epsilon = 1e-12);
+            // Roll-free: image u stays horizontal (it is the gimbal's y axis).
+            assert!(r[(2, 0)].abs() < 1e-12, "u axis {:?}", r.column(0));
+            // It is the view of the attitude the service commands for this pan/tilt.
+            let (q, _) = crate::models::gimbal::pan_tilt_to_gimbal_q(pan, tilt, 0.0);
+            let commanded =
+                CameraView::from_gimbal_attitude(camera, Vector3::new(c.x, c.y, -h), &q);
+            let planned = CameraView::from_pose_on(Mount::YawPitch, camera, &pose, h);
+            let g = Vector2::new(c.x + 4.0, c.y - 9.0);
+            assert_eq!(commanded.project_ground(&g), planned.project_ground(&g));
+            // Off the two axes the pan-tilt camera's image is rolled against it, so the two see
+            // different ground (pure pan or tilt: the same square, turned by 0 or 90 deg).
+            let pan_tilt = CameraView::from_pose(camera, &pose, h);
+            let differ = (-60..=60)
+                .flat_map(|i| (-60..=60).map(move |j| c + Vector2::new(i as f64, j as f64)))
+                .filter(|g| pan_tilt.sees_ground(g) != planned.sees_ground(g))
+                .count();
+            assert_eq!(
+                differ > 0,
+                pan * tilt != 0.0,
+                "pan {pan} tilt {tilt}: {differ}"
+            );
+        }
+        // At nadir both mounts give the same view.
+        assert_relative_eq!(
+            Mount::YawPitch.rotation(0.0, 0.0),
+            Mount::PanTilt.rotation(0.0, 0.0),
+            epsilon = 1e-12
+        );
     }
 
     #[test]

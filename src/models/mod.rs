@@ -16,7 +16,7 @@ pub mod radio;
 
 pub use camera::{
     aim_at, axis_ground_point, axis_ground_point_formula, axis_ground_point_jacobian, Camera,
-    CameraView, Pose,
+    CameraView, Mount, Pose,
 };
 pub use detection::{DetectionModel, Upsilon};
 pub use energy::EnergyBudget;

@@ -36,7 +36,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::{Problems, Validate};
 use crate::controller::{ControlOutput, ControllerConfig, ControllerError, GimbalLimits};
-use crate::models::{aim_at, Camera, CameraView, DetectionModel, Gaussian2, Pose};
+use crate::models::{aim_at, Camera, CameraView, DetectionModel, Gaussian2, Mount, Pose};
 
 /// When the plan spreads each particle by the process noise of its next prediction.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -240,6 +240,8 @@ struct Scratch {
 pub struct Planner {
     config: SearchConfig,
     camera: Camera,
+    /// How the camera turns to a pose: the footprints the plans are scored with.
+    mount: Mount,
     detection: DetectionModel,
     limits: GimbalLimits,
     altitude_m: f64,
@@ -290,6 +292,7 @@ impl Planner {
         let mut planner = Self {
             config: controller.search,
             camera: *camera,
+            mount: Mount::PanTilt,
             detection,
             limits,
             altitude_m,
@@ -306,6 +309,17 @@ impl Planner {
         planner.set_max_step_m(controller.max_step_m);
         planner.reach_m = planner.compute_reach_m();
         Ok(planner)
+    }
+
+    /// Plan the footprints of a camera on `mount` (default [`Mount::PanTilt`], the Monte
+    /// Carlo's camera; the service flies [`Mount::YawPitch`]).
+    pub fn set_mount(&mut self, mount: Mount) {
+        self.mount = mount;
+    }
+
+    /// The mount whose footprints the plans are scored with.
+    pub fn mount(&self) -> Mount {
+        self.mount
     }
 
     /// Replace the per-frame displacement limit (e.g. the vehicle's own speed limit times the
@@ -447,7 +461,7 @@ impl Planner {
             c_ne_m: pose.c_ne_m - self.drift_ne_m * k as f64,
             ..*pose
         };
-        CameraView::from_pose(self.camera, &shifted, self.altitude_m)
+        CameraView::from_pose_on(self.mount, self.camera, &shifted, self.altitude_m)
     }
 
     /// `sum_i rw_i P_D(p_i; s_k)` over the gathered particles; with `out`, also writes every
@@ -1062,6 +1076,14 @@ impl Steering {
         match self {
             Self::Gradient(c) => c.set_max_step_m(max_step_m),
             Self::Search(p) => p.set_max_step_m(max_step_m),
+        }
+    }
+
+    /// The camera's mount, for the planner's footprints ([`Planner::set_mount`]). The gradient
+    /// controller steers the optical axis only, which both mounts point alike.
+    pub fn set_mount(&mut self, mount: Mount) {
+        if let Self::Search(p) = self {
+            p.set_mount(mount);
         }
     }
 

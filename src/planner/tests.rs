@@ -121,6 +121,43 @@ fn one_particle_in_and_out_of_view_by_hand() {
 }
 
 #[test]
+fn the_footprints_scored_are_the_mounts() {
+    // Off its axes a pan-tilt camera's image is rolled against a yaw/pitch gimbal's: a ground
+    // point seen by one and not by the other is scored by the mount the planner is told.
+    let mut p = planner(config(), 0.05);
+    let at = Pose {
+        c_ne_m: Vector2::new(1.0, 2.0),
+        pan_rad: 0.4,
+        tilt_rad: 0.5,
+    };
+    let views = |mount| CameraView::from_pose_on(mount, camera(0.05), &at, H);
+    let (pan_tilt, yaw_pitch) = (views(Mount::PanTilt), views(Mount::YawPitch));
+    let only = |a: &CameraView, b: &CameraView| {
+        (-40..=40)
+            .flat_map(|i| (-40..=40).map(move |j| Vector2::new(i as f64, j as f64)))
+            .find(|g| a.sees_ground(g) && !b.sees_ground(g))
+            .expect("the footprints differ")
+    };
+    let cases = [
+        (only(&pan_tilt, &yaw_pitch), Mount::PanTilt),
+        (only(&yaw_pitch, &pan_tilt), Mount::YawPitch),
+    ];
+    for (g, seen_by) in cases {
+        let belief = Belief {
+            north: &[g.x],
+            east: &[g.y],
+            weights: &[1.0],
+        };
+        for mount in [Mount::PanTilt, Mount::YawPitch] {
+            p.set_mount(mount);
+            assert_eq!(p.mount(), mount);
+            let pd = p.detection_probability(&belief, &[at]);
+            assert_eq!(pd > 0.0, mount == seen_by, "{g:?} on {mount:?}: {pd}");
+        }
+    }
+}
+
+#[test]
 fn overlapping_frames_count_a_particle_once() {
     let p = planner(config(), 0.05);
     let belief = Belief {

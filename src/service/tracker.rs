@@ -15,8 +15,12 @@ use crate::estimator::{
     VisualMode, VisualObservation,
 };
 use crate::models::gimbal::gimbal_q_to_pan_tilt;
-use crate::models::{Camera, CameraView, DetectionModel, EnergyBudget, PathLoss, Pose};
+use crate::models::{Camera, CameraView, DetectionModel, EnergyBudget, Mount, PathLoss, Pose};
 use crate::planner::{Belief, Situation, Steering};
+
+/// The service commands roll-free yaw/pitch attitudes (`core::gimbal`, whatever gimbal
+/// carries the camera), so its planner scores the footprints of that mount.
+const MOUNT: Mount = Mount::YawPitch;
 
 /// Time-stamped samples, oldest first, trimmed to a horizon.
 #[derive(Debug, Clone)]
@@ -185,7 +189,7 @@ impl Tracker {
     pub fn with_rng(cfg: &Config, mut rng: ChaCha8Rng) -> Result<Self, FilterError> {
         let (prior, process) = cfg.filter_models();
         let filter = ParticleFilter::new(cfg.filter.core(), prior, process, &mut rng)?;
-        let steering = Steering::new(
+        let mut steering = Steering::new(
             &cfg.controller_config(),
             &cfg.camera,
             cfg.detection,
@@ -193,6 +197,7 @@ impl Tracker {
             &process,
         )
         .expect("validated controller configuration");
+        steering.set_mount(MOUNT);
         let horizon_us = cfg.periods().history_us;
         Ok(Self {
             camera: cfg.camera,
@@ -345,7 +350,7 @@ impl Tracker {
                     c_ne_m: c.xy(),
                     ..pose
                 };
-                CameraView::from_pose(self.camera, &pose, -c.z)
+                CameraView::from_pose_on(MOUNT, self.camera, &pose, -c.z)
             }
         })
     }
@@ -486,6 +491,10 @@ mod tests {
                 matches!(tracker.steering, Steering::Search(_)),
                 kind == ControllerKind::Search
             );
+            // The planner scores the footprints of the roll-free attitudes the service sends.
+            if let Steering::Search(p) = &tracker.steering {
+                assert_eq!(p.mount(), Mount::YawPitch);
+            }
         }
     }
 
