@@ -18,112 +18,28 @@
 use std::io::Write;
 use std::time::Duration;
 
-use nalgebra::Vector3;
 use radiovis::mavlink::{
-    apm, decode, encode, header, link, radiovis as rv, AutopilotKind, Command, EstimateReport,
-    Event, Link, LinkOptions, MavHeader, MavlinkVersion, Msg, Received, Signing, SigningOptions,
-    Source,
+    apm, decode, encode, header, link, radiovis as rv, Command, EstimateReport, Event, Link,
+    LinkOptions, MavHeader, MavlinkVersion, Msg, Received, Signing, SigningOptions, Source,
 };
 use radiovis::models::gimbal::pan_tilt_to_gimbal_q;
+
+#[path = "../tests/support/wire_samples.rs"]
+mod wire_samples;
+use wire_samples::{detection, report};
 
 const OWN: MavHeader = header(1, 191);
 const AUTOPILOT: Source = Source::new(1, 1);
 const SIGNED_LINK_ID: u8 = 5;
 
+/// The sample RSSI, its noise reported.
 fn rssi() -> Msg {
-    Msg::Rv(rv::MavMessage::RADIOVIS_RSSI(rv::RADIOVIS_RSSI_DATA {
-        time_usec: 1_700_000_000_123_456,
-        rssi_dbm: -71.5,
-        noise_dbm: -98.25,
-        beacon_id: 0xBEAC_0001,
-        receiver_id: 2,
-    }))
+    wire_samples::rssi(-98.25)
 }
 
-fn detection(hit: bool) -> Msg {
-    Msg::Rv(rv::MavMessage::RADIOVIS_DETECTION(
-        rv::RADIOVIS_DETECTION_DATA {
-            time_usec: if hit {
-                1_700_000_000_200_000
-            } else {
-                1_700_000_000_233_333
-            },
-            frame_seq: if hit { 4242 } else { 4243 },
-            detected: u8::from(hit),
-            u: if hit { 0.625 } else { f32::NAN },
-            v: if hit { 0.375 } else { f32::NAN },
-            confidence: if hit { 0.875 } else { 0.0 },
-            class_id: 7,
-        },
-    ))
-}
-
-fn report() -> EstimateReport {
-    EstimateReport {
-        time_usec: 1_700_000_001_000_000,
-        mean_ne_m: [12.5, -3.25],
-        map_ne_m: [13.0, -3.0],
-        cov_m2: [4.0, 0.5, 2.25],
-        n_eff: 812.5,
-        energy_used_m: 345.75,
-        particles: 2000,
-        first_detection_seq: 4242,
-        detected: true,
-    }
-}
-
-/// Every `Command` variant, in the order test_dialect.py expects.
+/// Every command, the gimbal at nadir.
 fn commands() -> Vec<Command> {
-    let own = Source {
-        system: 1,
-        component: 191,
-    };
-    vec![
-        Command::Estimate(report()),
-        Command::Heartbeat { system_status: 4 },
-        Command::PositionTarget {
-            time_ms: 1234,
-            position_ned_m: Vector3::new(10.5, -3.25, -10.0),
-        },
-        Command::GimbalAttitude {
-            q: pan_tilt_to_gimbal_q(0.0, 0.0, 0.0).0,
-            gimbal_device_id: 0,
-        },
-        Command::GimbalConfigure {
-            take: true,
-            own,
-            gimbal_device_id: 0,
-        },
-        Command::GimbalConfigure {
-            take: false,
-            own,
-            gimbal_device_id: 0,
-        },
-        Command::SetMode {
-            autopilot: AutopilotKind::ArduPilot,
-            custom_mode: 4,
-        },
-        Command::SetMode {
-            autopilot: AutopilotKind::Px4,
-            custom_mode: 6 << 16,
-        },
-        Command::Arm { arm: true },
-        Command::Takeoff { altitude_m: 10.0 },
-        Command::ReturnToLaunch,
-        Command::SetMessageInterval {
-            message_id: 285,
-            interval_us: 100_000,
-        },
-        Command::StatusText {
-            severity: 6,
-            text: "radiovis: target detected".into(),
-        },
-        Command::NamedValue {
-            time_ms: 99,
-            name: "n_eff",
-            value: 812.5,
-        },
-    ]
+    wire_samples::commands(pan_tilt_to_gimbal_q(0.0, 0.0, 0.0).0)
 }
 
 fn fields(msg: &Msg) -> Vec<(&'static str, String)> {

@@ -7,11 +7,11 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use mavlink::{MavHeader, MavlinkReader, MavlinkVersion};
-use nalgebra::{UnitQuaternion, Vector3};
+use nalgebra::UnitQuaternion;
 use radiovis::mavlink::{
-    apm, decode, encode, header, link, radiovis as rv, read_tlog, AutopilotKind, Command,
-    Direction, DropReason, Endpoint, EstimateReport, Event, Link, LinkError, LinkOptions, Msg,
-    RawSink, Received, Signing, SigningOptions, Source, Tlog,
+    apm, decode, encode, header, link, read_tlog, AutopilotKind, Command, Direction, DropReason,
+    Endpoint, Event, Link, LinkError, LinkOptions, Msg, RawSink, Received, Signing, SigningOptions,
+    Source, Tlog,
 };
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::{TcpListener, UdpSocket};
@@ -71,97 +71,22 @@ fn same(a: &Msg, b: &Msg) -> bool {
     format!("{a:?}") == format!("{b:?}")
 }
 
+#[path = "support/wire_samples.rs"]
+mod wire_samples;
+use wire_samples::report;
+
+/// The sample RSSI without its noise.
 fn rssi_msg() -> Msg {
-    Msg::Rv(rv::MavMessage::RADIOVIS_RSSI(rv::RADIOVIS_RSSI_DATA {
-        time_usec: 1_700_000_000_123_456,
-        rssi_dbm: -71.5,
-        noise_dbm: f32::NAN,
-        beacon_id: 0xBEAC_0001,
-        receiver_id: 2,
-    }))
+    wire_samples::rssi(f32::NAN)
 }
 
 fn detection_msg(detected: bool) -> Msg {
-    Msg::Rv(rv::MavMessage::RADIOVIS_DETECTION(
-        rv::RADIOVIS_DETECTION_DATA {
-            time_usec: 1_700_000_000_200_000,
-            frame_seq: 4242,
-            detected: u8::from(detected),
-            u: if detected { 0.625 } else { f32::NAN },
-            v: if detected { 0.375 } else { f32::NAN },
-            confidence: if detected { 0.875 } else { 0.0 },
-            class_id: 7,
-        },
-    ))
+    wire_samples::detection(detected)
 }
 
-fn report() -> EstimateReport {
-    EstimateReport {
-        time_usec: 1_700_000_001_000_000,
-        mean_ne_m: [12.5, -3.25],
-        map_ne_m: [13.0, -3.0],
-        cov_m2: [4.0, 0.5, 2.25],
-        n_eff: 812.5,
-        energy_used_m: 345.75,
-        particles: 2000,
-        first_detection_seq: 4242,
-        detected: true,
-    }
-}
-
+/// Every command, the gimbal off nadir.
 fn every_command() -> Vec<Command> {
-    vec![
-        Command::Heartbeat { system_status: 4 },
-        Command::PositionTarget {
-            time_ms: 1234,
-            position_ned_m: Vector3::new(10.5, -3.25, -10.0),
-        },
-        Command::GimbalAttitude {
-            q: UnitQuaternion::from_euler_angles(0.0, -1.0, 0.5),
-            gimbal_device_id: 0,
-        },
-        Command::GimbalConfigure {
-            take: true,
-            own: Source {
-                system: 1,
-                component: 191,
-            },
-            gimbal_device_id: 0,
-        },
-        Command::GimbalConfigure {
-            take: false,
-            own: Source {
-                system: 1,
-                component: 191,
-            },
-            gimbal_device_id: 0,
-        },
-        Command::SetMode {
-            autopilot: AutopilotKind::ArduPilot,
-            custom_mode: 4,
-        },
-        Command::SetMode {
-            autopilot: AutopilotKind::Px4,
-            custom_mode: 6 << 16,
-        },
-        Command::Arm { arm: true },
-        Command::Takeoff { altitude_m: 10.0 },
-        Command::ReturnToLaunch,
-        Command::SetMessageInterval {
-            message_id: 285,
-            interval_us: 100_000,
-        },
-        Command::StatusText {
-            severity: 6,
-            text: "radiovis: target detected".into(),
-        },
-        Command::NamedValue {
-            time_ms: 99,
-            name: "n_eff",
-            value: 812.5,
-        },
-        Command::Estimate(report()),
-    ]
+    wire_samples::commands(UnitQuaternion::from_euler_angles(0.0, -1.0, 0.5))
 }
 
 #[tokio::test]
