@@ -1,6 +1,7 @@
 //! The service's core in lockstep with Monte Carlo worlds (`radiovis_sim::lockstep`): with the
 //! Monte Carlo's filter stream and a pan-tilt camera it flies the Monte Carlo's episodes, and
-//! with the service's own seeds it detects as early as the Monte Carlo expects.
+//! with the service's own seeds it detects as early as the Monte Carlo expects, with the
+//! gradient controller (`clean.toml`) and with the search planner (`search.toml`).
 //!
 //! `cargo test --release -p radiovis-sim --test lockstep -- --ignored --nocapture` runs the
 //! 200-replica comparison quoted in docs/sitl.md (about 2 minutes on 2 cores).
@@ -16,10 +17,17 @@ use radiovis_sim::world::{estimator_rngs, World};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-fn clean_row() -> ExperimentConfig {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/experiments/clean.toml");
+/// The first scenario's RF+V row of an experiment file, 60 worlds (the sitl-batch test's).
+fn row(file: &str) -> ExperimentConfig {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../config/experiments")
+        .join(file);
     let cfg = ExperimentConfig::load(&path).unwrap();
     batch::single_row(&cfg, None, "RF+V", 60).unwrap()
+}
+
+fn clean_row() -> ExperimentConfig {
+    row("clean.toml")
 }
 
 #[test]
@@ -75,10 +83,9 @@ fn mean_se(xs: &[f64]) -> MeanSe {
 }
 
 /// Detections by frame 10 and by the last frame over `replicas` service-seeded lockstep runs
-/// of the 60 worlds (the SITL's pitch/yaw gimbal), and the Monte Carlo's over as many of its
-/// own replicas.
-fn compare(replicas: u64) -> (MeanSe, MeanSe, MeanSe, MeanSe) {
-    let exp = clean_row();
+/// of the 60 worlds of `exp` (the SITL's pitch/yaw gimbal), and the Monte Carlo's over as many
+/// of its own replicas.
+fn compare(exp: &ExperimentConfig, replicas: u64) -> (MeanSe, MeanSe, MeanSe, MeanSe) {
     let (scenario, strategy) = (&exp.scenarios[0], Strategy::parse("RF+V").unwrap());
     let worlds: Vec<World> = (0..exp.tests as u64)
         .map(|t| World::generate(&exp, t))
@@ -92,14 +99,14 @@ fn compare(replicas: u64) -> (MeanSe, MeanSe, MeanSe, MeanSe) {
             .iter()
             .map(|w| {
                 let rng = ChaCha8Rng::seed_from_u64(e2e::service_seed(exp.seed, w.test, replica));
-                fly(&exp, scenario, &strategy, w, rng, Gimbal::PitchYaw)
+                fly(exp, scenario, &strategy, w, rng, Gimbal::PitchYaw)
                     .unwrap()
                     .t_d
             })
             .collect();
         let mc: Vec<Option<u32>> = worlds
             .iter()
-            .map(|w| run_episode_replica(&exp, scenario, &strategy, w, replica, |_, _| {}).t_d)
+            .map(|w| run_episode_replica(exp, scenario, &strategy, w, replica, |_, _| {}).t_d)
             .collect();
         core10.push(count(&core, 10));
         core_all.push(count(&core, exp.frames));
@@ -116,7 +123,7 @@ fn compare(replicas: u64) -> (MeanSe, MeanSe, MeanSe, MeanSe) {
 
 #[test]
 fn the_service_seeded_core_detects_early_as_the_monte_carlo_expects() {
-    let ((c, cs), (m, ms), (ca, cas), (ma, mas)) = compare(30);
+    let ((c, cs), (m, ms), (ca, cas), (ma, mas)) = compare(&clean_row(), 30);
     eprintln!(
         "30 replicas of 60 worlds: detected by frame 10 core {c:.2} +- {cs:.2}, Monte Carlo \
          {m:.2} +- {ms:.2}; by frame 100 core {ca:.2} +- {cas:.2}, Monte Carlo {ma:.2} +- {mas:.2}"
@@ -128,10 +135,24 @@ fn the_service_seeded_core_detects_early_as_the_monte_carlo_expects() {
     );
 }
 
+/// The search planner scores the footprints of the gimbal the service commands (roll-free
+/// yaw/pitch, the SITL's), so the core in lockstep detects as often as the Monte Carlo with its
+/// pan-tilt camera. Measured over 20 replicas: 54.70 +- 0.36 against 55.10 +- 0.33; scoring
+/// pan-tilt footprints instead, the core fell to 52.85 +- 0.44.
+#[test]
+fn the_search_planner_flies_the_service_gimbal_as_the_monte_carlo_its_camera() {
+    let (_, _, (c, cs), (m, ms)) = compare(&row("search.toml"), 20);
+    let se = cs.hypot(ms);
+    assert!(
+        (c - m).abs() < 2.5 * se,
+        "by frame 100: core {c:.2} +- {cs:.2}, Monte Carlo {m:.2} +- {ms:.2}"
+    );
+}
+
 #[test]
 #[ignore = "about 2 minutes: the 200-replica numbers of docs/sitl.md"]
 fn two_hundred_replicas() {
-    let ((c, cs), (m, ms), (ca, cas), (ma, mas)) = compare(200);
+    let ((c, cs), (m, ms), (ca, cas), (ma, mas)) = compare(&clean_row(), 200);
     println!(
         "200 replicas of 60 worlds: detected by frame 10 core {c:.2} +- {cs:.2}, Monte Carlo \
          {m:.2} +- {ms:.2}; by frame 100 core {ca:.2} +- {cas:.2}, Monte Carlo {ma:.2} +- {mas:.2}"
