@@ -88,7 +88,7 @@ fn mean_se(xs: &[f64]) -> MeanSe {
 fn compare(exp: &ExperimentConfig, replicas: u64) -> (MeanSe, MeanSe, MeanSe, MeanSe) {
     let (scenario, strategy) = (&exp.scenarios[0], Strategy::parse("RF+V").unwrap());
     let worlds: Vec<World> = (0..exp.tests as u64)
-        .map(|t| World::generate(&exp, t))
+        .map(|t| World::generate(exp, t))
         .collect();
     let count = |t_d: &[Option<u32>], by: u32| {
         t_d.iter().filter(|t| t.is_some_and(|t| t <= by)).count() as f64
