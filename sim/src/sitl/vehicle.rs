@@ -37,6 +37,7 @@
 use std::collections::VecDeque;
 
 use nalgebra::{Vector2, Vector3};
+use radiovis::config::micros;
 use radiovis::mavlink::apm::{MavLandedState, MavResult, MavState, MavVtolState};
 use radiovis::mavlink::consts::severity;
 use radiovis::mavlink::AutopilotKind;
@@ -177,15 +178,11 @@ pub struct VehicleParams {
     pub idle_endurance_s: f64,
 }
 
-fn us(s: f64) -> u64 {
-    (s * 1e6).round().max(0.0) as u64
-}
-
 impl VehicleParams {
     /// The parameters of `cfg` for `firmware`.
     pub fn from_config(cfg: &SitlConfig, firmware: AutopilotKind) -> Self {
         let v = &cfg.vehicle;
-        let arm_delay_us = us(cfg.arm_delay_s(firmware));
+        let arm_delay_us = micros(cfg.arm_delay_s(firmware));
         Self {
             firmware,
             start_ne_m: Vector2::from(v.start_ne_m),
@@ -200,18 +197,18 @@ impl VehicleParams {
                 AutopilotKind::Px4 => cfg.px4.rtl_altitude_m,
             },
             max_yaw_rate_rps: v.max_yaw_rate_rps,
-            takeoff_spool_us: us(v.takeoff_spool_s),
+            takeoff_spool_us: micros(v.takeoff_spool_s),
             boot_us: match firmware {
-                AutopilotKind::ArduPilot => us(v.boot_mode_change_s),
+                AutopilotKind::ArduPilot => micros(v.boot_mode_change_s),
                 AutopilotKind::Px4 => 0,
             },
-            gps_fix_us: us(v.gps_fix_s).min(arm_delay_us),
+            gps_fix_us: micros(v.gps_fix_s).min(arm_delay_us),
             arm_delay_us,
-            disarm_delay_us: us(v.disarm_delay_s),
+            disarm_delay_us: micros(v.disarm_delay_s),
             home_alt_m: cfg.home.alt_m,
-            offboard_loss_us: us(cfg.px4.offboard_loss_timeout_s),
+            offboard_loss_us: micros(cfg.px4.offboard_loss_timeout_s),
             offboard_min_count: cfg.px4.offboard_min_rate_hz.ceil().max(1.0) as usize,
-            link_loss_us: us(cfg.px4.link_loss_timeout_s),
+            link_loss_us: micros(cfg.px4.link_loss_timeout_s),
             link_loss_action: cfg.px4.link_loss_action,
             offboard_loss_action: cfg.px4.offboard_loss_action,
             takeoff_altitude_m: cfg.px4.takeoff_altitude_m,
@@ -541,11 +538,11 @@ impl Vehicle {
             Setting::DescentRate if positive => p.descent_rate_mps = value,
             Setting::LandSpeed if positive => p.land_speed_mps = value,
             Setting::RtlAltitude if nonneg => p.rtl_altitude_m = value,
-            Setting::DisarmDelay if nonneg => p.disarm_delay_us = us(value),
+            Setting::DisarmDelay if nonneg => p.disarm_delay_us = micros(value),
             Setting::TakeoffAltitude if positive => p.takeoff_altitude_m = value,
-            Setting::OffboardLoss if positive => p.offboard_loss_us = us(value),
-            Setting::LinkLossTimeout if positive => p.link_loss_us = us(value),
-            Setting::SpoolTime if nonneg => p.takeoff_spool_us = us(value),
+            Setting::OffboardLoss if positive => p.offboard_loss_us = micros(value),
+            Setting::LinkLossTimeout if positive => p.link_loss_us = micros(value),
+            Setting::SpoolTime if nonneg => p.takeoff_spool_us = micros(value),
             Setting::LinkLossAction => {
                 p.link_loss_action = match value.round() as i64 {
                     0 => LinkLossAction::None,
