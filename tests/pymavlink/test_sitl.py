@@ -224,6 +224,12 @@ def test_autopilot_link_loss_stops_commanding_and_recovers(sitl_rig):
     t_lost, _ = rig.service_gcs.wait_notice(NOTICE_LINK_LOST, link_timeout_s + 2, since=t_cut)
     assert link_timeout_s - 0.3 <= t_lost - t_cut <= link_timeout_s + 1.0, t_lost - t_cut
     time.sleep(1.0)
+    # The service's heartbeat (1 Hz) goes on while the link is lost: hold the cut until one
+    # has passed the relay after the notice (a 1 s hold can fall between two of them).
+    t_notice, _ = rig.ap_relay.wait(DOWN, "the link-lost notice towards the autopilot", 1.0,
+                                    since=t_cut, where=is_notice(NOTICE_LINK_LOST))
+    rig.ap_relay.wait(DOWN, "a service HEARTBEAT after the link-lost notice", 3.0,
+                      kind="HEARTBEAT", src=SERVICE, since=t_notice)
     t_restore = rig.ap_relay.restore(UP)
 
     # What the service sent the autopilot after its link-lost notice, until the restore.
