@@ -224,7 +224,8 @@ pub struct BatchRun {
 
 /// Fly every world of `exp` (a [`single_row`] experiment) end to end at `speedup`, `jobs`
 /// episodes at a time, the service's filter seeded for estimator `replica`
-/// ([`e2e::service_seed`]), and run the Monte Carlo over the same worlds. `on_episode` sees
+/// ([`e2e::service_seed`]), and run the Monte Carlo over the same worlds with the SITL's
+/// gimbal ([`e2e::as_flown`]). `on_episode` sees
 /// each finished episode (in completion order) with the Monte Carlo's result for its world.
 pub async fn run(
     exp: &ExperimentConfig,
@@ -239,7 +240,7 @@ pub async fn run(
     );
     let row = exp.rows().remove(0);
     let scenario = &exp.scenarios[row.scenario];
-    let mc_run = mc::run(exp, || {});
+    let mc_run = mc::run(&e2e::as_flown(exp), || {});
     let mc_results = &mc_run.rows[0].episodes;
     let started = Instant::now();
     let limit = e2e::wall_limit(exp, speedup);

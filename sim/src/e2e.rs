@@ -28,7 +28,7 @@ use radiovis::config::{Config, FilterSection, StopAction};
 use radiovis::controller::{ConstraintMode, ControllerConfig};
 use radiovis::mavlink::link::Endpoint;
 use radiovis::mavlink::AutopilotKind;
-use radiovis::models::EnergyBudget;
+use radiovis::models::{EnergyBudget, Mount};
 use radiovis::planner::SearchConfig;
 use radiovis::service::{self, supervisor::Phase, RunOptions, Status};
 
@@ -543,7 +543,18 @@ pub struct Prediction {
     pub t_d: Vec<Option<u32>>,
 }
 
-/// Run `strategy` of `scenario` in `world` with `replicas` estimator draws.
+/// `exp` with the camera on the SITL's gimbal: a roll-free yaw/pitch one
+/// ([`Mount::YawPitch`], the attitude the service commands), for the Monte Carlo that predicts
+/// or checks an end-to-end run. Its truth, filter and planner then see the footprints the SITL's
+/// camera has.
+pub fn as_flown(exp: &ExperimentConfig) -> ExperimentConfig {
+    let mut flown = exp.clone();
+    flown.camera.mount = Mount::YawPitch;
+    flown
+}
+
+/// Run `strategy` of `scenario` in `world` with `replicas` estimator draws, the camera on the
+/// SITL's gimbal ([`as_flown`]).
 pub fn predict(
     exp: &ExperimentConfig,
     scenario: &Scenario,
@@ -552,6 +563,7 @@ pub fn predict(
     replicas: usize,
 ) -> Prediction {
     use rayon::prelude::*;
+    let exp = &as_flown(exp);
     let t_d: Vec<Option<u32>> = (0..replicas as u64)
         .into_par_iter()
         .map(|k| {

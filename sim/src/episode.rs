@@ -108,6 +108,7 @@ pub fn run_episode_replica(
     }
     let mut steering =
         Steering::new(&ctl_cfg, &camera, cfg.detection, h, &process).expect("validated controller");
+    steering.set_mount(cfg.camera.mount);
     let mut pose = Pose::nadir(world.uav_start_ne_m);
     let mut energy = scenario
         .energy_m
@@ -129,7 +130,7 @@ pub fn run_episode_replica(
     for t in 0..cfg.frames {
         let ti = t as usize;
         let target = world.target_ne_m[ti];
-        let view = CameraView::from_pose(camera, &pose, h);
+        let view = CameraView::from_pose_on(cfg.camera.mount, camera, &pose, h);
         let c_ned = view.position_ned_m();
 
         // Radio: every T_RF frames, from the true 3D distance.

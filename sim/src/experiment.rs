@@ -11,7 +11,7 @@ use radiovis::config::{
 use radiovis::controller::ControllerConfig;
 use radiovis::estimator::VisualMode;
 pub use radiovis::estimator::{EstimateKind, VisualLikelihoodKind};
-use radiovis::models::{Camera, DetectionModel, PathLoss, RadioModel};
+use radiovis::models::{Camera, DetectionModel, Mount, PathLoss, RadioModel};
 use serde::{Deserialize, Serialize};
 
 /// One experiment file.
@@ -154,6 +154,11 @@ pub struct CameraConfig {
     pub focal_m_range: [f64; 2],
     /// Detector pixel noise (truth and `pixel` likelihood), pixels (> 0).
     pub pixel_sigma_px: f64,
+    /// How the camera turns to a pan/tilt pose: `"pan-tilt"` (the paper's camera, default) or
+    /// `"yaw-pitch"` (the roll-free gimbal the service commands and the SITL flies). Truth,
+    /// filter and planner all use it.
+    #[serde(default)]
+    pub mount: Mount,
 }
 
 impl CameraConfig {
@@ -459,22 +464,40 @@ fn load_value(
 }
 
 /// A deserialisation error of the merged files, placed at its line and column in the first
-/// file of `chain` (leaf first) that has the offending key, when the error names one (an
-/// unknown field); otherwise reported for the whole chain, from `origin`.
+/// file of `chain` (leaf first) that has what it names: the key of an unknown field, or the
+/// quoted value of an unknown variant (`mount = "gimbal"`); otherwise reported for the whole
+/// chain, from `origin`.
 fn locate_in_chain(chain: &[(String, String)], origin: &str, e: &toml::de::Error) -> ConfigError {
     let message = e.message().trim();
-    let key = message
-        .strip_prefix("unknown field `")
-        .and_then(|rest| rest.split('`').next());
-    let found = key.and_then(|key| {
+    let named = |prefix: &str| {
+        message
+            .strip_prefix(prefix)
+            .and_then(|rest| rest.split('`').next())
+    };
+    // A key stands before `=`; a variant stands quoted after it.
+    let (name, is_value) = match named("unknown field `") {
+        Some(key) => (Some(key), false),
+        None => (named("unknown variant `"), true),
+    };
+    // The column of `name` in `line` (left-trimmed), if it stands there.
+    let column = |line: &str, name: &str| -> Option<usize> {
+        if is_value {
+            let value = line.split_once('=')?.1;
+            let at = value.find(&format!("\"{name}\""))? + 1;
+            Some(line.len() - value.len() + at)
+        } else {
+            let after = line.strip_prefix(name)?.trim_start();
+            after.starts_with('=').then_some(0)
+        }
+    };
+    let found = name.and_then(|name| {
         chain.iter().find_map(|(file, text)| {
             let mut offset = 0;
             for line in text.split_inclusive('\n') {
                 let trimmed = line.trim_start();
-                let after = trimmed.strip_prefix(key).map(str::trim_start);
-                if after.is_some_and(|a| a.starts_with('=')) {
-                    let start = offset + (line.len() - trimmed.len());
-                    return Some((file, text, start..start + key.len()));
+                if let Some(col) = column(trimmed, name) {
+                    let start = offset + (line.len() - trimmed.len()) + col;
+                    return Some((file, text, start..start + name.len()));
                 }
                 offset += line.len();
             }
@@ -531,6 +554,37 @@ mod tests {
             "{err}"
         );
         assert!(err.contains("4 | altitude_ft = 33"), "{err}");
+    }
+
+    #[test]
+    fn the_camera_mount_is_pan_tilt_unless_the_file_says_yaw_pitch() {
+        let dir = std::env::temp_dir().join(format!("radiovis-mount-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let paper = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../config/experiments/paper.toml"
+        );
+        std::fs::copy(paper, dir.join("paper.toml")).unwrap();
+        let load = |mount: &str| {
+            let leaf = dir.join("leaf.toml");
+            std::fs::write(
+                &leaf,
+                format!("extends = \"paper.toml\"\n\n[camera]\nmount = \"{mount}\"\n"),
+            )
+            .unwrap();
+            ExperimentConfig::load(&leaf)
+        };
+        let default = ExperimentConfig::load(&dir.join("paper.toml")).map(|c| c.camera.mount);
+        let yaw_pitch = load("yaw-pitch").map(|c| c.camera.mount);
+        let unknown = load("roll-pitch-yaw").map(|c| c.camera.mount);
+        std::fs::remove_dir_all(&dir).unwrap();
+        assert_eq!(default.unwrap(), Mount::PanTilt);
+        assert_eq!(yaw_pitch.unwrap(), Mount::YawPitch);
+        let err = unknown.unwrap_err().to_string();
+        assert!(
+            err.contains("line 4") && err.contains("roll-pitch-yaw"),
+            "{err}"
+        );
     }
 
     #[test]

@@ -15,7 +15,7 @@ use radiovis::mavlink::link::Endpoint;
 use radiovis::mavlink::types::{AutopilotKind, Command, Event, LandedState, Source};
 use radiovis::models::camera::{pan_tilt_rotation, R_GIMBAL_CAM};
 use radiovis::models::gimbal::gimbal_q_to_pan_tilt;
-use radiovis::models::CameraView;
+use radiovis::models::{CameraView, Mount};
 use radiovis::service::counters::Counters;
 use radiovis::service::supervisor::Phase;
 use radiovis::service::{Core, Inbound, LinkRole, Outgoing};
@@ -36,15 +36,6 @@ const ENGAGE_LIMIT_US: u64 = 120_000_000;
 /// ArduPilot Copter GUIDED.
 const GUIDED: u32 = 4;
 
-/// How the simulated gimbal turns the camera.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Gimbal {
-    /// A pan-tilt mechanism, the Monte Carlo's camera: the image does not turn about the axis.
-    PanTilt,
-    /// A pitch/yaw gimbal, the SITL's: the image turns with the pointing azimuth.
-    PitchYaw,
-}
-
 /// One lockstep episode.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LockstepRun {
@@ -59,14 +50,15 @@ pub struct LockstepRun {
 }
 
 /// Fly `world` of `exp` (scenario `scenario`, strategy `strategy`) with the core, its filter
-/// drawing from `rng`, the camera on `gimbal`.
+/// drawing from `rng`, the camera turned as the experiment's mount turns it (`[camera] mount`:
+/// a pan-tilt camera's attitude is taken along the commanded optical axis, a yaw/pitch
+/// gimbal's is the commanded one, as the SITL's gimbal holds it).
 pub fn fly(
     exp: &ExperimentConfig,
     scenario: &Scenario,
     strategy: &Strategy,
     world: &World,
     rng: ChaCha8Rng,
-    gimbal: Gimbal,
 ) -> anyhow::Result<LockstepRun> {
     let setup = e2e::setup(exp, scenario, strategy, world, 1.0)?;
     // This loop stands in for the SITL: its radio's beacon.
@@ -206,9 +198,9 @@ pub fn fly(
             match o.command {
                 Command::PositionTarget { position_ned_m, .. } => position = position_ned_m,
                 Command::GimbalAttitude { q, .. } => {
-                    attitude = match gimbal {
-                        Gimbal::PitchYaw => q,
-                        Gimbal::PanTilt => pan_tilt_attitude(&q),
+                    attitude = match exp.camera.mount {
+                        Mount::YawPitch => q,
+                        Mount::PanTilt => pan_tilt_attitude(&q),
                     }
                 }
                 // The autopilot's gimbal manager accepts at once.

@@ -12,7 +12,7 @@ use radiovis_sim::batch;
 use radiovis_sim::e2e;
 use radiovis_sim::episode::run_episode_replica;
 use radiovis_sim::experiment::{ExperimentConfig, Strategy};
-use radiovis_sim::lockstep::{fly, Gimbal};
+use radiovis_sim::lockstep::fly;
 use radiovis_sim::world::{estimator_rngs, World};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -40,15 +40,7 @@ fn the_core_flies_the_monte_carlo_episodes_world_by_world() {
         for test in 0..exp.tests as u64 {
             let world = World::generate(&exp, test);
             let (filter_rng, _) = estimator_rngs(exp.seed, test, replica);
-            let run = fly(
-                &exp,
-                scenario,
-                &strategy,
-                &world,
-                filter_rng,
-                Gimbal::PanTilt,
-            )
-            .unwrap();
+            let run = fly(&exp, scenario, &strategy, &world, filter_rng).unwrap();
             let mc = run_episode_replica(&exp, scenario, &strategy, &world, replica, |_, _| {});
             // Every frame and every RSSI sample of the episode was fused.
             assert_eq!(run.frames_fused, u64::from(run.frames), "test {test}");
@@ -83,9 +75,10 @@ fn mean_se(xs: &[f64]) -> MeanSe {
 }
 
 /// Detections by frame 10 and by the last frame over `replicas` service-seeded lockstep runs
-/// of the 60 worlds of `exp` (the SITL's pitch/yaw gimbal), and the Monte Carlo's over as many
-/// of its own replicas.
+/// of the 60 worlds of `exp`, and the Monte Carlo's over as many of its own replicas, both with
+/// the camera on the SITL's yaw/pitch gimbal (`e2e::as_flown`, what `sitl-batch` compares).
 fn compare(exp: &ExperimentConfig, replicas: u64) -> (MeanSe, MeanSe, MeanSe, MeanSe) {
+    let exp = &e2e::as_flown(exp);
     let (scenario, strategy) = (&exp.scenarios[0], Strategy::parse("RF+V").unwrap());
     let worlds: Vec<World> = (0..exp.tests as u64)
         .map(|t| World::generate(exp, t))
@@ -99,9 +92,7 @@ fn compare(exp: &ExperimentConfig, replicas: u64) -> (MeanSe, MeanSe, MeanSe, Me
             .iter()
             .map(|w| {
                 let rng = ChaCha8Rng::seed_from_u64(e2e::service_seed(exp.seed, w.test, replica));
-                fly(exp, scenario, &strategy, w, rng, Gimbal::PitchYaw)
-                    .unwrap()
-                    .t_d
+                fly(exp, scenario, &strategy, w, rng).unwrap().t_d
             })
             .collect();
         let mc: Vec<Option<u32>> = worlds
@@ -136,11 +127,10 @@ fn the_service_seeded_core_detects_early_as_the_monte_carlo_expects() {
 }
 
 /// The search planner scores the footprints of the gimbal the service commands (roll-free
-/// yaw/pitch, the SITL's), so the core in lockstep detects as often as the Monte Carlo with its
-/// pan-tilt camera. Measured over 20 replicas: 54.70 +- 0.36 against 55.10 +- 0.33; scoring
-/// pan-tilt footprints instead, the core fell to 52.85 +- 0.44.
+/// yaw/pitch, the SITL's), so the core in lockstep detects as often as the Monte Carlo with the
+/// camera on the same gimbal.
 #[test]
-fn the_search_planner_flies_the_service_gimbal_as_the_monte_carlo_its_camera() {
+fn the_search_planner_on_the_sitl_gimbal_detects_as_the_monte_carlo_of_that_gimbal() {
     let (_, _, (c, cs), (m, ms)) = compare(&row("search.toml"), 20);
     let se = cs.hypot(ms);
     assert!(

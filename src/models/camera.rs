@@ -104,7 +104,8 @@ pub const R_GIMBAL_CAM: Matrix3<f64> = Matrix3::new(0.0, 0.0, 1.0, 1.0, 0.0, 0.0
 /// How the camera is turned to a pan/tilt pose. Both mounts put the optical axis at
 /// [`pan_tilt_axis_ned`](super::gimbal::pan_tilt_axis_ned); they differ in the image's roll
 /// about it, so in how the footprint is turned on the ground.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
 pub enum Mount {
     /// The paper's pan-tilt camera, [`pan_tilt_rotation`] (the Monte Carlo's).
     #[default]
