@@ -481,9 +481,15 @@ fn run_trace(args: TraceArgs) -> anyhow::Result<()> {
     let label = args.strategy.unwrap_or_else(|| sc.strategies[0].clone());
     let strat = Strategy::parse(&label).map_err(anyhow::Error::msg)?;
     let world = World::generate(&cfg, args.test);
-    println!("t,target_n,target_e,uav_n,uav_e,pan,tilt,map_n,map_e,mean_n,mean_e,n_eff,detected");
+    // The episode's rows are written at the end, so that a reader that stops early (`| head`)
+    // ends the command quietly instead of a failed print.
+    let mut csv = String::from(
+        "t,target_n,target_e,uav_n,uav_e,pan,tilt,map_n,map_e,mean_n,mean_e,n_eff,detected\n",
+    );
     let res = run_episode(&cfg, sc, &strat, &world, |f, _| {
-        println!(
+        use std::fmt::Write as _;
+        let _ = writeln!(
+            csv,
             "{},{:.2},{:.2},{:.2},{:.2},{:.4},{:.4},{:.2},{:.2},{:.2},{:.2},{:.1},{}",
             f.t,
             f.target_ne_m.x,
@@ -500,6 +506,11 @@ fn run_trace(args: TraceArgs) -> anyhow::Result<()> {
             f.detected as u8
         );
     });
+    use std::io::Write as _;
+    match std::io::stdout().lock().write_all(csv.as_bytes()) {
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => return Ok(()),
+        written => written.context("writing the trace")?,
+    }
     eprintln!(
         "test {} {label}: t_D {:?}, energy used {:.1} m, focal {:.1} mm, rmse {:.1} m",
         args.test,
