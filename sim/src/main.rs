@@ -407,7 +407,8 @@ fn run_demo(args: DemoArgs) -> anyhow::Result<()> {
     let first = FirstRow::of(&exp, 1)?;
     let (cfg, scenario, strategy) = (&first.cfg, first.scenario(), &first.strategy);
     let world = World::generate(cfg, 0);
-    let mc = run_episode(cfg, scenario, strategy, &world, |_, _| {});
+    // The Monte Carlo of this world with the camera on the SITL's gimbal.
+    let mc = run_episode(&e2e::as_flown(cfg), scenario, strategy, &world, |_, _| {});
     let setup = e2e::setup(cfg, scenario, strategy, &world, speedup)?;
     let (kind, camera) = (setup.estimate, setup.service.camera);
     eprintln!(

@@ -179,8 +179,9 @@ fn demo_world_is_detected_within_the_predicted_frames_and_tracked() {
         "detected at frame {t_d}, later than any of the Monte Carlo's 100 replicas ({latest:?})"
     );
     // Tracked: over the last 50 frames the followed estimate stays as close to the target as
-    // the Monte Carlo keeps it in this world. The pixel likelihood (demo.toml extends
-    // search.toml) holds the replicas' median errors within 0.4-0.7 m; the end-to-end median
+    // the Monte Carlo (the camera on the SITL's gimbal) keeps it in this world. The pixel
+    // likelihood (demo.toml extends search.toml) holds the replicas' median errors within
+    // 0.4-0.7 m; the end-to-end median
     // may exceed the worst of them by at most 1 m (a frame's timing, the target moving 1.4 m
     // per frame). With the binary likelihood they were 7.6-105 m (docs/experiments.md).
     let tail_median = |errors: &[f64]| {
@@ -188,10 +189,11 @@ fn demo_world_is_detected_within_the_predicted_frames_and_tracked() {
         tail.sort_by(f64::total_cmp);
         0.5 * (tail[24] + tail[25])
     };
+    let flown = e2e::as_flown(&exp);
     let mut mc_tails: Vec<f64> = (0..100)
         .map(|k| {
             let r = radiovis_sim::episode::run_episode_replica(
-                &exp,
+                &flown,
                 scenario,
                 &strategy,
                 &world,

@@ -194,15 +194,14 @@ fn rf_v_only(mut cfg: ExperimentConfig) -> ExperimentConfig {
 
 /// The search planner at 2000 paired tests, seed 1 (`docs/experiments.md`, "The search
 /// planner"): with the diagonal rule (`search.toml`) RF+V detects in at least 90 % of searches
-/// without an energy limit, with a median `t_D` of at most 10 frames; without it
-/// (`search-free.toml`) in at least 95 %. With `E_tot = 300` the bounds are what the planner
-/// reaches today, 64.5 % and 83 % (it measures 64.95 % and 83.9 %), not the 65 % and 85 % it
-/// was asked for: they keep the rates from slipping while the gap stays documented.
+/// without an energy limit and 65 % with `E_tot = 300`, with a median `t_D` of at most 10
+/// frames; without it (`search-free.toml`) in at least 95 % and 85 % (measured: 94.3 / 65.5 %
+/// and 97.8 / 86.0 %).
 #[test]
 fn search_planner_meets_its_targets() {
     for (name, no_limit, energy_300) in [
-        ("search.toml", 0.90, 0.645),
-        ("search-free.toml", 0.95, 0.83),
+        ("search.toml", 0.90, 0.65),
+        ("search-free.toml", 0.95, 0.85),
     ] {
         let mut cfg = rf_v_only(config(name));
         cfg.tests = 2000;
@@ -264,7 +263,7 @@ fn search_rows_are_no_worse_than_the_gradient_controller() {
 /// Tracking in continue episodes (RF+V, no energy limit, 400 paired tests, seed 1;
 /// `docs/experiments.md`, "Tracking"): with the pixel likelihood that `search.toml` selects,
 /// the planner sees the target again in at least 80 % of the frames after its first detection
-/// (90.3 % at 2000 tests; asked: 70 %), and its RMSE after detection is below the gradient
+/// (92.0 % at 2000 tests; asked: 70 %), and its RMSE after detection is below the gradient
 /// controller's in `clean-continue.toml` with either likelihood.
 #[test]
 fn search_planner_keeps_the_target_in_view_after_detection() {
