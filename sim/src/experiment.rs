@@ -531,9 +531,14 @@ fn merge(base: &mut toml::Value, over: toml::Value) {
 mod tests {
     use super::*;
 
-    #[test]
-    fn an_unknown_key_is_placed_in_the_file_of_an_extends_chain_that_has_it() {
-        let dir = std::env::temp_dir().join(format!("radiovis-extends-{}", std::process::id()));
+    /// Each of `leaves` loaded as `leaf.toml` beside a copy of `paper.toml` (which it may
+    /// extend), in a temporary directory removed before returning.
+    fn load_beside_paper(leaves: &[&str]) -> Vec<anyhow::Result<ExperimentConfig>> {
+        let dir = std::env::temp_dir().join(format!(
+            "radiovis-experiment-{}-{:?}",
+            std::process::id(),
+            std::thread::current().id()
+        ));
         std::fs::create_dir_all(&dir).unwrap();
         let paper = concat!(
             env!("CARGO_MANIFEST_DIR"),
@@ -541,13 +546,22 @@ mod tests {
         );
         std::fs::copy(paper, dir.join("paper.toml")).unwrap();
         let leaf = dir.join("leaf.toml");
-        std::fs::write(
-            &leaf,
-            "extends = \"paper.toml\"\n\n[world]\naltitude_ft = 33\n",
-        )
-        .unwrap();
-        let err = ExperimentConfig::load(&leaf).unwrap_err().to_string();
+        let loaded = leaves
+            .iter()
+            .map(|text| {
+                std::fs::write(&leaf, text).unwrap();
+                ExperimentConfig::load(&leaf)
+            })
+            .collect();
         std::fs::remove_dir_all(&dir).unwrap();
+        loaded
+    }
+
+    #[test]
+    fn an_unknown_key_is_placed_in_the_file_of_an_extends_chain_that_has_it() {
+        let loaded =
+            load_beside_paper(&["extends = \"paper.toml\"\n\n[world]\naltitude_ft = 33\n"]);
+        let err = loaded[0].as_ref().unwrap_err().to_string();
         assert!(err.contains("leaf.toml"), "{err}");
         assert!(
             err.contains("line 4, column 1: unknown field `altitude_ft`"),
@@ -558,31 +572,18 @@ mod tests {
 
     #[test]
     fn the_camera_mount_is_pan_tilt_unless_the_file_says_yaw_pitch() {
-        let dir = std::env::temp_dir().join(format!("radiovis-mount-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let paper = concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/../config/experiments/paper.toml"
-        );
-        std::fs::copy(paper, dir.join("paper.toml")).unwrap();
-        let load = |mount: &str| {
-            let leaf = dir.join("leaf.toml");
-            std::fs::write(
-                &leaf,
-                format!("extends = \"paper.toml\"\n\n[camera]\nmount = \"{mount}\"\n"),
-            )
-            .unwrap();
-            ExperimentConfig::load(&leaf)
-        };
-        let default = ExperimentConfig::load(&dir.join("paper.toml")).map(|c| c.camera.mount);
-        let yaw_pitch = load("yaw-pitch").map(|c| c.camera.mount);
-        let unknown = load("roll-pitch-yaw").map(|c| c.camera.mount);
-        std::fs::remove_dir_all(&dir).unwrap();
-        assert_eq!(default.unwrap(), Mount::PanTilt);
-        assert_eq!(yaw_pitch.unwrap(), Mount::YawPitch);
-        let err = unknown.unwrap_err().to_string();
+        let loaded = load_beside_paper(&[
+            "extends = \"paper.toml\"\n",
+            "extends = \"paper.toml\"\n\n[camera]\nmount = \"yaw-pitch\"\n",
+            "extends = \"paper.toml\"\n\n[camera]\nmount = \"roll-pitch-yaw\"\n",
+        ]);
+        let mount = |k: usize| loaded[k].as_ref().map(|c| c.camera.mount);
+        assert_eq!(mount(0).unwrap(), Mount::PanTilt);
+        assert_eq!(mount(1).unwrap(), Mount::YawPitch);
+        let err = mount(2).unwrap_err().to_string();
+        assert!(err.contains("leaf.toml"), "{err}");
         assert!(
-            err.contains("line 4") && err.contains("roll-pitch-yaw"),
+            err.contains("line 4, column 10: unknown variant `roll-pitch-yaw`"),
             "{err}"
         );
     }
