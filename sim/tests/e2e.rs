@@ -181,9 +181,9 @@ fn demo_world_is_detected_within_the_predicted_frames_and_tracked() {
     // Tracked: over the last 50 frames the followed estimate stays as close to the target as
     // the Monte Carlo (the camera on the SITL's gimbal) keeps it in this world. The pixel
     // likelihood (demo.toml extends search.toml) holds the replicas' median errors within
-    // 0.4-0.7 m; the end-to-end median
-    // may exceed the worst of them by at most 1 m (a frame's timing, the target moving 1.4 m
-    // per frame). With the binary likelihood they were 7.6-105 m (docs/experiments.md).
+    // 0.4-0.7 m; the end-to-end median may exceed the worst of them by at most 1 m (a frame's
+    // timing, the target moving 1.4 m per frame). With the binary likelihood they were
+    // 7.6-105 m (docs/experiments.md).
     let tail_median = |errors: &[f64]| {
         let mut tail = errors[errors.len() - 50..].to_vec();
         tail.sort_by(f64::total_cmp);
