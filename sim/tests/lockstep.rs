@@ -1,5 +1,6 @@
 //! The service's core in lockstep with Monte Carlo worlds (`radiovis_sim::lockstep`): with the
-//! Monte Carlo's filter stream and a pan-tilt camera it flies the Monte Carlo's episodes, and
+//! Monte Carlo's filter stream and the camera on the SITL's gimbal in both it flies the Monte
+//! Carlo's episodes, and
 //! with the service's own seeds it detects as early as the Monte Carlo expects, with the
 //! gradient controller (`clean.toml`) and with the search planner (`search.toml`).
 //!
@@ -32,7 +33,8 @@ fn clean_row() -> ExperimentConfig {
 
 #[test]
 fn the_core_flies_the_monte_carlo_episodes_world_by_world() {
-    let exp = clean_row();
+    // The camera on the SITL's gimbal in both: the core flies its limits and footprints.
+    let exp = e2e::as_flown(&clean_row());
     let (scenario, strategy) = (&exp.scenarios[0], Strategy::parse("RF+V").unwrap());
     let mut same = 0;
     let mut differ = Vec::new();
@@ -132,6 +134,7 @@ fn the_service_seeded_core_detects_early_as_the_monte_carlo_expects() {
 #[test]
 fn the_search_planner_on_the_sitl_gimbal_detects_as_the_monte_carlo_of_that_gimbal() {
     let (_, _, (c, cs), (m, ms)) = compare(&row("search.toml"), 20);
+    eprintln!("20 replicas of 60 worlds: detected by frame 100 core {c:.2} +- {cs:.2}, Monte Carlo {m:.2} +- {ms:.2}");
     let se = cs.hypot(ms);
     assert!(
         (c - m).abs() < 2.5 * se,

@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::config::{Problems, Validate};
-use crate::models::{axis_ground_point_formula, axis_ground_point_jacobian, Camera, Pose};
+use crate::models::{axis_ground_point_formula, axis_ground_point_jacobian, Camera, Mount, Pose};
 
 /// Which gradient the inner iterations follow.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -159,11 +159,42 @@ pub struct GimbalLimits {
 }
 
 impl GimbalLimits {
-    /// The limits for `camera` with margins `m_psi` (box) and `m_d` (diagonal).
+    /// The limits for the paper's pan-tilt `camera` with margins `m_psi` (box) and `m_d`
+    /// (diagonal).
     pub fn new(camera: &Camera, pan_tilt_margin: f64, diagonal_margin: f64) -> Self {
         Self {
             pan_tilt_max_rad: FRAC_PI_2 - pan_tilt_margin * camera.half_angle_rad(),
             diagonal_max_rad: FRAC_PI_2 - diagonal_margin * camera.half_diagonal_rad(),
+        }
+    }
+
+    /// The limits for `camera` on `mount`. The pan-tilt camera's are the paper's
+    /// ([`GimbalLimits::new`]): its rule bounds `delta + gamma_d`, the image diagonal as the
+    /// paper reckons it for an image that rolls about the axis, by `pi/2 - (m_d - 1) gamma_d`.
+    /// A yaw/pitch gimbal keeps its image level, and its highest rays are the top corners
+    /// ([`Camera::level_top_corner_rad`]); its rule holds those to the same angle, which
+    /// allows the axis further from nadir. Its diagonal limit is the largest
+    /// `delta = atan(sqrt(tan^2 alpha + tan^2 beta))` that keeps the axis within that angle in
+    /// every direction: the axis is furthest from nadir along a diagonal (`alpha = beta`),
+    /// where `cos(axis) = 1 / (1 + tan^2 delta / 2)`. The box is the same for both mounts.
+    pub fn for_mount(
+        mount: Mount,
+        camera: &Camera,
+        pan_tilt_margin: f64,
+        diagonal_margin: f64,
+    ) -> Self {
+        let pan_tilt = Self::new(camera, pan_tilt_margin, diagonal_margin);
+        match mount {
+            Mount::PanTilt => pan_tilt,
+            Mount::YawPitch => {
+                let corner = FRAC_PI_2 - (diagonal_margin - 1.0) * camera.half_diagonal_rad();
+                let axis = camera.level_axis_max_rad(corner);
+                let delta = (2.0 * (1.0 / axis.cos() - 1.0)).max(0.0).sqrt().atan();
+                Self {
+                    diagonal_max_rad: delta,
+                    ..pan_tilt
+                }
+            }
         }
     }
 
@@ -207,6 +238,7 @@ impl GimbalLimits {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Controller {
     config: ControllerConfig,
+    camera: Camera,
     limits: GimbalLimits,
     altitude_m: f64,
 }
@@ -232,9 +264,18 @@ impl Controller {
         config.check(altitude_m)?;
         Ok(Self {
             config,
+            camera: *camera,
             limits: GimbalLimits::new(camera, config.pan_tilt_margin, config.diagonal_margin),
             altitude_m,
         })
+    }
+
+    /// Keep the pan/tilt within the limits of a camera on `mount` ([`GimbalLimits::for_mount`];
+    /// default [`Mount::PanTilt`], the paper's).
+    pub fn set_mount(&mut self, mount: Mount) {
+        let c = &self.config;
+        self.limits =
+            GimbalLimits::for_mount(mount, &self.camera, c.pan_tilt_margin, c.diagonal_margin);
     }
 
     /// The pan/tilt limits in force.

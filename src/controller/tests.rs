@@ -239,3 +239,79 @@ proptest! {
         prop_assert!(out.pose.c_ne_m.iter().all(|x| x.is_finite()));
     }
 }
+
+/// The angle from nadir of the highest of the image's four corner rays, for a camera on
+/// `mount` at pan/tilt `(a, b)`.
+fn highest_corner_rad(mount: Mount, cam: &Camera, a: f64, b: f64) -> f64 {
+    let r = mount.rotation(a, b);
+    let (u, v) = (
+        0.5 * cam.width_px / cam.focal_px(),
+        0.5 * cam.height_px / cam.focal_px(),
+    );
+    [(-u, -v), (u, -v), (-u, v), (u, v)]
+        .iter()
+        .map(|&(x, y)| {
+            let ray = r * nalgebra::Vector3::new(x, y, 1.0);
+            (ray.z / ray.norm()).acos()
+        })
+        .fold(0.0, f64::max)
+}
+
+/// The highest corner over the boundary of `limits` (72 directions projected from far out).
+fn highest_on_boundary(mount: Mount, cam: &Camera, limits: &GimbalLimits) -> f64 {
+    (0..72)
+        .map(|k| {
+            let phi = std::f64::consts::TAU * k as f64 / 72.0;
+            let (a, b) = limits.project(1.5 * phi.cos(), 1.5 * phi.sin());
+            assert!(limits.feasible(a, b));
+            highest_corner_rad(mount, cam, a, b)
+        })
+        .fold(0.0, f64::max)
+}
+
+/// The paper's rule bounds `delta + gamma_d` (the diagonal ray through `(tan alpha, tan beta)`
+/// plus the half-diagonal) by `pi/2 - (m_d - 1) gamma_d`. A yaw/pitch gimbal's limits hold
+/// its level image's highest rays to exactly that, and to no less where the diagonal binds
+/// before the box (50-100 mm); the box is the pan-tilt camera's.
+#[test]
+fn a_yaw_pitch_gimbal_holds_its_highest_rays_to_the_rule_s_clearance() {
+    let (m_psi, m_d) = (1.5, 1.2);
+    for focal in [0.02, 0.03, 0.05, 0.08, 0.1] {
+        let cam = camera(focal);
+        let pan_tilt = GimbalLimits::for_mount(Mount::PanTilt, &cam, m_psi, m_d);
+        assert_eq!(pan_tilt, GimbalLimits::new(&cam, m_psi, m_d));
+        let yaw_pitch = GimbalLimits::for_mount(Mount::YawPitch, &cam, m_psi, m_d);
+        assert_eq!(yaw_pitch.pan_tilt_max_rad, pan_tilt.pan_tilt_max_rad);
+        assert!(yaw_pitch.diagonal_max_rad >= pan_tilt.diagonal_max_rad);
+        let clearance = FRAC_PI_2 - (m_d - 1.0) * cam.half_diagonal_rad();
+        let highest = highest_on_boundary(Mount::YawPitch, &cam, &yaw_pitch);
+        assert!(
+            highest <= clearance + 1e-9,
+            "f {focal}: {highest} > {clearance}"
+        );
+        if focal >= 0.05 {
+            assert_relative_eq!(highest, clearance, epsilon = 1e-6);
+        }
+    }
+    // Without the rule (m_d = 0) neither mount has a diagonal limit.
+    let free = GimbalLimits::for_mount(Mount::YawPitch, &camera(0.05), m_psi, 0.0);
+    assert_relative_eq!(free.diagonal_max_rad, FRAC_PI_2, epsilon = 1e-7);
+}
+
+#[test]
+fn the_level_image_s_top_corners_are_its_highest_rays_at_any_azimuth() {
+    let cam = camera(0.05);
+    for (a, b) in [(0.3, 0.0), (0.0, -0.5), (0.4, 0.4), (-0.6, 0.2)] {
+        let axis = (f64::cos(a) * f64::cos(b)).acos();
+        assert_relative_eq!(
+            cam.level_top_corner_rad(axis),
+            highest_corner_rad(Mount::YawPitch, &cam, a, b),
+            epsilon = 1e-9
+        );
+        assert_relative_eq!(
+            cam.level_axis_max_rad(cam.level_top_corner_rad(axis)),
+            axis,
+            epsilon = 1e-9
+        );
+    }
+}

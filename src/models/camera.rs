@@ -59,6 +59,36 @@ impl Camera {
         (self.width_px.hypot(self.height_px) * self.pixel_pitch_m / (2.0 * self.focal_m)).atan()
     }
 
+    /// The angle from nadir of the highest rays of a level image (the top corners, as a
+    /// roll-free yaw/pitch gimbal holds the camera: the image's u axis horizontal) when the
+    /// optical axis is `axis_rad` from nadir, radians:
+    /// `acos((cos d - t_v sin d) / sqrt(1 + t_u^2 + t_v^2))`, `t_u`, `t_v` the tangents of the
+    /// horizontal and vertical half-angles. It does not depend on the pointing azimuth.
+    pub fn level_top_corner_rad(&self, axis_rad: f64) -> f64 {
+        let (t_u, t_v) = self.half_tangents();
+        let n = (1.0 + t_u * t_u + t_v * t_v).sqrt();
+        ((axis_rad.cos() - t_v * axis_rad.sin()) / n)
+            .clamp(-1.0, 1.0)
+            .acos()
+    }
+
+    /// The largest angle of the optical axis from nadir, in `[0, pi/2]`, at which a level
+    /// image's top corners stay within `corner_rad` of nadir (the inverse of
+    /// [`Camera::level_top_corner_rad`]).
+    pub fn level_axis_max_rad(&self, corner_rad: f64) -> f64 {
+        let (t_u, t_v) = self.half_tangents();
+        let n = (1.0 + t_u * t_u + t_v * t_v).sqrt();
+        // cos d - t_v sin d = sqrt(1 + t_v^2) cos(d + atan t_v).
+        let c = n * corner_rad.cos() / (1.0 + t_v * t_v).sqrt();
+        (c.clamp(-1.0, 1.0).acos() - t_v.atan()).clamp(0.0, std::f64::consts::FRAC_PI_2)
+    }
+
+    /// Tangents of the horizontal and vertical half-angles of view.
+    fn half_tangents(&self) -> (f64, f64) {
+        let k = self.pixel_pitch_m / (2.0 * self.focal_m);
+        (self.width_px * k, self.height_px * k)
+    }
+
     /// Whether image coordinates (pixels) lie on the sensor, `[0, W] x [0, H]`.
     pub fn contains_px(&self, u_px: f64, v_px: f64) -> bool {
         (0.0..=self.width_px).contains(&u_px) && (0.0..=self.height_px).contains(&v_px)

@@ -244,6 +244,8 @@ pub struct Planner {
     mount: Mount,
     detection: DetectionModel,
     limits: GimbalLimits,
+    /// The box and diagonal margins `(m_psi, m_d)` the limits are drawn with.
+    margins: (f64, f64),
     altitude_m: f64,
     /// Largest planar step per frame, metres (0: static platform).
     step_cap_m: f64,
@@ -295,6 +297,7 @@ impl Planner {
             mount: Mount::PanTilt,
             detection,
             limits,
+            margins: (controller.pan_tilt_margin, controller.diagonal_margin),
             altitude_m,
             step_cap_m: 0.0,
             gradient_step_m: (controller.gain_position * (controller.tau_max as f64 + 1.0))
@@ -311,10 +314,14 @@ impl Planner {
         Ok(planner)
     }
 
-    /// Plan the footprints of a camera on `mount` (default [`Mount::PanTilt`], the Monte
-    /// Carlo's camera; the service flies [`Mount::YawPitch`]).
+    /// Plan the footprints of a camera on `mount`, within that mount's limits
+    /// ([`GimbalLimits::for_mount`]; default [`Mount::PanTilt`], the paper's camera; the service
+    /// flies [`Mount::YawPitch`]).
     pub fn set_mount(&mut self, mount: Mount) {
         self.mount = mount;
+        let (box_margin, diagonal_margin) = self.margins;
+        self.limits = GimbalLimits::for_mount(mount, &self.camera, box_margin, diagonal_margin);
+        self.reach_m = self.compute_reach_m();
     }
 
     /// The mount whose footprints the plans are scored with.
@@ -1079,11 +1086,12 @@ impl Steering {
         }
     }
 
-    /// The camera's mount, for the planner's footprints ([`Planner::set_mount`]). The gradient
-    /// controller steers the optical axis only, which both mounts point alike.
+    /// The camera's mount: its gimbal limits ([`GimbalLimits::for_mount`]) and, for the
+    /// planner, its footprints ([`Planner::set_mount`]).
     pub fn set_mount(&mut self, mount: Mount) {
-        if let Self::Search(p) = self {
-            p.set_mount(mount);
+        match self {
+            Self::Gradient(c) => c.set_mount(mount),
+            Self::Search(p) => p.set_mount(mount),
         }
     }
 
