@@ -78,6 +78,12 @@ def _landed_state_at(gcs, t):
     return before[-1].landed_state if before else None
 
 
+def _landed_state_after(gcs, t):
+    """EXTENDED_SYS_STATE.landed_state first reported after time `t` (None if none was)."""
+    after = [m for at, m in gcs.select("EXTENDED_SYS_STATE", AUTOPILOT) if at > t]
+    return after[0].landed_state if after else None
+
+
 def _check_flight(rig, frames, prediction, t0):
     """Detected within the Monte Carlo's replicas, every setpoint streamed in the air, the
     search engaged at the search altitude."""
@@ -95,11 +101,14 @@ def _check_flight(rig, frames, prediction, t0):
 
     setpoints = rig.setpoints(since=t0)
     assert setpoints, "no setpoints"
-    # On the ground: the autopilot's last landed state said so and the vehicle had not left
-    # the ground (the GCS sees EXTENDED_SYS_STATE less often than the service does, so a
-    # stale ON_GROUND alone is not proof).
+    # On the ground: the autopilot's landed states on both sides of the setpoint said so and
+    # the vehicle had not left the ground. The GCS sees EXTENDED_SYS_STATE less often than the
+    # service does, so the last ON_GROUND before a setpoint alone is not proof: at lift-off
+    # the service may already have had the autopilot's TAKEOFF (a CI run saw one setpoint at
+    # 0.1 m that way); a setpoint streamed to a landed vehicle is followed by ON_GROUND.
     on_ground = [round(_altitude_at(rig.gcs, t), 2) for t, _ in setpoints
                  if _landed_state_at(rig.gcs, t) == MAV_LANDED_STATE_ON_GROUND
+                 and _landed_state_after(rig.gcs, t) in (MAV_LANDED_STATE_ON_GROUND, None)
                  and _altitude_at(rig.gcs, t) < 0.2]
     assert not on_ground, \
         f"setpoints streamed to a vehicle on the ground (altitudes {on_ground[:5]})"
