@@ -1,8 +1,8 @@
 //! The service's core in lockstep with Monte Carlo worlds (`radiovis_sim::lockstep`): with the
 //! Monte Carlo's filter stream and the camera on the SITL's gimbal in both it flies the Monte
-//! Carlo's episodes, and
-//! with the service's own seeds it detects as early as the Monte Carlo expects, with the
-//! gradient controller (`clean.toml`) and with the search planner (`search.toml`).
+//! Carlo's episodes, and with the service's own seeds it detects as early as the Monte Carlo
+//! expects, with the gradient controller (`clean.toml`) and with the search planner
+//! (`search.toml`).
 //!
 //! `cargo test --release -p radiovis-sim --test lockstep -- --ignored --nocapture` runs the
 //! 200-replica comparison quoted in docs/sitl.md (about 2 minutes on 2 cores).
@@ -134,7 +134,10 @@ fn the_service_seeded_core_detects_early_as_the_monte_carlo_expects() {
 #[test]
 fn the_search_planner_on_the_sitl_gimbal_detects_as_the_monte_carlo_of_that_gimbal() {
     let (_, _, (c, cs), (m, ms)) = compare(&row("search.toml"), 20);
-    eprintln!("20 replicas of 60 worlds: detected by frame 100 core {c:.2} +- {cs:.2}, Monte Carlo {m:.2} +- {ms:.2}");
+    eprintln!(
+        "20 replicas of 60 worlds: detected by frame 100 core {c:.2} +- {cs:.2}, Monte Carlo \
+         {m:.2} +- {ms:.2}"
+    );
     let se = cs.hypot(ms);
     assert!(
         (c - m).abs() < 2.5 * se,
