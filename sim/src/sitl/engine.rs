@@ -126,6 +126,40 @@ struct ExternalPose {
     last_request_us: Option<u64>,
 }
 
+/// A COMMAND_LONG or COMMAND_INT as the command handler reads it: COMMAND_INT's integer
+/// `x`/`y` (degE7 or local metres x 1e4, by frame) stand where COMMAND_LONG has `param5`/`param6`.
+#[derive(Debug, Clone, Copy)]
+struct CommandIn {
+    cmd: apm::MavCmd,
+    target_system: u8,
+    target_component: u8,
+    params: [f32; 7],
+}
+
+impl CommandIn {
+    fn long(d: &apm::COMMAND_LONG_DATA) -> Self {
+        Self {
+            cmd: d.command,
+            target_system: d.target_system,
+            target_component: d.target_component,
+            params: [
+                d.param1, d.param2, d.param3, d.param4, d.param5, d.param6, d.param7,
+            ],
+        }
+    }
+
+    fn int(d: &apm::COMMAND_INT_DATA) -> Self {
+        Self {
+            cmd: d.command,
+            target_system: d.target_system,
+            target_component: d.target_component,
+            params: [
+                d.param1, d.param2, d.param3, d.param4, d.x as f32, d.y as f32, d.z,
+            ],
+        }
+    }
+}
+
 /// Who handles a command.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Handler {
@@ -975,32 +1009,8 @@ impl Engine {
                     }
                 }
             }
-            M::COMMAND_LONG(d) => {
-                let p = [
-                    d.param1, d.param2, d.param3, d.param4, d.param5, d.param6, d.param7,
-                ];
-                self.command(
-                    port,
-                    sender,
-                    d.command,
-                    d.target_system,
-                    d.target_component,
-                    p,
-                );
-            }
-            M::COMMAND_INT(d) => {
-                let p = [
-                    d.param1, d.param2, d.param3, d.param4, d.x as f32, d.y as f32, d.z,
-                ];
-                self.command(
-                    port,
-                    sender,
-                    d.command,
-                    d.target_system,
-                    d.target_component,
-                    p,
-                );
-            }
+            M::COMMAND_LONG(d) => self.command(port, sender, CommandIn::long(d)),
+            M::COMMAND_INT(d) => self.command(port, sender, CommandIn::int(d)),
             #[allow(deprecated)] // pymavlink's set_mode() for ArduPilot still sends SET_MODE
             M::SET_MODE(d) => self.set_mode_message(port, d),
             M::PARAM_REQUEST_LIST(d) if self.for_autopilot(d.target_system, d.target_component) => {
@@ -1191,16 +1201,14 @@ impl Engine {
         self.push(port, from, m::command_ack(cmd, result, to));
     }
 
-    fn command(
-        &mut self,
-        port: Port,
-        sender: Source,
-        cmd: apm::MavCmd,
-        target_system: u8,
-        target_component: u8,
-        p: [f32; 7],
-    ) {
+    fn command(&mut self, port: Port, sender: Source, c: CommandIn) {
         use apm::{MavCmd as C, MavResult as R};
+        let CommandIn {
+            cmd,
+            target_system,
+            target_component,
+            params: p,
+        } = c;
         if !(target_system == 0 || target_system == self.sys) {
             self.count_drop(DROP_NOT_FOR_US, "COMMAND", port);
             return;
