@@ -251,9 +251,13 @@ fn device_capabilities(l: &GimbalLimits) -> apm::GimbalDeviceCapFlagsU16 {
 
 /// GIMBAL_DEVICE_INFORMATION (the answer to MAV_CMD_REQUEST_MESSAGE(283)).
 pub fn gimbal_device_information(time_boot_ms: u32, l: &GimbalLimits) -> Msg {
+    apm::MavMessage::GIMBAL_DEVICE_INFORMATION(device_information(time_boot_ms, l)).into()
+}
+
+fn device_information(time_boot_ms: u32, l: &GimbalLimits) -> apm::GIMBAL_DEVICE_INFORMATION_DATA {
     use apm::GimbalDeviceCapFlags as C;
     let cap16 = device_capabilities(l);
-    apm::MavMessage::GIMBAL_DEVICE_INFORMATION(apm::GIMBAL_DEVICE_INFORMATION_DATA {
+    apm::GIMBAL_DEVICE_INFORMATION_DATA {
         uid: 0x5256_5349_544c_0001,
         time_boot_ms,
         firmware_version: 1,
@@ -271,24 +275,22 @@ pub fn gimbal_device_information(time_boot_ms: u32, l: &GimbalLimits) -> Msg {
         custom_name: "".into(),
         gimbal_device_id: 0,
         cap_flags2: C::from_bits_truncate(u32::from(cap16.bits())),
-    })
-    .into()
+    }
 }
 
-/// GIMBAL_MANAGER_INFORMATION from the autopilot.
+/// GIMBAL_MANAGER_INFORMATION from the autopilot: the device's capabilities and ranges
+/// (common.xml: the manager's capability bits are the device's).
 pub fn gimbal_manager_information(time_boot_ms: u32, l: &GimbalLimits, device_id: u8) -> Msg {
-    // The manager's capability bits are the device's (common.xml).
-    let cap =
-        apm::GimbalManagerCapFlags::from_bits_truncate(u32::from(device_capabilities(l).bits()));
+    let d = device_information(time_boot_ms, l);
     apm::MavMessage::GIMBAL_MANAGER_INFORMATION(apm::GIMBAL_MANAGER_INFORMATION_DATA {
         time_boot_ms,
-        cap_flags: cap,
-        roll_min: 0.0,
-        roll_max: 0.0,
-        pitch_min: l.pitch_min_rad as f32,
-        pitch_max: l.pitch_max_rad as f32,
-        yaw_min: l.yaw_min_rad as f32,
-        yaw_max: l.yaw_max_rad as f32,
+        cap_flags: apm::GimbalManagerCapFlags::from_bits_truncate(u32::from(d.cap_flags.bits())),
+        roll_min: d.roll_min,
+        roll_max: d.roll_max,
+        pitch_min: d.pitch_min,
+        pitch_max: d.pitch_max,
+        yaw_min: d.yaw_min,
+        yaw_max: d.yaw_max,
         gimbal_device_id: device_id,
     })
     .into()
