@@ -90,10 +90,20 @@ fn param(name: &'static str, kind: Kind, value: f64) -> Param {
     }
 }
 
-fn driving(name: &'static str, kind: Kind, value: f64, setting: Setting, scale: f64) -> Param {
+/// A parameter that drives `setting`, in the setting's own unit.
+fn driving(name: &'static str, kind: Kind, value: f64, setting: Setting) -> Param {
     Param {
-        setting: Some((setting, scale)),
+        setting: Some((setting, 1.0)),
         ..param(name, kind, value)
+    }
+}
+
+/// A parameter that drives `setting` in hundredths of the setting's unit (ArduPilot's cm,
+/// cm/s, cm/s^2 for metres, m/s, m/s^2); `value` is in the setting's unit.
+fn driving_centi(name: &'static str, kind: Kind, value: f64, setting: Setting) -> Param {
+    Param {
+        setting: Some((setting, 0.01)),
+        ..param(name, kind, value * 100.0)
     }
 }
 
@@ -122,6 +132,7 @@ impl ParamTable {
         use Setting as S;
         let v = &cfg.vehicle;
         let g = &cfg.gimbal;
+        let x = &cfg.px4;
         let sys = f64::from(cfg.ids.system_id);
         let mut params = match firmware {
             // ArduCopter 4.7 names, types and units (Parameters.cpp, AC_WPNav, AC_PosControl,
@@ -129,20 +140,14 @@ impl ParamTable {
             AutopilotKind::ArduPilot => vec![
                 param("ANGLE_MAX", Int16, 3000.0),
                 param("ARMING_CHECK", Int32, 1.0),
-                driving("DISARM_DELAY", Int8, v.disarm_delay_s, S::DisarmDelay, 1.0),
+                driving("DISARM_DELAY", Int8, v.disarm_delay_s, S::DisarmDelay),
                 param("FLTMODE1", Int8, 0.0),
                 param("FLTMODE_CH", Int8, 5.0),
                 param("FRAME_CLASS", Int8, 1.0),
                 param("FRAME_TYPE", Int8, 1.0),
                 param("FS_GCS_ENABLE", Int8, 0.0),
                 param("GUID_TIMEOUT", Real32, 3.0),
-                driving(
-                    "LAND_SPEED",
-                    Int16,
-                    v.land_speed_mps * 100.0,
-                    S::LandSpeed,
-                    0.01,
-                ),
+                driving_centi("LAND_SPEED", Int16, v.land_speed_mps, S::LandSpeed),
                 param("MAV_GCS_SYSID", Int16, 255.0),
                 param("MAV_SYSID", Int16, sys),
                 param("MNT1_DEFLT_MODE", Int8, 2.0),
@@ -154,146 +159,78 @@ impl ParamTable {
                 param("MOT_SPOOL_TIME", Real32, 0.5),
                 param("PILOT_SPEED_UP", Int16, 250.0),
                 param("PILOT_TKOFF_ALT", Real32, 0.0),
-                driving("PSC_JERK_XY", Real32, DEFAULT_JERK_MPS3, S::Jerk, 1.0),
-                driving(
-                    "RTL_ALT",
-                    Int32,
-                    v.rtl_altitude_m * 100.0,
-                    S::RtlAltitude,
-                    0.01,
-                ),
+                driving("PSC_JERK_XY", Real32, DEFAULT_JERK_MPS3, S::Jerk),
+                driving_centi("RTL_ALT", Int32, v.rtl_altitude_m, S::RtlAltitude),
                 param("SERIAL1_PROTOCOL", Int8, 2.0),
                 param("SERIAL2_PROTOCOL", Int8, 2.0),
                 param("TKOFF_SLEW_TIME", Real32, 2.0),
-                driving(
-                    "WPNAV_ACCEL",
-                    Real32,
-                    v.max_accel_mps2 * 100.0,
-                    S::MaxAccel,
-                    0.01,
-                ),
-                driving(
-                    "WPNAV_SPEED",
-                    Real32,
-                    v.max_speed_mps * 100.0,
-                    S::MaxSpeed,
-                    0.01,
-                ),
-                driving(
-                    "WPNAV_SPEED_DN",
-                    Real32,
-                    v.descent_rate_mps * 100.0,
-                    S::DescentRate,
-                    0.01,
-                ),
-                driving(
-                    "WPNAV_SPEED_UP",
-                    Real32,
-                    v.climb_rate_mps * 100.0,
-                    S::ClimbRate,
-                    0.01,
-                ),
+                driving_centi("WPNAV_ACCEL", Real32, v.max_accel_mps2, S::MaxAccel),
+                driving_centi("WPNAV_SPEED", Real32, v.max_speed_mps, S::MaxSpeed),
+                driving_centi("WPNAV_SPEED_DN", Real32, v.descent_rate_mps, S::DescentRate),
+                driving_centi("WPNAV_SPEED_UP", Real32, v.climb_rate_mps, S::ClimbRate),
             ],
             // PX4 names, types and units (PARAM_DEFINE_* in commander, mc_pos_control,
             // navigator, gimbal, mavlink, systemlib).
-            AutopilotKind::Px4 => {
-                let x = &cfg.px4;
-                vec![
-                    param("CAL_ACC0_ID", Int32, 1_310_988.0),
-                    param("CAL_GYRO0_ID", Int32, 1_310_988.0),
-                    param("CAL_MAG0_ID", Int32, 197_388.0),
-                    param("COM_DISARM_LAND", Real32, 2.0),
-                    driving(
-                        "COM_DISARM_PRFLT",
-                        Real32,
-                        v.disarm_delay_s,
-                        S::DisarmDelay,
-                        1.0,
-                    ),
-                    driving(
-                        "COM_DL_LOSS_T",
-                        Int32,
-                        x.link_loss_timeout_s,
-                        S::LinkLossTimeout,
-                        1.0,
-                    ),
-                    driving(
-                        "COM_OF_LOSS_T",
-                        Real32,
-                        x.offboard_loss_timeout_s,
-                        S::OffboardLoss,
-                        1.0,
-                    ),
-                    driving(
-                        "COM_SPOOLUP_TIME",
-                        Real32,
-                        v.takeoff_spool_s,
-                        S::SpoolTime,
-                        1.0,
-                    ),
-                    param(
-                        "MAV_COMP_ID",
-                        Int32,
-                        f64::from(cfg.ids.autopilot_component_id),
-                    ),
-                    param("MAV_SYS_ID", Int32, sys),
-                    driving(
-                        "MIS_TAKEOFF_ALT",
-                        Real32,
-                        x.takeoff_altitude_m,
-                        S::TakeoffAltitude,
-                        1.0,
-                    ),
-                    param(
-                        "MNT_MAV_COMPID",
-                        Int32,
-                        f64::from(cfg.ids.gimbal_component_id),
-                    ),
-                    param("MNT_MAV_SYSID", Int32, sys),
-                    param("MNT_MODE_IN", Int32, 4.0),
-                    param("MNT_MODE_OUT", Int32, 2.0),
-                    driving("MPC_ACC_HOR", Real32, v.max_accel_mps2, S::MaxAccel, 1.0),
-                    driving(
-                        "MPC_LAND_SPEED",
-                        Real32,
-                        v.land_speed_mps,
-                        S::LandSpeed,
-                        1.0,
-                    ),
-                    param("MPC_XY_CRUISE", Real32, 5.0f64.min(v.max_speed_mps)),
-                    driving("MPC_XY_VEL_MAX", Real32, v.max_speed_mps, S::MaxSpeed, 1.0),
-                    driving(
-                        "MPC_Z_VEL_MAX_DN",
-                        Real32,
-                        v.descent_rate_mps,
-                        S::DescentRate,
-                        1.0,
-                    ),
-                    driving(
-                        "MPC_Z_VEL_MAX_UP",
-                        Real32,
-                        v.climb_rate_mps,
-                        S::ClimbRate,
-                        1.0,
-                    ),
-                    driving(
-                        "NAV_DLL_ACT",
-                        Int32,
-                        nav_dll_act(x.link_loss_action),
-                        S::LinkLossAction,
-                        1.0,
-                    ),
-                    driving(
-                        "RTL_RETURN_ALT",
-                        Real32,
-                        x.rtl_altitude_m,
-                        S::RtlAltitude,
-                        1.0,
-                    ),
-                    param("SYS_AUTOSTART", Int32, 10040.0),
-                    param("SYS_HITL", Int32, 0.0),
-                ]
-            }
+            AutopilotKind::Px4 => vec![
+                param("CAL_ACC0_ID", Int32, 1_310_988.0),
+                param("CAL_GYRO0_ID", Int32, 1_310_988.0),
+                param("CAL_MAG0_ID", Int32, 197_388.0),
+                param("COM_DISARM_LAND", Real32, 2.0),
+                driving("COM_DISARM_PRFLT", Real32, v.disarm_delay_s, S::DisarmDelay),
+                driving(
+                    "COM_DL_LOSS_T",
+                    Int32,
+                    x.link_loss_timeout_s,
+                    S::LinkLossTimeout,
+                ),
+                driving(
+                    "COM_OF_LOSS_T",
+                    Real32,
+                    x.offboard_loss_timeout_s,
+                    S::OffboardLoss,
+                ),
+                driving("COM_SPOOLUP_TIME", Real32, v.takeoff_spool_s, S::SpoolTime),
+                param(
+                    "MAV_COMP_ID",
+                    Int32,
+                    f64::from(cfg.ids.autopilot_component_id),
+                ),
+                param("MAV_SYS_ID", Int32, sys),
+                driving(
+                    "MIS_TAKEOFF_ALT",
+                    Real32,
+                    x.takeoff_altitude_m,
+                    S::TakeoffAltitude,
+                ),
+                param(
+                    "MNT_MAV_COMPID",
+                    Int32,
+                    f64::from(cfg.ids.gimbal_component_id),
+                ),
+                param("MNT_MAV_SYSID", Int32, sys),
+                param("MNT_MODE_IN", Int32, 4.0),
+                param("MNT_MODE_OUT", Int32, 2.0),
+                driving("MPC_ACC_HOR", Real32, v.max_accel_mps2, S::MaxAccel),
+                driving("MPC_LAND_SPEED", Real32, v.land_speed_mps, S::LandSpeed),
+                param("MPC_XY_CRUISE", Real32, 5.0f64.min(v.max_speed_mps)),
+                driving("MPC_XY_VEL_MAX", Real32, v.max_speed_mps, S::MaxSpeed),
+                driving(
+                    "MPC_Z_VEL_MAX_DN",
+                    Real32,
+                    v.descent_rate_mps,
+                    S::DescentRate,
+                ),
+                driving("MPC_Z_VEL_MAX_UP", Real32, v.climb_rate_mps, S::ClimbRate),
+                driving(
+                    "NAV_DLL_ACT",
+                    Int32,
+                    nav_dll_act(x.link_loss_action),
+                    S::LinkLossAction,
+                ),
+                driving("RTL_RETURN_ALT", Real32, x.rtl_altitude_m, S::RtlAltitude),
+                param("SYS_AUTOSTART", Int32, 10040.0),
+                param("SYS_HITL", Int32, 0.0),
+            ],
         };
         params.sort_by(|a, b| a.name.cmp(b.name));
         Self {
