@@ -1807,7 +1807,10 @@ mod tests {
             param_type: apm::MavParamType::MAV_PARAM_TYPE_REAL32,
         }));
         e.on_received(Port::Gcs, rx(GCS, &set));
-        assert_eq!(e.vehicle.as_ref().unwrap().params().max_speed_mps, 20.0);
+        assert_eq!(
+            e.vehicle.as_ref().unwrap().params().vehicle.max_speed_mps,
+            20.0
+        );
         for port in [Port::Gcs, Port::Autopilot] {
             let echo = param_values(&take(&mut e, port));
             assert_eq!(echo.len(), 1, "{port:?}");

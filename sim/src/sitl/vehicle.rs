@@ -42,7 +42,7 @@ use radiovis::mavlink::apm::{MavLandedState, MavResult, MavState, MavVtolState};
 use radiovis::mavlink::consts::severity;
 use radiovis::mavlink::AutopilotKind;
 
-use super::config::{LinkLossAction, OffboardLossAction, SitlConfig};
+use super::config::{LinkLossAction, OffboardLossAction, SitlConfig, VehicleSection};
 
 const G_MPS2: f64 = 9.81;
 /// Position error below which a target counts as reached, metres.
@@ -130,24 +130,10 @@ enum RtlPhase {
 pub struct VehicleParams {
     /// ArduPilot or PX4.
     pub firmware: AutopilotKind,
-    /// Start position on the ground, NED.
-    pub start_ne_m: Vector2<f64>,
-    /// Horizontal speed limit, m/s.
-    pub max_speed_mps: f64,
-    /// Horizontal acceleration limit, m/s^2.
-    pub max_accel_mps2: f64,
-    /// Position loop gain at the configured acceleration and jerk, 1/s.
-    pub position_gain_per_s: f64,
-    /// Climb rate, m/s.
-    pub climb_rate_mps: f64,
-    /// Descent rate, m/s.
-    pub descent_rate_mps: f64,
-    /// Landing descent, m/s.
-    pub land_speed_mps: f64,
-    /// RTL altitude, metres.
-    pub rtl_altitude_m: f64,
-    /// Yaw rate, rad/s.
-    pub max_yaw_rate_rps: f64,
+    /// The speeds, accelerations, gain and RTL altitude as configured (`[vehicle]`, with the
+    /// firmware's RTL altitude); the parameter protocol changes some at run time. Its
+    /// durations in seconds are not read: the microsecond fields below are.
+    pub vehicle: VehicleSection,
     /// Motor spool-up before a take-off leaves the ground, us.
     pub takeoff_spool_us: u64,
     /// ArduPilot: end of boot (mode switch read), us.
@@ -179,24 +165,25 @@ pub struct VehicleParams {
 }
 
 impl VehicleParams {
+    /// The start position on the ground (home), NED metres.
+    pub fn start_ned_m(&self) -> Vector3<f64> {
+        let [n, e] = self.vehicle.start_ne_m;
+        Vector3::new(n, e, 0.0)
+    }
+
     /// The parameters of `cfg` for `firmware`.
     pub fn from_config(cfg: &SitlConfig, firmware: AutopilotKind) -> Self {
         let v = &cfg.vehicle;
         let arm_delay_us = micros(cfg.arm_delay_s(firmware));
         Self {
             firmware,
-            start_ne_m: Vector2::from(v.start_ne_m),
-            max_speed_mps: v.max_speed_mps,
-            max_accel_mps2: v.max_accel_mps2,
-            position_gain_per_s: v.position_gain_per_s,
-            climb_rate_mps: v.climb_rate_mps,
-            descent_rate_mps: v.descent_rate_mps,
-            land_speed_mps: v.land_speed_mps,
-            rtl_altitude_m: match firmware {
-                AutopilotKind::ArduPilot => v.rtl_altitude_m,
-                AutopilotKind::Px4 => cfg.px4.rtl_altitude_m,
+            vehicle: VehicleSection {
+                rtl_altitude_m: match firmware {
+                    AutopilotKind::ArduPilot => v.rtl_altitude_m,
+                    AutopilotKind::Px4 => cfg.px4.rtl_altitude_m,
+                },
+                ..v.clone()
             },
-            max_yaw_rate_rps: v.max_yaw_rate_rps,
             takeoff_spool_us: micros(v.takeoff_spool_s),
             boot_us: match firmware {
                 AutopilotKind::ArduPilot => micros(v.boot_mode_change_s),
@@ -314,14 +301,14 @@ fn wrap_pi(a: f64) -> f64 {
 impl Vehicle {
     /// A disarmed vehicle on the ground at its start position, in STABILIZE / MANUAL, booting.
     pub fn new(p: VehicleParams) -> Self {
-        let start = Vector3::new(p.start_ne_m.x, p.start_ne_m.y, 0.0);
+        let start = p.start_ned_m();
         let (custom_mode, behaviour) = match p.firmware {
             AutopilotKind::ArduPilot => (ardupilot::STABILIZE, Behaviour::Manual),
             AutopilotKind::Px4 => (px4::mode(px4::MANUAL, 0), Behaviour::Manual),
         };
         Self {
-            accel0_mps2: p.max_accel_mps2,
-            gain0_per_s: p.position_gain_per_s,
+            accel0_mps2: p.vehicle.max_accel_mps2,
+            gain0_per_s: p.vehicle.position_gain_per_s,
             jerk_mps3: DEFAULT_JERK_MPS3,
             booted: p.firmware == AutopilotKind::Px4 || p.boot_us == 0,
             p,
@@ -521,7 +508,7 @@ impl Vehicle {
     pub fn position_gain_per_s(&self) -> f64 {
         self.gain0_per_s
             * (self.jerk_mps3 / DEFAULT_JERK_MPS3)
-            * (self.accel0_mps2 / self.p.max_accel_mps2)
+            * (self.accel0_mps2 / self.p.vehicle.max_accel_mps2)
     }
 
     /// Apply a parameter-protocol setting (validated: finite; speeds, rates and the jerk > 0,
@@ -531,13 +518,13 @@ impl Vehicle {
         let nonneg = value.is_finite() && value >= 0.0;
         let p = &mut self.p;
         match setting {
-            Setting::MaxSpeed if positive => p.max_speed_mps = value,
-            Setting::MaxAccel if positive => p.max_accel_mps2 = value,
+            Setting::MaxSpeed if positive => p.vehicle.max_speed_mps = value,
+            Setting::MaxAccel if positive => p.vehicle.max_accel_mps2 = value,
             Setting::Jerk if positive => self.jerk_mps3 = value,
-            Setting::ClimbRate if positive => p.climb_rate_mps = value,
-            Setting::DescentRate if positive => p.descent_rate_mps = value,
-            Setting::LandSpeed if positive => p.land_speed_mps = value,
-            Setting::RtlAltitude if nonneg => p.rtl_altitude_m = value,
+            Setting::ClimbRate if positive => p.vehicle.climb_rate_mps = value,
+            Setting::DescentRate if positive => p.vehicle.descent_rate_mps = value,
+            Setting::LandSpeed if positive => p.vehicle.land_speed_mps = value,
+            Setting::RtlAltitude if nonneg => p.vehicle.rtl_altitude_m = value,
             Setting::DisarmDelay if nonneg => p.disarm_delay_us = micros(value),
             Setting::TakeoffAltitude if positive => p.takeoff_altitude_m = value,
             Setting::OffboardLoss if positive => p.offboard_loss_us = micros(value),
@@ -575,7 +562,7 @@ impl Vehicle {
             Behaviour::Guided => self.guided = GuidedTarget::Position(self.position_ned_m),
             Behaviour::Rtl => {
                 self.rtl_phase = RtlPhase::Climb;
-                self.rtl_alt_m = self.p.rtl_altitude_m.max(-self.position_ned_m.z);
+                self.rtl_alt_m = self.p.vehicle.rtl_altitude_m.max(-self.position_ned_m.z);
             }
             Behaviour::Brake => self.brake_stopped = false,
             _ => {}
@@ -976,7 +963,7 @@ impl Vehicle {
         let yaw_before = self.yaw_rad;
         if let Some(y) = self.yaw_target_rad {
             let err = wrap_pi(y - self.yaw_rad);
-            let step = self.p.max_yaw_rate_rps * dt;
+            let step = self.p.vehicle.max_yaw_rate_rps * dt;
             self.yaw_rad = wrap_pi(self.yaw_rad + err.clamp(-step, step));
         }
         self.yaw_rate_rps = if dt > 0.0 {
@@ -992,7 +979,7 @@ impl Vehicle {
     fn accel_limit(&self) -> f64 {
         match self.behaviour {
             Behaviour::Brake => BRAKE_DECEL_MPS2,
-            _ => self.p.max_accel_mps2,
+            _ => self.p.vehicle.max_accel_mps2,
         }
     }
 
@@ -1025,15 +1012,15 @@ impl Vehicle {
         let err = target.xy() - p.xy();
         let d = err.norm();
         let v_xy = if d > 1e-9 {
-            err / d * approach_speed(d, self.p.max_speed_mps, a, kp)
+            err / d * approach_speed(d, self.p.vehicle.max_speed_mps, a, kp)
         } else {
             Vector2::zeros()
         };
         let ez = target.z - p.z;
         let vz_max = if ez < 0.0 {
-            self.p.climb_rate_mps
+            self.p.vehicle.climb_rate_mps
         } else {
-            self.p.descent_rate_mps
+            self.p.vehicle.descent_rate_mps
         };
         let v_z = ez.signum() * approach_speed(ez.abs(), vz_max, a, VERTICAL_GAIN_PER_S);
         Vector3::new(v_xy.x, v_xy.y, v_z)
@@ -1073,16 +1060,19 @@ impl Vehicle {
                             return self.position_velocity(p);
                         }
                         let mut xy = v.xy();
-                        if xy.norm() > self.p.max_speed_mps {
-                            xy *= self.p.max_speed_mps / xy.norm();
+                        if xy.norm() > self.p.vehicle.max_speed_mps {
+                            xy *= self.p.vehicle.max_speed_mps / xy.norm();
                         }
-                        let z = v.z.clamp(-self.p.climb_rate_mps, self.p.descent_rate_mps);
+                        let z = v.z.clamp(
+                            -self.p.vehicle.climb_rate_mps,
+                            self.p.vehicle.descent_rate_mps,
+                        );
                         Vector3::new(xy.x, xy.y, z)
                     }
                 }
             }
             Behaviour::Rtl => {
-                let home = Vector3::new(self.p.start_ne_m.x, self.p.start_ne_m.y, 0.0);
+                let home = self.p.start_ned_m();
                 match self.rtl_phase {
                     RtlPhase::Climb => {
                         let t = Vector3::new(p.x, p.y, -self.rtl_alt_m);
@@ -1111,9 +1101,9 @@ impl Vehicle {
     /// Descent speed of a landing: the descent rate high up, the landing speed below 10 m.
     fn descent_speed(&self) -> f64 {
         if -self.position_ned_m.z > 10.0 {
-            self.p.descent_rate_mps
+            self.p.vehicle.descent_rate_mps
         } else {
-            self.p.land_speed_mps
+            self.p.vehicle.land_speed_mps
         }
     }
 
@@ -1137,7 +1127,7 @@ impl Vehicle {
                 }
             }
             Behaviour::Rtl => {
-                let home = self.p.start_ne_m;
+                let home = self.p.start_ned_m().xy();
                 match self.rtl_phase {
                     RtlPhase::Climb if -p.z >= self.rtl_alt_m - REACHED_M => {
                         self.rtl_phase = RtlPhase::Return;
@@ -1520,10 +1510,10 @@ mod tests {
         assert!(v.set_param(Setting::Jerk, 30.0)); // PSC_JERK_XY 30
         assert_relative_eq!(v.position_gain_per_s(), 0.77 * 6.0 / 4.0);
         assert!(v.set_param(Setting::MaxSpeed, 20.0));
-        assert_eq!(v.params().max_speed_mps, 20.0);
+        assert_eq!(v.params().vehicle.max_speed_mps, 20.0);
         assert!(!v.set_param(Setting::MaxSpeed, 0.0), "refused");
         assert!(!v.set_param(Setting::MaxAccel, f64::NAN), "refused");
-        assert_eq!(v.params().max_speed_mps, 20.0);
+        assert_eq!(v.params().vehicle.max_speed_mps, 20.0);
         assert!(v.set_param(Setting::DisarmDelay, 0.0));
         assert_eq!(v.params().disarm_delay_us, 0);
         assert!(v.set_param(Setting::LinkLossAction, 2.0));
