@@ -13,7 +13,7 @@ use radiovis::mavlink::types::{DropReason, Event, Source};
 use radiovis::mavlink::{decode, AutopilotKind, MavHeader};
 use tracing::{debug, info, warn};
 
-use super::config::SitlConfig;
+use super::config::{HomeSection, SitlConfig};
 use super::gimbal::{Gimbal, GimbalLimits, YawTarget};
 use super::messages as m;
 use super::params::ParamTable;
@@ -174,7 +174,7 @@ pub struct Engine {
     gimbal_comp: u8,
     radio_comp: u8,
     camera_comp: u8,
-    home: (f64, f64, f64),
+    home: HomeSection,
     beacon_id: u32,
     class_id: u16,
     camera_output: CameraSource,
@@ -356,7 +356,7 @@ impl Engine {
             gimbal_comp: cfg.ids.gimbal_component_id,
             radio_comp: cfg.ids.radio_component_id,
             camera_comp: cfg.ids.camera_component_id,
-            home: (cfg.home.lat_deg, cfg.home.lon_deg, cfg.home.alt_m),
+            home: cfg.home.clone(),
             beacon_id: cfg.beacon_id(),
             class_id: cfg.detector.class_id,
             camera_output: cfg.detector.output,
@@ -818,7 +818,7 @@ impl Engine {
             ID_ATTITUDE => m::attitude(ms, v.attitude_rpy_rad(), v.yaw_rate_rps()),
             ID_GLOBAL_POSITION_INT => m::global_position(
                 ms,
-                self.home,
+                &self.home,
                 v.position_ned_m(),
                 v.velocity_ned_mps(),
                 v.yaw_rad(),
@@ -833,7 +833,7 @@ impl Engine {
             }
             ID_GPS_RAW_INT => m::gps_raw_int(
                 t,
-                self.home,
+                &self.home,
                 v.position_ned_m(),
                 v.velocity_ned_mps(),
                 v.gps_fix(t),
@@ -842,7 +842,7 @@ impl Engine {
             ID_EXTENDED_SYS_STATE => m::extended_sys_state(v.vtol_state(), v.landed_state()),
             ID_HOME_POSITION if v.home_set(t) => {
                 let start = self.start_ne_m;
-                m::home_position(t, self.home, Vector3::new(start.x, start.y, 0.0))
+                m::home_position(t, &self.home, Vector3::new(start.x, start.y, 0.0))
             }
             ID_AUTOPILOT_VERSION => m::autopilot_version(self.version.as_ref()?),
             ID_GIMBAL_MANAGER_INFORMATION => {

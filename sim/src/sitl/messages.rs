@@ -6,6 +6,7 @@ use radiovis::mavlink::dialect::{apm, radiovis as rv, Msg};
 use radiovis::mavlink::encode::encode;
 use radiovis::mavlink::types::{AutopilotKind, Command, Source};
 
+use super::config::HomeSection;
 use super::gimbal::GimbalLimits;
 
 /// HEARTBEAT of a component that is no autopilot (gimbal, radio, camera, or a test's GCS):
@@ -132,22 +133,33 @@ pub fn attitude(time_boot_ms: u32, rpy: Vector3<f64>, yaw_rate: f64) -> Msg {
 /// service uses for its map marker).
 pub use radiovis::models::geodesy::ned_to_lat_lon;
 
+/// The global position of the local NED point `p` around `home` in MAVLink's integers:
+/// latitude and longitude in degE7, altitude above mean sea level in mm.
+fn global_int(home: &HomeSection, p: &Vector3<f64>) -> (i32, i32, i32) {
+    let (lat, lon) = ned_to_lat_lon(home.lat_deg, home.lon_deg, p.x, p.y);
+    (
+        (lat * 1e7).round() as i32,
+        (lon * 1e7).round() as i32,
+        ((home.alt_m - p.z) * 1000.0).round() as i32,
+    )
+}
+
 /// GLOBAL_POSITION_INT around home.
 pub fn global_position(
     time_boot_ms: u32,
-    home: (f64, f64, f64),
+    home: &HomeSection,
     p: Vector3<f64>,
     v: Vector3<f64>,
     yaw_rad: f64,
 ) -> Msg {
-    let (lat, lon) = ned_to_lat_lon(home.0, home.1, p.x, p.y);
+    let (lat, lon, alt) = global_int(home, &p);
     let hdg = yaw_rad.to_degrees().rem_euclid(360.0);
     let cm = |x: f64| (x * 100.0).round().clamp(-32767.0, 32767.0) as i16;
     apm::MavMessage::GLOBAL_POSITION_INT(apm::GLOBAL_POSITION_INT_DATA {
         time_boot_ms,
-        lat: (lat * 1e7).round() as i32,
-        lon: (lon * 1e7).round() as i32,
-        alt: ((home.2 - p.z) * 1000.0).round() as i32,
+        lat,
+        lon,
+        alt,
         relative_alt: (-p.z * 1000.0).round() as i32,
         vx: cm(v.x),
         vy: cm(v.y),
@@ -383,12 +395,12 @@ pub fn sys_status(
 /// satellites) before the GPS is ready.
 pub fn gps_raw_int(
     time_usec: u64,
-    home: (f64, f64, f64),
+    home: &HomeSection,
     p: Vector3<f64>,
     v: Vector3<f64>,
     fix: bool,
 ) -> Msg {
-    let (lat, lon) = ned_to_lat_lon(home.0, home.1, p.x, p.y);
+    let (lat, lon, alt) = if fix { global_int(home, &p) } else { (0, 0, 0) };
     let ground_speed = v.xy().norm();
     let cog = if ground_speed > 0.1 {
         (v.y.atan2(v.x).to_degrees().rem_euclid(360.0) * 100.0).round() as u16 % 36000
@@ -397,13 +409,9 @@ pub fn gps_raw_int(
     };
     apm::MavMessage::GPS_RAW_INT(apm::GPS_RAW_INT_DATA {
         time_usec,
-        lat: if fix { (lat * 1e7).round() as i32 } else { 0 },
-        lon: if fix { (lon * 1e7).round() as i32 } else { 0 },
-        alt: if fix {
-            ((home.2 - p.z) * 1000.0).round() as i32
-        } else {
-            0
-        },
+        lat,
+        lon,
+        alt,
         eph: if fix { 121 } else { u16::MAX },
         epv: if fix { 200 } else { u16::MAX },
         vel: (ground_speed * 100.0).round().min(65534.0) as u16,
@@ -461,12 +469,12 @@ pub fn extended_sys_state(vtol: apm::MavVtolState, landed: apm::MavLandedState) 
 }
 
 /// HOME_POSITION at the local origin (home), its local position `home_ned_m`.
-pub fn home_position(time_usec: u64, home: (f64, f64, f64), home_ned_m: Vector3<f64>) -> Msg {
-    let (lat, lon) = ned_to_lat_lon(home.0, home.1, home_ned_m.x, home_ned_m.y);
+pub fn home_position(time_usec: u64, home: &HomeSection, home_ned_m: Vector3<f64>) -> Msg {
+    let (latitude, longitude, altitude) = global_int(home, &home_ned_m);
     apm::MavMessage::HOME_POSITION(apm::HOME_POSITION_DATA {
-        latitude: (lat * 1e7).round() as i32,
-        longitude: (lon * 1e7).round() as i32,
-        altitude: ((home.2 - home_ned_m.z) * 1000.0).round() as i32,
+        latitude,
+        longitude,
+        altitude,
         x: home_ned_m.x as f32,
         y: home_ned_m.y as f32,
         z: home_ned_m.z as f32,
