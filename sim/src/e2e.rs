@@ -12,6 +12,7 @@
 //! [`EpisodeResult`], the Monte Carlo's own record, so `sitl-batch` writes the same
 //! `summary.json`.
 
+use std::net::SocketAddr;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -158,7 +159,7 @@ pub fn setup(
         physics_rate_hz: e2e.physics_rate_hz,
         ..SitlConfig::default()
     };
-    sitl.links.gcs_link = String::new();
+    sitl.links.gcs_link = None;
     sitl.vehicle.start_ne_m = world.uav_start_ne_m.into();
     sitl.vehicle.max_speed_mps = e2e.max_speed_mps;
     sitl.vehicle.max_accel_mps2 = e2e.max_accel_mps2;
@@ -322,8 +323,8 @@ pub async fn run(
         frames,
         run_options,
     } = setup;
-    sitl.links.autopilot_link = "udpin:127.0.0.1:0".into();
-    sitl.links.sensors_link = "udpin:127.0.0.1:0".into();
+    sitl.links.autopilot_link = Endpoint::UdpIn(SocketAddr::from(([127, 0, 0, 1], 0)));
+    sitl.links.sensors_link = Some(sitl.links.autopilot_link.clone());
     let sim = Sitl::bind(sitl).await?;
     let addrs = sim.local_addrs();
     let (ap, sensors) = (

@@ -13,6 +13,7 @@ use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 
+use radiovis::mavlink::link::Endpoint;
 use radiovis_sim::episode::run_episode;
 use radiovis_sim::experiment::{ExperimentConfig, Scenario, Strategy};
 use radiovis_sim::world::World;
@@ -167,13 +168,25 @@ struct SitlArgs {
     autopilot: Option<radiovis_sim::sitl::SitlAutopilot>,
     /// Override `links.autopilot_link` (e.g. udpout:127.0.0.1:14550).
     #[arg(long, value_name = "ENDPOINT")]
-    autopilot_link: Option<String>,
+    autopilot_link: Option<Endpoint>,
     /// Override `links.sensors_link` ("" = on the autopilot link).
     #[arg(long, value_name = "ENDPOINT")]
-    sensors_link: Option<String>,
+    sensors_link: Option<OptionalLink>,
     /// Override `links.gcs_link` ("" = none).
     #[arg(long, value_name = "ENDPOINT")]
-    gcs_link: Option<String>,
+    gcs_link: Option<OptionalLink>,
+}
+
+/// An optional link on the command line: an endpoint, or "" for none.
+#[derive(Debug, Clone)]
+struct OptionalLink(Option<Endpoint>);
+
+impl std::str::FromStr for OptionalLink {
+    type Err = radiovis::mavlink::link::EndpointError;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        radiovis_sim::sitl::config::parse_optional_endpoint(s).map(Self)
+    }
 }
 
 impl SitlArgs {
@@ -194,10 +207,10 @@ impl SitlArgs {
         if let Some(l) = self.autopilot_link {
             cfg.links.autopilot_link = l;
         }
-        if let Some(l) = self.sensors_link {
+        if let Some(OptionalLink(l)) = self.sensors_link {
             cfg.links.sensors_link = l;
         }
-        if let Some(l) = self.gcs_link {
+        if let Some(OptionalLink(l)) = self.gcs_link {
             cfg.links.gcs_link = l;
         }
     }

@@ -12,7 +12,7 @@ use std::time::Duration;
 
 use nalgebra::{UnitQuaternion, Vector3};
 use radiovis::mavlink::dialect::{apm, radiovis as rv, Msg};
-use radiovis::mavlink::link::{deframe, to_frame, Received};
+use radiovis::mavlink::link::{deframe, to_frame, Endpoint, Received};
 use radiovis::mavlink::types::{Command, Source};
 use radiovis::mavlink::{encode, MavHeader};
 use radiovis_sim::sitl::{self, SitlAutopilot, SitlConfig, SitlReport};
@@ -48,8 +48,8 @@ impl Peer {
         p
     }
 
-    fn udpout(&self) -> String {
-        format!("udpout:{}", self.sock.local_addr().unwrap())
+    fn udpout(&self) -> Endpoint {
+        Endpoint::UdpOut(self.sock.local_addr().unwrap())
     }
 
     /// The next frame, waiting at most until `deadline`.
@@ -311,8 +311,8 @@ fn config(ap: &Peer, sensors: Option<&Peer>, speedup: f64) -> SitlConfig {
         ..SitlConfig::default()
     };
     cfg.links.autopilot_link = ap.udpout();
-    cfg.links.sensors_link = sensors.map(Peer::udpout).unwrap_or_default();
-    cfg.links.gcs_link = String::new();
+    cfg.links.sensors_link = sensors.map(Peer::udpout);
+    cfg.links.gcs_link = None;
     cfg.vehicle.arm_delay_s = Some(0.0);
     cfg.vehicle.boot_mode_change_s = 0.0;
     cfg.world.start_altitude_m = None;
@@ -1022,19 +1022,19 @@ async fn message_intervals_are_per_link() {
     assert_eq!(report.drops.total(), 0, "{}", report.drops);
 }
 
-/// An OS-chosen free UDP port on loopback (bound, read, released).
-fn free_port() -> u16 {
+/// An OS-chosen free UDP address on loopback (bound, read, released).
+fn free_addr() -> SocketAddr {
     let s = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
-    s.local_addr().unwrap().port()
+    s.local_addr().unwrap()
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn end_to_end_with_the_service() {
     use radiovis::service::supervisor::Phase;
-    let (ap_port, sensors_port) = (free_port(), free_port());
+    let (ap, sensors) = (free_addr(), free_addr());
     let mut service_cfg = radiovis::config::Config::default();
-    service_cfg.links.autopilot = format!("udpin:127.0.0.1:{ap_port}").parse().unwrap();
-    service_cfg.links.sensors = Some(format!("udpin:127.0.0.1:{sensors_port}").parse().unwrap());
+    service_cfg.links.autopilot = Endpoint::UdpIn(ap);
+    service_cfg.links.sensors = Some(Endpoint::UdpIn(sensors));
     service_cfg.autopilot.auto_start = true;
     service_cfg.autopilot.kind = Some(radiovis::mavlink::AutopilotKind::ArduPilot);
     service_cfg.filter.particles = 1000;
@@ -1045,9 +1045,9 @@ async fn end_to_end_with_the_service() {
         speedup: 3.0,
         ..SitlConfig::default()
     };
-    sitl_cfg.links.autopilot_link = format!("udpout:127.0.0.1:{ap_port}");
-    sitl_cfg.links.sensors_link = format!("udpout:127.0.0.1:{sensors_port}");
-    sitl_cfg.links.gcs_link = String::new();
+    sitl_cfg.links.autopilot_link = Endpoint::UdpOut(ap);
+    sitl_cfg.links.sensors_link = Some(Endpoint::UdpOut(sensors));
+    sitl_cfg.links.gcs_link = None;
     // ArduPilot's boot (the mode switch at 2 s) and EKF wait (arming at 6 s), shortened.
     sitl_cfg.vehicle.boot_mode_change_s = 2.0;
     sitl_cfg.vehicle.arm_delay_s = Some(6.0);
@@ -1162,7 +1162,7 @@ fn gcs_heartbeat() -> Msg {
 
 /// A SITL with a GCS link on an OS-chosen port; returns it running and the GCS's address.
 async fn with_gcs(mut cfg: SitlConfig) -> (Running, SocketAddr) {
-    cfg.links.gcs_link = "udpin:127.0.0.1:0".into();
+    cfg.links.gcs_link = Some(Endpoint::UdpIn(SocketAddr::from(([127, 0, 0, 1], 0))));
     let sitl = sitl::Sitl::bind(cfg).await.unwrap();
     let gcs_addr = sitl.local_addrs().gcs.unwrap();
     let (stop, signal) = stop_signal();

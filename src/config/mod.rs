@@ -508,14 +508,6 @@ impl Validate for ServiceSection {
     }
 }
 
-/// A link endpoint written as text (`udpin:HOST:PORT`, ...) at `field`: for files that keep
-/// endpoints as strings (the SITL's, where an empty one disables a link).
-pub fn validate_endpoint(p: &mut Problems, field: &str, spec: &str) {
-    if let Err(e) = spec.parse::<Endpoint>() {
-        p.push(field, format_args!("{spec:?}: {e}"));
-    }
-}
-
 impl Validate for AutopilotSection {
     fn validate(&self, p: &mut Problems) {
         p.at_least("system_id", self.system_id, 1);

@@ -3,13 +3,14 @@
 //! Every field has a default; [`SitlConfig::validate`] reports every problem with its field
 //! path before any socket opens.
 
+use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 
 use nalgebra::Vector2;
 use radiovis::config::{
-    micros, parse_toml, read_toml_file, validate_endpoint, ConfigError, Problems, RadioSection,
-    Validate,
+    micros, parse_toml, read_toml_file, ConfigError, Problems, RadioSection, Validate,
 };
+use radiovis::mavlink::link::{Endpoint, EndpointError};
 use radiovis::mavlink::AutopilotKind;
 use radiovis::models::{Camera, DetectionModel, Gaussian2, RadioModel};
 use serde::{Deserialize, Serialize};
@@ -139,20 +140,23 @@ pub struct SitlConfig {
 }
 
 /// MAVLink endpoints: `udpin:HOST:PORT`, `udpout:HOST:PORT`, `tcpout:HOST:PORT`,
-/// `serial:PATH:BAUD`; an empty string disables an optional link.
+/// `serial:PATH:BAUD`, parsed when the file is read (a bad one is reported at its line); an
+/// empty string disables an optional link.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct LinksSection {
     /// The autopilot's link to the service (or, with `autopilot = "external"`, the link to the
     /// real autopilot). Default "udpout:127.0.0.1:14550": the SITL sends to the service's
     /// udpin, as MAVProxy would.
-    pub autopilot_link: String,
+    pub autopilot_link: Endpoint,
     /// The radio and camera link to the service; empty: they share the autopilot link.
     /// Default "udpout:127.0.0.1:14560".
-    pub sensors_link: String,
+    #[serde(with = "endpoint_or_empty")]
+    pub sensors_link: Option<Endpoint>,
     /// A ground-station link (pymavlink, MAVProxy connect to it); empty: none.
     /// Default "udpin:127.0.0.1:14551".
-    pub gcs_link: String,
+    #[serde(with = "endpoint_or_empty")]
+    pub gcs_link: Option<Endpoint>,
 }
 
 /// MAVLink identities (they must match the service's `[autopilot]` and `[sensors]`).
@@ -415,12 +419,37 @@ impl Default for SitlConfig {
     }
 }
 
+/// An optional link as its endpoint text, `""` for none: [`parse_optional_endpoint`].
+mod endpoint_or_empty {
+    use radiovis::mavlink::link::Endpoint;
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(e: &Option<Endpoint>, s: S) -> Result<S::Ok, S::Error> {
+        match e {
+            Some(e) => s.collect_str(e),
+            None => s.serialize_str(""),
+        }
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Option<Endpoint>, D::Error> {
+        super::parse_optional_endpoint(&String::deserialize(d)?).map_err(serde::de::Error::custom)
+    }
+}
+
+/// An optional link's endpoint text: empty (or blank) is none, anything else must parse.
+pub fn parse_optional_endpoint(spec: &str) -> Result<Option<Endpoint>, EndpointError> {
+    match spec.trim() {
+        "" => Ok(None),
+        spec => spec.parse().map(Some),
+    }
+}
+
 impl Default for LinksSection {
     fn default() -> Self {
         Self {
-            autopilot_link: "udpout:127.0.0.1:14550".into(),
-            sensors_link: "udpout:127.0.0.1:14560".into(),
-            gcs_link: "udpin:127.0.0.1:14551".into(),
+            autopilot_link: Endpoint::UdpOut(SocketAddr::from(([127, 0, 0, 1], 14550))),
+            sensors_link: Some(Endpoint::UdpOut(SocketAddr::from(([127, 0, 0, 1], 14560)))),
+            gcs_link: Some(Endpoint::UdpIn(SocketAddr::from(([127, 0, 0, 1], 14551)))),
         }
     }
 }
@@ -598,16 +627,6 @@ impl SitlConfig {
         .expect("validated target step")
     }
 
-    /// The sensors link, if it is separate from the autopilot link.
-    pub fn sensors_link(&self) -> Option<&str> {
-        Some(self.links.sensors_link.trim()).filter(|s| !s.is_empty())
-    }
-
-    /// The GCS link, if any.
-    pub fn gcs_link(&self) -> Option<&str> {
-        Some(self.links.gcs_link.trim()).filter(|s| !s.is_empty())
-    }
-
     /// Simulation time of one physics step, microseconds (at least 1).
     pub fn physics_step_us(&self) -> u64 {
         micros(1.0 / self.physics_rate_hz).max(1)
@@ -631,7 +650,6 @@ impl Validate for SitlConfig {
         p.optional("max_frames", self.max_frames, |p, f, x| p.at_least(f, x, 1));
         p.in_range("physics_rate_hz", self.physics_rate_hz, 10.0..=1000.0);
         p.positive("external_pose_timeout_s", self.external_pose_timeout_s);
-        p.section("links", &self.links);
         p.section("ids", &self.ids);
         p.section("home", &self.home);
         p.section("vehicle", &self.vehicle);
@@ -653,20 +671,6 @@ impl Validate for SitlConfig {
         p.section("detection", &self.detection);
         p.section("battery", &self.battery);
         p.section("px4", &self.px4);
-    }
-}
-
-impl Validate for LinksSection {
-    fn validate(&self, p: &mut Problems) {
-        validate_endpoint(p, "autopilot_link", &self.autopilot_link);
-        for (name, spec) in [
-            ("sensors_link", &self.sensors_link),
-            ("gcs_link", &self.gcs_link),
-        ] {
-            if !spec.trim().is_empty() {
-                validate_endpoint(p, name, spec);
-            }
-        }
     }
 }
 
@@ -835,9 +839,6 @@ mod tests {
     fn every_problem_is_listed_with_its_path() {
         let text = r#"
             speedup = 0
-            [links]
-            autopilot_link = "udp:1.2.3.4:5"
-            gcs_link = ""
             [ids]
             radio_component_id = 154
             [gimbal]
@@ -854,7 +855,6 @@ mod tests {
         let all = err.to_string();
         for path in [
             "speedup",
-            "links.autopilot_link",
             "ids.radio_component_id",
             "gimbal.pitch_min_deg",
             "gimbal.initial_pitch_deg",
@@ -864,8 +864,7 @@ mod tests {
         ] {
             assert!(all.contains(path), "{path} missing from\n{all}");
         }
-        assert!(!all.contains("links.gcs_link"), "{all}");
-        assert_eq!(err.problems.len(), 8, "{all}");
+        assert_eq!(err.problems.len(), 7, "{all}");
     }
 
     #[test]
@@ -894,6 +893,30 @@ mod tests {
                 .contains("unknown autopilot `auto`, expected `external`, `ardupilot` or `px4`"),
             "{err}"
         );
+    }
+
+    #[test]
+    fn links_are_endpoints_read_with_the_file_and_empty_disables_one() {
+        let cfg = SitlConfig::from_toml(
+            "[links]\nautopilot_link = \"tcpout:10.0.0.2:5760\"\ngcs_link = \" \"\n",
+            "t",
+        )
+        .unwrap();
+        assert_eq!(
+            cfg.links.autopilot_link,
+            Endpoint::TcpOut("10.0.0.2:5760".parse().unwrap())
+        );
+        assert_eq!(cfg.links.sensors_link, LinksSection::default().sensors_link);
+        assert_eq!(cfg.links.gcs_link, None);
+        let again = toml::to_string(&cfg).unwrap();
+        assert!(again.contains("gcs_link = \"\""), "{again}");
+        assert_eq!(SitlConfig::from_toml(&again, "again").unwrap(), cfg);
+        // A bad endpoint is reported where it stands, before anything opens.
+        let err = SitlConfig::from_toml("[links]\nsensors_link = \"udp:1.2.3.4:5\"\n", "t")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("line 2, column 16"), "{err}");
+        assert!(err.contains("udp:1.2.3.4:5"), "{err}");
     }
 
     #[test]

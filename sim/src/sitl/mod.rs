@@ -210,16 +210,21 @@ pub struct Sitl {
     truth: watch::Sender<Option<TruthRow>>,
 }
 
-async fn open(spec: &str) -> anyhow::Result<Link> {
-    let endpoint: Endpoint = spec.parse()?;
+async fn open(endpoint: &Endpoint) -> anyhow::Result<Link> {
     let link = tokio::time::timeout(
         Duration::from_secs(5),
-        Link::open(&endpoint, &LinkOptions::default()),
+        Link::open(endpoint, &LinkOptions::default()),
     )
     .await
-    .with_context(|| format!("opening {spec} timed out"))?
-    .with_context(|| format!("cannot open {spec}"))?;
+    .with_context(|| format!("opening {endpoint} timed out"))?
+    .with_context(|| format!("cannot open {endpoint}"))?;
     Ok(link)
+}
+
+/// An optional link's endpoint for the log, or `none` without one.
+fn link_or(link: &Option<Endpoint>, none: &str) -> String {
+    link.as_ref()
+        .map_or_else(|| none.to_owned(), Endpoint::to_string)
 }
 
 /// `link.recv()` or, without a link, never.
@@ -235,12 +240,12 @@ impl Sitl {
     pub async fn bind(cfg: SitlConfig) -> anyhow::Result<Self> {
         cfg.validate()?;
         let autopilot = Some(open(&cfg.links.autopilot_link).await?);
-        let sensors = match cfg.sensors_link() {
-            Some(s) => Some(open(s).await?),
+        let sensors = match &cfg.links.sensors_link {
+            Some(e) => Some(open(e).await?),
             None => None,
         };
-        let gcs = match cfg.gcs_link() {
-            Some(s) => Some(open(s).await?),
+        let gcs = match &cfg.links.gcs_link {
+            Some(e) => Some(open(e).await?),
             None => None,
         };
         Ok(Self {
@@ -304,8 +309,8 @@ impl Sitl {
             autopilot = cfg.autopilot.name(),
             speedup = cfg.speedup,
             autopilot_link = %cfg.links.autopilot_link,
-            sensors_link = cfg.sensors_link().unwrap_or("(autopilot link)"),
-            gcs_link = cfg.gcs_link().unwrap_or("(none)"),
+            sensors_link = %link_or(&cfg.links.sensors_link, "(autopilot link)"),
+            gcs_link = %link_or(&cfg.links.gcs_link, "(none)"),
             "SITL running"
         );
         let mut frames_out = 0u64;
