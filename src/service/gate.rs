@@ -754,80 +754,66 @@ mod tests {
         assert_eq!(g.beacon(), Some(8));
     }
 
+    /// One camera frame at a time: `(the frame's time_usec, its frame_seq, our time, the
+    /// gate's answer)`, each checked in order on the sensors link.
+    type CameraStep = (u64, u32, u64, Result<Verdict, DropReason>);
+
+    fn check_camera_steps(g: &mut InputGate, steps: &[CameraStep]) {
+        for (i, &(t, seq, now, expected)) in steps.iter().enumerate() {
+            assert_eq!(
+                g.check(SENSORS_LINK, &det(CAM, t, seq), now),
+                expected,
+                "step {i}: frame {seq} at {t} us, our time {now} us"
+            );
+        }
+    }
+
     #[test]
     fn duplicates_reorders_and_far_future_are_dropped() {
-        let mut g = gate();
-        let mut check = |e: &Event, now: u64| g.check(SENSORS_LINK, e, now);
-        assert_eq!(check(&det(CAM, 1_000_000, 1), 0), Ok(Verdict::Accept));
-        assert_eq!(
-            check(&det(CAM, 1_000_000, 2), 10),
-            Err(DropReason::Duplicate)
+        check_camera_steps(
+            &mut gate(),
+            &[
+                (1_000_000, 1, 0, Ok(Verdict::Accept)),
+                (1_000_000, 2, 10, Err(DropReason::Duplicate)),
+                (1_100_000, 1, 10, Err(DropReason::Duplicate)),
+                (900_000, 0, 10, Err(DropReason::Reordered)),
+                // 1 s of our time later the camera claims 100 s passed: far future.
+                (101_000_000, 9, 1_000_000, Err(DropReason::FutureTimestamp)),
+                // A plausible next frame is still accepted after the drops.
+                (1_500_000, 2, 500_000, Ok(Verdict::Accept)),
+            ],
         );
-        assert_eq!(
-            check(&det(CAM, 1_100_000, 1), 10),
-            Err(DropReason::Duplicate)
-        );
-        assert_eq!(check(&det(CAM, 900_000, 0), 10), Err(DropReason::Reordered));
-        // 1 s of our time later the camera claims 100 s passed: far future.
-        assert_eq!(
-            check(&det(CAM, 101_000_000, 9), 1_000_000),
-            Err(DropReason::FutureTimestamp)
-        );
-        // A plausible next frame is still accepted after the drops.
-        assert_eq!(check(&det(CAM, 1_500_000, 2), 500_000), Ok(Verdict::Accept));
     }
 
     #[test]
     fn a_sensor_clock_that_restarts_is_reanchored_only_on_evidence() {
-        let mut g = gate();
-        let mut check = |e: &Event, now: u64| g.check(SENSORS_LINK, e, now);
-        assert_eq!(check(&det(CAM, 90_000_000, 1), 0), Ok(Verdict::Accept));
-        // Back by more than a second, once: a stale or forged frame, dropped.
-        assert_eq!(check(&det(CAM, 10_000, 1), 100), Err(DropReason::Reordered));
-        // The old stream goes on and wipes out the evidence.
-        assert_eq!(
-            check(&det(CAM, 90_100_000, 2), 100_000),
-            Ok(Verdict::Accept)
-        );
-        assert_eq!(
-            check(&det(CAM, 20_000, 2), 100_100),
-            Err(DropReason::Reordered)
-        );
-        assert_eq!(
-            check(&det(CAM, 90_200_000, 3), 200_000),
-            Ok(Verdict::Accept)
-        );
-        // The camera really restarted: three advancing frames, and it is re-anchored.
-        assert_eq!(
-            check(&det(CAM, 10_000, 0), 300_000),
-            Err(DropReason::Reordered)
-        );
-        assert_eq!(
-            check(&det(CAM, 110_000, 1), 400_000),
-            Err(DropReason::Reordered)
-        );
-        assert_eq!(
-            check(&det(CAM, 210_000, 2), 500_000),
-            Ok(Verdict::SourceRestarted(CAM))
-        );
-        assert_eq!(check(&det(CAM, 310_000, 3), 600_000), Ok(Verdict::Accept));
-        // Forward by an hour, consistently: dropped twice, then re-anchored.
         let hour = 3_600_000_000;
-        assert_eq!(
-            check(&det(CAM, hour, 4), 700_000),
-            Err(DropReason::FutureTimestamp)
-        );
-        assert_eq!(
-            check(&det(CAM, hour + 100_000, 5), 800_000),
-            Err(DropReason::FutureTimestamp)
-        );
-        assert_eq!(
-            check(&det(CAM, hour + 200_000, 6), 900_000),
-            Ok(Verdict::SourceRestarted(CAM))
-        );
-        assert_eq!(
-            check(&det(CAM, hour + 300_000, 7), 1_000_000),
-            Ok(Verdict::Accept)
+        check_camera_steps(
+            &mut gate(),
+            &[
+                (90_000_000, 1, 0, Ok(Verdict::Accept)),
+                // Back by more than a second, once: a stale or forged frame, dropped.
+                (10_000, 1, 100, Err(DropReason::Reordered)),
+                // The old stream goes on and wipes out the evidence.
+                (90_100_000, 2, 100_000, Ok(Verdict::Accept)),
+                (20_000, 2, 100_100, Err(DropReason::Reordered)),
+                (90_200_000, 3, 200_000, Ok(Verdict::Accept)),
+                // The camera really restarted: three advancing frames, and it is re-anchored.
+                (10_000, 0, 300_000, Err(DropReason::Reordered)),
+                (110_000, 1, 400_000, Err(DropReason::Reordered)),
+                (210_000, 2, 500_000, Ok(Verdict::SourceRestarted(CAM))),
+                (310_000, 3, 600_000, Ok(Verdict::Accept)),
+                // Forward by an hour, consistently: dropped twice, then re-anchored.
+                (hour, 4, 700_000, Err(DropReason::FutureTimestamp)),
+                (hour + 100_000, 5, 800_000, Err(DropReason::FutureTimestamp)),
+                (
+                    hour + 200_000,
+                    6,
+                    900_000,
+                    Ok(Verdict::SourceRestarted(CAM)),
+                ),
+                (hour + 300_000, 7, 1_000_000, Ok(Verdict::Accept)),
+            ],
         );
     }
 
