@@ -383,6 +383,15 @@ fn lying_senders_cannot_steer_the_vehicle() {
             position_ned_m: p,
             velocity_ned_mps: Vector3::zeros(),
         };
+        // A confident detection, with the camera's ids.
+        let det = |time_usec: u64, frame_seq: u32| Event::Detection {
+            src: CAMERA,
+            time_usec,
+            frame_seq,
+            detection: Some((0.1, 0.1)),
+            confidence: 1.0,
+            class_id: 0,
+        };
         let lie = match k % 10 {
             // The autopilot's position, on the sensors link.
             0 => (LinkRole::Sensors, pos(corner, boot), DropReason::WrongLink),
@@ -408,42 +417,17 @@ fn lying_senders_cannot_steer_the_vehicle() {
             // A detection from the camera's ids on the autopilot link.
             4 => (
                 LinkRole::Autopilot,
-                Event::Detection {
-                    src: CAMERA,
-                    time_usec: 5_000_000 + t,
-                    frame_seq: 90_000 + k as u32,
-                    detection: Some((0.1, 0.1)),
-                    confidence: 1.0,
-                    class_id: 0,
-                },
+                det(5_000_000 + t, 90_000 + k as u32),
                 DropReason::WrongLink,
             ),
             // A far-future detection on the right link.
             5 => (
                 LinkRole::Sensors,
-                Event::Detection {
-                    src: CAMERA,
-                    time_usec: 5_000_000 + t + 3_600_000_000,
-                    frame_seq: 90_000 + k as u32,
-                    detection: Some((0.1, 0.1)),
-                    confidence: 1.0,
-                    class_id: 0,
-                },
+                det(5_000_000 + t + 3_600_000_000, 90_000 + k as u32),
                 DropReason::FutureTimestamp,
             ),
             // A stale one (a "restart" claim that no run of samples backs up).
-            6 => (
-                LinkRole::Sensors,
-                Event::Detection {
-                    src: CAMERA,
-                    time_usec: 1_000,
-                    frame_seq: 0,
-                    detection: Some((0.1, 0.1)),
-                    confidence: 1.0,
-                    class_id: 0,
-                },
-                DropReason::Reordered,
-            ),
+            6 => (LinkRole::Sensors, det(1_000, 0), DropReason::Reordered),
             // Another beacon.
             7 => (
                 LinkRole::Sensors,
