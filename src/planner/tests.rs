@@ -84,6 +84,20 @@ fn searching(
     }
 }
 
+/// Searching from straight above the origin, looking down.
+fn searching_from_origin(
+    belief: Belief<'_>,
+    residual_energy_m: f64,
+    frames_left: Option<u32>,
+) -> Situation<'_> {
+    searching(
+        Pose::nadir(Vector2::zeros()),
+        belief,
+        residual_energy_m,
+        frames_left,
+    )
+}
+
 #[test]
 fn one_particle_in_and_out_of_view_by_hand() {
     // f = 50 mm at 10 m: the nadir footprint is +-7.5 m. A particle 3 m north of the point
@@ -233,12 +247,7 @@ fn with_one_frame_the_plan_is_the_best_candidate() {
     ] {
         let mut p = planner(cfg, focal);
         let particles = cloud(300, centre, 12.0, seed);
-        let situation = searching(
-            Pose::nadir(Vector2::zeros()),
-            particles.belief(),
-            f64::INFINITY,
-            None,
-        );
+        let situation = searching_from_origin(particles.belief(), f64::INFINITY, None);
         let candidates = p.candidates(&situation, &mut rng());
         let best = candidates
             .iter()
@@ -259,7 +268,7 @@ fn refinement_and_horizon_never_lower_the_first_frame_objective_below_a_candidat
     let belief = particles.belief();
     let situation = Situation {
         tracking: true,
-        ..searching(Pose::nadir(Vector2::zeros()), belief, f64::INFINITY, None)
+        ..searching_from_origin(belief, f64::INFINITY, None)
     };
     let mut cfg = config();
     cfg.search.lookahead_weight = 0.0;
@@ -307,12 +316,7 @@ fn a_static_platform_keeps_its_position_and_a_fixed_gimbal_its_angles() {
 #[test]
 fn the_same_seed_gives_the_same_plan() {
     let particles = cloud(300, Vector2::new(-60.0, 80.0), 40.0, 6);
-    let situation = searching(
-        Pose::nadir(Vector2::zeros()),
-        particles.belief(),
-        250.0,
-        Some(80),
-    );
+    let situation = searching_from_origin(particles.belief(), 250.0, Some(80));
     let mut a = planner(config(), 0.06);
     let mut b = planner(config(), 0.06);
     let first = a.plan(&situation, &mut rng());
@@ -326,12 +330,7 @@ fn nothing_in_reach_flies_towards_the_belief() {
     // The whole belief is 300 m away: every candidate has P_det = 0 and the look-ahead term
     // moves the UAV a full step towards it.
     let particles = cloud(300, Vector2::new(300.0, 0.0), 10.0, 7);
-    let situation = searching(
-        Pose::nadir(Vector2::zeros()),
-        particles.belief(),
-        f64::INFINITY,
-        None,
-    );
+    let situation = searching_from_origin(particles.belief(), f64::INFINITY, None);
     let out = planner(config(), 0.05).plan(&situation, &mut rng());
     assert_relative_eq!(out.displacement_m, 20.1, epsilon = 1e-9);
     assert!(out.pose.c_ne_m.x > 19.0, "{:?}", out.pose);
@@ -342,12 +341,7 @@ fn an_energy_price_keeps_the_uav_still_when_moving_gains_nothing() {
     // Inside the reserve, with a price, and a belief it can already see from where it is,
     // the planner stays; with the price off it may move.
     let particles = cloud(300, Vector2::new(0.0, 0.0), 1.0, 8);
-    let situation = searching(
-        Pose::nadir(Vector2::zeros()),
-        particles.belief(),
-        50.0,
-        Some(90),
-    );
+    let situation = searching_from_origin(particles.belief(), 50.0, Some(90));
     let mut cfg = config();
     cfg.search.energy_reserve_m = 100.0;
     cfg.search.energy_price = 1.0;
@@ -393,7 +387,7 @@ fn non_finite_particles_are_ignored() {
         east: &[0.0, 1.0, 0.0],
         weights: &[0.3, 0.4, 0.3],
     };
-    let situation = searching(Pose::nadir(Vector2::zeros()), belief, f64::INFINITY, None);
+    let situation = searching_from_origin(belief, f64::INFINITY, None);
     let out = planner(config(), 0.05).plan(&situation, &mut rng());
     assert!(out.pose.c_ne_m.iter().all(|x| x.is_finite()));
     assert!(out.p_det.is_finite() && out.p_det > 0.0);
