@@ -77,6 +77,13 @@ fn ack(command: u16, result: u8) -> Event {
     }
 }
 
+/// Second `k` with the link kept alive: a position at `k` s, then the tick just after it,
+/// whose actions are returned.
+fn tick_second_with_live_link(s: &mut Supervisor, k: u64) -> Vec<Action> {
+    s.on_event(&pos(0.0), k * S, true);
+    s.on_tick(k * S + 1)
+}
+
 fn sent(actions: &[Action]) -> Vec<Command> {
     actions
         .iter()
@@ -184,8 +191,7 @@ fn arming_refused_after_readiness_keeps_trying_until_the_ready_timeout() {
     let mut arms = 0;
     let mut failed = false;
     for k in 0..80u64 {
-        s.on_event(&pos(0.0), k * S, true);
-        for a in s.on_tick(k * S + 1) {
+        for a in tick_second_with_live_link(&mut s, k) {
             match a {
                 Action::Send(Command::Arm { .. }) => {
                     arms += 1;
@@ -278,9 +284,7 @@ fn commands_give_up_after_the_configured_attempts() {
     let mut sends = 0;
     let mut failed = false;
     for k in 0..12u64 {
-        // Keep the link alive.
-        s.on_event(&pos(0.0), k * S, true);
-        for a in s.on_tick(k * S + 1) {
+        for a in tick_second_with_live_link(&mut s, k) {
             match a {
                 Action::Send(_) => sends += 1,
                 Action::CommandFailed { command: 176, .. } => failed = true,
