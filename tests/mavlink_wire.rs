@@ -27,11 +27,21 @@ async fn within<F: Future>(f: F) -> F::Output {
         .expect("timed out")
 }
 
+/// A `udpin` server on loopback, on a port of the system's choosing.
+async fn udpin_server(opts: &LinkOptions) -> Link {
+    within(Link::open(&"udpin:127.0.0.1:0".parse().unwrap(), opts))
+        .await
+        .unwrap()
+}
+
+/// A plain UDP socket on loopback, to send a link bytes that no link wrote.
+async fn raw_socket() -> UdpSocket {
+    within(UdpSocket::bind("127.0.0.1:0")).await.unwrap()
+}
+
 /// A `udpin` server and a `udpout` client on loopback.
 async fn udp_pair(server: &LinkOptions, client: &LinkOptions) -> (Link, Link) {
-    let srv = within(Link::open(&"udpin:127.0.0.1:0".parse().unwrap(), server))
-        .await
-        .unwrap();
+    let srv = udpin_server(server).await;
     let addr = srv.local_addr().unwrap();
     let cli = within(Link::open(&Endpoint::UdpOut(addr), client))
         .await
@@ -173,7 +183,7 @@ async fn udpin_replies_to_the_last_peer_only_after_hearing_one() {
     assert_eq!(srv.peer_addr(), None);
 
     // Garbage does not make a peer.
-    let raw = within(UdpSocket::bind("127.0.0.1:0")).await.unwrap();
+    let raw = raw_socket().await;
     let srv_addr = srv.local_addr().unwrap();
     within(raw.send_to(b"hello", srv_addr)).await.unwrap();
     assert_eq!(next_drop(&mut srv).await, DropReason::Malformed);
@@ -192,12 +202,7 @@ async fn udpin_replies_to_the_last_peer_only_after_hearing_one() {
 
 #[tokio::test]
 async fn mavlink1_heartbeat_is_accepted() {
-    let mut srv = within(Link::open(
-        &"udpin:127.0.0.1:0".parse().unwrap(),
-        &LinkOptions::default(),
-    ))
-    .await
-    .unwrap();
+    let mut srv = udpin_server(&LinkOptions::default()).await;
     let hb = apm::MavMessage::HEARTBEAT(apm::HEARTBEAT_DATA {
         custom_mode: 4,
         mavtype: apm::MavType::MAV_TYPE_QUADROTOR,
@@ -214,7 +219,7 @@ async fn mavlink1_heartbeat_is_accepted() {
     let mut v1 = Vec::new();
     mavlink::write_v1_msg(&mut v1, hdr, &hb).unwrap();
     assert_eq!(v1[0], mavlink::MAV_STX);
-    let raw = within(UdpSocket::bind("127.0.0.1:0")).await.unwrap();
+    let raw = raw_socket().await;
     within(raw.send_to(&v1, srv.local_addr().unwrap()))
         .await
         .unwrap();
@@ -237,14 +242,9 @@ async fn mavlink1_heartbeat_is_accepted() {
 
 #[tokio::test]
 async fn garbage_and_truncated_frames_are_counted_and_skipped() {
-    let mut srv = within(Link::open(
-        &"udpin:127.0.0.1:0".parse().unwrap(),
-        &LinkOptions::default(),
-    ))
-    .await
-    .unwrap();
+    let mut srv = udpin_server(&LinkOptions::default()).await;
     let addr = srv.local_addr().unwrap();
-    let raw = within(UdpSocket::bind("127.0.0.1:0")).await.unwrap();
+    let raw = raw_socket().await;
     let frame = link::to_frame(RADIO, &rssi_msg(), None);
 
     // 1. A datagram of pure garbage: one drop.
@@ -320,7 +320,7 @@ async fn signing_required_rejects_unsigned_and_wrong_keys() {
     // Unsigned from another socket: dropped as Unsigned, and it does not become the peer.
     let addr = srv.local_addr().unwrap();
     let peer_before = srv.peer_addr();
-    let raw = within(UdpSocket::bind("127.0.0.1:0")).await.unwrap();
+    let raw = raw_socket().await;
     within(raw.send_to(&link::to_frame(RADIO, &rssi_msg(), None), addr))
         .await
         .unwrap();
@@ -374,7 +374,7 @@ async fn signing_optional_accepts_unsigned_but_not_bad_signatures() {
         link_id: 2,
         require_signed: false,
     });
-    let raw = within(UdpSocket::bind("127.0.0.1:0")).await.unwrap();
+    let raw = raw_socket().await;
     within(raw.send_to(
         &link::to_frame(RADIO, &rssi_msg(), Some(&wrong)),
         srv.local_addr().unwrap(),
@@ -514,7 +514,7 @@ async fn tlog_records_every_frame_in_and_out() {
         within(cli.send(RADIO, m)).await.unwrap();
     }
     // Garbage is not logged.
-    let raw = within(UdpSocket::bind("127.0.0.1:0")).await.unwrap();
+    let raw = raw_socket().await;
     within(raw.send_to(b"garbage", srv.local_addr().unwrap()))
         .await
         .unwrap();
