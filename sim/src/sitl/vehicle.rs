@@ -1248,16 +1248,32 @@ mod tests {
         }
     }
 
+    /// Sets main mode `main` (no sub mode), then arms, both at `t`: the two results.
+    fn set_mode_and_arm(v: &mut Vehicle, main: u32, t: u64) -> (MavResult, MavResult) {
+        (
+            v.set_mode(1, main, 0, t).result,
+            v.arm(true, false, t).result,
+        )
+    }
+
+    /// A quick ArduPilot put in GUIDED and armed at 0.1 s, the answers not checked: the
+    /// vehicle and the time.
+    fn ardupilot_guided_and_armed() -> (Vehicle, u64) {
+        let mut v = quick(AutopilotKind::ArduPilot);
+        let t = 100_000;
+        set_mode_and_arm(&mut v, ardupilot::GUIDED, t);
+        (v, t)
+    }
+
     /// GUIDED, armed, NAV_TAKEOFF to 10 m, and the climb to it.
     fn airborne(v: &mut Vehicle, t: &mut u64) {
         run(v, t, 0.1);
         assert_eq!(
-            v.set_mode(1, 4, 0, *t).result,
-            MavResult::MAV_RESULT_ACCEPTED
-        );
-        assert_eq!(
-            v.arm(true, false, *t).result,
-            MavResult::MAV_RESULT_ACCEPTED
+            set_mode_and_arm(v, 4, *t),
+            (
+                MavResult::MAV_RESULT_ACCEPTED,
+                MavResult::MAV_RESULT_ACCEPTED
+            )
         );
         assert_eq!(v.takeoff(10.0, *t).result, MavResult::MAV_RESULT_ACCEPTED);
         run(v, t, 8.0);
@@ -1318,10 +1334,7 @@ mod tests {
 
     #[test]
     fn ardupilot_takeoff_spools_up_then_climbs() {
-        let mut v = quick(AutopilotKind::ArduPilot);
-        let mut t = 100_000;
-        v.set_mode(1, ardupilot::GUIDED, 0, t);
-        v.arm(true, false, t);
+        let (mut v, mut t) = ardupilot_guided_and_armed();
         v.takeoff(10.0, t);
         let t0 = t;
         let mut lift_off = None;
@@ -1350,10 +1363,7 @@ mod tests {
     /// DISARM_DELAY later.
     #[test]
     fn ardupilot_setpoints_on_the_ground_replace_the_takeoff_and_it_disarms() {
-        let mut v = quick(AutopilotKind::ArduPilot);
-        let mut t = 100_000;
-        v.set_mode(1, ardupilot::GUIDED, 0, t);
-        v.arm(true, false, t);
+        let (mut v, mut t) = ardupilot_guided_and_armed();
         let mut replaced_at = None;
         let mut disarmed_at = None;
         for k in 0..(20 * 4) {
@@ -1388,10 +1398,7 @@ mod tests {
 
     #[test]
     fn ardupilot_a_setpoint_during_the_climb_replaces_the_takeoff_and_is_followed() {
-        let mut v = quick(AutopilotKind::ArduPilot);
-        let mut t = 100_000;
-        v.set_mode(1, ardupilot::GUIDED, 0, t);
-        v.arm(true, false, t);
+        let (mut v, mut t) = ardupilot_guided_and_armed();
         v.takeoff(10.0, t);
         run(&mut v, &mut t, 2.0);
         assert!(!v.landed() && v.position_ned_m().z < -0.5);
@@ -1597,12 +1604,11 @@ mod tests {
             run(v, t, 0.2);
         }
         assert_eq!(
-            v.set_mode(1, 6, 0, *t).result,
-            MavResult::MAV_RESULT_ACCEPTED
-        );
-        assert_eq!(
-            v.arm(true, false, *t).result,
-            MavResult::MAV_RESULT_ACCEPTED
+            set_mode_and_arm(v, 6, *t),
+            (
+                MavResult::MAV_RESULT_ACCEPTED,
+                MavResult::MAV_RESULT_ACCEPTED
+            )
         );
         for _ in 0..100 {
             v.setpoint(&pos_sp(0.0, 0.0, z), *t);
