@@ -1219,6 +1219,7 @@ impl Vehicle {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::sitl::config::Px4Section;
     use approx::assert_relative_eq;
 
     const DT: u64 = 20_000;
@@ -1229,6 +1230,14 @@ mod tests {
         cfg.vehicle.arm_delay_s = Some(0.0);
         cfg.vehicle.boot_mode_change_s = 0.0;
         Vehicle::new(VehicleParams::from_config(&cfg, fw))
+    }
+
+    /// A PX4 without the arming delay, with its failsafe parameters changed by `px4`.
+    fn px4_with(px4: impl FnOnce(&mut Px4Section)) -> Vehicle {
+        let mut cfg = SitlConfig::default();
+        cfg.vehicle.arm_delay_s = Some(0.0);
+        px4(&mut cfg.px4);
+        Vehicle::new(VehicleParams::from_config(&cfg, AutopilotKind::Px4))
     }
 
     fn run(v: &mut Vehicle, t: &mut u64, seconds: f64) {
@@ -1650,10 +1659,7 @@ mod tests {
 
     #[test]
     fn px4_offboard_loss_action_land_and_hold_any_time() {
-        let mut cfg = SitlConfig::default();
-        cfg.vehicle.arm_delay_s = Some(0.0);
-        cfg.px4.offboard_loss_action = OffboardLossAction::Land;
-        let mut v = Vehicle::new(VehicleParams::from_config(&cfg, AutopilotKind::Px4));
+        let mut v = px4_with(|p| p.offboard_loss_action = OffboardLossAction::Land);
         let mut t = 0;
         px4_offboard_at(&mut v, &mut t, -5.0);
         run(&mut v, &mut t, 1.2);
@@ -1751,10 +1757,7 @@ mod tests {
 
     #[test]
     fn px4_offboard_needs_a_stream_and_falls_back_to_hold() {
-        let mut cfg = SitlConfig::default();
-        cfg.vehicle.arm_delay_s = Some(0.0);
-        cfg.px4.offboard_loss_action = OffboardLossAction::Hold;
-        let mut v = Vehicle::new(VehicleParams::from_config(&cfg, AutopilotKind::Px4));
+        let mut v = px4_with(|p| p.offboard_loss_action = OffboardLossAction::Hold);
         let mut t = 0;
         let offboard = |v: &mut Vehicle, t| v.set_mode(1, 6, 0, t).result;
         assert_eq!(offboard(&mut v, t), MavResult::MAV_RESULT_DENIED);
@@ -1798,11 +1801,10 @@ mod tests {
 
     #[test]
     fn px4_link_loss_action() {
-        let mut cfg = SitlConfig::default();
-        cfg.vehicle.arm_delay_s = Some(0.0);
-        cfg.px4.link_loss_action = LinkLossAction::Land;
-        cfg.px4.link_loss_timeout_s = 2.0;
-        let mut v = Vehicle::new(VehicleParams::from_config(&cfg, AutopilotKind::Px4));
+        let mut v = px4_with(|p| {
+            p.link_loss_action = LinkLossAction::Land;
+            p.link_loss_timeout_s = 2.0;
+        });
         let mut t = 0;
         v.peer_heartbeat(t);
         v.arm(true, false, t);
