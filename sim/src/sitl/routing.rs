@@ -148,68 +148,32 @@ mod tests {
     fn ardupilot_forwarding_rules() {
         let gcs_side = routes(&[GCS]);
         let companion_side = routes(&[COMPANION]);
-        // The companion's STATUSTEXT (no target): to the GCS, and ours too.
-        assert_eq!(
-            decide(1, &OURS, (None, None), &gcs_side),
-            Decision {
-                local: true,
-                forward: true
-            }
-        );
-        // A GCS command to the companion: forwarded, not ours.
-        assert_eq!(
-            decide(1, &OURS, (Some(1), Some(191)), &companion_side),
-            Decision {
-                local: false,
-                forward: true
-            }
-        );
-        // ... with no route to the companion yet: ArduPilot keeps it (and drops it).
-        assert_eq!(
-            decide(1, &OURS, (Some(1), Some(191)), &HashSet::new()),
-            Decision {
-                local: true,
-                forward: false
-            }
-        );
-        // A command to our autopilot: only ours.
-        assert_eq!(
-            decide(1, &OURS, (Some(1), Some(1)), &companion_side),
-            Decision {
-                local: true,
-                forward: false
-            }
-        );
-        // The companion's ack to the GCS (system 255): forwarded where 255 was heard.
-        assert_eq!(
-            decide(1, &OURS, (Some(255), Some(190)), &gcs_side),
-            Decision {
-                local: false,
-                forward: true
-            }
-        );
-        assert_eq!(
-            decide(1, &OURS, (Some(255), Some(0)), &gcs_side),
-            Decision {
-                local: false,
-                forward: true
-            }
-        );
-        // To our system, any component (target 1/0): ours and forwarded.
-        assert_eq!(
-            decide(1, &OURS, (Some(1), Some(0)), &companion_side),
-            Decision {
-                local: true,
-                forward: true
-            }
-        );
-        // Broadcast with nobody heard on the other side: nowhere to forward.
-        assert_eq!(
-            decide(1, &OURS, (Some(0), Some(0)), &HashSet::new()),
-            Decision {
-                local: true,
-                forward: false
-            }
-        );
+        let nobody = HashSet::new();
+        // (the message's target system and component, the routes on the other side, then
+        // whether it is ours and whether it is forwarded)
+        let cases = [
+            // The companion's STATUSTEXT (no target): to the GCS, and ours too.
+            ((None, None), &gcs_side, true, true),
+            // A GCS command to the companion: forwarded, not ours.
+            ((Some(1), Some(191)), &companion_side, false, true),
+            // ... with no route to the companion yet: ArduPilot keeps it (and drops it).
+            ((Some(1), Some(191)), &nobody, true, false),
+            // A command to our autopilot: only ours.
+            ((Some(1), Some(1)), &companion_side, true, false),
+            // The companion's ack to the GCS (system 255): forwarded where 255 was heard.
+            ((Some(255), Some(190)), &gcs_side, false, true),
+            ((Some(255), Some(0)), &gcs_side, false, true),
+            // To our system, any component (target 1/0): ours and forwarded.
+            ((Some(1), Some(0)), &companion_side, true, true),
+            // Broadcast with nobody heard on the other side: nowhere to forward.
+            ((Some(0), Some(0)), &nobody, true, false),
+        ];
+        for (i, (targets, other_routes, local, forward)) in cases.into_iter().enumerate() {
+            assert_eq!(
+                decide(1, &OURS, targets, other_routes),
+                Decision { local, forward },
+                "case {i}: targets {targets:?}, routes {other_routes:?}"
+            );
+        }
     }
 }
