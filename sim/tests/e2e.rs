@@ -16,7 +16,7 @@ use std::time::Duration;
 
 use radiovis::mavlink::DropReason;
 use radiovis_sim::batch;
-use radiovis_sim::e2e::{self, E2eEpisode};
+use radiovis_sim::e2e::{self, E2eEpisode, Prediction};
 use radiovis_sim::experiment::{ExperimentConfig, Strategy};
 use radiovis_sim::world::World;
 
@@ -119,21 +119,22 @@ fn sitl_batch_success_matches_the_monte_carlo_on_the_same_worlds() {
     );
 }
 
-/// The demo's world: its RF+V row, the strategy and world 0.
-fn demo_world() -> (ExperimentConfig, Strategy, World) {
+/// The demo's world: its RF+V row, the strategy and world 0; and what the Monte Carlo
+/// predicts for this world (the row's first scenario) over 100 independent estimator draws.
+fn demo_world_and_prediction() -> (ExperimentConfig, Strategy, World, Prediction) {
     let cfg = experiment("demo.toml");
     let exp = batch::single_row(&cfg, None, "RF+V", 1).unwrap();
     let world = World::generate(&exp, 0);
-    (exp, Strategy::parse("RF+V").unwrap(), world)
+    let strategy = Strategy::parse("RF+V").unwrap();
+    let prediction = e2e::predict(&exp, &exp.scenarios[0], &strategy, &world, 100);
+    (exp, strategy, world, prediction)
 }
 
 #[test]
 fn demo_world_is_detected_within_the_predicted_frames_and_tracked() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let (exp, strategy, world) = demo_world();
+    let (exp, strategy, world, prediction) = demo_world_and_prediction();
     let scenario = &exp.scenarios[0];
-    // What the Monte Carlo predicts for this world over 100 independent estimator draws.
-    let prediction = e2e::predict(&exp, scenario, &strategy, &world, 100);
     let latest = prediction.t_d.iter().flatten().max().copied();
     eprintln!(
         "demo world (seed {}): Monte Carlo detects in {}/100, t_D median {:?}, p90 {:?}, \
@@ -243,9 +244,8 @@ fn demo_world_is_detected_within_the_predicted_frames_and_tracked() {
 #[test]
 fn a_tracking_status_camera_reaches_a_detection() {
     let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let (exp, strategy, world) = demo_world();
+    let (exp, strategy, world, prediction) = demo_world_and_prediction();
     let scenario = &exp.scenarios[0];
-    let prediction = e2e::predict(&exp, scenario, &strategy, &world, 100);
     let latest = prediction.t_d.iter().flatten().max().copied().unwrap();
     let mut setup = e2e::setup(&exp, scenario, &strategy, &world, 30.0).unwrap();
     setup.sitl.detector.output = radiovis::config::CameraSource::TrackingStatus;
