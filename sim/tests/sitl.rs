@@ -319,6 +319,13 @@ fn config(ap: &Peer, sensors: Option<&Peer>, speedup: f64) -> SitlConfig {
     cfg
 }
 
+/// [`config`] for a simulated PX4 sending to `ap`, no sensors link, at speed-up 2.
+fn px4_config(ap: &Peer) -> SitlConfig {
+    let mut cfg = config(ap, None, 2.0);
+    cfg.autopilot = SitlAutopilot::Simulated(radiovis::mavlink::AutopilotKind::Px4);
+    cfg
+}
+
 struct Running {
     stop: oneshot::Sender<()>,
     task: JoinHandle<anyhow::Result<SitlReport>>,
@@ -666,9 +673,7 @@ async fn offboard_climb(ap: &mut Peer) {
 async fn px4_offboard_needs_a_setpoint_stream() {
     use apm::{MavCmd as C, MavResult as R};
     let mut ap = Peer::bind().await;
-    let mut cfg = config(&ap, None, 2.0);
-    cfg.autopilot = SitlAutopilot::Simulated(radiovis::mavlink::AutopilotKind::Px4);
-    let sitl = start(cfg);
+    let sitl = start(px4_config(&ap));
     let hb = ap.autopilot_heartbeat("PX4 heartbeat").await;
     assert_eq!(hb.autopilot, apm::MavAutopilot::MAV_AUTOPILOT_PX4);
     assert_eq!(hb.custom_mode, 1 << 16, "MANUAL");
@@ -700,9 +705,7 @@ async fn px4_offboard_needs_a_setpoint_stream() {
 async fn px4_hold_before_the_stream_stops_keeps_holding() {
     use apm::MavCmd as C;
     let mut ap = Peer::bind().await;
-    let mut cfg = config(&ap, None, 2.0);
-    cfg.autopilot = SitlAutopilot::Simulated(radiovis::mavlink::AutopilotKind::Px4);
-    let sitl = start(cfg);
+    let sitl = start(px4_config(&ap));
     ap.autopilot_heartbeat("PX4 heartbeat").await;
     offboard_climb(&mut ap).await;
     // The companion hands over to Hold, then stops: AUTO.LOITER stays, no RTL.
