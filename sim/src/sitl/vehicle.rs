@@ -1209,6 +1209,7 @@ impl Vehicle {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::sitl::config::Px4Section;
     use approx::assert_relative_eq;
 
     const DT: u64 = 20_000;
@@ -1219,6 +1220,14 @@ mod tests {
         cfg.vehicle.arm_delay_s = Some(0.0);
         cfg.vehicle.boot_mode_change_s = 0.0;
         Vehicle::new(VehicleParams::from_config(&cfg, fw))
+    }
+
+    /// A PX4 without the arming delay, with its failsafe parameters changed by `px4`.
+    fn px4_with(px4: impl FnOnce(&mut Px4Section)) -> Vehicle {
+        let mut cfg = SitlConfig::default();
+        cfg.vehicle.arm_delay_s = Some(0.0);
+        px4(&mut cfg.px4);
+        Vehicle::new(VehicleParams::from_config(&cfg, AutopilotKind::Px4))
     }
 
     fn run(v: &mut Vehicle, t: &mut u64, seconds: f64) {
@@ -1238,16 +1247,32 @@ mod tests {
         }
     }
 
+    /// Sets main mode `main` (no sub mode), then arms, both at `t`: the two results.
+    fn set_mode_and_arm(v: &mut Vehicle, main: u32, t: u64) -> (MavResult, MavResult) {
+        (
+            v.set_mode(1, main, 0, t).result,
+            v.arm(true, false, t).result,
+        )
+    }
+
+    /// A quick ArduPilot put in GUIDED and armed at 0.1 s, the answers not checked: the
+    /// vehicle and the time.
+    fn ardupilot_guided_and_armed() -> (Vehicle, u64) {
+        let mut v = quick(AutopilotKind::ArduPilot);
+        let t = 100_000;
+        set_mode_and_arm(&mut v, ardupilot::GUIDED, t);
+        (v, t)
+    }
+
     /// GUIDED, armed, NAV_TAKEOFF to 10 m, and the climb to it.
     fn airborne(v: &mut Vehicle, t: &mut u64) {
         run(v, t, 0.1);
         assert_eq!(
-            v.set_mode(1, 4, 0, *t).result,
-            MavResult::MAV_RESULT_ACCEPTED
-        );
-        assert_eq!(
-            v.arm(true, false, *t).result,
-            MavResult::MAV_RESULT_ACCEPTED
+            set_mode_and_arm(v, 4, *t),
+            (
+                MavResult::MAV_RESULT_ACCEPTED,
+                MavResult::MAV_RESULT_ACCEPTED
+            )
         );
         assert_eq!(v.takeoff(10.0, *t).result, MavResult::MAV_RESULT_ACCEPTED);
         run(v, t, 8.0);
@@ -1308,10 +1333,7 @@ mod tests {
 
     #[test]
     fn ardupilot_takeoff_spools_up_then_climbs() {
-        let mut v = quick(AutopilotKind::ArduPilot);
-        let mut t = 100_000;
-        v.set_mode(1, ardupilot::GUIDED, 0, t);
-        v.arm(true, false, t);
+        let (mut v, mut t) = ardupilot_guided_and_armed();
         v.takeoff(10.0, t);
         let t0 = t;
         let mut lift_off = None;
@@ -1340,10 +1362,7 @@ mod tests {
     /// DISARM_DELAY later.
     #[test]
     fn ardupilot_setpoints_on_the_ground_replace_the_takeoff_and_it_disarms() {
-        let mut v = quick(AutopilotKind::ArduPilot);
-        let mut t = 100_000;
-        v.set_mode(1, ardupilot::GUIDED, 0, t);
-        v.arm(true, false, t);
+        let (mut v, mut t) = ardupilot_guided_and_armed();
         let mut replaced_at = None;
         let mut disarmed_at = None;
         for k in 0..(20 * 4) {
@@ -1378,10 +1397,7 @@ mod tests {
 
     #[test]
     fn ardupilot_a_setpoint_during_the_climb_replaces_the_takeoff_and_is_followed() {
-        let mut v = quick(AutopilotKind::ArduPilot);
-        let mut t = 100_000;
-        v.set_mode(1, ardupilot::GUIDED, 0, t);
-        v.arm(true, false, t);
+        let (mut v, mut t) = ardupilot_guided_and_armed();
         v.takeoff(10.0, t);
         run(&mut v, &mut t, 2.0);
         assert!(!v.landed() && v.position_ned_m().z < -0.5);
@@ -1587,12 +1603,11 @@ mod tests {
             run(v, t, 0.2);
         }
         assert_eq!(
-            v.set_mode(1, 6, 0, *t).result,
-            MavResult::MAV_RESULT_ACCEPTED
-        );
-        assert_eq!(
-            v.arm(true, false, *t).result,
-            MavResult::MAV_RESULT_ACCEPTED
+            set_mode_and_arm(v, 6, *t),
+            (
+                MavResult::MAV_RESULT_ACCEPTED,
+                MavResult::MAV_RESULT_ACCEPTED
+            )
         );
         for _ in 0..100 {
             v.setpoint(&pos_sp(0.0, 0.0, z), *t);
@@ -1634,10 +1649,7 @@ mod tests {
 
     #[test]
     fn px4_offboard_loss_action_land_and_hold_any_time() {
-        let mut cfg = SitlConfig::default();
-        cfg.vehicle.arm_delay_s = Some(0.0);
-        cfg.px4.offboard_loss_action = OffboardLossAction::Land;
-        let mut v = Vehicle::new(VehicleParams::from_config(&cfg, AutopilotKind::Px4));
+        let mut v = px4_with(|p| p.offboard_loss_action = OffboardLossAction::Land);
         let mut t = 0;
         px4_offboard_at(&mut v, &mut t, -5.0);
         run(&mut v, &mut t, 1.2);
@@ -1735,10 +1747,7 @@ mod tests {
 
     #[test]
     fn px4_offboard_needs_a_stream_and_falls_back_to_hold() {
-        let mut cfg = SitlConfig::default();
-        cfg.vehicle.arm_delay_s = Some(0.0);
-        cfg.px4.offboard_loss_action = OffboardLossAction::Hold;
-        let mut v = Vehicle::new(VehicleParams::from_config(&cfg, AutopilotKind::Px4));
+        let mut v = px4_with(|p| p.offboard_loss_action = OffboardLossAction::Hold);
         let mut t = 0;
         let offboard = |v: &mut Vehicle, t| v.set_mode(1, 6, 0, t).result;
         assert_eq!(offboard(&mut v, t), MavResult::MAV_RESULT_DENIED);
@@ -1782,11 +1791,10 @@ mod tests {
 
     #[test]
     fn px4_link_loss_action() {
-        let mut cfg = SitlConfig::default();
-        cfg.vehicle.arm_delay_s = Some(0.0);
-        cfg.px4.link_loss_action = LinkLossAction::Land;
-        cfg.px4.link_loss_timeout_s = 2.0;
-        let mut v = Vehicle::new(VehicleParams::from_config(&cfg, AutopilotKind::Px4));
+        let mut v = px4_with(|p| {
+            p.link_loss_action = LinkLossAction::Land;
+            p.link_loss_timeout_s = 2.0;
+        });
         let mut t = 0;
         v.peer_heartbeat(t);
         v.arm(true, false, t);
