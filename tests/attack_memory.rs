@@ -28,7 +28,7 @@ fn position(t_ms: u32, north_m: f32) -> Msg {
 
 /// A disarmed copter's HEARTBEAT in LOITER.
 fn heartbeat() -> Msg {
-    copter_heartbeat(AP_LOITER, false, apm::MavState::MAV_STATE_ACTIVE)
+    copter_heartbeat(ardupilot::LOITER, false, apm::MavState::MAV_STATE_ACTIVE)
 }
 
 /// One round of lies and junk, `k` making stamps and values differ between rounds.

@@ -130,12 +130,24 @@ async fn ardupilot_auto_start_sets_guided_arms_takes_off_then_tracks() {
     let start: Vec<(Instant, apm::COMMAND_LONG_DATA)> = rec
         .commands()
         .into_iter()
-        .filter(|(_, d)| [CMD_DO_SET_MODE, CMD_ARM, CMD_TAKEOFF].contains(&(d.command as u16)))
+        .filter(|(_, d)| {
+            [
+                command::DO_SET_MODE,
+                command::COMPONENT_ARM_DISARM,
+                command::NAV_TAKEOFF,
+            ]
+            .contains(&(d.command as u16))
+        })
         .collect();
     let ids: Vec<u16> = start.iter().map(|(_, d)| d.command as u16).collect();
     assert_eq!(
         ids,
-        [CMD_DO_SET_MODE, CMD_ARM, CMD_ARM, CMD_TAKEOFF],
+        [
+            command::DO_SET_MODE,
+            command::COMPONENT_ARM_DISARM,
+            command::COMPONENT_ARM_DISARM,
+            command::NAV_TAKEOFF
+        ],
         "auto start sequence (ARM refused once, then retried)"
     );
     for (_, d) in &start {
@@ -144,7 +156,7 @@ async fn ardupilot_auto_start_sets_guided_arms_takes_off_then_tracks() {
     let (_, mode) = &start[0];
     assert_eq!(
         (mode.param1, mode.param2),
-        (1.0, AP_GUIDED as f32),
+        (1.0, ardupilot::GUIDED as f32),
         "{mode:?}"
     );
     assert_eq!(start[1].1.param1, 1.0);
@@ -155,7 +167,7 @@ async fn ardupilot_auto_start_sets_guided_arms_takes_off_then_tracks() {
     );
     assert_eq!(start[3].1.param7, 10.0, "takeoff altitude");
 
-    let intervals = rec.commands_of(CMD_SET_MESSAGE_INTERVAL);
+    let intervals = rec.commands_of(command::SET_MESSAGE_INTERVAL);
     assert!(
         intervals
             .iter()
@@ -182,7 +194,7 @@ async fn ardupilot_auto_start_sets_guided_arms_takes_off_then_tracks() {
     assert!(after.len() >= 4, "{} setpoints once engaged", after.len());
     assert_max_gap(&after, 0.5, "setpoint");
 
-    let configure = rec.commands_of(CMD_GIMBAL_CONFIGURE);
+    let configure = rec.commands_of(command::DO_GIMBAL_MANAGER_CONFIGURE);
     let (t_cfg, c) = configure.first().expect("no DO_GIMBAL_MANAGER_CONFIGURE");
     assert_eq!(
         (c.param1, c.param2),
@@ -247,20 +259,20 @@ async fn px4_auto_start_primes_setpoints_before_offboard_and_yields() {
         })
         .await;
     let t_yield = Instant::now();
-    h.ap.set_mode(PX4_POSCTL);
+    h.ap.set_mode(px4::mode(px4::POSCTL, 0));
     h.wait_phase(1.0, Phase::Standby).await;
     // The hold stream in POSCTL, from 1 s after the switch on.
     h.ap.rec
         .wait_setpoints(4.0, 3, t_yield + Duration::from_secs(1))
         .await;
     let t_back = Instant::now();
-    h.ap.set_mode(PX4_OFFBOARD);
+    h.ap.set_mode(px4::OFFBOARD_MODE);
     h.wait_phase(1.5, Phase::Engaged).await;
     h.ap.rec.wait_gimbal_sets(3.0, 1, t_back).await;
     h.stop().await;
 
     let rec = &h.ap.rec;
-    let modes = rec.commands_of(CMD_DO_SET_MODE);
+    let modes = rec.commands_of(command::DO_SET_MODE);
     let wanted: Vec<(f32, f32, f32)> = modes
         .iter()
         .map(|(_, m)| (m.param1, m.param2, m.param3))
@@ -271,9 +283,9 @@ async fn px4_auto_start_primes_setpoints_before_offboard_and_yields() {
         "AUTO.LOITER, then OFFBOARD, each accepted at once, never re-sent"
     );
     let t_mode = &modes[1].0;
-    let arms = rec.commands_of(CMD_ARM);
+    let arms = rec.commands_of(command::COMPONENT_ARM_DISARM);
     assert_eq!(arms.len(), 1);
-    let takeoffs = rec.commands_of(CMD_TAKEOFF);
+    let takeoffs = rec.commands_of(command::NAV_TAKEOFF);
     assert_eq!(takeoffs.len(), 1);
     assert!(takeoffs[0].1.param7.is_nan(), "{:?}", takeoffs[0].1);
     assert!(arms[0].0 < takeoffs[0].0 && takeoffs[0].0 < *t_mode);
@@ -353,13 +365,13 @@ async fn ardupilot_mode_change_yields_within_one_second() {
     let mut h = Harness::builder().auto_start().start_engaged().await;
     h.ap.rec.wait_setpoints(3.0, 3, h.started).await;
     let t_switch = Instant::now();
-    h.ap.set_mode(AP_LOITER);
+    h.ap.set_mode(ardupilot::LOITER);
     h.wait_phase(1.5, Phase::Standby).await;
     h.observe_until(t_switch + Duration::from_millis(1500))
         .await;
     assert_eq!(h.status().phase, Phase::Standby);
     let t_back = Instant::now();
-    h.ap.set_mode(AP_GUIDED);
+    h.ap.set_mode(ardupilot::GUIDED);
     h.wait_phase(1.5, Phase::Engaged).await;
     h.ap.rec.wait_setpoints(2.0, 1, t_back).await;
     h.stop().await;
@@ -379,7 +391,11 @@ async fn ardupilot_mode_change_yields_within_one_second() {
         g_after.iter().all(|d| *d < 1.0),
         "gimbal commands {g_after:?} s after LOITER"
     );
-    for cmd in [CMD_DO_SET_MODE, CMD_ARM, CMD_TAKEOFF] {
+    for cmd in [
+        command::DO_SET_MODE,
+        command::COMPONENT_ARM_DISARM,
+        command::NAV_TAKEOFF,
+    ] {
         assert!(
             rec.commands_of(cmd).is_empty(),
             "auto start sent MAV_CMD {cmd} to an armed, flying vehicle in GUIDED"
@@ -404,18 +420,21 @@ async fn auto_start_stops_when_the_pilot_changes_mode_mid_sequence() {
         })
         .start()
         .await;
-    let (t_arm, _) = h.ap.rec.wait_command(5.0, CMD_ARM, h.started).await;
+    let (t_arm, _) =
+        h.ap.rec
+            .wait_command(5.0, command::COMPONENT_ARM_DISARM, h.started)
+            .await;
     // The fake switched to GUIDED on the ack, before the ARM: its next HEARTBEAT shows it.
     h.ap.wait_sent(
         1.0,
         "a GUIDED HEARTBEAT from the fake",
         1,
         t_arm,
-        |_, m| matches!(m, Msg::Std(apm::MavMessage::HEARTBEAT(d)) if d.custom_mode == AP_GUIDED),
+        |_, m| matches!(m, Msg::Std(apm::MavMessage::HEARTBEAT(d)) if d.custom_mode == ardupilot::GUIDED),
     )
     .await;
     let t_switch = Instant::now();
-    h.ap.set_mode(AP_LOITER);
+    h.ap.set_mode(ardupilot::LOITER);
     h.observe(1.2).await;
     let phase = h.status().phase;
     h.stop().await;
@@ -424,7 +443,14 @@ async fn auto_start_stops_when_the_pilot_changes_mode_mid_sequence() {
         h.ap.rec
             .commands()
             .iter()
-            .filter(|(_, d)| [CMD_ARM, CMD_TAKEOFF, CMD_DO_SET_MODE].contains(&(d.command as u16)))
+            .filter(|(_, d)| {
+                [
+                    command::COMPONENT_ARM_DISARM,
+                    command::NAV_TAKEOFF,
+                    command::DO_SET_MODE,
+                ]
+                .contains(&(d.command as u16))
+            })
             .map(|(t, d)| (secs(t_switch, *t), d.command as u16))
             .filter(|(dt, _)| *dt > 0.25)
             .collect();
@@ -710,12 +736,14 @@ async fn energy_exhausted_rtl_commands_return_to_launch() {
         .await;
     h.wait_phase(6.0, Phase::Exhausted).await;
     let t_ex = Instant::now();
-    h.ap.rec.wait_command(1.0, CMD_RTL, h.started).await;
+    h.ap.rec
+        .wait_command(1.0, command::NAV_RETURN_TO_LAUNCH, h.started)
+        .await;
     h.observe(0.8).await;
     h.stop().await;
     let rec = &h.ap.rec;
-    assert_eq!(rec.commands_of(CMD_RTL).len(), 1);
-    assert_eq!(h.ap.snapshot().custom_mode, AP_RTL);
+    assert_eq!(rec.commands_of(command::NAV_RETURN_TO_LAUNCH).len(), 1);
+    assert_eq!(h.ap.snapshot().custom_mode, ardupilot::RTL);
     let (sps, gimbal) = (rec.setpoints(), rec.gimbal_sets());
     // Everything recorded so far arrived before this instant.
     let end = Instant::now();
@@ -784,12 +812,14 @@ async fn autopilot_reboot_resets_vehicle_state() {
     h.observe(0.5).await;
     h.ap.with(|s| {
         s.position_ned_m = [2.0, 1.0, -10.0];
-        s.custom_mode = AP_GUIDED;
+        s.custom_mode = ardupilot::GUIDED;
         s.armed = true;
     });
     let t1 = Instant::now();
     h.wait_phase(1.5, Phase::Engaged).await;
-    h.ap.rec.wait_command(3.0, CMD_GIMBAL_CONFIGURE, t1).await;
+    h.ap.rec
+        .wait_command(3.0, command::DO_GIMBAL_MANAGER_CONFIGURE, t1)
+        .await;
     h.ap.rec
         .wait_setpoints(3.0, 1, t1 + Duration::from_millis(300))
         .await;
@@ -818,7 +848,7 @@ async fn autopilot_reboot_resets_vehicle_state() {
         );
     }
     let re_requested = rec
-        .commands_of(CMD_SET_MESSAGE_INTERVAL)
+        .commands_of(command::SET_MESSAGE_INTERVAL)
         .iter()
         .any(|(t, d)| *t > t0 && d.param1 == 32.0);
     assert!(
@@ -831,7 +861,7 @@ async fn autopilot_reboot_resets_vehicle_state() {
         "setpoints {bad:?} s after the reboot, while disarmed"
     );
     let regained = rec
-        .commands_of(CMD_GIMBAL_CONFIGURE)
+        .commands_of(command::DO_GIMBAL_MANAGER_CONFIGURE)
         .iter()
         .any(|(t, d)| *t > t1 && d.param1 >= 0.0);
     assert!(regained, "gimbal control not taken again after the reboot");
@@ -895,7 +925,7 @@ async fn power_cycle_gimbal_clock_reset_is_accepted() {
     .await;
     let t1 = Instant::now();
     h.ap.with(|s| {
-        s.custom_mode = AP_GUIDED;
+        s.custom_mode = ardupilot::GUIDED;
         s.armed = true;
     });
     h.wait_phase(1.5, Phase::Engaged).await;
@@ -1149,7 +1179,8 @@ fn bad_frames(h: &Harness, k: u32) -> Vec<Bad> {
             ]
         }
         3 => {
-            let guided_hb = copter_heartbeat(AP_GUIDED, true, apm::MavState::MAV_STATE_ACTIVE);
+            let guided_hb =
+                copter_heartbeat(ardupilot::GUIDED, true, apm::MavState::MAV_STATE_ACTIVE);
             let ack = Msg::Std(apm::MavMessage::COMMAND_ACK(apm::COMMAND_ACK_DATA {
                 command: apm::MavCmd::MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE,
                 result: apm::MavResult::MAV_RESULT_ACCEPTED,
@@ -1259,7 +1290,7 @@ async fn bad_input_harness() -> Harness {
         // Armed in LOITER, hovering still: no commanding, so the estimate depends only on
         // inputs.
         .autopilot(ApOptions {
-            custom_mode: AP_LOITER,
+            custom_mode: ardupilot::LOITER,
             gimbal: false,
             ..ApOptions::ardupilot_flying()
         })
@@ -1459,7 +1490,7 @@ async fn signing_accepts_signed_and_rejects_everything_else() {
         .last_detection
         .clone()
         .unwrap();
-    let loiter = copter_heartbeat(AP_LOITER, false, apm::MavState::MAV_STATE_STANDBY);
+    let loiter = copter_heartbeat(ardupilot::LOITER, false, apm::MavState::MAV_STATE_STANDBY);
     let far = local_position_msg(h.ap.last_position_ms() + 20, [100.0, 0.0, -10.0]);
     let injections: Vec<(&str, Via, Vec<u8>)> = vec![
         (
@@ -1666,7 +1697,7 @@ async fn clean_shutdown_holds_and_releases_the_gimbal() {
     assert_eq!(h.ap.snapshot().custom_mode, 17, "BRAKE");
     let brake: Vec<f32> =
         h.ap.rec
-            .commands_of(CMD_DO_SET_MODE)
+            .commands_of(command::DO_SET_MODE)
             .iter()
             .filter(|(t, _)| *t >= t_stop)
             .map(|(_, d)| d.param2)
@@ -1689,7 +1720,7 @@ async fn clean_shutdown_holds_and_releases_the_gimbal() {
         .unwrap();
     let release = frames
         .iter()
-        .rposition(|r| matches!(&r.msg, Msg::Std(apm::MavMessage::COMMAND_LONG(d)) if d.command as u16 == CMD_GIMBAL_CONFIGURE))
+        .rposition(|r| matches!(&r.msg, Msg::Std(apm::MavMessage::COMMAND_LONG(d)) if d.command as u16 == command::DO_GIMBAL_MANAGER_CONFIGURE))
         .unwrap();
     let Msg::Std(apm::MavMessage::SET_POSITION_TARGET_LOCAL_NED(hold)) = &frames[last_sp].msg
     else {
@@ -1792,7 +1823,7 @@ async fn the_vehicles_speed_parameter_caps_the_per_frame_step() {
     );
     let intervals: Vec<f32> =
         h.ap.rec
-            .commands_of(CMD_SET_MESSAGE_INTERVAL)
+            .commands_of(command::SET_MESSAGE_INTERVAL)
             .iter()
             .map(|(_, d)| d.param1)
             .collect();
@@ -1857,7 +1888,7 @@ async fn gimbal_control_taken_by_a_gcs_is_noticed_yielded_and_retaken_when_relea
     );
     rec.assert_text_after("radiovis: gimbal taken by 255/190", t_taken);
     let retakes = rec
-        .commands_of(CMD_GIMBAL_CONFIGURE)
+        .commands_of(command::DO_GIMBAL_MANAGER_CONFIGURE)
         .iter()
         .filter(|(t, d)| *t > t_released && d.param1 == 1.0 && d.param2 == 191.0)
         .count();
@@ -1948,7 +1979,7 @@ async fn px4_stop_hands_over_to_hold_or_leaves_a_setpoint_as_configured() {
             .config(|c| c.autopilot.on_stop = action)
             .autopilot(ApOptions {
                 firmware: AutopilotKind::Px4,
-                custom_mode: PX4_OFFBOARD,
+                custom_mode: px4::OFFBOARD_MODE,
                 ..ApOptions::ardupilot_flying()
             })
             .start_tracking()
@@ -1957,7 +1988,7 @@ async fn px4_stop_hands_over_to_hold_or_leaves_a_setpoint_as_configured() {
         h.sync().await;
         let modes: Vec<(f32, f32, f32)> =
             h.ap.rec
-                .commands_of(CMD_DO_SET_MODE)
+                .commands_of(command::DO_SET_MODE)
                 .iter()
                 .filter(|(t, _)| *t >= t_stop)
                 .map(|(_, d)| (d.param1, d.param2, d.param3))
@@ -1997,7 +2028,7 @@ async fn re_engaging_starts_from_the_vehicles_pose_not_a_stale_one() {
     let engaged = h.status().frames;
     h.wait_status(3.0, "two frames stepped", |s| s.frames >= engaged + 2)
         .await;
-    h.ap.set_mode(AP_LOITER);
+    h.ap.set_mode(ardupilot::LOITER);
     h.wait_phase(1.5, Phase::Standby).await;
     let t_moved = Instant::now();
     h.ap.with(|s| {
@@ -2016,7 +2047,7 @@ async fn re_engaging_starts_from_the_vehicles_pose_not_a_stale_one() {
     )
     .await;
     let t_back = Instant::now();
-    h.ap.set_mode(AP_GUIDED);
+    h.ap.set_mode(ardupilot::GUIDED);
     h.wait_phase(1.5, Phase::Engaged).await;
     h.ap.rec.wait_setpoints(2.0, 1, t_back).await;
     h.stop().await;

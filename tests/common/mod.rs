@@ -36,21 +36,8 @@ use tokio::net::UdpSocket;
 use tokio::sync::{oneshot, watch};
 use tokio::task::JoinHandle;
 
-/// ArduPilot Copter modes.
-pub const AP_STABILIZE: u32 = 0;
-pub const AP_GUIDED: u32 = 4;
-pub const AP_LOITER: u32 = 5;
-pub const AP_RTL: u32 = 6;
-/// PX4 main modes (bits 16..24).
-pub const PX4_POSCTL: u32 = 3 << 16;
-pub const PX4_OFFBOARD: u32 = radiovis::mavlink::consts::px4::OFFBOARD_MODE;
-
-pub const CMD_DO_SET_MODE: u16 = 176;
-pub const CMD_ARM: u16 = 400;
-pub const CMD_TAKEOFF: u16 = 22;
-pub const CMD_RTL: u16 = 20;
-pub const CMD_SET_MESSAGE_INTERVAL: u16 = 511;
-pub const CMD_GIMBAL_CONFIGURE: u16 = 1001;
+/// Flight modes and command numbers, as the service names them.
+pub use radiovis::mavlink::consts::{ardupilot, command, px4};
 
 /// The service's own ids (defaults).
 pub const SERVICE_SYS: u8 = 1;
@@ -630,7 +617,7 @@ impl ApOptions {
     pub fn ardupilot_flying() -> Self {
         Self {
             firmware: AutopilotKind::ArduPilot,
-            custom_mode: AP_GUIDED,
+            custom_mode: ardupilot::GUIDED,
             armed: true,
             position_ned_m: [0.0, 0.0, -10.0],
             boot_ms: 60_000,
@@ -650,7 +637,7 @@ impl ApOptions {
     /// ArduPilot Copter on the ground, disarmed, in STABILIZE.
     pub fn ardupilot_ground() -> Self {
         Self {
-            custom_mode: AP_STABILIZE,
+            custom_mode: ardupilot::STABILIZE,
             armed: false,
             position_ned_m: [0.0, 0.0, 0.0],
             ..Self::ardupilot_flying()
@@ -661,7 +648,7 @@ impl ApOptions {
     pub fn px4_ground() -> Self {
         Self {
             firmware: AutopilotKind::Px4,
-            custom_mode: PX4_POSCTL,
+            custom_mode: px4::mode(px4::POSCTL, 0),
             ..Self::ardupilot_ground()
         }
     }
@@ -715,8 +702,8 @@ impl ApState {
 
     fn in_guided(&self) -> bool {
         match self.firmware {
-            AutopilotKind::ArduPilot => self.custom_mode == AP_GUIDED,
-            AutopilotKind::Px4 => self.custom_mode & 0x00ff_0000 == PX4_OFFBOARD,
+            AutopilotKind::ArduPilot => self.custom_mode == ardupilot::GUIDED,
+            AutopilotKind::Px4 => self.custom_mode & 0x00ff_0000 == px4::OFFBOARD_MODE,
         }
     }
 }
@@ -914,8 +901,8 @@ impl FakeAutopilot {
             s.boot_ms0 = boot_ms;
             s.armed = false;
             s.custom_mode = match s.firmware {
-                AutopilotKind::ArduPilot => AP_STABILIZE,
-                AutopilotKind::Px4 => PX4_POSCTL,
+                AutopilotKind::ArduPilot => ardupilot::STABILIZE,
+                AutopilotKind::Px4 => px4::mode(px4::POSCTL, 0),
             };
             s.target_ned_m = None;
             s.position_ned_m = position_ned_m;
@@ -1129,7 +1116,7 @@ fn handle_incoming(s: &mut ApState, r: &Rec) -> Option<Msg> {
             let id = d.command as u16;
             let mut result = apm::MavResult::MAV_RESULT_ACCEPTED;
             match id {
-                CMD_DO_SET_MODE => {
+                command::DO_SET_MODE => {
                     let mode = match s.firmware {
                         AutopilotKind::ArduPilot => d.param2 as u32,
                         AutopilotKind::Px4 => ((d.param2 as u32) << 16) | ((d.param3 as u32) << 24),
@@ -1140,7 +1127,7 @@ fn handle_incoming(s: &mut ApState, r: &Rec) -> Option<Msg> {
                         .filter(|t| t.elapsed() < Duration::from_secs(1))
                         .count();
                     if s.firmware == AutopilotKind::Px4
-                        && mode & 0x00ff_0000 == PX4_OFFBOARD
+                        && mode & 0x00ff_0000 == px4::OFFBOARD_MODE
                         && s.px4_needs_setpoint_stream
                         && recent < 2
                     {
@@ -1152,7 +1139,7 @@ fn handle_incoming(s: &mut ApState, r: &Rec) -> Option<Msg> {
                         }
                     }
                 }
-                CMD_ARM => {
+                command::COMPONENT_ARM_DISARM => {
                     if d.param1 == 1.0 && s.deny_arms > 0 {
                         s.deny_arms -= 1;
                         result = apm::MavResult::MAV_RESULT_TEMPORARILY_REJECTED;
@@ -1160,7 +1147,7 @@ fn handle_incoming(s: &mut ApState, r: &Rec) -> Option<Msg> {
                         s.armed = d.param1 == 1.0;
                     }
                 }
-                CMD_TAKEOFF => {
+                command::NAV_TAKEOFF => {
                     if s.armed {
                         let p = s.position_ned_m;
                         // PX4: NaN takes off to MIS_TAKEOFF_ALT (2.5 m).
@@ -1174,14 +1161,14 @@ fn handle_incoming(s: &mut ApState, r: &Rec) -> Option<Msg> {
                         result = apm::MavResult::MAV_RESULT_DENIED;
                     }
                 }
-                CMD_RTL => {
+                command::NAV_RETURN_TO_LAUNCH => {
                     s.custom_mode = match s.firmware {
-                        AutopilotKind::ArduPilot => AP_RTL,
+                        AutopilotKind::ArduPilot => ardupilot::RTL,
                         AutopilotKind::Px4 => (4 << 16) | (5 << 24),
                     };
                     s.target_ned_m = None;
                 }
-                CMD_GIMBAL_CONFIGURE => {
+                command::DO_GIMBAL_MANAGER_CONFIGURE => {
                     if d.param1 >= 0.0 {
                         s.gimbal_owner = Some((d.param1 as i32, d.param2 as i32));
                     } else if d.param1 == -3.0 {
