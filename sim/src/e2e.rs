@@ -323,8 +323,10 @@ pub async fn run(
         frames,
         run_options,
     } = setup;
-    sitl.links.autopilot_link = Endpoint::UdpIn(SocketAddr::from(([127, 0, 0, 1], 0)));
-    sitl.links.sensors_link = Some(sitl.links.autopilot_link.clone());
+    // Each link on its own OS-chosen loopback port.
+    let any_port = Endpoint::UdpIn(SocketAddr::from(([127, 0, 0, 1], 0)));
+    sitl.links.autopilot_link = any_port.clone();
+    sitl.links.sensors_link = Some(any_port);
     let sim = Sitl::bind(sitl).await?;
     let addrs = sim.local_addrs();
     let (ap, sensors) = (
