@@ -841,8 +841,7 @@ impl Engine {
             ID_EKF_STATUS_REPORT if ardupilot => m::ekf_status_report(v.ready(t)),
             ID_EXTENDED_SYS_STATE => m::extended_sys_state(v.vtol_state(), v.landed_state()),
             ID_HOME_POSITION if v.home_set(t) => {
-                let start = self.start_ne_m;
-                m::home_position(t, &self.home, Vector3::new(start.x, start.y, 0.0))
+                m::home_position(t, &self.home, v.params().start_ned_m())
             }
             ID_AUTOPILOT_VERSION => m::autopilot_version(self.version.as_ref()?),
             ID_GIMBAL_MANAGER_INFORMATION => {
